@@ -1,0 +1,1 @@
+from .training import TrainingSet  # noqa: F401
