@@ -1,0 +1,269 @@
+"""Descriptor matching and RANSAC estimation of a similarity transform.
+
+Spin-image correspondences between a model and a scan are mostly wrong (a
+face has many similar patches and a scan has hair, neck and clothes), so the
+pose is found by random sample consensus (Fischler & Bolles): many 3-point
+samples are drawn, geometrically implausible ones are rejected cheaply, a
+similarity is fitted to each survivor in one batch, and hypotheses are
+ranked by how many correspondences and then how much of the model surface
+they bring onto the scan.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from scipy.spatial import cKDTree
+
+from shapespace.align.similarity import Similarity, fit_similarity_batch, rotation_angle_deg
+from shapespace.errors import ShapespaceError
+
+
+def normalize_descriptors(desc) -> np.ndarray:
+    """Flatten descriptors (k, ...) to zero-mean, unit-norm rows (k, d).
+
+    The squared Euclidean distance of two such rows is ``2 - 2 rho`` with
+    ``rho`` their normalised correlation. All-constant rows become zero.
+    """
+    flat = np.asarray(desc, dtype=np.float64).reshape(len(desc), -1)
+    flat = flat - flat.mean(axis=1, keepdims=True)
+    norm = np.linalg.norm(flat, axis=1, keepdims=True)
+    return np.divide(flat, norm, out=np.zeros_like(flat), where=norm > 0)
+
+
+def match_descriptors(model_desc, scan_desc, k: int = 3, ratio_rank: int = 10,
+                      keep: int | None = None):
+    """Candidate correspondences: each model descriptor's ``k`` best scan matches.
+
+    Descriptors are compared by normalised correlation (Euclidean distance
+    of :func:`normalize_descriptors` rows, via a cKDTree). Each match gets
+    a distinctiveness ``1 - d^2 / d_r^2``, with ``d`` its descriptor
+    distance and ``d_r`` the distance of the ``ratio_rank``-th best match of
+    the same model descriptor (a ratio test, Lowe 2004): flat, repetitive
+    patches match many scan points about equally well and score near 0.
+
+    Parameters
+    ----------
+    model_desc : ndarray, shape (p, ...)
+        Model descriptors (e.g. spin images).
+    scan_desc : ndarray, shape (q, ...)
+        Scan descriptors, same trailing shape.
+    k : int
+        Matches kept per model descriptor.
+    ratio_rank : int
+        Rank of the reference match of the ratio test (> k).
+    keep : int, optional
+        Keep only the ``keep`` most distinctive matches.
+
+    Returns
+    -------
+    model_idx, scan_idx : ndarray of int, shape (c,)
+        Matched rows of ``model_desc`` and ``scan_desc``.
+    distinct : ndarray, shape (c,)
+        Distinctiveness in [0, 1] of each match, sorted decreasing.
+    """
+    a = normalize_descriptors(model_desc)
+    b = normalize_descriptors(scan_desc)
+    if a.shape[1] != b.shape[1]:
+        raise ShapespaceError(f"descriptor sizes differ ({a.shape[1]} vs {b.shape[1]})")
+    if len(a) == 0 or len(b) < 2:
+        raise ShapespaceError(f"too few descriptors to match ({len(a)} model, {len(b)} scan)")
+    rank = int(min(max(ratio_rank, k + 1), len(b)))
+    k = int(min(k, rank - 1))
+    dist, j = cKDTree(b).query(a, k=rank, workers=-1)
+    ref = dist[:, -1:] ** 2
+    distinct = 1.0 - np.divide(dist[:, :k] ** 2, ref, out=np.ones((len(a), k)), where=ref > 0)
+    i = np.repeat(np.arange(len(a)), k)
+    j = j[:, :k].reshape(-1)
+    distinct = distinct.reshape(-1)
+    order = np.argsort(-distinct, kind="stable")
+    if keep is not None:
+        order = order[:keep]
+    return i[order], j[order], distinct[order]
+
+
+@dataclass
+class Hypothesis:
+    """A RANSAC pose hypothesis: transform, correspondence inliers, surface score."""
+
+    transform: Similarity
+    n_inliers: int
+    score: float
+
+
+def _sample_triples(rng, n_corr: int, n_trials: int, weights) -> np.ndarray:
+    """Random index triples (t, 3) with three distinct entries."""
+    tri = rng.choice(n_corr, size=(n_trials, 3), replace=True, p=weights)
+    ok = (tri[:, 0] != tri[:, 1]) & (tri[:, 0] != tri[:, 2]) & (tri[:, 1] != tri[:, 2])
+    return tri[ok]
+
+
+def _plausible(src, dst, scale_range, min_side_mm, ratio_tol, min_sine):
+    """Mask (t,) of samples (t, 3, 3) whose triangles agree up to a bounded scale."""
+    pairs = ((0, 1), (1, 2), (2, 0))
+    ls = np.stack([np.linalg.norm(src[:, a] - src[:, b], axis=1) for a, b in pairs], axis=1)
+    ld = np.stack([np.linalg.norm(dst[:, a] - dst[:, b], axis=1) for a, b in pairs], axis=1)
+    ok = ls.min(axis=1) >= min_side_mm
+    with np.errstate(divide="ignore", invalid="ignore"):
+        ratio = ld / ls
+    ok &= np.all((ratio >= scale_range[0]) & (ratio <= scale_range[1]), axis=1)
+    ok &= ratio.max(axis=1) <= (1.0 + ratio_tol) * ratio.min(axis=1)
+    # Non-degenerate: sine of the largest angle's complement, via area / longest side^2.
+    area2 = np.linalg.norm(np.cross(src[:, 1] - src[:, 0], src[:, 2] - src[:, 0]), axis=1)
+    ok &= area2 >= min_sine * ls.max(axis=1) ** 2
+    return ok
+
+
+def _count_within(pts_h, targets, tol_mm, chunk=2_000_000):
+    """Per-hypothesis count of points (h, c, 3) within ``tol_mm`` of targets (c, 3)."""
+    out = np.empty(len(pts_h), dtype=np.int64)
+    step = max(1, chunk // max(1, pts_h.shape[1]))
+    for s in range(0, len(pts_h), step):
+        d2 = np.sum((pts_h[s:s + step] - targets) ** 2, axis=2)
+        out[s:s + step] = np.count_nonzero(d2 <= tol_mm**2, axis=1)
+    return out
+
+
+def surface_score(transforms, points, tree: cKDTree, tol_mm: float, normals=None,
+                  target_normals=None, max_normal_deg: float = 45.0):
+    """Count of points within ``tol_mm`` of the target after each transform.
+
+    Parameters
+    ----------
+    transforms : tuple (s (h,), R (h, 3, 3), t (h, 3))
+        Batch of similarities.
+    points : ndarray, shape (m, 3)
+        Source points to score (a subsample of the model), mm.
+    tree : cKDTree
+        Tree of the target points.
+    tol_mm : float
+        Inlier distance, mm.
+    normals, target_normals : ndarray, shape (m, 3) and (q, 3), optional
+        When both given, an inlier must also have its rotated normal within
+        ``max_normal_deg`` of the target normal.
+
+    Returns
+    -------
+    ndarray of int, shape (h,)
+    """
+    s, rot, t = transforms
+    moved = s[:, None, None] * np.einsum("hij,mj->hmi", rot, points) + t[:, None, :]
+    dist, j = tree.query(moved.reshape(-1, 3), distance_upper_bound=tol_mm, workers=-1)
+    hit = np.isfinite(dist)
+    if normals is not None and target_normals is not None:
+        rn = np.einsum("hij,mj->hmi", rot, normals).reshape(-1, 3)
+        jj = np.where(hit, j, 0)
+        hit &= np.einsum("ij,ij->i", rn, target_normals[jj]) >= np.cos(np.radians(max_normal_deg))
+    return hit.reshape(len(s), -1).sum(axis=1)
+
+
+def ransac_similarity(src, dst, rng, *, src_normals=None, dst_normals=None, weights=None,
+                      n_trials: int = 20000, scale_range=(0.7, 1.4), min_side_mm: float = 15.0,
+                      ratio_tol: float = 0.15, min_sine: float = 0.25, max_normal_deg: float = 40.0,
+                      inlier_mm: float = 6.0, verify_points=None, verify_normals=None,
+                      verify_tree=None, verify_target_normals=None, verify_mm: float = 3.0,
+                      n_verify: int = 200, top_k: int = 5, distinct_deg: float = 10.0,
+                      distinct_mm: float = 10.0):
+    """RANSAC over 3-point samples of correspondences; best distinct similarities.
+
+    Parameters
+    ----------
+    src, dst : ndarray, shape (c, 3)
+        Corresponding points (model, scan) in mm; most pairs may be wrong.
+    rng : numpy.random.Generator
+        Random generator (seeded by the caller).
+    src_normals, dst_normals : ndarray, shape (c, 3), optional
+        Normals at the pairs; samples whose rotated model normals differ from
+        the scan normals by more than ``max_normal_deg`` are rejected.
+    weights : ndarray, shape (c,), optional
+        Sampling weights (e.g. descriptor correlation), normalised here.
+    n_trials : int
+        Number of random 3-point samples drawn.
+    scale_range : (float, float)
+        Admissible scale (scan size / model size).
+    min_side_mm : float
+        Minimum triangle side on the model, mm.
+    ratio_tol : float
+        Maximum relative disagreement between the three side-length ratios.
+    min_sine : float
+        Minimum ``2 * area / longest_side^2`` (rejects slivers).
+    inlier_mm : float
+        A correspondence is an inlier of a hypothesis if the moved model point
+        lies within this distance of its scan point.
+    verify_points, verify_normals : ndarray, shape (m, 3), optional
+        Model subsample (and its normals) scored against ``verify_tree``.
+    verify_tree : cKDTree, optional
+        Tree of the scan points for surface scoring.
+    verify_target_normals : ndarray, shape (q, 3), optional
+        Normals of the scan points in ``verify_tree``.
+    verify_mm : float
+        Inlier distance of the surface score, mm.
+    n_verify : int
+        Number of best hypotheses (by correspondence inliers) that are surface
+        scored.
+    top_k : int
+        Number of distinct hypotheses returned.
+    distinct_deg, distinct_mm : float
+        Hypotheses closer than this in rotation and in the moved model
+        centroid count as duplicates.
+
+    Returns
+    -------
+    list of Hypothesis
+        Up to ``top_k`` hypotheses, best first (by surface score when
+        ``verify_points`` is given, else by correspondence inliers).
+    dict
+        Counts: ``samples``, ``plausible``, ``fitted``.
+
+    Raises
+    ------
+    ShapespaceError
+        Fewer than 3 correspondences, or no sample passes the checks.
+    """
+    src = np.asarray(src, dtype=np.float64)
+    dst = np.asarray(dst, dtype=np.float64)
+    if len(src) < 3 or len(src) != len(dst):
+        raise ShapespaceError(f"RANSAC needs at least 3 correspondences, got {min(len(src), len(dst))}")
+    p = None
+    if weights is not None:
+        w = np.clip(np.asarray(weights, dtype=np.float64), 0.0, None) + 1e-12
+        p = w / w.sum()
+    tri = _sample_triples(rng, len(src), n_trials, p)
+    info = {"samples": int(n_trials)}
+    ok = _plausible(src[tri], dst[tri], scale_range, min_side_mm, ratio_tol, min_sine)
+    tri = tri[ok]
+    info["plausible"] = int(len(tri))
+    if len(tri) == 0:
+        raise ShapespaceError("RANSAC found no geometrically consistent correspondence triple")
+    s, rot, t = fit_similarity_batch(src[tri], dst[tri])
+    good = np.isfinite(s) & (s >= scale_range[0]) & (s <= scale_range[1])
+    if src_normals is not None and dst_normals is not None:
+        rn = np.einsum("hij,hkj->hki", rot, src_normals[tri])
+        cosang = np.einsum("hki,hki->hk", rn, dst_normals[tri])
+        good &= np.all(cosang >= np.cos(np.radians(max_normal_deg)), axis=1)
+    s, rot, t = s[good], rot[good], t[good]
+    info["fitted"] = int(len(s))
+    if len(s) == 0:
+        raise ShapespaceError("RANSAC found no correspondence triple with a consistent pose")
+    moved = s[:, None, None] * np.einsum("hij,cj->hci", rot, src) + t[:, None, :]
+    n_in = _count_within(moved, dst, inlier_mm)
+    order = np.argsort(-n_in, kind="stable")[: max(n_verify, top_k)]
+    s, rot, t, n_in = s[order], rot[order], t[order], n_in[order]
+    if verify_points is not None and verify_tree is not None:
+        score = surface_score((s, rot, t), verify_points, verify_tree, verify_mm,
+                              verify_normals, verify_target_normals).astype(np.float64)
+    else:
+        score = n_in.astype(np.float64)
+    order = np.lexsort((-n_in, -score))
+    centre = src.mean(axis=0)
+    chosen: list[Hypothesis] = []
+    for h in order:  # loop over a few hundred hypotheses, stops after top_k
+        cand = Similarity(s[h], rot[h], t[h])
+        c = cand.apply(centre)
+        if any(rotation_angle_deg(cand.rotation, o.transform.rotation) < distinct_deg
+               and np.linalg.norm(c - o.transform.apply(centre)) < distinct_mm for o in chosen):
+            continue
+        chosen.append(Hypothesis(cand, int(n_in[h]), float(score[h])))
+        if len(chosen) >= top_k:
+            break
+    return chosen, info

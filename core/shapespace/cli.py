@@ -1,0 +1,253 @@
+"""The ``shapespace`` command line.
+
+Every error exits with status 1 and one line on stderr (``--debug`` shows
+the traceback).
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+from .errors import ShapespaceError
+
+
+# --------------------------------------------------------------- helpers
+def _parse_base(text: str):
+    try:
+        w, h = (int(x) for x in text.lower().split("x"))
+    except ValueError:
+        raise ShapespaceError(f"--base must look like 5x7, got {text!r}") from None
+    if w < 2 or h < 2:
+        raise ShapespaceError(f"--base needs at least 2x2 coarse points, got {text!r}")
+    return w, h
+
+
+def _out_path(path: str) -> Path:
+    out = Path(path)
+    parent = out.parent if str(out.parent) else Path(".")
+    if not parent.is_dir():
+        raise ShapespaceError(f"{out}: output folder {parent} does not exist")
+    return out
+
+
+def _train_model(args):
+    from .data import load_training_set
+    ts = load_training_set(args.source, samples=args.samples, seed=args.seed)
+    if args.kind == "pca":
+        from .models.pca import PCAModel
+        if args.components is not None and args.variance is not None:
+            raise ShapespaceError("give --components or --variance, not both")
+        nc = args.variance if args.variance is not None else (args.components or 30)
+        if args.variance is None:
+            nc = min(int(nc), ts.n_shapes - 1)
+        return PCAModel(n_components=nc, scale=not args.no_scale).fit(ts), ts
+    from .models.wavelet import WaveletModel
+    return WaveletModel(base=_parse_base(args.base), levels=args.levels,
+                        scale=not args.no_scale).fit(ts), ts
+
+
+# -------------------------------------------------------------- commands
+def cmd_train(args) -> int:
+    out = _out_path(args.output)
+    t0 = time.perf_counter()
+    model, ts = _train_model(args)
+    seconds = time.perf_counter() - t0
+    model.save(out)
+    print(f"trained {model.kind} model on {ts.n_shapes} shapes ({ts.source}) in {seconds:.2f} s: "
+          f"{model.n_vertices} vertices, {model.n_params} parameters -> {out}")
+    return 0
+
+
+def model_summary(model) -> dict:
+    """Facts shown by ``shapespace info`` (JSON-serialisable)."""
+    info = {
+        "kind": model.kind, "vertices": model.n_vertices, "triangles": int(model.faces_.shape[0]),
+        "parameters": model.n_params, "units": model.units_,
+        "landmarks": sorted(model.landmarks_, key=lambda n: (0, int(n)) if n.isdigit() else (1, n)),
+        "training": model.training_,
+    }
+    if model.kind == "pca":
+        info["components"] = model.n_params
+        info["compactness"] = float(model.compactness()[model.n_params - 1])
+    else:
+        info.update(model.describe())
+    return info
+
+
+def cmd_info(args) -> int:
+    from .io.modelfile import load_model
+    model = load_model(args.model)
+    info = model_summary(model)
+    if args.json:
+        print(json.dumps(info, indent=2))
+        return 0
+    print(f"{args.model}: {info['kind']} model")
+    print(f"  vertices     {info['vertices']} ({info['triangles']} triangles), units {info['units']}")
+    print(f"  parameters   {info['parameters']}")
+    if "compactness" in info:
+        print(f"  compactness  C({info['components']}) = {100 * info['compactness']:.2f} %")
+    for key in ("grid", "base", "levels", "template_vertices"):
+        if key in info:
+            print(f"  {key:<12} {info[key]}")
+    lms = info["landmarks"]
+    print(f"  landmarks    {len(lms)}: {', '.join(lms[:12])}{' ...' if len(lms) > 12 else ''}")
+    tr = info["training"]
+    print(f"  trained on   {tr.get('n_shapes')} shapes from {tr.get('source')}")
+    return 0
+
+
+def cmd_sample(args) -> int:
+    from .io.meshes import write_ply
+    from .io.modelfile import load_model
+    model = load_model(args.model)
+    out = _out_path(args.output)
+    if args.sigma < 0:
+        raise ShapespaceError(f"--sigma must be >= 0, got {args.sigma}")
+    shape = model.sample(np.random.default_rng(args.seed), sigma=args.sigma)
+    write_ply(out, shape, model.faces_)
+    print(f"wrote a random face (seed {args.seed}, sigma {args.sigma}) -> {out}")
+    return 0
+
+
+def cmd_export(args) -> int:
+    from .io.meshes import write_ply
+    from .io.modelfile import load_model
+    model = load_model(args.model)
+    folder = Path(args.out)
+    folder.mkdir(parents=True, exist_ok=True)
+    write_ply(folder / "mean.ply", model.mean_, model.faces_)
+    written = ["mean.ply"]
+    if args.component is not None:
+        i = args.component
+        if not 0 <= i < model.n_params:
+            raise ShapespaceError(f"--component must be in 0..{model.n_params - 1}, got {i}")
+        for sign, tag in ((1, "plus"), (-1, "minus")):
+            params = np.zeros(model.n_params)
+            params[i] = sign * args.k * model.std_[i]
+            name = f"component{i}_{tag}{args.k:g}sigma.ply"
+            write_ply(folder / name, model.reconstruct(params), model.faces_)
+            written.append(name)
+    print(f"wrote {', '.join(written)} -> {folder}")
+    return 0
+
+
+def cmd_stats(args) -> int:
+    from .data import load_training_set
+    from .evaluate import measures
+    from .models.pca import PCAModel
+    ts = load_training_set(args.source, samples=args.samples, seed=args.seed)
+    model = PCAModel(n_components=None, scale=not args.no_scale).fit(ts)
+    comp = measures.compactness(model)
+    t = ts.n_shapes
+    ds = sorted({d for d in (1, 2, 3, 5, 10, 15, 20, 30, 40, 50, 70, 90, t - 2) if 1 <= d <= t - 2})
+    gen = measures.generalization(ts, ds=ds, scale=not args.no_scale)
+    spec = measures.specificity(model, model.procrustes_.aligned, ds=ds, n_samples=args.n_samples,
+                                seed=args.seed)
+    result = {"compactness": comp.to_dict(), "generalization": gen.to_dict(),
+              "specificity": spec.to_dict(), "n_shapes": t, "source": ts.source}
+    for d in ds:
+        c = comp.mean[d - 1]
+        g, gs = gen.at(d)
+        s, ss = spec.at(d)
+        print(f"d={d:3d}  compactness {100 * c:6.2f} %  generalization {g:.3f} +/- {gs:.3f} mm"
+              f"  specificity {s:.3f} +/- {ss:.3f} mm")
+    if args.json:
+        Path(args.json).write_text(json.dumps(result, indent=2))
+    if args.figure:
+        measures.figure_model_statistics(comp, gen, spec, args.figure, title=ts.source)
+        print(f"figure -> {args.figure}")
+    return 0
+
+
+def cmd_demo(args) -> int:
+    from .demo import run_demo
+    run_demo(Path(args.out), verbose=True)
+    return 0
+
+
+# ---------------------------------------------------------------- parser
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="shapespace", description=__doc__.splitlines()[0])
+    p.add_argument("--debug", action="store_true", help="show tracebacks")
+    sub = p.add_subparsers(dest="command", required=True)
+
+    t = sub.add_parser("train", help="train a model from registered meshes")
+    t.add_argument("source", help="mesh folder, ICT-FaceKit folder or npz, or synthetic:N")
+    t.add_argument("-o", "--output", required=True, help="model file (.npz)")
+    t.add_argument("--kind", choices=("pca", "wavelet"), default="pca")
+    t.add_argument("--components", type=int, help="PCA: number of components (default 30)")
+    t.add_argument("--variance", type=float, help="PCA: fraction of variance to keep, e.g. 0.98")
+    t.add_argument("--base", default="5x7", help="wavelet: base grid WxH (default 5x7)")
+    t.add_argument("--levels", type=int, default=6, help="wavelet: levels (default 6)")
+    t.add_argument("--no-scale", action="store_true", help="keep scale in the Procrustes alignment")
+    t.add_argument("--samples", type=int, default=100, help="ICT: identities to draw (default 100)")
+    t.add_argument("--seed", type=int, default=0, help="seed for sampled sources")
+    t.set_defaults(func=cmd_train)
+
+    i = sub.add_parser("info", help="describe a model file")
+    i.add_argument("model")
+    i.add_argument("--json", action="store_true", help="print JSON")
+    i.set_defaults(func=cmd_info)
+
+    s = sub.add_parser("sample", help="write a random face of a model as PLY")
+    s.add_argument("model")
+    s.add_argument("-o", "--output", required=True)
+    s.add_argument("--seed", type=int, default=0)
+    s.add_argument("--sigma", type=float, default=1.0, help="scale of the standard deviations")
+    s.set_defaults(func=cmd_sample)
+
+    e = sub.add_parser("export", help="write the mean (and mean +/- k sigma of a component) as PLY")
+    e.add_argument("model")
+    e.add_argument("--out", required=True, help="output folder")
+    e.add_argument("--component", type=int, help="component index")
+    e.add_argument("-k", type=float, default=3.0, help="multiples of sigma (default 3)")
+    e.set_defaults(func=cmd_export)
+
+    st = sub.add_parser("stats", help="compactness, generalization, specificity of a PCA model")
+    st.add_argument("source")
+    st.add_argument("--samples", type=int, default=100)
+    st.add_argument("--seed", type=int, default=0)
+    st.add_argument("--no-scale", action="store_true")
+    st.add_argument("--n-samples", type=int, default=1000, help="random samples for specificity")
+    st.add_argument("--figure", help="PNG like the paper's Figure 8")
+    st.add_argument("--json", help="write the curves as JSON")
+    st.set_defaults(func=cmd_stats)
+
+    d = sub.add_parser("demo", help="train on synthetic faces, fit a noisy occluded scan, write results")
+    d.add_argument("--out", default="shapespace-demo", help="output folder")
+    d.set_defaults(func=cmd_demo)
+
+    _add_fit_commands(sub)
+    return p
+
+
+def _add_fit_commands(sub) -> None:
+    try:
+        from .fit.cli import add_commands
+    except ImportError:  # fitting not built yet
+        return
+    add_commands(sub)
+
+
+def main(argv=None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    try:
+        return args.func(args)
+    except ShapespaceError as exc:
+        if args.debug:
+            raise
+        print(f"shapespace: error: {exc}", file=sys.stderr)
+        return 1
+    except KeyboardInterrupt:
+        print("shapespace: interrupted", file=sys.stderr)
+        return 130
+
+
+if __name__ == "__main__":  # pragma: no cover
+    sys.exit(main())

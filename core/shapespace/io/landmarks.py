@@ -1,0 +1,332 @@
+"""Landmark files: named (or anonymous) 3D points.
+
+Formats, chosen by suffix:
+
+* ``.pp`` -- MeshLab picked points (XML ``<point x= y= z= active= name=/>``;
+  inactive points are skipped);
+* ``.json`` -- ``{"name": [x, y, z], ...}``, ``[{"name": .., "x": .., "y": ..,
+  "z": ..}, ...]``, ``[[x, y, z], ...]``, or any of them under a
+  ``"landmarks"`` key;
+* anything else (``.csv``, ``.txt``, ...) -- text, one landmark a line:
+  ``x y z`` or ``name x y z``, separated by commas or whitespace (commas win
+  when a line has one), ``#`` comments, an optional header line.
+"""
+from __future__ import annotations
+
+import json
+import math
+import xml.etree.ElementTree as ET
+from pathlib import Path
+from xml.sax.saxutils import quoteattr
+
+import numpy as np
+
+from ..errors import ShapespaceError
+from .meshes import _atomic_write, _existing_file, _one_line, _read_text
+
+__all__ = ["read_landmarks", "write_landmarks"]
+
+LANDMARK_SUFFIXES = (".pp", ".json", ".csv", ".txt")
+
+
+# ----------------------------------------------------------------------------
+# checks shared by the readers
+# ----------------------------------------------------------------------------
+def _coordinate(where: str, value, axis: str) -> float:
+    """One finite coordinate from a string or JSON number."""
+    if isinstance(value, bool) or not isinstance(value, (int, float, str)):
+        raise ShapespaceError(f"{where}: {axis} = {value!r} is not a number")
+    try:
+        x = float(value)
+    except ValueError:
+        raise ShapespaceError(f"{where}: {axis} = {value!r} is not a number") from None
+    if not math.isfinite(x):
+        raise ShapespaceError(f"{where}: {axis} is {value!r}, not a finite number")
+    return x
+
+
+def _xyz(where: str, values) -> list:
+    """Three finite coordinates."""
+    if not isinstance(values, (list, tuple)) or len(values) != 3:
+        got = len(values) if isinstance(values, (list, tuple)) else type(values).__name__
+        raise ShapespaceError(f"{where}: expected 3 numbers, got {got}")
+    return [_coordinate(where, v, a) for v, a in zip(values, "xyz")]
+
+
+def _finish(path: Path, names: list | None, coords: list, wheres: list):
+    """Check emptiness and duplicate names; return (names, (k, 3) array)."""
+    if not coords:
+        raise ShapespaceError(f"{path}: no landmarks")
+    if names is not None:
+        seen = {}
+        for name, where in zip(names, wheres):
+            if not name:
+                raise ShapespaceError(f"{where}: empty landmark name")
+            if name in seen:
+                raise ShapespaceError(f"{where}: duplicate landmark name {name!r}")
+            seen[name] = where
+    return names, np.array(coords, dtype=np.float64).reshape(-1, 3)
+
+
+# ----------------------------------------------------------------------------
+# text
+# ----------------------------------------------------------------------------
+def _fields(line: str) -> list:
+    """Split a text line on commas if it has any, else on whitespace."""
+    line = line.split("#", 1)[0]
+    if "," in line:
+        return [f.strip() for f in line.split(",")]
+    return line.split()
+
+
+def _is_number(text: str) -> bool:
+    """True when ``text`` parses as a float."""
+    try:
+        float(text)
+    except ValueError:
+        return False
+    return True
+
+
+def _read_text_landmarks(path: Path):
+    """``x y z`` or ``name x y z`` lines; optional header line."""
+    names, coords, wheres = [], [], []
+    width = None
+    for lineno, line in enumerate(_read_text(path).splitlines(), 1):
+        fields = _fields(line)
+        if not fields or fields == [""]:
+            continue
+        where = f"{path} line {lineno}"
+        if width is None and len(fields) >= 3 and not any(_is_number(f) for f in fields[-3:]):
+            width = 0  # header such as "name,x,y,z"; the next line sets the width
+            continue
+        if len(fields) not in (3, 4):
+            raise ShapespaceError(
+                f"{where}: expected 3 numbers (x y z) or a name and 3 numbers, got {len(fields)} fields")
+        if not width:
+            width = len(fields)
+        elif len(fields) != width:
+            raise ShapespaceError(
+                f"{where}: expected {width} fields like the lines above, got {len(fields)}")
+        coords.append(_xyz(where, fields[-3:]))
+        if width == 4:
+            names.append(fields[0])
+        wheres.append(where)
+    return _finish(path, names if width == 4 else None, coords, wheres)
+
+
+# ----------------------------------------------------------------------------
+# JSON
+# ----------------------------------------------------------------------------
+def _json_entry(where: str, entry) -> tuple:
+    """(name or None, xyz) from one list entry."""
+    if isinstance(entry, (list, tuple)):
+        return None, _xyz(where, entry)
+    if not isinstance(entry, dict):
+        raise ShapespaceError(f"{where}: expected an object or [x, y, z], got {type(entry).__name__}")
+    name = entry.get("name")
+    if name is not None:
+        name = str(name)
+        where = f"{where} ({name!r})"
+    if all(k in entry for k in "xyz"):
+        return name, [_coordinate(where, entry[k], k) for k in "xyz"]
+    for key in ("position", "point", "coordinates", "xyz"):
+        if key in entry:
+            return name, _xyz(where, entry[key])
+    raise ShapespaceError(f"{where}: needs x, y, z (or a 'position' list)")
+
+
+def _read_json_landmarks(path: Path):
+    """Any of the JSON layouts in the module docstring."""
+    try:
+        obj = json.loads(_read_text(path))
+    except json.JSONDecodeError as exc:
+        raise ShapespaceError(f"{path} line {exc.lineno}: invalid JSON ({exc.msg})") from None
+    if isinstance(obj, dict) and "landmarks" in obj:
+        obj = obj["landmarks"]
+    names, coords, wheres = [], [], []
+    if isinstance(obj, dict):
+        for name, value in obj.items():
+            where = f"{path}: landmark {name!r}"
+            if isinstance(value, dict):
+                _, xyz = _json_entry(where, value)
+            else:
+                xyz = _xyz(where, value)
+            names.append(str(name))
+            coords.append(xyz)
+            wheres.append(where)
+        return _finish(path, names, coords, wheres)
+    if not isinstance(obj, list):
+        raise ShapespaceError(f"{path}: expected a JSON object or list of landmarks")
+    for i, entry in enumerate(obj, 1):
+        where = f"{path}: landmark {i}"
+        name, xyz = _json_entry(where, entry)
+        names.append(name)
+        coords.append(xyz)
+        wheres.append(where)
+    named = [n is not None for n in names]
+    if any(named) and not all(named):
+        i = named.index(False) + 1
+        raise ShapespaceError(f"{path}: landmark {i} has no name but others do")
+    return _finish(path, names if all(named) and names else None, coords, wheres)
+
+
+# ----------------------------------------------------------------------------
+# MeshLab .pp
+# ----------------------------------------------------------------------------
+def _read_pp_landmarks(path: Path):
+    """Active ``<point>`` elements of a MeshLab picked-points file."""
+    try:
+        root = ET.fromstring(_read_text(path))
+    except ET.ParseError as exc:
+        line = exc.position[0] if exc.position else "?"
+        raise ShapespaceError(f"{path} line {line}: invalid XML ({_one_line(exc)})") from None
+    names, coords, wheres = [], [], []
+    for i, point in enumerate(root.iter("point"), 1):
+        name = point.get("name")
+        where = f"{path}: point {i}" + (f" ({name!r})" if name is not None else "")
+        if point.get("active", "1").strip() in ("0", "false", "False"):
+            continue
+        missing = [k for k in "xyz" if point.get(k) is None]
+        if missing:
+            raise ShapespaceError(f"{where}: missing attribute {missing[0]}")
+        coords.append([_coordinate(where, point.get(k), k) for k in "xyz"])
+        names.append(name if name is not None else str(i))
+        wheres.append(where)
+    return _finish(path, names, coords, wheres)
+
+
+def read_landmarks(path) -> tuple[list[str] | None, np.ndarray]:
+    """Read landmarks from ``.pp``, ``.json`` or text (``.csv``, ``.txt``, ...).
+
+    Parameters
+    ----------
+    path : str or Path
+        Landmark file; the format follows the suffix (see module docstring).
+
+    Returns
+    -------
+    names : list of str or None
+        Landmark names in file order; ``None`` when the file has none
+        (``x y z`` lines, ``[[x, y, z], ...]`` JSON).
+    points : ndarray, shape (k, 3), float64
+        Landmark positions in file units (normally mm).
+
+    Raises
+    ------
+    ShapespaceError
+        Missing or empty file, wrong column count, non-numeric or non-finite
+        coordinate, duplicate or empty names, invalid JSON/XML; the message
+        names the file and the line (or the landmark).
+    """
+    p = _existing_file(path)
+    ext = p.suffix.lower()
+    if ext == ".pp":
+        return _read_pp_landmarks(p)
+    if ext == ".json":
+        return _read_json_landmarks(p)
+    return _read_text_landmarks(p)
+
+
+# ----------------------------------------------------------------------------
+# writing
+# ----------------------------------------------------------------------------
+def _num(x: float) -> str:
+    """Shortest text that reads back as the same float."""
+    return repr(float(x))
+
+
+def _checked_input(path: Path, names, points):
+    """Validate writer input; return (names or None, (k, 3) array)."""
+    try:
+        pts = np.asarray(points, dtype=np.float64)
+    except (TypeError, ValueError) as exc:
+        raise ShapespaceError(f"{path}: points must be a (k, 3) array ({_one_line(exc)})") from None
+    if pts.ndim != 2 or pts.shape[1] != 3 or len(pts) == 0:
+        raise ShapespaceError(f"{path}: points must have shape (k, 3) with k > 0, got {pts.shape}")
+    if not np.isfinite(pts).all():
+        raise ShapespaceError(f"{path}: points contain NaN or infinite values")
+    if names is None:
+        return None, pts
+    names = [str(n) for n in names]
+    if len(names) != len(pts):
+        raise ShapespaceError(f"{path}: {len(names)} names for {len(pts)} points")
+    seen = set()
+    for n in names:
+        if not n.strip() or any(c in n for c in "\n\r#"):
+            raise ShapespaceError(f"{path}: landmark name {n!r} is empty or has '#'/a line break")
+        if n in seen:
+            raise ShapespaceError(f"{path}: duplicate landmark name {n!r}")
+        seen.add(n)
+    return names, pts
+
+
+def _text_lines(path: Path, names, pts, sep: str) -> str:
+    """CSV (``sep=','``, header when named) or whitespace text."""
+    bad = "," if sep == "," else " \t"
+    if names is not None:
+        for n in names:
+            if any(c in n for c in bad) or n != n.strip():
+                raise ShapespaceError(f"{path}: landmark name {n!r} cannot be written to {path.suffix}")
+    rows = [sep.join(_num(v) for v in p) for p in pts]
+    if names is not None:
+        rows = [f"{n}{sep}{r}" for n, r in zip(names, rows)]
+        if sep == ",":
+            rows.insert(0, "name,x,y,z")
+    return "\n".join(rows) + "\n"
+
+
+def _pp_text(names, pts) -> str:
+    """MeshLab picked-points XML."""
+    names = names if names is not None else [str(i) for i in range(1, len(pts) + 1)]
+    lines = ["<!DOCTYPE PickedPoints>", "<PickedPoints>", " <DocumentData>",
+             '  <DataFileName name=""/>', '  <templateName name=""/>', " </DocumentData>"]
+    for n, p in zip(names, pts):
+        lines.append(f' <point x="{_num(p[0])}" y="{_num(p[1])}" z="{_num(p[2])}" '
+                     f'active="1" name={quoteattr(n)}/>')
+    lines.append("</PickedPoints>")
+    return "\n".join(lines) + "\n"
+
+
+def _json_text(names, pts) -> str:
+    """``{"landmarks": [...]}`` with named objects or bare [x, y, z] lists."""
+    if names is None:
+        entries = [[float(v) for v in p] for p in pts]
+    else:
+        entries = [{"name": n, "x": float(p[0]), "y": float(p[1]), "z": float(p[2])}
+                   for n, p in zip(names, pts)]
+    return json.dumps({"landmarks": entries}, indent=1) + "\n"
+
+
+def write_landmarks(path, names, points) -> None:
+    """Write landmarks; the format follows the suffix. Atomic.
+
+    Parameters
+    ----------
+    path : str or Path
+        ``.pp`` (MeshLab), ``.json``, ``.csv`` (``name,x,y,z`` with a header,
+        or ``x,y,z`` lines when unnamed) or ``.txt`` (``[name] x y z``).
+    names : sequence of str or None
+        One unique name per point, or None (``.pp`` then numbers them 1..k).
+    points : array_like, shape (k, 3)
+        Finite positions (mm).
+
+    Raises
+    ------
+    ShapespaceError
+        Unknown suffix, bad shapes, NaN, duplicate names, names that the
+        format cannot hold, unwritable destination.
+    """
+    p = Path(path)
+    ext = p.suffix.lower()
+    if ext not in LANDMARK_SUFFIXES:
+        raise ShapespaceError(
+            f"{p}: unknown landmark format {ext or '(no suffix)'!r} (use {', '.join(LANDMARK_SUFFIXES)})")
+    names, pts = _checked_input(p, names, points)
+    if ext == ".pp":
+        text = _pp_text(names, pts)
+    elif ext == ".json":
+        text = _json_text(names, pts)
+    else:
+        text = _text_lines(p, names, pts, "," if ext == ".csv" else " ")
+    _atomic_write(p, text.encode("utf-8"))

@@ -1,0 +1,533 @@
+"""Triangle meshes on disk: read OBJ / PLY / OFF / STL / VTK, write PLY.
+
+Vertices come back in exactly the order the file lists them (no merging,
+splitting or reordering), because registered shapes are in correspondence by
+vertex index. Polygons are fan-split into triangles, each polygon's
+triangles kept together in file order.
+
+Every problem a user can cause (missing file, unknown format, bad numbers,
+out-of-range face indices) raises :class:`~shapespace.errors.ShapespaceError`
+with one line that names the file.
+"""
+from __future__ import annotations
+
+import os
+import secrets
+from pathlib import Path
+
+import numpy as np
+
+from ..errors import ShapespaceError
+
+__all__ = ["read_mesh", "read_ply_vertex_data", "write_ply", "error_colors"]
+
+MESH_SUFFIXES = (".obj", ".ply", ".off", ".stl", ".vtk")
+
+
+# ----------------------------------------------------------------------------
+# small shared helpers (also used by scans.py and landmarks.py)
+# ----------------------------------------------------------------------------
+def _one_line(exc: BaseException) -> str:
+    """Return an exception's message squeezed onto one line."""
+    text = " ".join(str(exc).split())
+    return text or type(exc).__name__
+
+
+def _existing_file(path) -> Path:
+    """Return ``path`` as a Path, or raise if it is not a readable file."""
+    p = Path(path)
+    if not p.exists():
+        raise ShapespaceError(f"{p}: no such file")
+    if not p.is_file():
+        raise ShapespaceError(f"{p}: not a file")
+    return p
+
+
+def _read_bytes(path: Path) -> bytes:
+    """Read a whole file, turning OS errors into one-line errors."""
+    try:
+        return path.read_bytes()
+    except OSError as exc:
+        raise ShapespaceError(f"{path}: cannot read ({exc.strerror or _one_line(exc)})") from exc
+
+
+def _read_text(path: Path) -> str:
+    """Read a whole text file (UTF-8, BOM tolerated, bad bytes replaced)."""
+    return _read_bytes(path).decode("utf-8-sig", errors="replace")
+
+
+def _atomic_write(path, data: bytes) -> None:
+    """Write ``data`` to ``path`` through a temporary file and ``os.replace``.
+
+    The temporary file lives in the target folder, so the final rename is
+    atomic: readers see either the old file or the complete new one, never a
+    half-written file. On any failure the temporary file is removed.
+
+    Parameters
+    ----------
+    path : str or Path
+        Destination file.
+    data : bytes
+        Complete file contents.
+    """
+    path = Path(path)
+    folder = path.parent
+    if not folder.is_dir():
+        raise ShapespaceError(f"{path}: folder {folder} does not exist")
+    if path.is_dir():
+        raise ShapespaceError(f"{path}: is a folder")
+    tmp = folder / f".{path.name}.{secrets.token_hex(6)}.tmp"
+    try:
+        # os.open with 0o666 lets the process umask set the final permissions
+        fd = os.open(tmp, os.O_WRONLY | os.O_CREAT | os.O_EXCL | getattr(os, "O_BINARY", 0), 0o666)
+    except OSError as exc:
+        raise ShapespaceError(f"{path}: cannot write ({exc.strerror or _one_line(exc)})") from exc
+    try:
+        with os.fdopen(fd, "wb") as fh:
+            fh.write(data)
+            fh.flush()
+            os.fsync(fh.fileno())
+        os.replace(tmp, path)
+    except BaseException as exc:
+        try:
+            os.unlink(tmp)
+        except OSError:
+            pass
+        if isinstance(exc, OSError):
+            raise ShapespaceError(f"{path}: cannot write ({exc.strerror or _one_line(exc)})") from exc
+        raise
+
+
+def _group_index(counts: np.ndarray) -> np.ndarray:
+    """Position of every element inside its group.
+
+    Parameters
+    ----------
+    counts : ndarray, shape (g,), int
+        Group sizes (may contain zeros).
+
+    Returns
+    -------
+    ndarray, shape (counts.sum(),), int64
+        ``[0, 1, .., counts[0]-1, 0, 1, .., counts[1]-1, ...]``.
+    """
+    counts = np.asarray(counts, dtype=np.int64)
+    total = int(counts.sum())
+    starts = np.cumsum(counts) - counts
+    return np.arange(total, dtype=np.int64) - np.repeat(starts, counts)
+
+
+def _fan_triangles(flat: np.ndarray, counts: np.ndarray) -> np.ndarray:
+    """Split polygons into triangle fans.
+
+    Parameters
+    ----------
+    flat : ndarray, shape (counts.sum(),), int
+        Vertex indices of all polygons, one after the other.
+    counts : ndarray, shape (P,), int
+        Number of vertices of every polygon; polygons with fewer than 3
+        vertices give no triangle.
+
+    Returns
+    -------
+    ndarray, shape (sum(max(counts - 2, 0)), 3), int64
+        Triangles ``(p0, p[j+1], p[j+2])``; polygon order is kept.
+    """
+    flat = np.asarray(flat, dtype=np.int64)
+    counts = np.asarray(counts, dtype=np.int64)
+    starts = np.cumsum(counts) - counts
+    ntri = np.maximum(counts - 2, 0)
+    first = np.repeat(starts, ntri)
+    j = _group_index(ntri)
+    return np.stack([flat[first], flat[first + j + 1], flat[first + j + 2]], axis=1)
+
+
+def _strip_triangles(flat: np.ndarray, counts: np.ndarray) -> np.ndarray:
+    """Split triangle strips into triangles with consistent orientation.
+
+    Parameters
+    ----------
+    flat : ndarray, shape (counts.sum(),), int
+        Vertex indices of all strips, one after the other.
+    counts : ndarray, shape (S,), int
+        Number of vertices of every strip.
+
+    Returns
+    -------
+    ndarray, shape (sum(max(counts - 2, 0)), 3), int64
+        Triangle j of a strip is ``(s[j], s[j+1], s[j+2])`` for even j and
+        ``(s[j+1], s[j], s[j+2])`` for odd j.
+    """
+    flat = np.asarray(flat, dtype=np.int64)
+    counts = np.asarray(counts, dtype=np.int64)
+    starts = np.cumsum(counts) - counts
+    ntri = np.maximum(counts - 2, 0)
+    j = _group_index(ntri)
+    at = np.repeat(starts, ntri) + j
+    a, b, c = flat[at], flat[at + 1], flat[at + 2]
+    odd = (j % 2) == 1
+    a, b = np.where(odd, b, a), np.where(odd, a, b)
+    return np.stack([a, b, c], axis=1)
+
+
+def _checked(path: Path, vertices, faces) -> tuple[np.ndarray, np.ndarray]:
+    """Return (float64 (n,3), int64 (F,3)) arrays, checking face indices."""
+    v = np.asarray(vertices, dtype=np.float64).reshape(-1, 3)
+    if faces is None:
+        f = np.zeros((0, 3), dtype=np.int64)
+    else:
+        f = np.asarray(faces, dtype=np.int64).reshape(-1, 3)
+    if f.size and (f.min() < 0 or f.max() >= len(v)):
+        bad = int(f.min()) if f.min() < 0 else int(f.max())
+        raise ShapespaceError(
+            f"{path}: face index {bad} out of range for {len(v)} vertices")
+    return v, f
+
+
+# ----------------------------------------------------------------------------
+# OBJ (own parser: trimesh splits vertices at texture seams)
+# ----------------------------------------------------------------------------
+def _bad_number_line(rows, lines, what: str, path: Path, want: int, cast) -> None:
+    """Find and report the first row that cannot be converted (error path)."""
+    for row, line in zip(rows, lines):
+        if len(row) < want:
+            raise ShapespaceError(
+                f"{path} line {line}: {what} needs {want} numbers, got {len(row)}")
+        for tok in row:
+            try:
+                cast(tok)
+            except ValueError:
+                raise ShapespaceError(
+                    f"{path} line {line}: {what}: {tok!r} is not a number") from None
+    raise ShapespaceError(f"{path}: cannot parse {what} lines")
+
+
+def _number_rows(rows: list, lines: list, what: str, path: Path) -> np.ndarray:
+    """Convert rows of 3 number strings to an (n, 3) float64 array.
+
+    On failure the first offending line is reported by number.
+    """
+    if not rows:
+        return np.zeros((0, 3), dtype=np.float64)
+    try:
+        arr = np.array(rows, dtype=np.float64)
+    except ValueError:
+        arr = None
+    if arr is None or arr.ndim != 2 or arr.shape[1] != 3:
+        _bad_number_line(rows, lines, what, path, 3, float)
+    return arr
+
+
+def _read_obj(path: Path) -> tuple[np.ndarray, np.ndarray]:
+    """Parse the ``v`` and ``f`` lines of a Wavefront OBJ file.
+
+    ``f`` entries may be ``i``, ``i/t``, ``i//n`` or ``i/t/n``; negative
+    (relative) indices are resolved; polygons are fan-split.
+    """
+    text = _read_text(path).replace("\\\n", " ")
+    vrows, vlines = [], []
+    ftoks, fcounts, flines, fnv = [], [], [], []
+    for lineno, line in enumerate(text.splitlines(), 1):
+        parts = line.split()
+        if not parts:
+            continue
+        key = parts[0]
+        if key == "v":
+            vrows.append(parts[1:4])
+            vlines.append(lineno)
+        elif key == "f":
+            corners = [p.split("/", 1)[0] for p in parts[1:]]
+            if len(corners) < 3:
+                raise ShapespaceError(
+                    f"{path} line {lineno}: face needs 3 or more vertices, got {len(corners)}")
+            ftoks.extend(corners)
+            fcounts.append(len(corners))
+            flines.append(lineno)
+            fnv.append(len(vrows))
+    vertices = _number_rows(vrows, vlines, "vertex", path)
+    if not ftoks:
+        return vertices, np.zeros((0, 3), dtype=np.int64)
+    counts = np.array(fcounts, dtype=np.int64)
+    try:
+        raw = np.array(ftoks, dtype=np.int64)
+    except ValueError:
+        rows = np.split(np.array(ftoks, dtype=object), np.cumsum(counts)[:-1])
+        _bad_number_line(rows, flines, "face", path, 3, int)
+    nv = np.repeat(np.array(fnv, dtype=np.int64), counts)
+    flat = np.where(raw > 0, raw - 1, nv + raw)
+    bad = (raw == 0) | (flat < 0) | (flat >= len(vertices))
+    if bad.any():
+        k = int(np.flatnonzero(bad)[0])
+        face = int(np.searchsorted(np.cumsum(counts), k, side="right"))
+        raise ShapespaceError(
+            f"{path} line {flines[face]}: face index {ftoks[k]} out of range "
+            f"for {len(vertices)} vertices")
+    return vertices, _fan_triangles(flat, counts)
+
+
+# ----------------------------------------------------------------------------
+# PLY / OFF / STL through trimesh's format readers (no processing)
+# ----------------------------------------------------------------------------
+def _kwargs_arrays(kw: dict) -> tuple[np.ndarray, np.ndarray | None]:
+    """Vertices and faces from a trimesh loader's keyword dict."""
+    if "vertices" in kw:
+        return np.asarray(kw["vertices"]), kw.get("faces")
+    parts = list((kw.get("geometry") or {}).values())
+    vs, fs, offset = [], [], 0
+    for sub in parts:
+        v, f = _kwargs_arrays(sub)
+        vs.append(np.asarray(v, dtype=np.float64).reshape(-1, 3))
+        if f is not None:
+            fs.append(np.asarray(f, dtype=np.int64).reshape(-1, 3) + offset)
+        offset += len(vs[-1])
+    if not vs:
+        return np.zeros((0, 3)), None
+    return np.concatenate(vs), (np.concatenate(fs) if fs else None)
+
+
+def _trimesh_load(path: Path, kind: str) -> dict:
+    """Run one of trimesh's exchange loaders on an open file."""
+    from trimesh.exchange import off, ply, stl
+
+    loader = {
+        "PLY": lambda fh: ply.load_ply(fh, fix_texture=False, skip_materials=True),
+        "OFF": off.load_off,
+        "STL": stl.load_stl,
+    }[kind]
+    try:
+        if path.stat().st_size == 0:
+            raise ShapespaceError(f"{path}: empty file")
+        with open(path, "rb") as fh:
+            return loader(fh)
+    except ShapespaceError:
+        raise
+    except OSError as exc:
+        raise ShapespaceError(f"{path}: cannot read ({exc.strerror or _one_line(exc)})") from exc
+    except Exception as exc:  # trimesh raises anything on malformed input
+        raise ShapespaceError(f"{path}: cannot read {kind} file ({_one_line(exc)})") from exc
+
+
+def _read_with_trimesh(path: Path, kind: str) -> tuple[np.ndarray, np.ndarray | None]:
+    """Vertices (file order) and faces of a PLY, OFF or STL file."""
+    v, f = _kwargs_arrays(_trimesh_load(path, kind))
+    if f is not None and np.asarray(f).size:
+        f = np.asarray(f)
+        if f.ndim != 2 or f.shape[1] != 3:
+            # ragged polygon lists that trimesh did not triangulate
+            polys = [np.asarray(p, dtype=np.int64).ravel() for p in f]
+            counts = np.array([len(p) for p in polys], dtype=np.int64)
+            f = _fan_triangles(np.concatenate(polys), counts)
+    return v, f
+
+
+def read_mesh(path) -> tuple[np.ndarray, np.ndarray]:
+    """Read a mesh, keeping the vertex order of the file.
+
+    Parameters
+    ----------
+    path : str or Path
+        ``.obj`` (own parser; texture/normal indices ignored), ``.ply``
+        (ASCII or binary), ``.off``, ``.stl`` (three vertices per triangle,
+        unmerged) or ``.vtk`` (legacy polydata).
+
+    Returns
+    -------
+    vertices : ndarray, shape (n, 3), float64
+        Vertex positions in file units, in file order, nothing merged or
+        dropped (unreferenced vertices included).
+    faces : ndarray, shape (F, 3), int64
+        Triangles (0-based). Polygons are fan-split; ``(0, 3)`` for a point
+        cloud.
+
+    Raises
+    ------
+    ShapespaceError
+        Missing file, unknown suffix, unparsable content, no vertices,
+        face indices out of range.
+    """
+    p = _existing_file(path)
+    ext = p.suffix.lower()
+    if ext == ".obj":
+        v, f = _read_obj(p)
+    elif ext in (".ply", ".off", ".stl"):
+        v, f = _read_with_trimesh(p, ext[1:].upper())
+    elif ext == ".vtk":
+        from .scans import read_vtk
+
+        v, f = read_vtk(p)
+    else:
+        raise ShapespaceError(
+            f"{p}: unknown mesh format {ext or '(no suffix)'!r} "
+            f"(expected {', '.join(MESH_SUFFIXES)})")
+    v, f = _checked(p, v, f)
+    if len(v) == 0:
+        raise ShapespaceError(f"{p}: no vertices")
+    return v, f
+
+
+def read_ply_vertex_data(path) -> dict[str, np.ndarray]:
+    """Every per-vertex property of a PLY file, by property name.
+
+    Parameters
+    ----------
+    path : str or Path
+        A ``.ply`` file (ASCII or binary).
+
+    Returns
+    -------
+    dict of str to ndarray, each shape (n,)
+        E.g. ``'x'``, ``'y'``, ``'z'``, ``'red'``, ``'quality'``, in the
+        file's dtypes and vertex order.
+    """
+    p = _existing_file(path)
+    kw = _trimesh_load(p, "PLY")
+    raw = kw.get("metadata", {}).get("_ply_raw", {})
+    data = raw.get("vertex", {}).get("data")
+    if data is None:
+        raise ShapespaceError(f"{p}: no vertices")
+    if isinstance(data, dict):
+        return {k: np.asarray(v) for k, v in data.items()}
+    return {k: np.asarray(data[k]) for k in data.dtype.names}
+
+
+# ----------------------------------------------------------------------------
+# PLY writer
+# ----------------------------------------------------------------------------
+def _as_array(path: Path, value, what: str, shape_hint: str, dtype) -> np.ndarray:
+    """Convert a writer argument, naming the file on failure."""
+    try:
+        return np.asarray(value, dtype=dtype)
+    except (TypeError, ValueError) as exc:
+        raise ShapespaceError(f"{path}: {what} must be {shape_hint} ({_one_line(exc)})") from exc
+
+
+def _ply_colors(path: Path, colors, n: int) -> np.ndarray:
+    """Validate per-vertex colours: (n,3|4) integers in 0..255 -> uint8."""
+    c = np.asarray(colors)
+    if c.ndim != 2 or c.shape[0] != n or c.shape[1] not in (3, 4):
+        raise ShapespaceError(f"{path}: colors must have shape ({n}, 3) or ({n}, 4), got {c.shape}")
+    if c.dtype == np.uint8:
+        return c
+    if not np.issubdtype(c.dtype, np.integer) or (c.size and (c.min() < 0 or c.max() > 255)):
+        raise ShapespaceError(f"{path}: colors must be uint8 (integers 0-255), got {c.dtype}")
+    return c.astype(np.uint8)
+
+
+def write_ply(path, vertices, faces=None, colors=None, quality=None) -> None:
+    """Write a binary little-endian PLY mesh or point cloud (atomically).
+
+    Parameters
+    ----------
+    path : str or Path
+        Destination ``.ply`` file; its folder must exist.
+    vertices : array_like, shape (n, 3)
+        Vertex positions (mm), stored as ``double``.
+    faces : array_like, shape (F, 3), int, optional
+        Triangles (0-based); ``None`` writes a point cloud.
+    colors : array_like, shape (n, 3) or (n, 4), uint8, optional
+        Per-vertex RGB or RGBA (``red green blue [alpha]`` properties).
+    quality : array_like, shape (n,), float, optional
+        Per-vertex scalar stored as ``float quality`` (MeshLab's per-vertex
+        quality, e.g. a fitting error in mm).
+
+    Raises
+    ------
+    ShapespaceError
+        Bad shapes, face indices out of range, unwritable destination.
+    """
+    p = Path(path)
+    v = _as_array(p, vertices, "vertices", "an (n, 3) array", np.float64)
+    if v.ndim != 2 or v.shape[1] != 3:
+        raise ShapespaceError(f"{p}: vertices must have shape (n, 3), got {v.shape}")
+    n = len(v)
+    fields = [("x", "<f8"), ("y", "<f8"), ("z", "<f8")]
+    props = ["property double x", "property double y", "property double z"]
+    c = None if colors is None else _ply_colors(p, colors, n)
+    if c is not None:
+        names = ["red", "green", "blue", "alpha"][: c.shape[1]]
+        fields += [(k, "u1") for k in names]
+        props += [f"property uchar {k}" for k in names]
+    q = None
+    if quality is not None:
+        q = _as_array(p, quality, "quality", "an (n,) array of numbers", np.float32)
+        if q.shape != (n,):
+            raise ShapespaceError(f"{p}: quality must have shape ({n},), got {q.shape}")
+        fields.append(("quality", "<f4"))
+        props.append("property float quality")
+    vert = np.empty(n, dtype=fields)
+    vert["x"], vert["y"], vert["z"] = v[:, 0], v[:, 1], v[:, 2]
+    if c is not None:
+        for i, k in enumerate(["red", "green", "blue", "alpha"][: c.shape[1]]):
+            vert[k] = c[:, i]
+    if q is not None:
+        vert["quality"] = q
+
+    header = ["ply", "format binary_little_endian 1.0", "comment written by shapespace",
+              f"element vertex {n}", *props]
+    body = [vert.tobytes()]
+    if faces is not None:
+        f = _as_array(p, faces, "faces", "an (F, 3) integer array", np.int64)
+        if f.ndim != 2 or f.shape[1] != 3:
+            raise ShapespaceError(f"{p}: faces must have shape (F, 3), got {f.shape}")
+        if f.size and (f.min() < 0 or f.max() >= n):
+            raise ShapespaceError(f"{p}: face index out of range for {n} vertices")
+        rec = np.empty(len(f), dtype=[("n", "u1"), ("i", "<i4", (3,))])
+        rec["n"] = 3
+        rec["i"] = f
+        header += [f"element face {len(f)}", "property list uchar int vertex_indices"]
+        body.append(rec.tobytes())
+    header.append("end_header")
+    _atomic_write(p, ("\n".join(header) + "\n").encode("ascii") + b"".join(body))
+
+
+# ----------------------------------------------------------------------------
+# colour map for per-vertex errors
+# ----------------------------------------------------------------------------
+# Anchor colours of a blue -> cyan -> green -> yellow -> red ramp with roughly
+# even lightness steps (chosen by hand for this package); linearly interpolated.
+_RAMP = np.array([
+    [40, 30, 120],
+    [45, 90, 220],
+    [30, 160, 235],
+    [35, 210, 180],
+    [110, 230, 90],
+    [200, 225, 50],
+    [250, 180, 40],
+    [240, 100, 30],
+    [190, 25, 25],
+], dtype=np.float64)
+_MISSING_COLOR = np.array([128, 128, 128], dtype=np.uint8)
+
+
+def error_colors(values, vmax=None) -> np.ndarray:
+    """Map per-vertex distances to colours, blue (0) to red (``vmax``).
+
+    Parameters
+    ----------
+    values : array_like, shape (n,)
+        Non-negative values, e.g. distances in mm. Values below 0 map to the
+        first colour, above ``vmax`` to the last; NaN/inf become grey.
+    vmax : float, optional
+        Value shown as full red. Default: the largest finite value (1 if
+        there is none or it is 0). Pass one ``vmax`` to compare maps.
+
+    Returns
+    -------
+    ndarray, shape (n, 3), uint8
+        RGB colours, e.g. for :func:`write_ply`.
+    """
+    v = np.asarray(values, dtype=np.float64)
+    if v.ndim != 1:
+        raise ShapespaceError(f"error_colors: values must have shape (n,), got {v.shape}")
+    finite = np.isfinite(v)
+    if vmax is None:
+        vmax = float(v[finite].max()) if finite.any() else 1.0
+        vmax = vmax if vmax > 0 else 1.0
+    elif not (np.isfinite(vmax) and vmax > 0):
+        raise ShapespaceError(f"error_colors: vmax must be a positive number, got {vmax}")
+    t = np.clip(np.where(finite, v, 0.0) / vmax, 0.0, 1.0) * (len(_RAMP) - 1)
+    i = np.minimum(t.astype(np.int64), len(_RAMP) - 2)
+    w = (t - i)[:, None]
+    rgb = np.rint(_RAMP[i] * (1.0 - w) + _RAMP[i + 1] * w).astype(np.uint8)
+    rgb[~finite] = _MISSING_COLOR
+    return rgb

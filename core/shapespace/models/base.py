@@ -1,0 +1,137 @@
+"""The interface shared by every shape model (global PCA, local wavelet PCA).
+
+A model is a linear generator ``F(s) = mean + Phi s`` (paper Eq. 2) over
+``n`` vertices with a triangle list, named landmarks and per-parameter
+standard deviations. Fitting, the plugins and the evaluation only use this
+interface, so they treat both models alike.
+"""
+from __future__ import annotations
+
+import json
+
+import numpy as np
+
+from ..errors import ShapespaceError
+
+FORMAT_VERSION = 1
+
+
+class ShapeModel:
+    """Base class of statistical shape models (scikit-learn estimator style).
+
+    Learned attributes (set by ``fit`` or when loading a model file):
+
+    mean_ : ndarray, shape (n, 3)
+        Mean shape, in ``units_``.
+    faces_ : ndarray, shape (F, 3), int64
+        Triangles of the model's topology.
+    landmarks_ : dict of str to int
+        Landmark name -> vertex index of the model.
+    std_ : ndarray, shape (d,)
+        Standard deviation of each parameter over the training set (units_).
+    units_ : str
+        Length unit (``"mm"``).
+    training_ : dict
+        Training settings and provenance (JSON-serialisable).
+    """
+
+    kind = "base"
+
+    # -- the generator -------------------------------------------------
+    @property
+    def n_params(self) -> int:
+        """Number of parameters d."""
+        return int(self.std_.shape[0])
+
+    @property
+    def n_vertices(self) -> int:
+        """Number of model vertices n."""
+        return int(self.mean_.shape[0])
+
+    def reconstruct(self, params=None, max_level=None) -> np.ndarray:
+        """Shape for parameters ``params`` (d,), mean when None; (n, 3)."""
+        raise NotImplementedError
+
+    def project(self, shape) -> np.ndarray:
+        """Parameters (d,) whose reconstruction is closest to ``shape`` (n, 3).
+
+        ``shape`` must already be in the model's coordinate frame.
+        """
+        raise NotImplementedError
+
+    def sample(self, rng=None, sigma: float = 1.0, return_params: bool = False):
+        """Draw a random shape with parameters ~ N(0, (sigma * std_)^2).
+
+        Parameters
+        ----------
+        rng : numpy.random.Generator or int or None
+        sigma : float
+            Scale of the standard deviations.
+        return_params : bool
+            Also return the parameters.
+
+        Returns
+        -------
+        shape : ndarray, shape (n, 3)
+        params : ndarray, shape (d,), only when ``return_params``.
+        """
+        rng = np.random.default_rng(rng)
+        params = rng.standard_normal(self.n_params) * self.std_ * float(sigma)
+        shape = self.reconstruct(params)
+        return (shape, params) if return_params else shape
+
+    def landmark_positions(self, shape, names=None) -> np.ndarray:
+        """Positions (k, 3) of landmarks ``names`` (default: all) on ``shape`` (n, 3)."""
+        names = list(self.landmarks_) if names is None else list(names)
+        return np.asarray(shape)[self.landmark_index(names)]
+
+    def landmark_index(self, names) -> np.ndarray:
+        """Vertex indices (k,) of the landmarks called ``names``."""
+        missing = [n for n in names if n not in self.landmarks_]
+        if missing:
+            known = ", ".join(sorted(self.landmarks_, key=_natural_key)[:20])
+            raise ShapespaceError(
+                f"model has no landmark {missing[0]!r} (known: {known}{', ...' if len(self.landmarks_) > 20 else ''})")
+        return np.array([self.landmarks_[n] for n in names], dtype=np.int64)
+
+    # -- model files ---------------------------------------------------
+    def _common_arrays(self) -> dict:
+        names = list(self.landmarks_)
+        return {
+            "format_version": np.array(FORMAT_VERSION, dtype=np.int64),
+            "kind": np.array(self.kind),
+            "units": np.array(self.units_),
+            "mean": self.mean_.astype(np.float64),
+            "faces": self.faces_.astype(np.int64),
+            "landmark_names": np.array(names if names else [], dtype=np.str_),
+            "landmark_indices": np.array([self.landmarks_[n] for n in names], dtype=np.int64),
+            "std": self.std_.astype(np.float64),
+            "training": np.array(json.dumps(self.training_)),
+        }
+
+    def to_arrays(self) -> dict:
+        """All learned arrays as a dict of plain numpy arrays (no objects)."""
+        raise NotImplementedError
+
+    def _set_common(self, arrays: dict) -> None:
+        self.mean_ = np.asarray(arrays["mean"], dtype=np.float64)
+        self.faces_ = np.asarray(arrays["faces"], dtype=np.int64)
+        self.units_ = str(arrays["units"])
+        self.std_ = np.asarray(arrays["std"], dtype=np.float64)
+        names = [str(n) for n in np.atleast_1d(arrays["landmark_names"])]
+        idx = np.atleast_1d(arrays["landmark_indices"]).astype(np.int64)
+        self.landmarks_ = dict(zip(names, idx.tolist()))
+        self.training_ = json.loads(str(arrays["training"]))
+
+    def save(self, path) -> None:
+        """Write the model to ``path`` (.npz); see :mod:`shapespace.io.modelfile`."""
+        from ..io.modelfile import save_model
+        save_model(self, path)
+
+    def _check_fitted(self):
+        if not hasattr(self, "mean_"):
+            raise ShapespaceError(f"{type(self).__name__} is not fitted: call fit() first")
+
+
+def _natural_key(name: str):
+    return (0, int(name)) if name.isdigit() else (1, name)

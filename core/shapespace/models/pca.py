@@ -1,0 +1,143 @@
+"""Global PCA shape model (paper Sec. 3.2)."""
+from __future__ import annotations
+
+import time
+
+import numpy as np
+
+from ..align.procrustes import generalized_procrustes
+from ..errors import ShapespaceError
+from .base import ShapeModel
+
+
+class PCAModel(ShapeModel):
+    """Global PCA model: ``F(s) = mean + sum_i s_i V_i`` with orthonormal ``V_i``.
+
+    Parameters
+    ----------
+    n_components : int or float or None
+        Number of components d (int), or the fraction of variance to keep
+        (float in (0, 1]), or None for all ``T - 1``.
+    scale : bool
+        Remove uniform scale in the Procrustes alignment (paper default).
+
+    Attributes
+    ----------
+    components_ : ndarray, shape (d, n, 3)
+        Orthonormal principal directions (as flattened 3n vectors).
+    std_ : ndarray, shape (d,)
+        Standard deviation along each component, mm (sample std, 1/(T-1)).
+    variance_ : ndarray, shape (d,)
+        ``std_ ** 2``.
+    all_variance_ : ndarray, shape (T-1,)
+        Variances of all components, for compactness C(d).
+    procrustes_ : ProcrustesResult or None
+        Alignment of the training set (only after ``fit``).
+    """
+
+    kind = "pca"
+
+    def __init__(self, n_components=30, scale: bool = True):
+        self.n_components = n_components
+        self.scale = scale
+
+    def fit(self, training_set) -> "PCAModel":
+        """Learn the model from a :class:`~shapespace.data.TrainingSet`; returns self."""
+        t0 = time.perf_counter()
+        ts = training_set
+        if ts.n_shapes < 2:
+            raise ShapespaceError("PCA needs at least 2 training shapes")
+        gpa = generalized_procrustes(ts.shapes, scale=self.scale)
+        self.procrustes_ = gpa
+        mean = gpa.aligned.mean(axis=0)
+        data = (gpa.aligned - mean).reshape(ts.n_shapes, -1)
+        _, sing, vt = np.linalg.svd(data, full_matrices=False)
+        rank = ts.n_shapes - 1
+        all_var = sing[:rank] ** 2 / (ts.n_shapes - 1)
+        d = self._choose_d(all_var)
+        self.mean_ = mean
+        self.faces_ = ts.faces.copy()
+        self.landmarks_ = dict(ts.landmarks)
+        self.units_ = ts.units
+        self.components_ = vt[:d].reshape(d, -1, 3)
+        self.std_ = np.sqrt(all_var[:d])
+        self.all_variance_ = all_var
+        self.training_ = {
+            "source": ts.source, "n_shapes": ts.n_shapes, "scale": bool(self.scale),
+            "n_components": d, "requested": self.n_components,
+            "procrustes_iterations": gpa.n_iter, "seconds": time.perf_counter() - t0,
+        }
+        return self
+
+    def _choose_d(self, all_var: np.ndarray) -> int:
+        nc = self.n_components
+        rank = len(all_var)
+        if nc is None:
+            return rank
+        if isinstance(nc, (float, np.floating)) and nc <= 1.0:
+            if not 0.0 < nc <= 1.0:
+                raise ShapespaceError(f"variance fraction must be in (0, 1], got {nc}")
+            frac = np.cumsum(all_var) / all_var.sum()
+            return int(min(rank, np.searchsorted(frac, nc - 1e-12) + 1))
+        nc = int(nc)
+        if nc < 1:
+            raise ShapespaceError(f"n_components must be >= 1, got {nc}")
+        if nc > rank:
+            raise ShapespaceError(
+                f"n_components={nc} exceeds T-1={rank} for {rank + 1} training shapes")
+        return nc
+
+    @property
+    def variance_(self) -> np.ndarray:
+        return self.std_ ** 2
+
+    def compactness(self) -> np.ndarray:
+        """Compactness C(d) for d = 1..T-1 (paper Eq. 5); shape (T-1,)."""
+        return np.cumsum(self.all_variance_) / self.all_variance_.sum()
+
+    def basis(self) -> np.ndarray:
+        """The basis Phi as an array (d, n, 3)."""
+        return self.components_
+
+    def reconstruct(self, params=None, max_level=None) -> np.ndarray:
+        """Shape (n, 3) for parameters (d,) (mm along each unit component)."""
+        self._check_fitted()
+        if params is None:
+            return self.mean_.copy()
+        params = np.asarray(params, dtype=np.float64)
+        if params.shape[-1] != self.n_params:
+            raise ShapespaceError(f"expected {self.n_params} parameters, got {params.shape[-1]}")
+        return self.mean_ + np.tensordot(params, self.components_, axes=(-1, 0))
+
+    def project(self, shape) -> np.ndarray:
+        """Least-squares parameters (d,) of ``shape`` (n, 3) in the model frame."""
+        self._check_fitted()
+        shape = np.asarray(shape, dtype=np.float64)
+        if shape.shape[-2:] != self.mean_.shape:
+            raise ShapespaceError(f"shape must be {self.mean_.shape}, got {shape.shape}")
+        diff = (shape - self.mean_).reshape(*shape.shape[:-2], -1)
+        return diff @ self.components_.reshape(self.n_params, -1).T
+
+    # -- files ----------------------------------------------------------
+    def to_arrays(self) -> dict:
+        arrays = self._common_arrays()
+        arrays["components"] = self.components_.astype(np.float64)
+        arrays["all_variance"] = self.all_variance_.astype(np.float64)
+        return arrays
+
+    @classmethod
+    def from_arrays(cls, arrays: dict) -> "PCAModel":
+        model = cls.__new__(cls)
+        model._set_common(arrays)
+        model.components_ = np.asarray(arrays["components"], dtype=np.float64)
+        model.all_variance_ = np.asarray(arrays["all_variance"], dtype=np.float64)
+        model.n_components = int(model.components_.shape[0])
+        model.scale = bool(model.training_.get("scale", True))
+        return model
+
+    @staticmethod
+    def array_shapes(arrays: dict) -> dict:
+        """Expected shape of each kind-specific array (None = any length)."""
+        n = arrays["mean"].shape[0]
+        d = arrays["std"].shape[0]
+        return {"components": (d, n, 3), "all_variance": (None,)}

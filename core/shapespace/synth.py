@@ -1,0 +1,927 @@
+"""Procedural synthetic faces in exact vertex correspondence.
+
+The generator is purely analytic: a fixed disc-shaped template mesh (one
+boundary loop, about 7,600 vertices) is mapped onto a face surface whose shape
+depends nonlinearly on a handful of named identity parameters. It needs no data
+and is the default training source of the demo and of the tests.
+
+Construction of one face, for template parameter coordinates ``(p, q)`` (mm,
+the flattened face of the default identity, ``p`` towards the subject's left,
+``q`` up, nose tip at ``(0, 0)``):
+
+1. an in-surface warp ``(p, q) -> (X, Y)`` moves anatomical regions (eye
+   spacing, nose width and length, mouth width, forehead height), so the same
+   vertex always sits on the same anatomical point;
+2. a base head ``B(X, Y)`` wraps the flattened face around an ellipsoid-like
+   front (curving back towards the sides, forehead sloping back, chin turning
+   under), then scales it to the face and jaw widths;
+3. smooth localised features (Gaussian bumps, ridges and grooves for brows,
+   eye sockets, eyeballs, nose, alae, cheekbones, lips, mouth line, chin, jaw
+   line) displace the base along its unit normal.
+
+Coordinates are millimetres, x towards the subject's left, y up and z out of
+the face; the origin is near the middle of the face volume, the nose tip of
+the default face lies in front of it at about ``(0, 0, 44)``.
+"""
+from __future__ import annotations
+
+import functools
+import os
+import tempfile
+
+import numpy as np
+
+from .errors import ShapespaceError
+
+__all__ = [
+    "PARAMETERS", "LANDMARK_NAMES", "template", "random_identity", "face",
+    "landmark_indices", "training_set", "scan", "render_png",
+]
+
+#: Identity parameters: name -> (default, standard deviation). Lengths in mm,
+#: ``forehead_slope`` in degrees, ``lip_fullness`` a dimensionless factor.
+PARAMETERS: dict[str, tuple[float, float]] = {
+    "face_width": (140.0, 6.0),        # x extent of the face region
+    "face_height": (190.0, 8.0),       # vertical scale of the whole face
+    "forehead_height": (46.0, 5.0),    # brow ridge to top of the region
+    "forehead_slope": (14.0, 4.0),     # backwards lean of the forehead, deg
+    "brow_ridge": (3.5, 1.2),          # height of the brow ridge
+    "eye_depth": (10.0, 1.5),          # depth of the eye sockets
+    "eye_spacing": (63.0, 3.0),        # distance of the eye centres
+    "nose_length": (49.0, 3.5),        # nasion to subnasale, vertical
+    "nose_width": (34.0, 2.5),         # alar width
+    "nose_projection": (21.0, 2.5),    # tip height above the cheek surface
+    "nose_bridge": (5.0, 1.2),         # dorsum height between the eyes
+    "cheekbones": (5.0, 1.5),          # cheekbone prominence
+    "lip_fullness": (1.0, 0.15),       # scales lip volume
+    "mouth_width": (50.0, 3.5),        # corner to corner
+    "chin_prominence": (6.0, 2.0),     # forward projection of the chin
+    "jaw_width": (118.0, 6.0),         # lower-face width
+}
+
+#: Hard limits of every parameter, in standard deviations from the default.
+_LIMIT_STD = 4.0
+
+#: Landmark names; the first eight are the eight alignment landmarks.
+LANDMARK_NAMES: tuple[str, ...] = (
+    "right_eye_outer", "right_eye_inner", "left_eye_inner", "left_eye_outer",
+    "nose_tip", "mouth_right", "mouth_left", "chin", "nose_bridge",
+    "subnasale",
+)
+
+# Template domain: an ellipse in (p, q), mm of the default flattened face.
+_RINGS = 50                # concentric rings -> 1 + 3 K (K + 1) vertices
+_P_HALF = 95.0             # half arc-width of the domain
+_Q_HALF = 96.0             # half height of the domain
+_Q_CENTRE = -6.0           # q of the domain centre
+
+# Canonical (p, q) of the anatomical anchors of the default identity.
+_EYE_Q = 30.0              # eye centre height
+_EYE_HALF = 13.0           # half palpebral fissure length
+_BROW_Q = 44.0
+_NASION_Q = 34.0
+_SUBNASALE_Q = -15.0
+_MOUTH_Q = -37.0
+_CHIN_Q = -68.0
+_MENTON_Q = -84.0
+
+_LANDMARK_PQ = {
+    "right_eye_outer": (-31.5 - _EYE_HALF, _EYE_Q + 1.5),
+    "right_eye_inner": (-31.5 + _EYE_HALF, _EYE_Q - 0.5),
+    "left_eye_inner": (31.5 - _EYE_HALF, _EYE_Q - 0.5),
+    "left_eye_outer": (31.5 + _EYE_HALF, _EYE_Q + 1.5),
+    "nose_tip": (0.0, 0.0),
+    "mouth_right": (-25.0, _MOUTH_Q),
+    "mouth_left": (25.0, _MOUTH_Q),
+    "chin": (0.0, _MENTON_Q),
+    "nose_bridge": (0.0, _NASION_Q - 2.0),
+    "subnasale": (0.0, _SUBNASALE_Q),
+}
+
+# z of the default face's nose tip before the origin shift; see _Z_SHIFT.
+_Z_SHIFT = -42.0           # puts the origin near the middle of the face volume
+_FD_STEP = 0.25            # finite-difference step for base normals, mm
+
+
+# ----------------------------------------------------------------------------
+# small smooth building blocks (all vectorised, float64 arrays in and out)
+# ----------------------------------------------------------------------------
+def _softplus(x, s):
+    """Smooth ``max(x, 0)`` with softness ``s`` (same units as ``x``)."""
+    return s * np.logaddexp(0.0, x / s)
+
+
+def _sigmoid(x, s):
+    """Smooth step from 0 to 1 around ``x = 0`` with width ``s``."""
+    return 0.5 * (1.0 + np.tanh(x / (2.0 * s)))
+
+
+def _gauss(p, q, cp, cq, sp, sq):
+    """Anisotropic Gaussian bump of height 1 centred at ``(cp, cq)``."""
+    return np.exp(-0.5 * (((p - cp) / sp) ** 2 + ((q - cq) / sq) ** 2))
+
+
+def _pair(p, q, cp, cq, sp, sq):
+    """Two mirror-symmetric Gaussians at ``(+-cp, cq)``."""
+    return _gauss(np.abs(p), q, cp, cq, sp, sq)
+
+
+def _odd_bump(p, pc):
+    """Odd, localised profile equal to 1 at ``p = pc`` (a local stretch)."""
+    t = p / pc
+    return t * np.exp(0.5 * (1.0 - t * t))
+
+
+def _band_integral(q, lo, hi, s):
+    """Integral of a smooth indicator of ``lo < q < hi`` (mm)."""
+    out = _softplus(q - lo, s)
+    if np.isfinite(hi):
+        out = out - _softplus(q - hi, s)
+    return out
+
+
+def _segment_distance(p, q, a, b):
+    """Distance (mm) of points ``(p, q)`` to the segment ``a``-``b``.
+
+    Returns the distance and the clipped position ``t`` in [0, 1] along it.
+    """
+    a = np.asarray(a, dtype=np.float64)
+    d = np.asarray(b, dtype=np.float64) - a
+    t = np.clip(((p - a[0]) * d[0] + (q - a[1]) * d[1]) / (d @ d), 0.0, 1.0)
+    return np.hypot(p - a[0] - t * d[0], q - a[1] - t * d[1]), t
+
+
+# ----------------------------------------------------------------------------
+# template
+# ----------------------------------------------------------------------------
+def _strip(inner, outer):
+    """Triangulate the band between two concentric vertex rings.
+
+    Parameters
+    ----------
+    inner, outer : ndarray of int, shapes (m,) and (n,)
+        Vertex indices of the rings, counter-clockwise, both starting at
+        angle 0 and evenly spaced.
+
+    Returns
+    -------
+    ndarray, shape (m + n, 3), int64
+        Counter-clockwise triangles.
+    """
+    m, n = len(inner), len(outer)
+    tris = []
+    i = j = 0
+    while i < m or j < n:
+        advance_inner = j >= n or (i < m and (2 * i + 1) * n < (2 * j + 1) * m)
+        if advance_inner:
+            tris.append((inner[i], outer[j % n], inner[(i + 1) % m]))
+            i += 1
+        else:
+            tris.append((inner[i % m], outer[j], outer[(j + 1) % n]))
+            j += 1
+    return np.asarray(tris, dtype=np.int64)
+
+
+def _disc_mesh(rings):
+    """Near-equilateral triangulation of the unit disc by concentric rings.
+
+    Ring ``k`` (radius ``k / rings``) carries ``6 k`` evenly spaced vertices.
+
+    Returns
+    -------
+    uv : ndarray, shape (1 + 3 K (K + 1), 2)
+        Vertex positions in the unit disc.
+    faces : ndarray, shape (6 K**2, 3), int64
+        Counter-clockwise triangles.
+    """
+    uv = [np.zeros((1, 2))]
+    starts = [0]
+    for k in range(1, rings + 1):
+        ang = 2.0 * np.pi * np.arange(6 * k) / (6 * k)
+        uv.append((k / rings) * np.column_stack([np.cos(ang), np.sin(ang)]))
+        starts.append(starts[-1] + (1 if k == 1 else 6 * (k - 1)))
+    ring_index = [np.arange(s, s + max(1, 6 * k)) for k, s in enumerate(starts)]
+    first = ring_index[1]
+    faces = [np.column_stack([np.zeros(6, np.int64), first, np.roll(first, -1)])]
+    faces += [_strip(ring_index[k - 1], ring_index[k]) for k in range(2, rings + 1)]
+    return np.vstack(uv), np.vstack(faces).astype(np.int64)
+
+
+@functools.lru_cache(maxsize=1)
+def _template_cached():
+    uv, faces = _disc_mesh(_RINGS)
+    uv.setflags(write=False)
+    faces.setflags(write=False)
+    return uv, faces
+
+
+def template():
+    """Fixed template topology shared by every synthetic face.
+
+    Returns
+    -------
+    uv : ndarray, shape (n, 2), float64
+        Parameter coordinates of the vertices in the unit disc (u towards the
+        subject's left, v up).
+    faces : ndarray, shape (F, 3), int64
+        Triangles, counter-clockwise seen from the front (normals towards +z).
+        One boundary loop (the outer ring), Euler characteristic 1.
+    """
+    uv, faces = _template_cached()
+    return uv.copy(), faces.copy()
+
+
+@functools.lru_cache(maxsize=1)
+def _canonical():
+    """Canonical flattened coordinates ``(p, q)`` (mm) of the template."""
+    uv, _ = _template_cached()
+    v = uv[:, 1]
+    widen = 1.0 + 0.45 * np.maximum(v, 0.0) ** 2 - 0.1 * np.maximum(-v, 0.0) ** 2
+    p = _P_HALF * uv[:, 0] * widen
+    q = _Q_CENTRE + _Q_HALF * v
+    p.setflags(write=False)
+    q.setflags(write=False)
+    return p, q
+
+
+# ----------------------------------------------------------------------------
+# identities
+# ----------------------------------------------------------------------------
+def _limits(name):
+    default, std = PARAMETERS[name]
+    return default - _LIMIT_STD * std, default + _LIMIT_STD * std
+
+
+def default_identity() -> dict:
+    """The default (mean) identity: name -> default value."""
+    return {name: float(v[0]) for name, v in PARAMETERS.items()}
+
+
+def random_identity(rng: np.random.Generator, scale: float = 1.0) -> dict:
+    """Draw identity parameters.
+
+    Each parameter is ``default + scale * std * z`` with ``z`` a standard
+    normal clipped to [-2.5, 2.5]; the result is clipped to the hard limits
+    (default +- 4 std). Draws ``len(PARAMETERS)`` normals from ``rng`` in the
+    order of :data:`PARAMETERS`, so the same generator state gives the same
+    identity.
+
+    Parameters
+    ----------
+    rng : numpy.random.Generator
+    scale : float
+        Multiplies every standard deviation (0 gives the default identity).
+
+    Returns
+    -------
+    dict of str to float
+    """
+    if not isinstance(rng, np.random.Generator):
+        raise ShapespaceError(
+            f"random_identity: rng must be a numpy.random.Generator, got {type(rng).__name__}")
+    scale = float(scale)
+    if not np.isfinite(scale) or scale < 0:
+        raise ShapespaceError(f"random_identity: scale must be finite and >= 0, got {scale}")
+    z = np.clip(rng.standard_normal(len(PARAMETERS)), -2.5, 2.5)
+    out = {}
+    for zi, (name, (default, std)) in zip(z, PARAMETERS.items()):
+        lo, hi = _limits(name)
+        out[name] = float(np.clip(default + scale * std * zi, lo, hi))
+    return out
+
+
+def _resolve(identity):
+    """Complete and check an identity dict; missing names take defaults."""
+    prm = default_identity()
+    if identity is None:
+        return prm
+    if not isinstance(identity, dict):
+        raise ShapespaceError(
+            f"synthetic face: identity must be a dict or None, got {type(identity).__name__}")
+    unknown = sorted(set(identity) - set(PARAMETERS))
+    if unknown:
+        raise ShapespaceError(
+            f"synthetic face: unknown identity parameter {unknown[0]!r} "
+            f"(known: {', '.join(PARAMETERS)})")
+    for name, value in identity.items():
+        try:
+            value = float(value)
+        except (TypeError, ValueError):
+            raise ShapespaceError(
+                f"synthetic face: parameter {name!r} must be a number, got {value!r}") from None
+        lo, hi = _limits(name)
+        if not (lo <= value <= hi):
+            raise ShapespaceError(
+                f"synthetic face: parameter {name!r}={value:g} outside [{lo:g}, {hi:g}]")
+        prm[name] = value
+    return prm
+
+
+# ----------------------------------------------------------------------------
+# geometry
+# ----------------------------------------------------------------------------
+def _warp(p, q, prm):
+    """In-surface warp of canonical ``(p, q)`` to flattened ``(X, Y)`` (mm).
+
+    ``Y`` depends on ``q`` only and increases with it; ``dX/dp > 0`` within
+    the parameter limits, so the warp is one-to-one.
+    """
+    d = PARAMETERS
+    # vertical: nose length (eyes fixed), forehead height, overall height
+    k_nose = prm["nose_length"] / d["nose_length"][0]
+    k_fore = prm["forehead_height"] / d["forehead_height"][0]
+    y = q + (k_nose - 1.0) * (
+        _band_integral(q, _SUBNASALE_Q, _NASION_Q, 5.0) - (_NASION_Q - _SUBNASALE_Q))
+    y = y + (k_fore - 1.0) * _band_integral(q, _BROW_Q, np.inf, 6.0)
+    y = y * (prm["face_height"] / d["face_height"][0])
+    # horizontal: local stretches around eyes, nose and mouth
+    x = p + (0.5 * (prm["eye_spacing"] - d["eye_spacing"][0])
+             * _odd_bump(p, 31.5) * np.exp(-0.5 * ((q - _EYE_Q) / 14.0) ** 2))
+    x = x + (0.5 * (prm["nose_width"] - d["nose_width"][0])
+             * _odd_bump(p, 15.0) * np.exp(-0.5 * ((q + 7.0) / 8.0) ** 2))
+    x = x + (0.5 * (prm["mouth_width"] - d["mouth_width"][0])
+             * _odd_bump(p, 25.0) * np.exp(-0.5 * ((q - _MOUTH_Q) / 9.0) ** 2))
+    return x, y
+
+
+def _base(x_flat, y, prm):
+    """Base head surface at flattened ``(X, Y)``; returns (..., 3) mm.
+
+    A horizontal arc of radius ``A(Y)`` (narrower towards the jaw) is wrapped
+    by arc length, the midline profile ``Z0(Y)`` slopes the forehead back and
+    turns the chin under, then x is scaled to the face and jaw widths.
+    """
+    d = PARAMETERS
+    lower = _sigmoid(-(y + 35.0), 14.0)           # 0 above the mouth, 1 at the jaw
+    radius = 74.0 - 12.0 * lower - 5.0 * _sigmoid(y - 55.0, 10.0)
+    theta = x_flat / radius
+    slope = np.tan(np.radians(prm["forehead_slope"]))
+    above = _softplus(y - 36.0, 8.0)
+    below = _softplus(-(y + 45.0), 10.0)
+    under = _softplus(-(y + 86.0), 5.0)
+    z0 = (-slope * above - above ** 2 / 600.0
+          - below ** 2 / 400.0 - under ** 2 / 20.0)
+    depth = 1.18 * radius
+    k_width = prm["face_width"] / d["face_width"][0]
+    k_jaw = prm["jaw_width"] / d["jaw_width"][0]
+    sx = k_width * (1.0 + (k_jaw - 1.0) * lower)
+    return np.stack([sx * radius * np.sin(theta), y,
+                     z0 - depth * (1.0 - np.cos(theta))], axis=-1)
+
+
+def _surface(p, q, prm):
+    """Base surface through the warp, at canonical ``(p, q)``; (..., 3) mm."""
+    x, y = _warp(p, q, prm)
+    return _base(x, y, prm)
+
+
+def _base_with_normals(p, q, prm):
+    """Base points and unit normals (central differences in ``p`` and ``q``)."""
+    h = _FD_STEP
+    pts = _surface(p, q, prm)
+    dp = _surface(p + h, q, prm) - _surface(p - h, q, prm)
+    dq = _surface(p, q + h, prm) - _surface(p, q - h, prm)
+    nrm = np.cross(dp, dq)
+    nrm /= np.linalg.norm(nrm, axis=-1, keepdims=True)
+    return pts, nrm
+
+
+def _smooth_box(q, lo, hi, s_lo, s_hi):
+    """Smooth indicator of ``lo < q < hi`` with edge widths ``s_lo, s_hi``."""
+    return _sigmoid(q - lo, s_lo) * _sigmoid(hi - q, s_hi)
+
+
+def _nose(p, q, prm):
+    """Nose height field (mm): dorsum, tip lobe, columella and alae."""
+    proj = prm["nose_projection"]
+    bridge = prm["nose_bridge"]
+    grow = np.sqrt(proj / PARAMETERS["nose_projection"][0])   # bigger nose, wider
+    # midline profile: nasion -> tip rising, tip -> subnasale falling steeply
+    t = np.clip((_NASION_Q - q) / _NASION_Q, 0.0, 1.0)
+    rise = bridge + (proj - 3.0 - bridge) * (1.0 - (1.0 - t) ** 1.7)
+    top = _sigmoid(_NASION_Q + 5.0 - q, 3.0)               # fade into the glabella
+    bottom = _sigmoid(q + 5.0, 1.8)                        # underside of the tip
+    height = rise * top * bottom
+    width = grow * (5.0 + 3.0 * np.clip(1.0 - q / _NASION_Q, 0.0, 1.2))
+    dorsum = height * np.exp(-0.5 * (p / width) ** 2)
+    lobe = 3.0 * grow * _gauss(p, q, 0.0, 0.5, 6.5 * grow, 4.5)
+    columella = 0.3 * proj * _gauss(p, q, 0.0, -8.0, 3.5, 3.5)
+    ala_p = 11.5
+    alae = 7.0 * grow * _pair(p, q, ala_p, -6.5, 4.8 * grow, 4.2)
+    ring = np.hypot(np.abs(p) - ala_p, (q + 6.5) * 1.1)
+    alar_crease = -1.8 * np.exp(-0.5 * ((ring - 6.2 * grow) / 1.3) ** 2) \
+        * _sigmoid(np.abs(p) - ala_p - 1.0, 1.5)
+    nose_base = 4.0 * _gauss(p, q, 0.0, -6.0, 12.0, 6.5)
+    return dorsum + lobe + columella + alae + alar_crease + nose_base
+
+
+def _eyes(p, q, prm):
+    """Eye sockets, eyeballs, open lids and lid creases (mm)."""
+    depth = prm["eye_depth"]
+    a = np.abs(p)
+    socket = -depth * _pair(p, q, 31.5, _EYE_Q + 1.5, 14.0 + 0.4 * depth, 10.0)
+    ball = 0.45 * depth * _pair(p, q, 31.5, _EYE_Q + 0.5, 10.0, 6.5)
+    # palpebral fissure: an almond between the corners
+    inner = (31.5 - _EYE_HALF, _EYE_Q - 0.5)
+    outer = (31.5 + _EYE_HALF, _EYE_Q + 1.5)
+    t_raw = (a - inner[0]) / (outer[0] - inner[0])
+    t = np.clip(t_raw, 0.0, 1.0)
+    line = inner[1] + t * (outer[1] - inner[1])
+    shape = np.sin(np.pi * t) ** 0.8
+    upper_margin = line + 4.2 * shape * (1.0 + 0.25 * np.sin(np.pi * t) * (0.5 - t))
+    lower_margin = line - 2.6 * shape
+    inside = np.minimum(upper_margin - q, q - lower_margin)
+    opening = _sigmoid(inside, 0.55) * _smooth_box(t_raw, 0.0, 1.0, 0.02, 0.02)
+    cornea = 0.8 * _pair(p, q, 31.0, _EYE_Q + 1.0, 4.5, 4.5)
+    globe = (cornea - 1.6) * opening
+    upper_lid = 1.0 * _smooth_box(q, upper_margin, upper_margin + 6.0, 0.6, 1.6) \
+        * np.exp(-0.5 * ((a - 31.5) / 10.0) ** 2)
+    crease = -1.1 * np.exp(-0.5 * ((q - upper_margin - 6.5) / 1.4) ** 2) \
+        * np.exp(-0.5 * ((a - 32.5) / 9.0) ** 2)
+    lower_lid = 0.5 * np.exp(-0.5 * ((q - lower_margin + 1.5) / 1.4) ** 2) \
+        * np.exp(-0.5 * ((a - 31.5) / 9.0) ** 2)
+    return socket + ball + globe + upper_lid + crease + lower_lid
+
+
+def _upper_face(p, q, prm):
+    """Forehead, brows, glabella, temples and cheekbones (mm)."""
+    brow = prm["brow_ridge"]
+    a = np.abs(p)
+    ridge = brow * _gauss(a, q + 0.06 * (a - 28.0) ** 2 / 8.0, 28.0, _BROW_Q, 16.0, 5.5)
+    glabella = 1.0 * brow * _gauss(p, q, 0.0, _BROW_Q - 1.0, 9.0, 7.0)
+    bossing = 2.0 * _pair(p, q, 24.0, 70.0, 17.0, 15.0)
+    temples = -3.5 * _pair(p, q, 63.0, 42.0, 10.0, 15.0)
+    cheek = prm["cheekbones"]
+    # cheekbone: elongated up and outwards
+    u = (a - 46.0) * 0.85 + (q - 8.0) * 0.53
+    w = -(a - 46.0) * 0.53 + (q - 8.0) * 0.85
+    cheekbone = cheek * np.exp(-0.5 * ((u / 15.0) ** 2 + (w / 9.0) ** 2))
+    under_eye = 1.2 * _pair(p, q, 25.0, 12.0, 10.0, 6.0)
+    hollow = -2.0 * _pair(p, q, 52.0, -30.0, 13.0, 14.0)
+    return ridge + glabella + bossing + temples + cheekbone + under_eye + hollow
+
+
+def _lips(p, q, prm):
+    """Upper and lower lip vermilion and the mouth line (mm)."""
+    full = prm["lip_fullness"]
+    a = np.abs(p)
+    corner = 25.0
+    c = np.clip(a / corner, 0.0, 1.0)
+    stomion = _MOUTH_Q - 1.2 * c ** 2                      # corners slightly lower
+    h_up = 7.5 * full ** 0.6 * np.sqrt(np.clip(1.0 - c ** 2, 0.0, None)) \
+        - 1.0 * np.exp(-0.5 * (a / 2.5) ** 2) + 0.6 * np.exp(-0.5 * ((a - 6.0) / 3.0) ** 2)
+    h_lo = 9.5 * full ** 0.6 * np.sqrt(np.clip(1.0 - c ** 1.8, 0.0, None))
+    lateral = _sigmoid(corner - 2.0 - a, 2.0)
+    recede = 1.0 - 0.5 * c ** 2                             # lips follow the dental arch
+    upper = 3.6 * full * lateral * recede * (
+        0.5 * _smooth_box(q, stomion, stomion + h_up, 1.1, 1.0)
+        + 0.6 * np.exp(-0.5 * ((q - stomion - 0.45 * h_up) / (0.35 * h_up + 0.5)) ** 2))
+    lower = 4.2 * full * lateral * recede * (
+        0.4 * _smooth_box(q, stomion - h_lo, stomion, 1.4, 1.1)
+        + 0.7 * np.exp(-0.5 * ((q - stomion + 0.5 * h_lo) / (0.35 * h_lo + 0.5)) ** 2))
+    mouth_line = -1.8 * _sigmoid(corner + 1.0 - a, 1.2) \
+        * np.exp(-0.5 * ((q - stomion) / 0.9) ** 2)
+    corners = -1.0 * _pair(p, q, corner + 0.5, _MOUTH_Q - 1.2, 2.5, 2.5)
+    return upper + lower + mouth_line + corners
+
+
+def _lower_face(p, q, prm):
+    """Muzzle, philtrum, lips, nasolabial folds, chin and jaw line (mm)."""
+    a = np.abs(p)
+    muzzle = 7.5 * _gauss(p, q, 0.0, -36.0, 25.0, 19.0)
+    philtrum = 0.8 * _pair(p, q, 5.5, -21.0, 1.8, 5.5) - 0.4 * _gauss(p, q, 0.0, -22.0, 2.2, 5.0)
+    fold, t = _segment_distance(a, q, (18.5, -8.0), (33.0, -46.0))
+    nasolabial = -1.3 * np.exp(-0.5 * (fold / 2.3) ** 2) * np.sin(np.pi * (0.1 + 0.9 * t))
+    fat_pad = 2.2 * _pair(p, q, 33.0, -17.0, 9.0, 13.0)
+    sulcus = -1.8 * _gauss(p, q, 0.0, -54.0, 12.0, 3.5)
+    chin = prm["chin_prominence"] * _gauss(p, q, 0.0, _CHIN_Q, 12.5, 9.0)
+    mandible = 6.0 * _gauss(p, q, 0.0, -72.0, 26.0, 13.0)
+    jaw_d, jaw_t = _segment_distance(a, q, (18.0, -86.0), (62.0, -58.0))
+    jaw = 1.5 * np.exp(-0.5 * (jaw_d / 5.0) ** 2) * np.sin(np.pi * (0.15 + 0.85 * jaw_t))
+    return (muzzle + philtrum + _lips(p, q, prm) + nasolabial + fat_pad + sulcus
+            + chin + mandible + jaw)
+
+
+def _displacement(p, q, prm):
+    """Total feature displacement along the base normal (mm), shape (n,)."""
+    return (_nose(p, q, prm) + _eyes(p, q, prm) + _upper_face(p, q, prm)
+            + _lower_face(p, q, prm))
+
+
+def face(identity: dict | None = None):
+    """Vertices of one synthetic face on the fixed template.
+
+    Parameters
+    ----------
+    identity : dict of str to float or None
+        Identity parameters (see :data:`PARAMETERS`); missing names take
+        their defaults, ``None`` gives the default face.
+
+    Returns
+    -------
+    vertices : ndarray, shape (n, 3), float64
+        Vertex positions, mm.
+    faces : ndarray, shape (F, 3), int64
+        The template triangles (identical for every identity).
+    """
+    prm = _resolve(identity)
+    p, q = _canonical()
+    base, normal = _base_with_normals(p, q, prm)
+    vertices = base + _displacement(p, q, prm)[:, None] * normal
+    vertices[:, 2] += _Z_SHIFT
+    return vertices, _template_cached()[1].copy()
+
+
+@functools.lru_cache(maxsize=1)
+def _landmarks_cached():
+    p, q = _canonical()
+    out = {}
+    for name in LANDMARK_NAMES:
+        cp, cq = _LANDMARK_PQ[name]
+        out[name] = int(np.argmin((p - cp) ** 2 + (q - cq) ** 2))
+    verts, _ = face(None)
+    central = (np.abs(p) < 20.0) & (np.abs(q) < 20.0)
+    idx = np.flatnonzero(central)
+    out["nose_tip"] = int(idx[np.argmax(verts[idx, 2])])
+    return out
+
+
+def landmark_indices() -> dict:
+    """Template vertex index of every landmark in :data:`LANDMARK_NAMES`.
+
+    Chosen once on the template at the anatomical positions of the default
+    face; the warp keeps them on the same anatomical points for every
+    identity. ``nose_tip`` is the most forward vertex of the default face.
+
+    Returns
+    -------
+    dict of str to int
+    """
+    return dict(_landmarks_cached())
+
+
+def training_set(n: int, seed: int = 0):
+    """A registered training set of ``n`` synthetic identities.
+
+    Identities are drawn sequentially from ``np.random.default_rng(seed)``
+    with :func:`random_identity`; faces stay in the canonical pose.
+
+    Parameters
+    ----------
+    n : int
+        Number of faces (>= 2).
+    seed : int
+
+    Returns
+    -------
+    shapespace.data.training.TrainingSet
+        ``shapes`` (n, V, 3) mm, the template ``faces``, ``landmarks``,
+        names ``synth{seed}_{i:03d}``, source ``synthetic:{n}``.
+    """
+    from .data.training import TrainingSet
+
+    if isinstance(n, bool) or not isinstance(n, (int, np.integer)) or n < 2:
+        raise ShapespaceError(f"synthetic training set: n must be an integer >= 2, got {n!r}")
+    rng = np.random.default_rng(seed)
+    shapes = np.stack([face(random_identity(rng))[0] for _ in range(int(n))])
+    return TrainingSet(shapes=shapes, faces=_template_cached()[1].copy(),
+                       landmarks=landmark_indices(), units="mm",
+                       names=[f"synth{seed}_{i:03d}" for i in range(int(n))],
+                       source=f"synthetic:{int(n)}")
+
+
+# ----------------------------------------------------------------------------
+# scans
+# ----------------------------------------------------------------------------
+OCCLUSIONS = (None, "eye", "mouth", "glasses", "hair")
+
+
+def sample_surface(vertices, faces, n_points, rng):
+    """Area-uniform random points on a triangle mesh.
+
+    Parameters
+    ----------
+    vertices : ndarray, shape (n, 3)
+    faces : ndarray, shape (F, 3)
+    n_points : int
+    rng : numpy.random.Generator
+
+    Returns
+    -------
+    points : ndarray, shape (n_points, 3)
+    face_index : ndarray, shape (n_points,), int64
+    """
+    tri = vertices[faces]
+    area = 0.5 * np.linalg.norm(np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0]), axis=1)
+    cdf = np.cumsum(area)
+    fi = np.searchsorted(cdf, rng.random(n_points) * cdf[-1], side="right")
+    fi = np.minimum(fi, len(faces) - 1)
+    r1 = np.sqrt(rng.random(n_points))
+    r2 = rng.random(n_points)
+    w = np.column_stack([1.0 - r1, r1 * (1.0 - r2), r1 * r2])
+    return np.einsum("ij,ijk->ik", w, tri[fi]), fi.astype(np.int64)
+
+
+def _disc_points(rng, centre, radius, n, normal_z=True):
+    """``n`` uniform points on a disc of ``radius`` mm facing +z at ``centre``."""
+    r = radius * np.sqrt(rng.random(n))
+    a = 2.0 * np.pi * rng.random(n)
+    pts = np.repeat(np.asarray(centre, dtype=np.float64)[None], n, axis=0)
+    pts[:, 0] += r * np.cos(a)
+    pts[:, 1] += r * np.sin(a)
+    return pts
+
+
+def _occlude(kind, points, lm, vertices, rng):
+    """Apply an occlusion; returns (kept points, added occluder points)."""
+    xy = points[:, :2]
+    empty = np.zeros((0, 3))
+    if kind == "eye":
+        centre = 0.5 * (lm["right_eye_outer"] + lm["right_eye_inner"])
+        keep = np.linalg.norm(xy - centre[:2], axis=1) > 24.0
+        return points[keep], empty
+    if kind == "mouth":
+        centre = 0.5 * (lm["mouth_right"] + lm["mouth_left"])
+        keep = np.linalg.norm(xy - centre[:2], axis=1) > 22.0
+        return points[keep], empty
+    if kind == "glasses":
+        return _glasses(points, lm, rng)
+    if kind == "hair":
+        return _hair(points, lm, vertices, rng)
+    raise ShapespaceError(
+        f"synthetic scan: occlusion must be one of None, 'eye', 'mouth', 'glasses', 'hair', "
+        f"got {kind!r}")
+
+
+def _glasses(points, lm, rng):
+    """Remove the points behind two lenses, add frame points in front."""
+    eyes = [0.5 * (lm["right_eye_outer"] + lm["right_eye_inner"]),
+            0.5 * (lm["left_eye_outer"] + lm["left_eye_inner"])]
+    z_front = max(e[2] for e in eyes) + 14.0
+    half_w, half_h = 22.0, 17.0
+    keep = np.ones(len(points), bool)
+    frames = []
+    for e in eyes:
+        dx = (points[:, 0] - e[0]) / half_w
+        dy = (points[:, 1] - e[1]) / half_h
+        keep &= dx * dx + dy * dy > 1.0
+        a = 2.0 * np.pi * rng.random(700)
+        w = 1.0 + 0.12 * rng.random(700)
+        frames.append(np.column_stack([e[0] + half_w * w * np.cos(a), e[1] + half_h * w * np.sin(a),
+                                       np.full(700, z_front) + rng.normal(0, 0.8, 700)]))
+    gap = eyes[1][0] - eyes[0][0] - 2.0 * half_w
+    t = rng.random(200)
+    bridge_x = eyes[0][0] + half_w + gap * t
+    frames.append(np.column_stack([bridge_x, eyes[0][1] + 4.0 + rng.normal(0, 1.0, 200),
+                                   np.full(200, z_front) + rng.normal(0, 0.8, 200)]))
+    return points[keep], np.vstack(frames)
+
+
+def _hair(points, lm, vertices, rng):
+    """Cut the top of the forehead, add a fringe-like blob in front of it."""
+    brow_y = 0.5 * (lm["right_eye_outer"][1] + lm["left_eye_outer"][1]) + 14.0
+    cut = brow_y + 22.0
+    keep = points[:, 1] < cut
+    top = vertices[vertices[:, 1] > cut - 10.0]
+    n = 2500
+    centre = np.array([0.0, 0.5 * (cut + vertices[:, 1].max()) + 3.0, top[:, 2].max() + 6.0])
+    u = rng.normal(size=(n, 3))
+    u /= np.linalg.norm(u, axis=1, keepdims=True)
+    radii = np.array([55.0, 22.0, 10.0]) * (0.85 + 0.15 * rng.random((n, 1)))
+    return points[keep], centre + u * radii
+
+
+def _check_pose(pose):
+    """Validate ``(scale, R, t)``; returns floats/arrays."""
+    try:
+        s, rot, t = pose
+        s = float(s)
+        rot = np.asarray(rot, dtype=np.float64)
+        t = np.asarray(t, dtype=np.float64)
+    except (TypeError, ValueError):
+        raise ShapespaceError("synthetic scan: pose must be (scale, R (3,3), t (3,))") from None
+    if rot.shape != (3, 3) or t.shape != (3,) or not (np.isfinite(s) and s > 0):
+        raise ShapespaceError("synthetic scan: pose must be (scale > 0, R (3,3), t (3,))")
+    if not np.allclose(rot @ rot.T, np.eye(3), atol=1e-6) or np.linalg.det(rot) < 0:
+        raise ShapespaceError("synthetic scan: pose R must be a rotation matrix")
+    return s, rot, t
+
+
+def scan(identity=None, seed=0, n_points=20000, noise_mm=0.3, occlusion=None,
+         outliers=0.0, pose=None):
+    """A simulated scan of a synthetic face: noisy, optionally occluded points.
+
+    Parameters
+    ----------
+    identity : dict or None
+        Identity parameters (``None``: default face).
+    seed : int
+        Seed of the sampling, noise, occluders and outliers.
+    n_points : int
+        Points sampled (area-uniform) on the face before occlusion.
+    noise_mm : float
+        Standard deviation of isotropic Gaussian noise, mm.
+    occlusion : {None, 'eye', 'mouth', 'glasses', 'hair'}
+        ``'eye'``: no points within 24 mm (in x, y) of the subject's right
+        eye centre; ``'mouth'``: none within 22 mm of the mouth centre;
+        ``'glasses'``: none behind two lenses, frame points 14 mm in front of
+        the eyes; ``'hair'``: none above 36 mm over the eye corners, a fringe
+        blob in front of the forehead.
+    outliers : float
+        Extra uniform random points in the bounding box enlarged by 20 mm,
+        as a fraction of ``n_points``.
+    pose : (float, ndarray (3, 3), ndarray (3,)) or None
+        ``(s, R, t)``: everything returned is mapped by ``x -> s R x + t``.
+
+    Returns
+    -------
+    dict
+        ``points`` (m, 3) mm; ``labels`` (m,) int8 (0 face, 1 occluder,
+        2 outlier); ``landmarks`` name -> (3,) position on the noise-free
+        face; ``vertices`` (n, 3) ground-truth face; ``faces`` (F, 3).
+    """
+    n_points = int(n_points)
+    if n_points < 1:
+        raise ShapespaceError(f"synthetic scan: n_points must be >= 1, got {n_points}")
+    noise_mm, outliers = float(noise_mm), float(outliers)
+    if not (np.isfinite(noise_mm) and noise_mm >= 0):
+        raise ShapespaceError(f"synthetic scan: noise_mm must be >= 0, got {noise_mm}")
+    if not (np.isfinite(outliers) and outliers >= 0):
+        raise ShapespaceError(f"synthetic scan: outliers must be a fraction >= 0, got {outliers}")
+    if occlusion not in OCCLUSIONS:
+        raise ShapespaceError(
+            f"synthetic scan: occlusion must be one of None, 'eye', 'mouth', 'glasses', "
+            f"'hair', got {occlusion!r}")
+    rng = np.random.default_rng(seed)
+    vertices, faces = face(identity)
+    lm = {k: vertices[i].copy() for k, i in landmark_indices().items()}
+    points, _ = sample_surface(vertices, faces, n_points, rng)
+    points = points + rng.normal(0.0, noise_mm, points.shape) if noise_mm > 0 else points
+    added = np.zeros((0, 3))
+    if occlusion is not None:
+        points, added = _occlude(occlusion, points, lm, vertices, rng)
+    n_out = int(round(outliers * n_points))
+    lo, hi = vertices.min(0) - 20.0, vertices.max(0) + 20.0
+    extra = lo + (hi - lo) * rng.random((n_out, 3))
+    labels = np.concatenate([np.zeros(len(points), np.int8), np.ones(len(added), np.int8),
+                             np.full(n_out, 2, np.int8)])
+    points = np.vstack([points, added, extra])
+    if pose is not None:
+        s, rot, t = _check_pose(pose)
+        points = s * points @ rot.T + t
+        vertices = s * vertices @ rot.T + t
+        lm = {k: s * rot @ v + t for k, v in lm.items()}
+    return {"points": points, "labels": labels, "landmarks": lm,
+            "vertices": vertices, "faces": faces}
+
+
+# ----------------------------------------------------------------------------
+# rendering
+# ----------------------------------------------------------------------------
+_VIEWS = {"front": 0.0, "three_quarter": -35.0, "profile": -90.0}
+
+
+def _view_rotation(yaw_deg):
+    """Rotation about y (degrees) that turns the face for a camera on +z."""
+    a = np.radians(yaw_deg)
+    c, s = np.cos(a), np.sin(a)
+    return np.array([[c, 0.0, s], [0.0, 1.0, 0.0], [-s, 0.0, c]])
+
+
+def vertex_normals(vertices, faces):
+    """Area-weighted unit vertex normals.
+
+    Parameters
+    ----------
+    vertices : ndarray, shape (n, 3)
+    faces : ndarray, shape (F, 3)
+
+    Returns
+    -------
+    ndarray, shape (n, 3)
+        Unit normals (zero for vertices in no triangle).
+    """
+    tri = vertices[faces]
+    fn = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
+    out = np.zeros_like(vertices)
+    for k in range(3):
+        out[:, k] = sum(np.bincount(faces[:, c], fn[:, k], len(vertices)) for c in range(3))
+    return out / np.maximum(np.linalg.norm(out, axis=1, keepdims=True), 1e-12)
+
+
+def _shade(vertices, faces, values=None, cmap=None, norm=None):
+    """Per-triangle shaded RGB, depth and visibility for a camera on +z.
+
+    Lambert key light plus a weak fill and specular term, evaluated with the
+    mean of the triangle's smooth vertex normals (hides the faceting).
+    """
+    vn = vertex_normals(vertices, faces)
+    nrm = vn[faces].mean(1)
+    nrm /= np.maximum(np.linalg.norm(nrm, axis=1, keepdims=True), 1e-12)
+    key = np.array([-0.45, 0.5, 0.74])
+    key /= np.linalg.norm(key)
+    fill = np.array([0.6, -0.1, 0.8])
+    fill /= np.linalg.norm(fill)
+    half = (key + [0.0, 0.0, 1.0]) / np.linalg.norm(key + [0.0, 0.0, 1.0])
+    lam = 0.72 * np.clip(nrm @ key, 0, 1) + 0.2 * np.clip(nrm @ fill, 0, 1)
+    spec = 0.12 * np.clip(nrm @ half, 0, 1) ** 24
+    if values is None:
+        albedo = np.array([[0.88, 0.74, 0.64]])
+    else:
+        albedo = cmap(norm(values[faces].mean(1)))[:, :3]
+    rgb = albedo * (0.18 + lam[:, None]) + spec[:, None]
+    tri = vertices[faces]
+    face_n = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
+    return np.clip(rgb, 0, 1), tri[:, :, 2].mean(1), face_n[:, 2] > -1e-9
+
+
+def render_png(vertices, faces, path, views=("front", "three_quarter"), values=None,
+               title=None):
+    """Render a mesh to a PNG with simple Lambert shading (needs matplotlib).
+
+    Parameters
+    ----------
+    vertices : array_like, shape (n, 3)
+        Vertex positions, mm (x left, y up, z towards the camera).
+    faces : array_like, shape (F, 3)
+        Triangles.
+    path : str or os.PathLike
+        Output PNG, written atomically (temporary file + ``os.replace``).
+    views : sequence of {'front', 'three_quarter', 'profile'}
+        One panel per view.
+    values : array_like, shape (n,), optional
+        Per-vertex scalars (e.g. errors in mm) drawn with a colour map.
+    title : str, optional
+        Figure title.
+
+    Returns
+    -------
+    str
+        The path written.
+    """
+    try:
+        from matplotlib.backends.backend_agg import FigureCanvasAgg
+        from matplotlib.collections import PolyCollection
+        from matplotlib.figure import Figure
+        import matplotlib.colors as mcolors
+        import matplotlib as mpl
+    except ImportError:
+        raise ShapespaceError(
+            "render_png needs matplotlib: pip install 'shapespace[figures]'") from None
+    vertices = np.asarray(vertices, dtype=np.float64)
+    faces = np.asarray(faces, dtype=np.int64)
+    if vertices.ndim != 2 or vertices.shape[1] != 3 or faces.ndim != 2 or faces.shape[1] != 3:
+        raise ShapespaceError(
+            f"render_png: need vertices (n, 3) and faces (F, 3), got {vertices.shape} "
+            f"and {faces.shape}")
+    views = (views,) if isinstance(views, str) else tuple(views)
+    bad = [v for v in views if v not in _VIEWS]
+    if bad or not views:
+        raise ShapespaceError(f"render_png: unknown view {bad[0] if bad else None!r} "
+                              f"(known: {', '.join(_VIEWS)})")
+    cmap = norm = None
+    if values is not None:
+        values = np.asarray(values, dtype=np.float64).ravel()
+        if values.shape != (len(vertices),):
+            raise ShapespaceError(f"render_png: values must have shape ({len(vertices)},), "
+                                  f"got {values.shape}")
+        cmap = mpl.colormaps["viridis"]
+        norm = mcolors.Normalize(np.nanmin(values), np.nanmax(values))
+    used = vertices[np.unique(faces)]
+    centre = 0.5 * (used.min(0) + used.max(0))
+    rotated = [(vertices - centre) @ _view_rotation(_VIEWS[view]).T for view in views]
+    half = 0.52 * max(np.ptp(r[np.unique(faces), :2], axis=0).max() for r in rotated)
+    fig = Figure(figsize=(4.2 * len(views), 4.6 if values is None else 5.1), dpi=120)
+    FigureCanvasAgg(fig)
+    fig.subplots_adjust(left=0.01, right=0.99, bottom=0.12 if values is not None else 0.01,
+                        top=0.9 if title else 0.95, wspace=0.02)
+    for k, (view, v) in enumerate(zip(views, rotated)):
+        ax = fig.add_subplot(1, len(views), k + 1)
+        rgb, depth, visible = _shade(v, faces, values, cmap, norm)
+        order = np.argsort(depth, kind="stable")
+        order = order[visible[order]]
+        ax.add_collection(PolyCollection(v[faces[order]][:, :, :2], facecolors=rgb[order],
+                                         edgecolors=rgb[order], linewidths=0.3))
+        ax.set_xlim(-half, half)
+        ax.set_ylim(-half, half)
+        ax.set_aspect("equal")
+        ax.set_axis_off()
+        ax.set_title(view.replace("_", " "), fontsize=9)
+    if values is not None:
+        cax = fig.add_axes([0.3, 0.06, 0.4, 0.025])
+        fig.colorbar(mpl.cm.ScalarMappable(norm=norm, cmap=cmap), cax=cax,
+                     orientation="horizontal")
+    if title:
+        fig.suptitle(title, fontsize=10)
+    path = os.fspath(path)
+    folder = os.path.dirname(os.path.abspath(path))
+    fd, tmp = tempfile.mkstemp(suffix=".png", prefix=".render-", dir=folder)
+    os.close(fd)
+    try:
+        fig.savefig(tmp, format="png", facecolor="white")
+        os.replace(tmp, path)
+    except BaseException:
+        if os.path.exists(tmp):
+            os.remove(tmp)
+        raise
+    return path
