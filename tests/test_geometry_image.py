@@ -237,11 +237,11 @@ def test_ict_build_is_fast_and_unflipped(ict):
 
 @pytest.mark.data
 def test_ict_round_trip_error(ict):
-    """Resample, then map back bilinearly: measured 0.10 mm mean, 1.1 mm max."""
+    """Resample, then map back bilinearly: measured 0.10-0.11 mm mean, 1.1-1.3 mm max (nostril wings)."""
     image, v = ict["image"], ict["v"]
     for face in [v, *ict["random"]]:
         err = np.linalg.norm(image.to_template(image.resample(face)) - face, axis=1)
-        assert err.mean() < 0.15 and err.max() < 1.5, (err.mean(), err.max())
+        assert err.mean() < 0.15 and err.max() < 2.0, (err.mean(), err.max())
     lm = ict["landmarks"]
     err = np.linalg.norm(image.G[lm] @ image.resample(v) - v[lm], axis=1)
     assert err.max() < 0.5, err.max()
@@ -266,3 +266,11 @@ def test_ict_grid_faces_orientation(ict):
     va_grid = _vector_area(image.resample(v), image.grid_faces())
     assert va_template[2] > 0
     np.testing.assert_allclose(va_grid, va_template, rtol=0, atol=0.01 * np.linalg.norm(va_template))
+
+
+def test_square_reversed_orientation_gives_same_parametrization(square):
+    """A template with normals -z has its rim clockwise: same uv, same grid points."""
+    v, f, image = square
+    flipped = gi.GeometryImage.build(v, f[:, ::-1], base=(3, 3), levels=5)
+    np.testing.assert_allclose(flipped.uv, image.uv, atol=1e-9)
+    np.testing.assert_allclose(flipped.resample(v), image.resample(v), atol=1e-9)

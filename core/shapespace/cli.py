@@ -228,7 +228,7 @@ def build_parser() -> argparse.ArgumentParser:
 
 def _add_fit_commands(sub) -> None:
     try:
-        from .fit.cli import add_commands
+        from .fitting.cli import add_commands
     except ImportError:  # fitting not built yet
         return
     add_commands(sub)

@@ -57,6 +57,8 @@ PARAMETERS: dict[str, tuple[float, float]] = {
     "mouth_width": (50.0, 3.5),        # corner to corner
     "chin_prominence": (6.0, 2.0),     # forward projection of the chin
     "jaw_width": (118.0, 6.0),         # lower-face width
+    "face_radius": (74.0, 6.0),        # horizontal curvature radius (small: round)
+    "lower_face_angle": (0.0, 4.0),    # lower face rotated forward about subnasale, deg
 }
 
 #: Hard limits of every parameter, in standard deviations from the default.
@@ -100,7 +102,6 @@ _LANDMARK_PQ = {
 
 # z of the default face's nose tip before the origin shift; see _Z_SHIFT.
 _Z_SHIFT = -42.0           # puts the origin near the middle of the face volume
-_FD_STEP = 0.25            # finite-difference step for base normals, mm
 
 
 # ----------------------------------------------------------------------------
@@ -320,68 +321,130 @@ def _resolve(identity):
 # ----------------------------------------------------------------------------
 # geometry
 # ----------------------------------------------------------------------------
-def _warp(p, q, prm):
-    """In-surface warp of canonical ``(p, q)`` to flattened ``(X, Y)`` (mm).
+_X_STRETCHES = (
+    # parameter, p of unit shift, q centre, q width (mm)
+    ("eye_spacing", 31.5, _EYE_Q, 14.0),
+    ("nose_width", 15.0, -7.0, 8.0),
+    ("mouth_width", 25.0, _MOUTH_Q, 9.0),
+)
+_TABLE_SIZE = 1024
 
-    ``Y`` depends on ``q`` only and increases with it; ``dX/dp > 0`` within
-    the parameter limits, so the warp is one-to-one.
+
+def _height_warp(q, prm):
+    """Flattened height ``Y(q)`` (mm): nose length, forehead height, face height.
+
+    Increasing in ``q`` within the parameter limits; the eyes stay fixed under
+    a nose-length change, the lower face moves.
     """
     d = PARAMETERS
-    # vertical: nose length (eyes fixed), forehead height, overall height
     k_nose = prm["nose_length"] / d["nose_length"][0]
     k_fore = prm["forehead_height"] / d["forehead_height"][0]
     y = q + (k_nose - 1.0) * (
         _band_integral(q, _SUBNASALE_Q, _NASION_Q, 5.0) - (_NASION_Q - _SUBNASALE_Q))
     y = y + (k_fore - 1.0) * _band_integral(q, _BROW_Q, np.inf, 6.0)
-    y = y * (prm["face_height"] / d["face_height"][0])
-    # horizontal: local stretches around eyes, nose and mouth
-    x = p + (0.5 * (prm["eye_spacing"] - d["eye_spacing"][0])
-             * _odd_bump(p, 31.5) * np.exp(-0.5 * ((q - _EYE_Q) / 14.0) ** 2))
-    x = x + (0.5 * (prm["nose_width"] - d["nose_width"][0])
-             * _odd_bump(p, 15.0) * np.exp(-0.5 * ((q + 7.0) / 8.0) ** 2))
-    x = x + (0.5 * (prm["mouth_width"] - d["mouth_width"][0])
-             * _odd_bump(p, 25.0) * np.exp(-0.5 * ((q - _MOUTH_Q) / 9.0) ** 2))
-    return x, y
+    return y * (prm["face_height"] / d["face_height"][0])
 
 
-def _base(x_flat, y, prm):
-    """Base head surface at flattened ``(X, Y)``; returns (..., 3) mm.
+def _width_warp(p, q, prm):
+    """Flattened width ``X(p, q)`` (mm) and its derivatives ``dX/dp, dX/dq``.
 
-    A horizontal arc of radius ``A(Y)`` (narrower towards the jaw) is wrapped
-    by arc length, the midline profile ``Z0(Y)`` slopes the forehead back and
-    turns the chin under, then x is scaled to the face and jaw widths.
+    Local odd stretches widen the eye spacing, the nose and the mouth;
+    ``dX/dp > 0`` within the parameter limits, so the warp is one-to-one.
+    """
+    x, xp, xq = p.copy(), np.ones_like(p), np.zeros_like(p)
+    for name, pc, qc, qs in _X_STRETCHES:
+        shift = 0.5 * (prm[name] - PARAMETERS[name][0])
+        if shift == 0.0:
+            continue
+        t = p / pc
+        env = np.exp(0.5 * (1.0 - t * t))
+        g = np.exp(-0.5 * ((q - qc) / qs) ** 2)
+        x += shift * t * env * g
+        xp += shift * (1.0 - t * t) * env * g / pc
+        xq -= shift * t * env * g * (q - qc) / qs ** 2
+    return x, xp, xq
+
+
+def _profiles(q, prm):
+    """Height-only ingredients of the base surface, at canonical heights ``q``.
+
+    Returns
+    -------
+    ndarray, shape (4, len(q))
+        ``Y`` (flattened height), ``R`` (horizontal arc radius), ``S`` (x
+        scale: face and jaw width) and ``Z`` (midline depth profile), mm.
     """
     d = PARAMETERS
+    y = _height_warp(q, prm)
     lower = _sigmoid(-(y + 35.0), 14.0)           # 0 above the mouth, 1 at the jaw
-    radius = 74.0 - 12.0 * lower - 5.0 * _sigmoid(y - 55.0, 10.0)
-    theta = x_flat / radius
-    slope = np.tan(np.radians(prm["forehead_slope"]))
+    r0, r1 = d["face_radius"][0], prm["face_radius"]
+    radius = (r1 / r0) * (74.0 - 12.0 * lower - 5.0 * _sigmoid(y - 55.0, 10.0))
+    # keep the cheek-level width independent of the curvature radius
+    keep = (r0 * np.sin(_P_HALF / r0)) / (r1 * np.sin(_P_HALF / r1))
+    k_width = prm["face_width"] / d["face_width"][0]
+    k_jaw = prm["jaw_width"] / d["jaw_width"][0]
+    scale = keep * k_width * (1.0 + (k_jaw - 1.0) * lower)
+    slope = np.tan(np.radians(d["forehead_slope"][0]))
     above = _softplus(y - 36.0, 8.0)
     below = _softplus(-(y + 45.0), 10.0)
     under = _softplus(-(y + 86.0), 5.0)
-    z0 = (-slope * above - above ** 2 / 600.0
-          - below ** 2 / 400.0 - under ** 2 / 20.0)
-    depth = 1.18 * radius
-    k_width = prm["face_width"] / d["face_width"][0]
-    k_jaw = prm["jaw_width"] / d["jaw_width"][0]
-    sx = k_width * (1.0 + (k_jaw - 1.0) * lower)
-    return np.stack([sx * radius * np.sin(theta), y,
-                     z0 - depth * (1.0 - np.cos(theta))], axis=-1)
+    depth = -slope * above - above ** 2 / 600.0 - below ** 2 / 400.0 - under ** 2 / 20.0
+    return np.stack([y, radius, scale, depth])
 
 
-def _surface(p, q, prm):
-    """Base surface through the warp, at canonical ``(p, q)``; (..., 3) mm."""
-    x, y = _warp(p, q, prm)
-    return _base(x, y, prm)
+@functools.lru_cache(maxsize=1)
+def _table_grid():
+    """Fine grid over the template's q range and the template's place in it."""
+    _, q = _canonical()
+    grid = np.linspace(q.min() - 1.0, q.max() + 1.0, _TABLE_SIZE)
+    pos = (q - grid[0]) / (grid[1] - grid[0])
+    i0 = np.clip(np.floor(pos).astype(np.int64), 0, _TABLE_SIZE - 2)
+    return grid, i0, pos - i0
+
+
+def _profiles_at_template(prm):
+    """:func:`_profiles` and their q-derivatives at the template vertices.
+
+    Evaluated on a fine 1-D table (spacing about 0.2 mm) and interpolated
+    linearly, since they depend on the height ``q`` only.
+
+    Returns
+    -------
+    values, derivatives : ndarray, shape (4, n)
+    """
+    grid, i0, w = _table_grid()
+    table = _profiles(grid, prm)
+    slope = np.gradient(table, grid, axis=1)
+    both = np.concatenate([table, slope])
+    out = both[:, i0] * (1.0 - w) + both[:, i0 + 1] * w
+    return out[:4], out[4:]
 
 
 def _base_with_normals(p, q, prm):
-    """Base points and unit normals (central differences in ``p`` and ``q``)."""
-    h = _FD_STEP
-    pts = _surface(p, q, prm)
-    dp = _surface(p + h, q, prm) - _surface(p - h, q, prm)
-    dq = _surface(p, q + h, prm) - _surface(p, q - h, prm)
-    nrm = np.cross(dp, dq)
+    """Base head points and unit normals at canonical ``(p, q)``.
+
+    The flattened face ``(X, Y)`` is wrapped by arc length onto a horizontal
+    arc of radius ``R(Y)`` (narrower towards the jaw) whose depth is
+    ``1.18 R``, the midline follows the profile ``Z(Y)`` (forehead sloping
+    back, chin turning under), and x is scaled to the face and jaw widths.
+
+    Returns
+    -------
+    points, normals : ndarray, shape (n, 3)
+        Base positions (mm) and outward unit normals (towards +z at centre).
+    """
+    (y, r, s, z0), (y_q, r_q, s_q, z0_q) = _profiles_at_template(prm)
+    x, x_p, x_q = _width_warp(p, q, prm)
+    theta = x / r
+    sin, cos = np.sin(theta), np.cos(theta)
+    c = 1.18
+    pts = np.stack([s * r * sin, y, z0 - c * r * (1.0 - cos)], axis=-1)
+    # derivatives with respect to p and q
+    d_p = np.stack([s * cos * x_p, np.zeros_like(p), -c * sin * x_p], axis=-1)
+    theta_q = (x_q * r - x * r_q) / (r * r)
+    d_q = np.stack([s_q * r * sin + s * r_q * sin + s * r * cos * theta_q, y_q,
+                    z0_q - c * r_q * (1.0 - cos) - c * r * sin * theta_q], axis=-1)
+    nrm = np.cross(d_p, d_q)
     nrm /= np.linalg.norm(nrm, axis=-1, keepdims=True)
     return pts, nrm
 
@@ -508,6 +571,39 @@ def _displacement(p, q, prm):
             + _lower_face(p, q, prm))
 
 
+def _bend(vertices, q, pivot_q, weight, angle_deg):
+    """Rotate part of the face about a horizontal (x) axis, blended smoothly.
+
+    Parameters
+    ----------
+    vertices : ndarray, shape (n, 3)
+        Face vertices (mm); not modified.
+    q : ndarray, shape (n,)
+        Canonical heights of the vertices.
+    pivot_q : float
+        Canonical height of the midline vertex the axis passes through.
+    weight : ndarray, shape (n,)
+        Fraction in [0, 1] of the rotation applied to each vertex.
+    angle_deg : float
+        Full rotation angle, degrees (positive turns +y towards +z).
+
+    Returns
+    -------
+    ndarray, shape (n, 3)
+    """
+    if angle_deg == 0.0:
+        return vertices
+    p, _ = _canonical()
+    pivot = vertices[np.argmin(p ** 2 + (q - pivot_q) ** 2)]
+    phi = np.radians(angle_deg) * weight
+    c, s = np.cos(phi), np.sin(phi)
+    dy, dz = vertices[:, 1] - pivot[1], vertices[:, 2] - pivot[2]
+    out = vertices.copy()
+    out[:, 1] = pivot[1] + c * dy - s * dz
+    out[:, 2] = pivot[2] + s * dy + c * dz
+    return out
+
+
 def face(identity: dict | None = None):
     """Vertices of one synthetic face on the fixed template.
 
@@ -528,6 +624,10 @@ def face(identity: dict | None = None):
     p, q = _canonical()
     base, normal = _base_with_normals(p, q, prm)
     vertices = base + _displacement(p, q, prm)[:, None] * normal
+    vertices = _bend(vertices, q, _BROW_Q, _sigmoid(q - _BROW_Q, 7.0),
+                     PARAMETERS["forehead_slope"][0] - prm["forehead_slope"])
+    vertices = _bend(vertices, q, _SUBNASALE_Q, _sigmoid(_SUBNASALE_Q - 6.0 - q, 6.0),
+                     -prm["lower_face_angle"])
     vertices[:, 2] += _Z_SHIFT
     return vertices, _template_cached()[1].copy()
 

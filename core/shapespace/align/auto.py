@@ -14,7 +14,7 @@ from scipy.spatial import cKDTree
 
 from shapespace.align.icp import icp
 from shapespace.align.ransac import match_descriptors, ransac_similarity
-from shapespace.align.similarity import Similarity, _as_points, fit_similarity
+from shapespace.align.similarity import Similarity, _as_points, fit_similarity  # noqa: F401
 from shapespace.align.spin import (estimate_normals, farthest_point_sampling, spin_images,
                                    support_offset, voxel_downsample)
 from shapespace.errors import ShapespaceError
@@ -133,7 +133,8 @@ def auto_align(model_points, scan_points, model_normals=None, scan_normals=None,
     Similarity
         Transform model -> scan.
     dict
-        ``time_s``, ``n_model``/``n_scan`` (working points),
+        ``time_s``, ``timings_s`` (per stage), ``n_model``/``n_scan``
+        (working points), ``n_scan_basis``,
         ``n_correspondences``, ``ransac`` counts, ``candidates`` (per
         candidate: ransac inliers, surface score, ICP info, final
         inlier fraction), ``chosen``, ``inlier_fraction``, ``icp``.
@@ -148,6 +149,54 @@ def auto_align(model_points, scan_points, model_normals=None, scan_normals=None,
     pm, nm = _prepare(model_points, model_normals, spacing_mm, "model", 16)
     ps, ns = _prepare(scan_points, scan_normals, spacing_mm, "scan", 16)
     tree_s = cKDTree(ps)
+    t1 = time.perf_counter()
+    src_i, dst_i, distinct, n_scan_basis = _correspondences(
+        pm, nm, ps, ns, tree_s, rng, n_model_basis, scan_basis_mm, max_scan_basis,
+        support_mm, bin_mm, max_offset, matches_per_point)
+    t2 = time.perf_counter()
+    verify = rng.choice(len(pm), size=min(300, len(pm)), replace=False)
+    try:
+        hyps, rinfo = ransac_similarity(
+            pm[src_i], ps[dst_i], rng, src_normals=nm[src_i], dst_normals=ns[dst_i],
+            weights=distinct**2, n_trials=n_trials, scale_range=scale_range,
+            inlier_mm=2.0 * bin_mm, verify_points=pm[verify], verify_normals=nm[verify],
+            verify_tree=tree_s, verify_target_normals=ns, verify_mm=final_mm, top_k=n_candidates,
+        )
+    except ShapespaceError as exc:
+        raise ShapespaceError(f"automatic alignment failed: {exc}") from None
+    t3 = time.perf_counter()
+    icp_args = dict(method="plane", target_normals=ns, tau_mm=icp_tau_mm, trim=icp_trim,
+                    max_iter=icp_iter, target_tree=tree_s, tol_deg=1e-3, tol_mm=1e-2)
+    sub = rng.choice(len(pm), size=min(icp_points, len(pm)), replace=False)
+    candidates = _refine(hyps, pm, nm, ps, ns, tree_s, sub, icp_args, scale_range, final_mm)
+    best = max(candidates, key=lambda c: c["inlier_fraction"], default=None)
+    if best is None or best["inlier_fraction"] < min_inlier_fraction:
+        got = 0.0 if best is None else best["inlier_fraction"]
+        raise ShapespaceError(
+            f"automatic alignment found no consistent pose (best inlier fraction {got:.2f} "
+            f"< {min_inlier_fraction:g}); give landmarks instead"
+        )
+    final, finfo = icp(pm, ps, best["transform"], source_normals=nm, **icp_args)
+    t4 = time.perf_counter()
+    info = {
+        "time_s": t4 - t0,
+        "timings_s": {"prepare": t1 - t0, "spin_images": t2 - t1, "ransac": t3 - t2, "icp": t4 - t3},
+        "n_model": int(len(pm)),
+        "n_scan": int(len(ps)),
+        "n_scan_basis": n_scan_basis,
+        "n_correspondences": int(len(src_i)),
+        "ransac": rinfo,
+        "candidates": [{k: v for k, v in c.items() if k != "transform"} for c in candidates],
+        "chosen": candidates.index(best),
+        "inlier_fraction": _inlier_fraction(final, pm, nm, tree_s, ns, final_mm),
+        "icp": finfo,
+    }
+    return final, info
+
+
+def _correspondences(pm, nm, ps, ns, tree_s, rng, n_model_basis, scan_basis_mm, max_scan_basis,
+                     support_mm, bin_mm, max_offset, k):
+    """Spin-image matches as point indices: model (c,), scan (c,), distinctiveness (c,)."""
     tree_m = cKDTree(pm)
     basis_m = _interior_basis(pm, nm, n_model_basis, support_mm, max_offset, tree_m, rng)
     basis_s = voxel_downsample(ps, scan_basis_mm)
@@ -155,51 +204,24 @@ def auto_align(model_points, scan_points, model_normals=None, scan_normals=None,
         basis_s = np.sort(rng.choice(basis_s, size=max_scan_basis, replace=False))
     desc_m = spin_images(pm, nm, basis_m, support_mm, bin_mm, tree=tree_m)
     desc_s = spin_images(ps, ns, basis_s, support_mm, bin_mm, tree=tree_s)
-    mi, sj, distinct = match_descriptors(desc_m, desc_s, k=matches_per_point)
-    src, dst = pm[basis_m[mi]], ps[basis_s[sj]]
-    verify = rng.choice(len(pm), size=min(300, len(pm)), replace=False)
-    hyps, rinfo = ransac_similarity(
-        src, dst, rng, src_normals=nm[basis_m[mi]], dst_normals=ns[basis_s[sj]],
-        weights=distinct ** 2, n_trials=n_trials, scale_range=scale_range,
-        inlier_mm=2.0 * bin_mm, verify_points=pm[verify], verify_normals=nm[verify],
-        verify_tree=tree_s, verify_target_normals=ns, verify_mm=final_mm, top_k=n_candidates,
-    )
-    sub = rng.choice(len(pm), size=min(icp_points, len(pm)), replace=False)
-    candidates = []
-    best = None
+    mi, sj, distinct = match_descriptors(desc_m, desc_s, k=k)
+    return basis_m[mi], basis_s[sj], distinct, int(len(basis_s))
+
+
+def _refine(hyps, pm, nm, ps, ns, tree_s, sub, icp_args, scale_range, final_mm):
+    """ICP-refine each RANSAC hypothesis on the model subset ``sub``; list of result dicts."""
+    out = []
     for h in hyps:  # a handful of candidates
         try:
-            tr, iinfo = icp(pm[sub], ps, h.transform, method="plane", source_normals=nm[sub],
-                            target_normals=ns, tau_mm=icp_tau_mm, trim=icp_trim,
-                            max_iter=icp_iter, target_tree=tree_s, tol_deg=1e-3, tol_mm=1e-2)
+            tr, iinfo = icp(pm[sub], ps, h.transform, source_normals=nm[sub], **icp_args)
         except ShapespaceError:
             continue
         if not scale_range[0] * 0.9 <= tr.scale <= scale_range[1] * 1.1:
             continue
-        frac = _inlier_fraction(tr, pm, nm, tree_s, ns, final_mm)
-        candidates.append({"ransac_inliers": h.n_inliers, "surface_score": h.score,
-                           "icp": iinfo, "inlier_fraction": frac, "transform": tr})
-        if best is None or frac > best["inlier_fraction"]:
-            best = candidates[-1]
-    if best is None or best["inlier_fraction"] < min_inlier_fraction:
-        got = 0.0 if best is None else best["inlier_fraction"]
-        raise ShapespaceError(
-            f"automatic alignment found no consistent pose (best inlier fraction {got:.2f} "
-            f"< {min_inlier_fraction:g}); give landmarks instead"
-        )
-    info = {
-        "time_s": time.perf_counter() - t0,
-        "n_model": int(len(pm)),
-        "n_scan": int(len(ps)),
-        "n_scan_basis": int(len(basis_s)),
-        "n_correspondences": int(len(mi)),
-        "ransac": rinfo,
-        "candidates": [{k: v for k, v in c.items() if k != "transform"} for c in candidates],
-        "chosen": candidates.index(best),
-        "inlier_fraction": best["inlier_fraction"],
-        "icp": best["icp"],
-    }
-    return best["transform"], info
+        out.append({"ransac_inliers": h.n_inliers, "surface_score": h.score, "icp": iinfo,
+                    "inlier_fraction": _inlier_fraction(tr, pm, nm, tree_s, ns, final_mm),
+                    "transform": tr})
+    return out
 
 
 def _inlier_fraction(transform, points, normals, tree, target_normals, tol_mm, max_deg=45.0):

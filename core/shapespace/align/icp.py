@@ -61,7 +61,7 @@ def _plane_step(x, y, n, scale: bool, damping: float = 1e-6) -> Similarity:
 
 
 def icp(source, target, init: Similarity | None = None, *, scale: bool = True, max_iter: int = 50,
-        trim: float = 0.9, tau_mm: float = 10.0, method: str = "point", source_normals=None,
+        trim: float = 0.9, tau_mm: float = 10.0, method: str = "auto", source_normals=None,
         target_normals=None, max_normal_deg: float = 60.0, reciprocal: bool = False,
         tol_deg: float = 1e-2, tol_mm: float = 1e-2, target_tree: cKDTree | None = None,
         min_pairs: int = 10):
@@ -83,9 +83,11 @@ def icp(source, target, init: Similarity | None = None, *, scale: bool = True, m
         Fraction of the pairs within ``tau_mm`` that are kept (the closest).
     tau_mm : float
         Pairs farther apart than this are ignored, mm.
-    method : {"point", "plane"}
+    method : {"auto", "point", "plane"}
         Point-to-point (closed-form similarity on the pairs) or
-        point-to-plane (linearised, needs ``target_normals``).
+        point-to-plane (linearised, needs ``target_normals``; converges in
+        far fewer iterations and is not biased by the target's sampling).
+        ``"auto"``: plane when ``target_normals`` is given, else point.
     source_normals, target_normals : array_like, shape (n, 3) and (m, 3), optional
         Unit normals. With both, pairs whose normals differ by more than
         ``max_normal_deg`` are dropped.
@@ -94,7 +96,9 @@ def icp(source, target, init: Similarity | None = None, *, scale: bool = True, m
     tol_deg, tol_mm : float
         Stop when one iteration changes the rotation by less than ``tol_deg``
         degrees and moves every source point by less than ``tol_mm``
-        (bounded via the source's bounding radius).
+        (bounded via the source's bounding radius), or when the RMS of the
+        kept pairs has not improved for 5 iterations (a limit cycle of
+        switching nearest neighbours).
     target_tree : cKDTree, optional
         Prebuilt tree of ``target``.
     min_pairs : int
@@ -105,8 +109,9 @@ def icp(source, target, init: Similarity | None = None, *, scale: bool = True, m
     Similarity
         Refined transform.
     dict
-        ``iterations``, ``converged`` (bool), ``rms_mm`` (of kept pairs),
-        ``median_mm``, ``n_pairs``, ``inlier_fraction`` (kept pairs / n).
+        ``iterations``, ``converged`` (bool), ``stop`` ("tolerance",
+        "stalled" or "max_iter"), ``rms_mm`` (of kept pairs), ``median_mm``,
+        ``n_pairs``, ``inlier_fraction`` (kept pairs / n).
 
     Raises
     ------
@@ -120,8 +125,10 @@ def icp(source, target, init: Similarity | None = None, *, scale: bool = True, m
         raise ShapespaceError(f"trim must be in (0, 1], got {trim}")
     if not tau_mm > 0:
         raise ShapespaceError(f"tau_mm must be > 0, got {tau_mm}")
-    if method not in ("point", "plane"):
-        raise ShapespaceError(f"unknown ICP method {method!r}; use 'point' or 'plane'")
+    if method not in ("auto", "point", "plane"):
+        raise ShapespaceError(f"unknown ICP method {method!r}; use 'auto', 'point' or 'plane'")
+    if method == "auto":
+        method = "point" if target_normals is None else "plane"
     if method == "plane" and target_normals is None:
         raise ShapespaceError("point-to-plane ICP needs target_normals")
     sn = None if source_normals is None else np.asarray(source_normals, dtype=np.float64)
@@ -129,7 +136,8 @@ def icp(source, target, init: Similarity | None = None, *, scale: bool = True, m
     tree = cKDTree(dst) if target_tree is None else target_tree
     cur = Similarity.identity() if init is None else init
     radius = float(np.linalg.norm(src - src.mean(axis=0), axis=1).max())
-    converged = False
+    stop = "max_iter"
+    history = []
     it = 0
     for it in range(1, max_iter + 1):
         moved = cur.apply(src)
@@ -150,8 +158,12 @@ def icp(source, target, init: Similarity | None = None, *, scale: bool = True, m
         d_pos = np.linalg.norm(new.apply(src.mean(axis=0)) - cur.apply(src.mean(axis=0)))
         d_pos += abs(new.scale - cur.scale) * radius + np.radians(d_rot) * radius * cur.scale
         cur = new
+        history.append(float(np.sqrt(np.mean(np.sum((moved[keep] - dst[j[keep]]) ** 2, axis=1)))))
         if d_rot < tol_deg and d_pos < tol_mm:
-            converged = True
+            stop = "tolerance"
+            break
+        if len(history) > 5 and min(history[-5:]) >= (1.0 - 1e-6) * min(history[:-5]):
+            stop = "stalled"
             break
     moved = cur.apply(src)
     dist, j = tree.query(moved, distance_upper_bound=tau_mm, workers=-1)
@@ -160,7 +172,8 @@ def icp(source, target, init: Similarity | None = None, *, scale: bool = True, m
     d = dist[keep]
     info = {
         "iterations": it,
-        "converged": converged,
+        "converged": stop != "max_iter",
+        "stop": stop,
         "rms_mm": float(np.sqrt(np.mean(d**2))) if len(d) else float("nan"),
         "median_mm": float(np.median(d)) if len(d) else float("nan"),
         "n_pairs": int(len(d)),

@@ -8,15 +8,17 @@ grid points back to the template's vertices. Steps:
 
 1. :func:`fill_holes`: every boundary loop but the outer rim (the longest)
    is closed by a ring-shaped patch whose new vertices are fixed linear
-   combinations of the original ones (a discrete bi-Laplacian fill), so the
-   same fill applies to every face in correspondence.
+   combinations of the original ones (a discrete membrane: each new vertex
+   a convex combination of its hole's loop), so the same fill applies to
+   every face in correspondence.
 2. :func:`parametrize`: the filled disc is mapped onto the rectangle
    ``[0, w-1] x [0, h-1]`` (``(w, h)`` the wavelet base grid): the outer rim
    onto the rectangle's boundary by arc length, with the four corners at the
    rim vertices nearest to the diagonal directions from the centroid in the
    xy-plane (+u = +x = subject's left, +v = +y = up); the interior by
    Floater's mean-value coordinates (positive weights, so the map is
-   bijective on the convex rectangle).
+   bijective on the convex rectangle), then reweighted a few rounds to
+   reduce stretch (Yoshizawa et al.), which keeps the weights positive.
 3. :func:`locate`: each grid point ``(u, v) = (col, row) / 2**(L-1)`` gets
    the barycentric weights of the parameter-space triangle containing it.
 4. :class:`GeometryImage` holds ``R = B @ E`` and the inverse map ``G``
@@ -38,6 +40,9 @@ __all__ = [
     "boundary_loops",
     "fill_holes",
     "parametrize",
+    "signed_areas",
+    "triangle_stretch",
+    "grid_uv",
     "locate",
     "bilinear_matrix",
     "GeometryImage",
@@ -275,7 +280,9 @@ def _boundary_uv(vertices, outer, width, height) -> np.ndarray:
     shift = pos - pos[0]
     order = np.argsort(shift % k)  # corners in loop order, starting at lower-left
     if order.tolist() not in ([0, 1, 2, 3], [0, 3, 2, 1]):
-        raise ShapespaceError("outer rim corners are not in cyclic order: the rim is not star-shaped around its centroid")
+        raise ShapespaceError(
+            "outer rim corners are not in cyclic order: the rim is not star-shaped around its centroid"
+        )
     corner_uv = np.array([[0.0, 0.0], [width, 0.0], [width, height], [0.0, height]])
     loop = np.roll(outer, -pos[0])  # start at the lower-left corner
     p = vertices[loop]
@@ -566,7 +573,8 @@ def _arrays_to_csr(arrays, prefix) -> sp.csr_matrix:
     try:
         return sp.csr_matrix((data, indices, indptr), shape=tuple(int(s) for s in shape))
     except (ValueError, TypeError) as exc:
-        raise ShapespaceError(f"geometry image arrays {prefix}_*: bad sparse matrix ({str(exc).splitlines()[0]})") from None
+        reason = str(exc).splitlines()[0] if str(exc) else type(exc).__name__
+        raise ShapespaceError(f"geometry image arrays {prefix}_*: bad sparse matrix ({reason})") from None
 
 
 class GeometryImage:

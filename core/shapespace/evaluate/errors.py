@@ -1,0 +1,647 @@
+"""Fit error measures (paper Sec. 5.2) and occlusion helpers.
+
+The paper evaluates a fit in three ways: the distance of fitted landmarks to
+the scan's landmarks, a dense *surface distance* from every fitted vertex to
+the scan, and (in cross validation, where correspondence is known) the
+distance of every fitted vertex to its corresponding true vertex. Each gives
+one number per point (mm); :func:`error_stats` reduces them to the table
+columns (mean, median, std, max) and :func:`cumulative_curve` to the
+cumulative error distribution of the paper's Figs. 9 and 10.
+
+:func:`surface_distance` to a mesh is exact (point to nearest triangle). It
+finds candidate triangles with a k-d tree over points sampled on the
+triangles, then proves that no other triangle can be nearer (see
+:class:`TriangleDistance`), so the answer equals a brute-force search over
+all triangles.
+
+:func:`occlusion_mask`, :func:`crop_half` and :func:`mask_mesh` synthesise the
+paper's occlusion conditions (a hole over an eye or the mouth, half a face).
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+from scipy.spatial import cKDTree
+
+from ..errors import ShapespaceError
+
+__all__ = [
+    "ErrorStats", "error_stats", "surface_distance", "TriangleDistance",
+    "vertex_to_vertex", "landmark_distance", "cumulative_curve",
+    "fraction_below", "figure_cumulative", "occlusion_mask", "crop_half",
+    "mask_mesh",
+]
+
+# pairs (point, triangle) evaluated per block: bounds temporary memory
+_PAIR_BLOCK = 1 << 20
+# a triangle whose smallest height is below this fraction of its longest
+# edge is treated as the union of its edges (error <= that height)
+_DEGENERATE_HEIGHT = 1e-8
+
+
+# ----------------------------------------------------------------------------
+# input checks
+# ----------------------------------------------------------------------------
+def _points(a, name: str, allow_nan: bool = True) -> np.ndarray:
+    """Return ``a`` as a float64 (n, 3) array or raise a one-line error."""
+    try:
+        arr = np.asarray(a, dtype=np.float64)
+    except (TypeError, ValueError):
+        raise ShapespaceError(f"{name}: not a numeric array") from None
+    if arr.ndim != 2 or arr.shape[1] != 3:
+        raise ShapespaceError(f"{name}: expected shape (n, 3), got {arr.shape}")
+    if not allow_nan and not np.isfinite(arr).all():
+        raise ShapespaceError(f"{name}: contains NaN or infinite coordinates")
+    return arr
+
+
+def _faces(faces, n_vertices: int, name: str = "scan_faces") -> np.ndarray:
+    """Return ``faces`` as an int64 (F, 3) array of valid vertex indices."""
+    try:
+        arr = np.asarray(faces)
+    except (TypeError, ValueError):
+        raise ShapespaceError(f"{name}: not an integer array") from None
+    if arr.ndim != 2 or arr.shape[1] != 3:
+        raise ShapespaceError(f"{name}: expected shape (F, 3), got {arr.shape}")
+    if arr.size and not np.issubdtype(arr.dtype, np.integer):
+        if not np.issubdtype(arr.dtype, np.floating) or np.any(arr != np.round(arr)):
+            raise ShapespaceError(f"{name}: indices must be integers")
+    arr = arr.astype(np.int64)
+    if arr.size and (arr.min() < 0 or arr.max() >= n_vertices):
+        raise ShapespaceError(
+            f"{name}: index out of range [0, {n_vertices - 1}] "
+            f"(min {arr.min()}, max {arr.max()})")
+    return arr
+
+
+def _values(values, name: str = "values") -> np.ndarray:
+    """Return ``values`` flattened to float64 (k,)."""
+    try:
+        return np.asarray(values, dtype=np.float64).ravel()
+    except (TypeError, ValueError):
+        raise ShapespaceError(f"{name}: not a numeric array") from None
+
+
+# ----------------------------------------------------------------------------
+# statistics
+# ----------------------------------------------------------------------------
+@dataclass
+class ErrorStats:
+    """Summary of per-point errors, as in the paper's Tables 2 to 5.
+
+    Attributes
+    ----------
+    mean, median, std, max : float
+        Over the finite values, mm; ``std`` is the population standard
+        deviation (ddof=0). NaN when ``n == 0``.
+    n : int
+        Number of finite values used.
+    """
+
+    mean: float
+    median: float
+    std: float
+    max: float
+    n: int
+
+    def to_dict(self) -> dict:
+        """Plain-Python dict (JSON-ready: NaN becomes ``None``)."""
+        def clean(x):
+            return None if not np.isfinite(x) else float(x)
+        return {"mean": clean(self.mean), "median": clean(self.median),
+                "std": clean(self.std), "max": clean(self.max), "n": int(self.n)}
+
+
+def error_stats(values) -> ErrorStats:
+    """Mean, median, std and max of per-point errors, ignoring NaN.
+
+    Parameters
+    ----------
+    values : array_like, shape (k,)
+        Errors (mm); any shape is flattened. NaN and infinite entries (e.g.
+        missing landmarks) are left out.
+
+    Returns
+    -------
+    ErrorStats
+        With ``n`` the count of finite values; all statistics NaN if none.
+    """
+    v = _values(values)
+    v = v[np.isfinite(v)]
+    if v.size == 0:
+        return ErrorStats(np.nan, np.nan, np.nan, np.nan, 0)
+    return ErrorStats(float(v.mean()), float(np.median(v)), float(v.std()),
+                      float(v.max()), int(v.size))
+
+
+# ----------------------------------------------------------------------------
+# correspondence-based distances
+# ----------------------------------------------------------------------------
+def vertex_to_vertex(fitted, truth) -> np.ndarray:
+    """Distance between corresponding vertices (paper Fig. 9).
+
+    Parameters
+    ----------
+    fitted, truth : array_like, shape (n, 3)
+        Fitted and true vertex positions (mm), in correspondence by index.
+
+    Returns
+    -------
+    ndarray, shape (n,)
+        Euclidean distances, mm (NaN where either row has a NaN).
+    """
+    a = _points(fitted, "fitted")
+    b = _points(truth, "truth")
+    if a.shape != b.shape:
+        raise ShapespaceError(
+            f"fitted has shape {a.shape} but truth has {b.shape}; they must match")
+    return np.sqrt(((a - b) ** 2).sum(axis=1))
+
+
+def landmark_distance(fitted_landmarks, scan_landmarks) -> np.ndarray:
+    """Distance of fitted landmarks to the scan's landmarks (paper Sec. 5.2).
+
+    Parameters
+    ----------
+    fitted_landmarks : array_like, shape (k, 3)
+        Landmark positions on the fitted model, mm.
+    scan_landmarks : array_like, shape (k, 3)
+        Ground-truth landmarks on the scan, mm; a row containing NaN marks a
+        landmark missing from that scan.
+
+    Returns
+    -------
+    ndarray, shape (k,)
+        Distances, mm; NaN for missing landmarks (use :func:`error_stats`,
+        which ignores them).
+    """
+    a = _points(fitted_landmarks, "fitted_landmarks")
+    b = _points(scan_landmarks, "scan_landmarks")
+    if a.shape != b.shape:
+        raise ShapespaceError(
+            f"fitted_landmarks has shape {a.shape} but scan_landmarks has "
+            f"{b.shape}; they must match")
+    d = np.sqrt(((a - b) ** 2).sum(axis=1))
+    d[~(np.isfinite(a).all(axis=1) & np.isfinite(b).all(axis=1))] = np.nan
+    return d
+
+
+# ----------------------------------------------------------------------------
+# exact point-to-triangle distance, vectorised over pairs
+# ----------------------------------------------------------------------------
+def _segment_sq(ap: np.ndarray, ab: np.ndarray, inv_len2: np.ndarray) -> np.ndarray:
+    """Squared distance of points to segments [a, a + ab].
+
+    Parameters
+    ----------
+    ap : ndarray (q, 3)
+        Point minus segment start.
+    ab : ndarray (q, 3)
+        Segment vector.
+    inv_len2 : ndarray (q,)
+        ``1 / |ab|^2``, 0 for a zero-length segment (a point).
+    """
+    t = np.clip(np.einsum("ij,ij->i", ap, ab) * inv_len2, 0.0, 1.0)
+    r = ap - t[:, None] * ab
+    return np.einsum("ij,ij->i", r, r)
+
+
+class _Triangles:
+    """Per-triangle data for exact distance queries, packed in one array.
+
+    Row ``t`` of :attr:`data` (F, 28) holds corner ``a``; edges
+    ``e0 = b - a``, ``e1 = c - b``, ``e2 = a - c``; their reciprocal squared
+    lengths (0 for zero-length edges); the unit normal (zero for degenerate
+    triangles); the inward in-plane edge normals ``normal x e_i``; and 1.0
+    where the triangle has a usable plane. One gather per query pair then
+    fetches everything.
+    """
+
+    def __init__(self, corners: np.ndarray):
+        a, b, c = corners[:, 0], corners[:, 1], corners[:, 2]
+        e0, e1, e2 = b - a, c - b, a - c
+        len2 = np.stack([(e * e).sum(axis=1) for e in (e0, e1, e2)], axis=1)
+        inv = np.divide(1.0, len2, out=np.zeros_like(len2), where=len2 > 0)
+        normal = np.cross(e0, -e2)
+        nlen = np.sqrt((normal * normal).sum(axis=1))
+        # smallest height = |n| / longest edge, relative to the longest edge
+        flat = nlen > _DEGENERATE_HEIGHT * len2.max(axis=1)
+        unit = np.zeros_like(normal)
+        unit[flat] = normal[flat] / nlen[flat, None]
+        self.data = np.ascontiguousarray(np.concatenate(
+            [a, e0, e1, e2, inv, unit, np.cross(unit, e0), np.cross(unit, e1),
+             np.cross(unit, e2), flat[:, None].astype(np.float64)], axis=1))
+
+    def distance(self, p: np.ndarray, tri: np.ndarray) -> np.ndarray:
+        """Exact distance of points ``p`` (q, 3) to triangles ``tri`` (q,), mm.
+
+        The nearest point of a triangle is either inside it (the distance is
+        then the distance to its plane) or on one of its three edges. The
+        inside test uses the sign of the in-plane distance to each edge line,
+        which stays accurate for thin triangles; degenerate triangles (no
+        usable plane) are the union of their edges.
+        """
+        g = self.data[tri]
+        e0, e1, e2 = g[:, 3:6], g[:, 6:9], g[:, 9:12]
+        ap = p - g[:, 0:3]
+        bp = ap - e0
+        cp = bp - e1
+        d2 = np.minimum(_segment_sq(ap, e0, g[:, 12]), _segment_sq(bp, e1, g[:, 13]))
+        d2 = np.minimum(d2, _segment_sq(cp, e2, g[:, 14]))
+        inside = ((g[:, 27] > 0)
+                  & (np.einsum("ij,ij->i", ap, g[:, 18:21]) >= 0)
+                  & (np.einsum("ij,ij->i", bp, g[:, 21:24]) >= 0)
+                  & (np.einsum("ij,ij->i", cp, g[:, 24:27]) >= 0))
+        plane = np.einsum("ij,ij->i", ap[inside], g[inside, 15:18])
+        d2[inside] = np.minimum(d2[inside], plane * plane)
+        return np.sqrt(d2)
+
+
+def _subdivision_samples(corners: np.ndarray, m: np.ndarray):
+    """Centroids of the regular ``m``-fold subdivision of each triangle.
+
+    Parameters
+    ----------
+    corners : ndarray (F, 3, 3)
+        Triangle, corner, xyz.
+    m : ndarray (F,) int >= 1
+        Subdivisions per edge; triangle ``t`` gets ``m[t]**2`` samples, the
+        centroids of congruent sub-triangles scaled by ``1 / m[t]``.
+
+    Returns
+    -------
+    samples : ndarray (S, 3)
+    owner : ndarray (S,) int64
+        Triangle index of each sample.
+    """
+    samples, owners = [corners.mean(axis=1)[m == 1]], [np.flatnonzero(m == 1)]
+    for mm in np.unique(m[m > 1]):
+        tri = np.flatnonzero(m == mm)
+        i, j = np.meshgrid(np.arange(mm), np.arange(mm), indexing="ij")
+        up, down = (i + j <= mm - 1), (i + j <= mm - 2)
+        bu = np.concatenate([i[up] + 1 / 3, i[down] + 2 / 3]) / mm
+        bv = np.concatenate([j[up] + 1 / 3, j[down] + 2 / 3]) / mm
+        w = np.stack([1 - bu - bv, bu, bv], axis=1)          # (mm^2, 3)
+        pts = np.einsum("sk,tkx->tsx", w, corners[tri])      # (T, mm^2, 3)
+        samples.append(pts.reshape(-1, 3))
+        owners.append(np.repeat(tri, len(w)))
+    return np.concatenate(samples), np.concatenate(owners).astype(np.int64)
+
+
+def _cover_plan(radius: np.ndarray, max_per_edge: int = 16):
+    """Subdivisions so that each sample covers at most about the median radius.
+
+    Parameters
+    ----------
+    radius : ndarray (F,)
+        Largest distance from each triangle's centroid to its corners, mm.
+    max_per_edge : int
+        Cap on subdivisions per edge (bounds the sample count).
+
+    Returns
+    -------
+    m : ndarray (F,) int
+        Subdivisions per edge.
+    sample_radius : ndarray (F,)
+        ``radius / m``: every point of a sub-triangle is this close to its
+        sample, mm.
+    """
+    target = float(np.median(radius))
+    if target <= 0.0:
+        target = float(radius.max())
+    if target <= 0.0:
+        return np.ones(len(radius), dtype=np.int64), radius.copy()
+    m = np.clip(np.ceil(radius / target), 1, max_per_edge).astype(np.int64)
+    return m, radius / m
+
+
+class TriangleDistance:
+    """Exact distance from query points to a triangle mesh, reusable.
+
+    Every triangle is covered by sample points (its centroid, or the
+    centroids of a regular subdivision for large triangles): every point of
+    triangle ``t`` lies within ``rho[t]`` of one of its samples, and
+    ``cover = max(rho)``. For a query point the triangles owning its ``k``
+    nearest samples are candidates; a candidate reached through a sample at
+    distance ``s`` is at least ``s - rho`` away, which prunes most exact
+    evaluations. Every triangle with no sample among the ``k`` is at least
+    ``D_k - cover`` away (``D_k`` the k-th sample distance); where that bound
+    is below the best distance found, the point is redone with four times
+    as many samples, up to all of them. The result therefore equals a search
+    over all triangles.
+
+    Parameters
+    ----------
+    vertices : array_like, shape (n, 3)
+        Mesh vertices, mm (finite).
+    faces : array_like, shape (F, 3), F >= 1
+        Triangles; zero-area triangles are allowed.
+    k : int
+        Candidate samples per query point in the first round.
+    """
+
+    def __init__(self, vertices, faces, k: int = 16):
+        v = _points(vertices, "scan_points", allow_nan=False)
+        f = _faces(faces, len(v))
+        if len(f) == 0:
+            raise ShapespaceError("scan_faces: no triangles")
+        corners = v[f]
+        self.triangles = _Triangles(corners)
+        radius = np.sqrt(((corners - corners.mean(axis=1)[:, None]) ** 2)
+                         .sum(axis=2)).max(axis=1)
+        m, rho = _cover_plan(radius)
+        samples, self.owner = _subdivision_samples(corners, m)
+        self.tree = cKDTree(samples)
+        self.sample_radius = rho[self.owner]
+        self.cover = float(rho.max())
+        self.k = int(min(max(k, 1), self.tree.n))
+        # slack for rounding in the bounds, relative to the mesh size
+        extent = float(np.ptp(v, axis=0).max())
+        self._slack = 1e-9 * (extent + self.cover) + 1e-12
+
+    def distance(self, points) -> np.ndarray:
+        """Distance of each point to the nearest triangle.
+
+        Parameters
+        ----------
+        points : array_like, shape (q, 3)
+            Query points, mm; rows with NaN give NaN.
+
+        Returns
+        -------
+        ndarray, shape (q,)
+            Distances, mm.
+        """
+        p = _points(points, "points")
+        out = np.full(len(p), np.nan)
+        todo = np.flatnonzero(np.isfinite(p).all(axis=1))
+        k = self.k
+        while todo.size:
+            best, sure = self._round(p[todo], k)
+            out[todo] = best
+            todo = todo[~sure]
+            k = min(4 * k, self.tree.n)
+        return out
+
+    def _round(self, p: np.ndarray, k: int):
+        """Best distance over the ``k`` nearest samples, and whether it is final.
+
+        Returns
+        -------
+        best : ndarray (q,)
+        sure : ndarray (q,) bool
+            True where no triangle outside the candidates can be nearer.
+        """
+        best = np.empty(len(p))
+        sure = np.empty(len(p), dtype=bool)
+        block = max(1, _PAIR_BLOCK // k)
+        for s in range(0, len(p), block):
+            q = p[s:s + block]
+            dk, ik = self.tree.query(q, k=k, workers=-1)
+            dk, ik = dk.reshape(len(q), k), ik.reshape(len(q), k)
+            best[s:s + block] = self._candidates(q, dk, ik)
+            sure[s:s + block] = ((k == self.tree.n)
+                                 | (dk[:, -1] - self.cover - self._slack >= best[s:s + block]))
+        return best, sure
+
+    def _candidates(self, q: np.ndarray, dk: np.ndarray, ik: np.ndarray) -> np.ndarray:
+        """Exact minimum over candidate triangles, pruned by sample bounds."""
+        tri = self.owner[ik]
+        best = self.triangles.distance(q, tri[:, 0])
+        lower = dk[:, 1:] - self.sample_radius[ik[:, 1:]] - self._slack
+        row, col = np.nonzero(lower < best[:, None])
+        if row.size:
+            d = self.triangles.distance(q[row], tri[row, col + 1])
+            np.minimum.at(best, row, d)
+        return best
+
+
+def surface_distance(points, scan_points, scan_faces=None) -> np.ndarray:
+    """Distance from each point to the scan (paper Sec. 5.2, Surface Distance).
+
+    Parameters
+    ----------
+    points : array_like, shape (n, 3)
+        Points of the fitted model, mm; rows with NaN give NaN.
+    scan_points : array_like, shape (m, 3)
+        Scan vertices, mm (finite).
+    scan_faces : array_like, shape (F, 3), optional
+        Scan triangles. Without them (or with ``F == 0``) the distance is to
+        the nearest scan point; with them it is the exact distance to the
+        nearest triangle (vertices used by no triangle are ignored).
+
+    Returns
+    -------
+    ndarray, shape (n,)
+        Distances, mm.
+    """
+    p = _points(points, "points")
+    scan = _points(scan_points, "scan_points", allow_nan=False)
+    if len(scan) == 0:
+        raise ShapespaceError("scan_points: empty scan")
+    if scan_faces is not None:
+        faces = _faces(scan_faces, len(scan))
+        if len(faces):
+            return TriangleDistance(scan, faces).distance(p)
+    out = np.full(len(p), np.nan)
+    ok = np.isfinite(p).all(axis=1)
+    if ok.any():
+        out[ok] = cKDTree(scan).query(p[ok], workers=-1)[0]
+    return out
+
+
+# ----------------------------------------------------------------------------
+# cumulative error distribution
+# ----------------------------------------------------------------------------
+def _finite_sorted(values) -> np.ndarray:
+    """Finite values, sorted; raise if there are none."""
+    v = _values(values)
+    v = np.sort(v[np.isfinite(v)])
+    if v.size == 0:
+        raise ShapespaceError("values: no finite errors to summarise")
+    return v
+
+
+def fraction_below(values, mm):
+    """Fraction of the finite values that are ``<= mm``.
+
+    Parameters
+    ----------
+    values : array_like, shape (k,)
+        Errors, mm (NaN ignored).
+    mm : float or array_like
+        Threshold(s), mm.
+
+    Returns
+    -------
+    float or ndarray
+        In [0, 1]; an array shaped like ``mm`` when ``mm`` is an array.
+    """
+    v = _finite_sorted(values)
+    t = np.asarray(mm, dtype=np.float64)
+    frac = np.searchsorted(v, t, side="right") / v.size
+    return float(frac) if frac.ndim == 0 else frac
+
+
+def cumulative_curve(values, max_mm=None, n: int = 200):
+    """Cumulative error distribution (paper Figs. 9 and 10).
+
+    Parameters
+    ----------
+    values : array_like, shape (k,)
+        Errors, mm (NaN ignored).
+    max_mm : float, optional
+        Largest threshold; default the largest finite value (1 mm if all
+        values are 0).
+    n : int
+        Number of thresholds, >= 2.
+
+    Returns
+    -------
+    thresholds : ndarray, shape (n,)
+        ``linspace(0, max_mm, n)``, mm.
+    fraction : ndarray, shape (n,)
+        Fraction of values ``<= threshold``, non-decreasing in [0, 1].
+    """
+    v = _finite_sorted(values)
+    if int(n) != n or n < 2:
+        raise ShapespaceError(f"n: need an integer >= 2, got {n}")
+    if max_mm is None:
+        max_mm = float(v[-1]) if v[-1] > 0 else 1.0
+    if not np.isfinite(max_mm) or max_mm <= 0:
+        raise ShapespaceError(f"max_mm: need a positive number, got {max_mm}")
+    thresholds = np.linspace(0.0, float(max_mm), int(n))
+    return thresholds, np.searchsorted(v, thresholds, side="right") / v.size
+
+
+def figure_cumulative(curves: dict, path, title: str = "", max_mm=None) -> Path:
+    """Plot cumulative error curves, one per label, to a PNG.
+
+    Parameters
+    ----------
+    curves : dict of str -> array_like (k,)
+        Errors (mm) per method or condition.
+    path : str or Path
+        Output ``.png``.
+    title : str
+        Figure title.
+    max_mm : float, optional
+        Right end of the x axis; default the largest error over all curves.
+
+    Returns
+    -------
+    Path
+        The written file.
+    """
+    from ..io.figures import pyplot, save_figure
+
+    if not curves:
+        raise ShapespaceError("curves: nothing to plot")
+    data = {str(k): _finite_sorted(v) for k, v in curves.items()}
+    if max_mm is None:
+        max_mm = max(float(v[-1]) for v in data.values()) or 1.0
+    plt = pyplot()
+    fig, ax = plt.subplots(figsize=(5.5, 4.0))
+    for label, v in data.items():
+        t, frac = cumulative_curve(v, max_mm=max_mm)
+        ax.plot(t, 100.0 * frac, label=label)
+    ax.set_xlabel("error (mm)")
+    ax.set_ylabel("points with error <= x (%)")
+    ax.set_xlim(0.0, max_mm)
+    ax.set_ylim(0.0, 100.0)
+    ax.grid(True, alpha=0.3)
+    ax.legend(loc="lower right")
+    if title:
+        ax.set_title(title)
+    fig.tight_layout()
+    save_figure(fig, path)
+    return Path(path)
+
+
+# ----------------------------------------------------------------------------
+# occlusion helpers
+# ----------------------------------------------------------------------------
+def occlusion_mask(points, center, radius_mm: float) -> np.ndarray:
+    """Points hidden by a spherical occluder (a hole over an eye or the mouth).
+
+    Parameters
+    ----------
+    points : array_like, shape (m, 3)
+        Scan points, mm.
+    center : array_like, shape (3,)
+        Occluder centre, mm.
+    radius_mm : float
+        Occluder radius, mm (>= 0).
+
+    Returns
+    -------
+    ndarray, shape (m,), bool
+        True for points within ``radius_mm`` of ``center`` (to remove); keep
+        ``~mask``.
+    """
+    p = _points(points, "points")
+    c = np.asarray(center, dtype=np.float64)
+    if c.shape != (3,) or not np.isfinite(c).all():
+        raise ShapespaceError(f"center: expected 3 finite numbers, got shape {c.shape}")
+    if not np.isfinite(radius_mm) or radius_mm < 0:
+        raise ShapespaceError(f"radius_mm: need a number >= 0, got {radius_mm}")
+    return ((p - c) ** 2).sum(axis=1) <= float(radius_mm) ** 2
+
+
+def crop_half(points, axis: int = 0, keep: str = "negative", at: float = 0.0) -> np.ndarray:
+    """Points on one side of a plane ``x[axis] = at`` (half a face).
+
+    Parameters
+    ----------
+    points : array_like, shape (m, 3)
+        Scan points, mm.
+    axis : int
+        0, 1 or 2 (x towards the subject's left, y up, z out of the face).
+    keep : {'negative', 'positive'}
+        Side to keep: ``x[axis] <= at`` or ``x[axis] >= at``.
+    at : float
+        Plane position, mm.
+
+    Returns
+    -------
+    ndarray, shape (m,), bool
+        True for points to keep.
+    """
+    p = _points(points, "points")
+    if axis not in (0, 1, 2):
+        raise ShapespaceError(f"axis: need 0, 1 or 2, got {axis!r}")
+    if keep == "negative":
+        return p[:, axis] <= at
+    if keep == "positive":
+        return p[:, axis] >= at
+    raise ShapespaceError(f"keep: need 'negative' or 'positive', got {keep!r}")
+
+
+def mask_mesh(vertices, faces, keep):
+    """The part of a mesh on the kept vertices.
+
+    Parameters
+    ----------
+    vertices : array_like, shape (n, 3)
+    faces : array_like, shape (F, 3)
+    keep : array_like, shape (n,), bool
+        Vertices to keep (e.g. ``~occlusion_mask(...)`` or ``crop_half(...)``).
+
+    Returns
+    -------
+    vertices : ndarray, shape (n', 3)
+        Kept vertices, in their original order.
+    faces : ndarray, shape (F', 3), int64
+        Triangles whose three corners are kept, re-indexed.
+    """
+    v = _points(vertices, "vertices")
+    f = _faces(faces, len(v), "faces")
+    keep = np.asarray(keep)
+    if keep.shape != (len(v),) or keep.dtype != bool:
+        raise ShapespaceError(
+            f"keep: expected a bool array of shape ({len(v)},), got {keep.dtype} {keep.shape}")
+    new_index = np.cumsum(keep) - 1
+    kept_faces = f[keep[f].all(axis=1)]
+    return v[keep], new_index[kept_faces].astype(np.int64)

@@ -1,0 +1,219 @@
+"""``shapespace.fit``: initial alignment, then the model's optimizer, then the outputs."""
+from __future__ import annotations
+
+import time
+from pathlib import Path
+
+import numpy as np
+
+from ..align.similarity import Similarity
+from ..errors import ShapespaceError
+from .energy import ScanTarget, scan_points_for_fit
+from .result import FitResult
+
+#: the authors' 8 alignment landmarks, by name (subject's right first)
+DEFAULT_LANDMARKS = ("right_eye_outer", "right_eye_inner", "left_eye_inner", "left_eye_outer",
+                     "nose_tip", "mouth_right", "mouth_left", "chin")
+
+
+def _as_scan(scan, units):
+    from ..io.scans import Scan, read_scan
+    if isinstance(scan, Scan):
+        return scan
+    if isinstance(scan, (str, Path)):
+        return read_scan(scan, units=units)
+    pts = np.asarray(scan, dtype=np.float64)
+    if pts.ndim != 2 or pts.shape[1] != 3:
+        raise ShapespaceError(f"scan points must have shape (m, 3), got {pts.shape}")
+    pts = pts[np.all(np.isfinite(pts), axis=1)]
+    if len(pts) == 0:
+        raise ShapespaceError("scan has no finite points")
+    factor = {"mm": 1.0, "cm": 10.0, "m": 1000.0, None: 1.0}.get(units)
+    if factor is None:
+        raise ShapespaceError(f"unknown units {units!r} (use mm, cm or m)")
+    return Scan(pts * factor, None, units or "mm", factor, "<array>", units is None)
+
+
+def _scan_landmarks(landmarks, model, model_landmarks, scale_to_mm):
+    """Resolve scan landmarks to (model landmark names, (k, 3) positions in mm)."""
+    names = None
+    if isinstance(landmarks, (str, Path)):
+        from ..io.landmarks import read_landmarks
+        names, pts = read_landmarks(landmarks)
+        pts = pts * scale_to_mm
+        source = str(landmarks)
+    elif isinstance(landmarks, dict):
+        names = list(landmarks)
+        pts = np.asarray([landmarks[n] for n in names], dtype=np.float64).reshape(-1, 3)
+        source = "landmarks"
+    else:
+        pts = np.asarray(landmarks, dtype=np.float64)
+        source = "landmarks"
+    if pts.ndim != 2 or pts.shape[1] != 3:
+        raise ShapespaceError(f"{source}: landmarks must be (k, 3) points, got {pts.shape}")
+    if model_landmarks is not None:
+        model_names = [str(n) for n in model_landmarks]
+        if len(model_names) != len(pts):
+            raise ShapespaceError(
+                f"{source}: {len(pts)} scan landmarks for {len(model_names)} model landmarks")
+    elif names is not None and all(n in model.landmarks_ for n in names):
+        model_names = names
+    elif len(pts) == len(DEFAULT_LANDMARKS) and all(n in model.landmarks_ for n in DEFAULT_LANDMARKS):
+        model_names = list(DEFAULT_LANDMARKS)
+    else:
+        raise ShapespaceError(
+            f"{source}: cannot tell which model landmarks the {len(pts)} scan landmarks are: "
+            f"name them in the file or give model_landmarks (default order: {','.join(DEFAULT_LANDMARKS)})")
+    model.landmark_index(model_names)   # clear error for unknown names
+    return model_names, pts
+
+
+def fit(model, scan, landmarks=None, align: str = "landmarks", tau: float = 10.0, box: float = 1.0,
+        max_level=None, samples: int = 50, model_landmarks=None, units=None, gaussian: float = 0.0,
+        refine: bool = True, max_evals: int = 1000, n_scan_samples: int = 80000, seed: int = 0,
+        progress=None) -> FitResult:
+    """Fit a shape model to a scan (paper Sec. 4).
+
+    Parameters
+    ----------
+    model : PCAModel or WaveletModel
+    scan : path, Scan or ndarray (m, 3)
+        Point cloud or mesh (PLY, OBJ, OFF, STL, XYZ/TXT, VTK legacy).
+    landmarks : path or ndarray (k, 3) or dict, optional
+        Scan landmarks (k >= 3), for ``align="landmarks"``.
+    align : {"landmarks", "auto", "none"}
+        Initial alignment: from landmarks (then refined by robust ICP when
+        ``refine``), automatic (spin images + RANSAC + ICP), or none (the
+        scan is already in model coordinates).
+    tau : float
+        Truncation distance of Eq. 12, mm.
+    box : float
+        Hyper-box prior ``|s_i| <= box * sigma_i`` (Eq. 14).
+    max_level : int, optional
+        Wavelet model: finest level fitted.
+    samples : int
+        Wavelet model: values sampled per coefficient component.
+    model_landmarks : sequence of str, optional
+        Names of the model landmarks matching the scan landmarks, in order.
+    units : {"mm", "cm", "m"}, optional
+        Scan units (inferred from its size when None; always reported).
+    gaussian : float
+        Weight of an optional Gaussian prior (global model), 0 = off.
+    refine : bool
+        Refine a landmark alignment by robust ICP of the mean onto the scan.
+    max_evals : int
+        Global model: energy evaluations allowed.
+    n_scan_samples : int
+        A mesh scan is represented by this many surface samples plus its vertices.
+    seed : int
+        Seed of the surface sampling and RANSAC.
+    progress : callable(stage, done, total), optional
+
+    Returns
+    -------
+    FitResult
+    """
+    if align not in ("landmarks", "auto", "none"):
+        raise ShapespaceError(f"align must be 'landmarks', 'auto' or 'none', got {align!r}")
+    if not tau > 0:
+        raise ShapespaceError(f"tau must be > 0 mm, got {tau}")
+    if not box > 0:
+        raise ShapespaceError(f"box must be > 0, got {box}")
+    if int(samples) < 2:
+        raise ShapespaceError(f"samples must be >= 2, got {samples}")
+    timings = {}
+    t0 = time.perf_counter()
+    scan_obj = _as_scan(scan, units)
+    points, normals = scan_points_for_fit(scan_obj, n_scan_samples, rng=seed)
+    if len(points) < 10:
+        raise ShapespaceError(f"{scan_obj.path}: only {len(points)} points, too few to fit")
+    timings["read"] = time.perf_counter() - t0
+
+    # ---- initial alignment (model -> scan) -------------------------------
+    t1 = time.perf_counter()
+    mean = model.mean_
+    weights = getattr(model, "fit_weights_", None)
+    align_info = {"method": align}
+    if align == "landmarks":
+        if landmarks is None:
+            raise ShapespaceError("align='landmarks' needs scan landmarks (or use align='auto')")
+        from ..align.auto import landmark_align
+        names, scan_lm = _scan_landmarks(landmarks, model, model_landmarks, scan_obj.scale_to_mm)
+        transform = landmark_align(model.landmark_positions(mean, names), scan_lm)
+        align_info["landmarks"] = names
+        align_info["landmark_rms_mm"] = float(np.sqrt(((transform.apply(
+            model.landmark_positions(mean, names)) - scan_lm) ** 2).sum(1).mean()))
+    elif align == "auto":
+        from ..align.auto import auto_align
+        transform, info = auto_align(_fit_vertices(model), points, rng=seed)
+        align_info["inlier_fraction"] = float(info.get("inlier_fraction", np.nan))
+    else:
+        transform = Similarity.identity()
+    timings["align"] = time.perf_counter() - t1
+    if align == "landmarks" and refine:
+        t2 = time.perf_counter()
+        from ..align.icp import icp
+        transform, icp_info = icp(_fit_vertices(model), points, init=transform, tau_mm=tau)
+        align_info["icp_rms_mm"] = float(icp_info.get("rms_mm", np.nan))
+        timings["refine"] = time.perf_counter() - t2
+
+    # ---- energy minimisation in the model frame ------------------------------
+    inv = transform.inverse()
+    model_points = inv.apply(points)
+    model_normals = None if normals is None else inv.apply_vectors(normals)
+    if model_normals is not None:
+        model_normals /= np.linalg.norm(model_normals, axis=1, keepdims=True)
+    target = ScanTarget(model_points, model_normals)
+    energy = {"initial": target.energy(mean, tau, weights)}
+    t3 = time.perf_counter()
+    stats = {"scan_points_used": int(len(points))}
+    if model.kind == "pca":
+        from .global_fit import fit_global
+        params, info = fit_global(model, target, tau=tau, box=box, gaussian=gaussian,
+                                  max_evals=max_evals, weights=weights)
+        stats.update(evaluations=info["evaluations"], iterations=info["iterations"])
+    else:
+        from .local_fit import fit_local
+        cb = None if progress is None else (lambda done, total: progress("fit", done, total))
+        params, info = fit_local(model, target, tau=tau, box=box, samples=int(samples),
+                                 max_level=max_level, weights=weights, progress=cb)
+        stats.update(batches=info["batches"], sampled_values=info["sampled_values"])
+        for lv, e in enumerate(info["energy_per_level"]):
+            energy[f"level{lv}"] = e
+    timings["fit"] = time.perf_counter() - t3
+    energy["final"] = info["energy"]
+    stats["nn_queries"] = int(target.n_queries)
+
+    # ---- outputs ----------------------------------------------------------
+    t4 = time.perf_counter()
+    fitted_model = model.reconstruct(params)
+    fitted = transform.apply(fitted_model)
+    from ..evaluate.errors import surface_distance
+    distances = surface_distance(fitted, scan_obj.points, scan_obj.faces)
+    result = FitResult(
+        kind=model.kind, vertices=fitted, vertices_model=fitted_model, faces=model.faces_,
+        params=np.asarray(params), transform=transform, distances=distances,
+        landmarks={n: fitted[i] for n, i in model.landmarks_.items()},
+        energy=energy, timings=timings, stats=stats,
+        settings={"align": align, "tau_mm": tau, "box": box, "max_level": max_level,
+                  "samples": int(samples), "gaussian": gaussian, "refine": refine, "alignment": align_info},
+        scan={"path": scan_obj.path, "units": scan_obj.units, "units_inferred": scan_obj.units_inferred,
+              "scale_to_mm": scan_obj.scale_to_mm, "points": int(len(scan_obj.points)),
+              "triangles": 0 if scan_obj.faces is None else int(len(scan_obj.faces))})
+    if hasattr(model, "to_template"):
+        result.template_vertices = transform.apply(model.to_template(fitted_model))
+        result.template_faces = model.template_faces_
+        result.template_distances = surface_distance(result.template_vertices, scan_obj.points,
+                                                     scan_obj.faces)
+        result.landmarks.update({n: result.template_vertices[i]
+                                 for n, i in getattr(model, "template_landmarks_", {}).items()})
+    timings["outputs"] = time.perf_counter() - t4
+    timings["total"] = time.perf_counter() - t0
+    return result
+
+
+def _fit_vertices(model):
+    """Model mean vertices used for rigid alignment (hole fill excluded)."""
+    weights = getattr(model, "fit_weights_", None)
+    mean = model.mean_
+    return mean if weights is None else mean[weights > 0]

@@ -1,0 +1,140 @@
+"""The robust nearest-neighbour energy (paper Eq. 12) and the scan it measures against.
+
+``E(F) = sum_i min(||f_i - p_NN(i)||^2, tau^2)`` over model vertices ``f_i``
+and their nearest scan points ``p_NN(i)``; the truncation at ``tau`` (mm)
+makes outliers, occluders and missing data cost a constant.
+"""
+from __future__ import annotations
+
+import numpy as np
+from scipy.spatial import cKDTree
+
+from ..errors import ShapespaceError
+
+
+class ScanTarget:
+    """Scan points with a KD-tree and normals, counting nearest-neighbour queries.
+
+    Parameters
+    ----------
+    points : ndarray, shape (m, 3)
+        Scan points in the frame where the energy is evaluated (mm).
+    normals : ndarray, shape (m, 3), optional
+        Unit normals of the scan at the points (estimated by local PCA of
+        ``k_normals`` neighbours when None; their sign is irrelevant here).
+    k_normals : int
+        Neighbours for normal estimation.
+
+    Attributes
+    ----------
+    n_queries : int
+        Nearest-neighbour queries answered so far (points queried).
+    """
+
+    def __init__(self, points, normals=None, k_normals: int = 12):
+        points = np.asarray(points, dtype=np.float64)
+        if points.ndim != 2 or points.shape[1] != 3 or len(points) == 0:
+            raise ShapespaceError(f"scan must be a non-empty (m, 3) point set, got {points.shape}")
+        self.points = points
+        self.tree = cKDTree(points)
+        self._normals = None if normals is None else np.asarray(normals, dtype=np.float64)
+        self.k_normals = k_normals
+        self.n_queries = 0
+
+    @property
+    def normals(self) -> np.ndarray:
+        """Unit normals (m, 3), estimated on first use when not given."""
+        if self._normals is None:
+            self._normals = estimate_normals(self.points, self.tree, self.k_normals)
+        return self._normals
+
+    def nearest(self, x):
+        """Nearest scan point of every row of ``x`` (n, 3).
+
+        Returns
+        -------
+        dist2 : ndarray (n,)
+            Squared distances, mm^2.
+        index : ndarray (n,)
+            Index of the nearest scan point.
+        """
+        d, i = self.tree.query(x, k=1, workers=-1)
+        self.n_queries += len(x)
+        return d * d, i
+
+    def energy(self, x, tau: float, weights=None) -> float:
+        """Truncated energy (Eq. 12) of the shape ``x`` (n, 3); mm^2."""
+        d2, _ = self.nearest(x)
+        t = np.minimum(d2, tau * tau)
+        return float(t.sum() if weights is None else (weights * t).sum())
+
+    def residuals(self, x, tau: float):
+        """Energy, and the residuals ``f_i - p_NN(i)`` (zero where truncated).
+
+        Returns
+        -------
+        energy : float
+        residual : ndarray (n, 3)
+            Gradient of the energy w.r.t. ``x`` is ``2 * residual``.
+        d2 : ndarray (n,)
+        index : ndarray (n,)
+        """
+        d2, idx = self.nearest(x)
+        inside = d2 < tau * tau
+        residual = np.where(inside[:, None], x - self.points[idx], 0.0)
+        energy = float(np.where(inside, d2, tau * tau).sum())
+        return energy, residual, d2, idx
+
+
+def estimate_normals(points, tree=None, k: int = 12) -> np.ndarray:
+    """Unit normals (m, 3) by PCA of the ``k`` nearest neighbours (unsigned)."""
+    tree = cKDTree(points) if tree is None else tree
+    k = int(min(k, len(points)))
+    if k < 3:
+        return np.tile([0.0, 0.0, 1.0], (len(points), 1))
+    _, nb = tree.query(points, k=k, workers=-1)
+    nbr = points[nb]
+    centred = nbr - nbr.mean(axis=1, keepdims=True)
+    cov = np.einsum("mki,mkj->mij", centred, centred)
+    _, vecs = np.linalg.eigh(cov)
+    normals = vecs[:, :, 0]
+    flip = normals[:, 2] < 0          # a face looks along +z: orient for readability
+    normals[flip] *= -1
+    return normals
+
+
+def scan_points_for_fit(scan, n_samples: int = 80000, rng=0):
+    """Points and normals representing a :class:`~shapespace.io.scans.Scan` for fitting.
+
+    A mesh is a surface, not only its vertices: its triangles are sampled
+    uniformly by area (``n_samples`` points, plus the vertices) and each sample
+    takes its triangle's normal. A point cloud is used as is (normals
+    estimated later).
+
+    Returns
+    -------
+    points : ndarray (m, 3), mm
+    normals : ndarray (m, 3) or None
+    """
+    if scan.faces is None:
+        return scan.points, None
+    rng = np.random.default_rng(rng)
+    tri = scan.points[scan.faces]
+    cross = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
+    area = np.linalg.norm(cross, axis=1)
+    good = area > 0
+    if not np.any(good):
+        return scan.points, None
+    tri, cross, area = tri[good], cross[good], area[good]
+    pick = np.minimum(np.searchsorted(np.cumsum(area), rng.random(n_samples) * area.sum(),
+                                      side="right"), len(area) - 1)
+    r1 = np.sqrt(rng.random(n_samples))[:, None]
+    r2 = rng.random(n_samples)[:, None]
+    t = tri[pick]
+    samples = (1 - r1) * t[:, 0] + r1 * (1 - r2) * t[:, 1] + r1 * r2 * t[:, 2]
+    normals = cross[pick] / area[pick, None]
+    vn = scan.normals()
+    used = np.zeros(len(scan.points), bool)
+    used[scan.faces.ravel()] = True
+    points = np.concatenate([samples, scan.points[used]])
+    return points, np.concatenate([normals, vn[used]])

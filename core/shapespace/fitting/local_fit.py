@@ -1,0 +1,232 @@
+"""Fitting the local wavelet-PCA model by coarse-to-fine sampling (paper Sec. 4.4).
+
+Level by level, for every coefficient k and each component c of its
+parameter vector r^k, values are sampled uniformly in ``[-box*sigma, +box*sigma]``
+and the one of least energy is kept. A coefficient's basis function moves
+only the vertices in its support (a column of the synthesis matrix D^-1),
+so only the change of energy there is evaluated.
+
+Two samplers:
+
+* :func:`fit_local` (fast): coefficients of one level whose supports are
+  disjoint are processed together, vectorised. Each sampled value is scored
+  with a local model of the energy around the current nearest neighbours:
+  the part of a vertex's offset that the move changes is measured against the
+  tangent plane of the scan at its nearest point (point-to-plane), the rest
+  is kept, and the sum is truncated at tau^2 as in Eq. 12. The nearest
+  neighbours of the moved vertices are recomputed exactly (KD-tree) after
+  every batch, so the model of the energy is never older than one batch. The
+  final energy is exact.
+* :func:`fit_local_reference` (straightforward): coefficients one at a time,
+  every sampled value scored with exact KD-tree nearest neighbours of its
+  support. Slow; kept as the reference the fast sampler must match.
+"""
+from __future__ import annotations
+
+import time
+
+import numpy as np
+import scipy.sparse as sp
+
+
+# ----------------------------------------------------------------- batches
+def disjoint_batches(synthesis_csc: sp.csc_matrix, columns: np.ndarray) -> list:
+    """Split ``columns`` into batches whose supports (non-zero rows) are pairwise disjoint.
+
+    Greedy graph colouring of the support-overlap graph.
+
+    Returns
+    -------
+    list of ndarray
+        Column indices of each batch.
+    """
+    pattern = synthesis_csc[:, columns].copy()
+    pattern.data[:] = 1.0
+    overlap = (pattern.T @ pattern).tocsr()
+    n = len(columns)
+    colour = np.full(n, -1, dtype=np.int64)
+    indptr, indices = overlap.indptr, overlap.indices
+    for i in range(n):
+        nb = colour[indices[indptr[i]:indptr[i + 1]]]
+        used = np.unique(nb[nb >= 0])
+        c = 0
+        # smallest colour not used by a neighbour
+        if len(used):
+            gaps = np.flatnonzero(used != np.arange(len(used)))
+            c = int(gaps[0]) if len(gaps) else len(used)
+        colour[i] = c
+    return [columns[colour == c] for c in range(colour.max() + 1)]
+
+
+def coefficient_batches(model, level: int, csc=None) -> list:
+    """Disjoint-support batches of the level-``level`` coefficients (cached on the model)."""
+    cache = model.__dict__.setdefault("_batch_cache", {})
+    if level not in cache:
+        csc = model.synthesis_matrix().tocsc() if csc is None else csc
+        cols = np.flatnonzero(model.levels_of_coef_ == level)
+        cache[level] = disjoint_batches(csc, cols)
+    return cache[level]
+
+
+def _gather(csc: sp.csc_matrix, cols: np.ndarray):
+    """Rows, weights and owner (position in ``cols``) of the supports of ``cols``."""
+    starts, ends = csc.indptr[cols], csc.indptr[cols + 1]
+    counts = ends - starts
+    idx = np.repeat(starts - np.cumsum(np.r_[0, counts[:-1]]), counts) + np.arange(counts.sum())
+    owner = np.repeat(np.arange(len(cols)), counts)
+    return csc.indices[idx], csc.data[idx], owner, counts
+
+
+def sample_values(std_kc: np.ndarray, box: float, samples: int) -> np.ndarray:
+    """Uniform samples (B, samples) in ``[-box*std, box*std]`` per coefficient component."""
+    t = np.linspace(-1.0, 1.0, samples)
+    return box * std_kc[:, None] * t[None, :]
+
+
+# ------------------------------------------------------------- the state
+class _State:
+    """Current parameters, shape, nearest neighbours of the fit."""
+
+    def __init__(self, model, target, tau, weights, init):
+        self.model = model
+        self.target = target
+        self.tau2 = tau * tau
+        n = model.n_vertices
+        self.r = np.zeros((n, 3)) if init is None else np.asarray(init, float).reshape(n, 3).copy()
+        self.shape = model.reconstruct(self.r.ravel())
+        self.w = np.ones(n) if weights is None else np.asarray(weights, float)
+        self.offset = np.empty((n, 3))
+        self.normal = np.empty((n, 3))
+        self.refresh(np.arange(n))
+
+    def refresh(self, rows):
+        """Exact nearest neighbours (and their normals) of the vertices ``rows``."""
+        _, idx = self.target.nearest(self.shape[rows])
+        self.offset[rows] = self.shape[rows] - self.target.points[idx]
+        self.normal[rows] = self.target.normals[idx]
+
+    def exact_energy(self) -> float:
+        return self.target.energy(self.shape, np.sqrt(self.tau2), self.w)
+
+
+# ------------------------------------------------------------ fast sampler
+def fit_local(model, target, tau: float = 10.0, box: float = 1.0, samples: int = 50,
+              max_level=None, weights=None, init=None, progress=None):
+    """Coarse-to-fine sampling of the wavelet model's parameters (fast sampler).
+
+    Parameters
+    ----------
+    model : WaveletModel
+    target : ScanTarget
+        The scan in the model's frame (with normals).
+    tau : float
+        Truncation distance, mm.
+    box : float
+        Hyper-box prior: samples within ``+/- box * sigma``.
+    samples : int
+        Values sampled per coefficient component (the authors use 50).
+    max_level : int, optional
+        Finest level fitted (default: all). Coarser-than-finest trades detail
+        for time (Fig. 7); coefficients above it keep their mean.
+    weights : ndarray (n,), optional
+        Per-vertex weights of the energy (0 excludes a vertex).
+    init : ndarray (3n,), optional
+        Starting parameters (default the mean, r = 0).
+    progress : callable(done, total), optional
+
+    Returns
+    -------
+    params : ndarray (3n,)
+    info : dict
+        ``energy`` (exact, mm^2), ``energy_per_level``, ``batches``,
+        ``sampled_values`` (coefficient components x samples),
+        ``nn_queries``, ``seconds_per_level``.
+    """
+    st = _State(model, target, tau, weights, init)
+    csc = model.synthesis_matrix().tocsc()
+    levels = model.levels_of_coef_
+    top = int(levels.max()) if max_level is None else min(int(max_level), int(levels.max()))
+    rot = model.rotations_
+    std = model.std_.reshape(-1, 3)
+    q0 = target.n_queries
+    info = {"energy_per_level": [], "seconds_per_level": [], "batches": 0, "sampled_values": 0}
+    plan = [(lv, coefficient_batches(model, lv, csc)) for lv in range(top + 1)]
+    total = sum(len(b) for _, b in plan)
+    done = 0
+    for lv, batches in plan:
+        t0 = time.perf_counter()
+        for cols in batches:
+            _sample_batch(st, csc, cols, rot, std, box, samples)
+            info["batches"] += 1
+            info["sampled_values"] += 3 * len(cols) * samples
+            done += 1
+            if progress is not None:
+                progress(done, total)
+        info["seconds_per_level"].append(time.perf_counter() - t0)
+        info["energy_per_level"].append(st.exact_energy())
+    info["energy"] = st.exact_energy() if not info["energy_per_level"] else info["energy_per_level"][-1]
+    info["nn_queries"] = target.n_queries - q0
+    return st.r.ravel().copy(), info
+
+
+def _sample_batch(st, csc, cols, rot, std, box, samples):
+    rows, wts, owner, counts = _gather(csc, cols)
+    starts = np.r_[0, np.cumsum(counts)[:-1]]
+    vw = st.w[rows]
+    normal = st.normal[rows]
+    offset = st.offset[rows]
+    e2 = (offset ** 2).sum(axis=1)
+    for c in range(3):
+        direction = rot[cols, :, c]                              # (B, 3)
+        a = wts[:, None] * direction[owner]                      # (P, 3) move per unit
+        an = (a * normal).sum(axis=1)
+        en = (offset * normal).sum(axis=1)
+        values = sample_values(std[cols, c], box, samples)       # (B, s)
+        current = st.r[cols, c]
+        cand = np.concatenate([values, current[:, None]], axis=1)
+        delta = cand - current[:, None]                          # (B, s+1)
+        dp = delta[owner]                                        # (P, s+1)
+        q = e2[:, None] + dp * (2.0 * an * en)[:, None] + dp * dp * (an * an)[:, None]
+        cost = np.minimum(q, st.tau2) * vw[:, None]
+        per_coef = np.add.reduceat(cost, starts, axis=0)         # (B, s+1)
+        best = np.argmin(per_coef, axis=1)
+        step = delta[np.arange(len(cols)), best]                 # (B,)
+        move = a * step[owner][:, None]
+        st.r[cols, c] = cand[np.arange(len(cols)), best]
+        offset = offset + move
+        e2 = (offset ** 2).sum(axis=1)
+        st.shape[rows] += move
+    st.refresh(np.unique(rows))
+
+
+# ------------------------------------------------------- reference sampler
+def fit_local_reference(model, target, tau: float = 10.0, box: float = 1.0, samples: int = 50,
+                        max_level=None, weights=None, init=None):
+    """Straightforward sequential sampler with exact nearest neighbours (slow reference).
+
+    Same parameters and returns as :func:`fit_local`.
+    """
+    st = _State(model, target, tau, weights, init)
+    csc = model.synthesis_matrix().tocsc()
+    levels = model.levels_of_coef_
+    top = int(levels.max()) if max_level is None else min(int(max_level), int(levels.max()))
+    rot, std = model.rotations_, model.std_.reshape(-1, 3)
+    q0 = target.n_queries
+    energies = []
+    for lv in range(top + 1):
+        for k in np.flatnonzero(levels == lv):
+            rows = csc.indices[csc.indptr[k]:csc.indptr[k + 1]]
+            wts = csc.data[csc.indptr[k]:csc.indptr[k + 1]]
+            for c in range(3):
+                a = wts[:, None] * rot[k, :, c]
+                cand = np.r_[sample_values(std[k:k + 1, c], box, samples)[0], st.r[k, c]]
+                delta = cand - st.r[k, c]
+                pts = st.shape[rows][None] + delta[:, None, None] * a[None]      # (s+1, P, 3)
+                d2, _ = target.nearest(pts.reshape(-1, 3))
+                cost = (np.minimum(d2, st.tau2).reshape(len(cand), -1) * st.w[rows]).sum(axis=1)
+                best = int(np.argmin(cost))
+                st.r[k, c] = cand[best]
+                st.shape[rows] += delta[best] * a
+        energies.append(st.exact_energy())
+    return st.r.ravel().copy(), {"energy": energies[-1], "energy_per_level": energies,
+                                 "nn_queries": target.n_queries - q0}
