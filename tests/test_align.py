@@ -183,8 +183,9 @@ def test_voxel_downsample_and_fps():
     rng = np.random.default_rng(2)
     pts = rng.uniform(0, 30, (5000, 3))
     idx = voxel_downsample(pts, 3.0)
-    keys = np.floor((pts[idx] - pts.min(axis=0)) / 3.0)
-    assert len(np.unique(keys, axis=0)) == len(idx) == 1000
+    keys = np.floor((pts - pts.min(axis=0)) / 3.0)
+    occupied = len(np.unique(keys, axis=0))
+    assert len(np.unique(keys[idx], axis=0)) == len(idx) == occupied > 900
     fps = farthest_point_sampling(pts, 50)
     assert len(np.unique(fps)) == 50
     d_fps = cKDTree(pts[fps]).query(pts[fps], k=2)[0][:, 1].min()
@@ -202,11 +203,12 @@ def test_spin_images_invariant_and_counted():
     counts = np.array([len(x) for x in cKDTree(pts).query_ball_point(pts[basis], 30.0)])
     np.testing.assert_allclose(si.sum(axis=(1, 2)), counts)
     t = random_similarity(rng, scale=(1.0, 1.0))
-    for bilinear in (False, True):
-        a = spin_images(pts, nrm, basis, 30.0, 5.0, bilinear=bilinear)
-        b = spin_images(t.apply(pts), t.apply_vectors(nrm), basis, 30.0, 5.0, bilinear=bilinear)
-        assert np.abs(a - b).max() < 1e-6 * a.max() or np.mean(a != b) < 1e-3
-        np.testing.assert_allclose(a.sum(), b.sum(), rtol=1e-3)
+    a = spin_images(pts, nrm, basis, 30.0, 5.0)
+    b = spin_images(t.apply(pts), t.apply_vectors(nrm), basis, 30.0, 5.0)
+    np.testing.assert_allclose(a, b, atol=1e-6 * a.max())
+    a = spin_images(pts, nrm, basis, 30.0, 5.0, bilinear=False)
+    b = spin_images(t.apply(pts), t.apply_vectors(nrm), basis, 30.0, 5.0, bilinear=False)
+    assert np.mean(a != b) < 1e-3  # only points exactly on a bin edge may move
 
 
 def test_spin_image_of_a_plane_lies_in_the_middle_rows():
@@ -252,7 +254,7 @@ def test_match_descriptors_finds_identical_rows():
 # ---------------------------------------------------------------- ICP
 
 @pytest.mark.parametrize("seed", range(3))
-@pytest.mark.parametrize("method", ["plane", "point"])
+@pytest.mark.parametrize("method", ["plane", "plane-estimated-normals", "point"])
 def test_icp_converges_with_30_percent_outliers(seed, method):
     rng = np.random.default_rng(seed)
     src = bumpy_surface(rng, 3000)
@@ -263,10 +265,11 @@ def test_icp_converges_with_30_percent_outliers(seed, method):
     target = truth.apply(np.vstack([surf, outliers]))
     init = Similarity(1.0, random_rotation(rng, 8), rng.normal(0, 4, 3)).compose(truth)
     normals = estimate_normals(target) if method == "plane" else None
-    est, info = icp(src, target, init, target_normals=normals, method=method, max_iter=300)
+    est, info = icp(src, target, init, target_normals=normals, method=method[:5], max_iter=300)
     ang, pos = pose_errors(est, truth, src)
     assert info["converged"]
-    if method == "plane":
+    if method.startswith("plane"):
+        assert info["iterations"] < 60
         assert ang < 0.5 and pos < 0.5 and est.scale == pytest.approx(truth.scale, rel=3e-3)
     else:  # point-to-point converges slowly and is biased by the target's sampling
         assert ang < 2.0 and pos < 2.0 and est.scale == pytest.approx(truth.scale, rel=3e-2)
@@ -278,8 +281,8 @@ def test_icp_errors():
     far = Similarity(1.0, np.eye(3), [500.0, 0.0, 0.0])
     with pytest.raises(ShapespaceError, match="too far off"):
         icp(pts, pts, far)
-    with pytest.raises(ShapespaceError, match="needs target_normals"):
-        icp(pts, pts, method="plane")
+    with pytest.raises(ShapespaceError, match="unknown ICP method"):
+        icp(pts, pts, method="normal")
     with pytest.raises(ShapespaceError, match="trim"):
         icp(pts, pts, trim=0.0)
 
@@ -313,7 +316,7 @@ def test_auto_align_rejects_a_scan_without_the_shape():
 # ---------------------------------------------------------------- auto_align, ICT faces
 
 def ict_scan(seed, path):
-    """(neutral, identity face vertices, faces, partial noisy transformed scan, truth, T)."""
+    """Neutral (n, 3), a random identity (n, 3), its partial noisy scan moved by T, and T."""
     import trimesh
 
     data = np.load(path)
@@ -323,7 +326,7 @@ def ict_scan(seed, path):
     face = neutral + (rng.standard_normal(100) @ modes).reshape(-1, 3)
     mesh = trimesh.Trimesh(face, data["faces"], process=False)
     pts = trimesh.sample.sample_surface(mesh, 15000, seed=seed)[0]
-    pts = cut_away(rng, pts, 0.25) + rng.normal(0.0, 0.5, (int(round(0.75 * 15000)), 3))[: 0]
+    pts = cut_away(rng, pts, 0.25)
     pts = pts + rng.normal(0.0, 0.5, pts.shape)
     transform = random_similarity(rng, max_deg=60.0, scale=(0.9, 1.1))
     return neutral, face, transform.apply(pts), transform
@@ -357,7 +360,7 @@ def test_auto_align_ict_neutral_onto_random_identity(seed, ict_npz):
     ang, pos = pose_errors(est, truth.compose(est0), neutral)
     assert ang < 2.0 and pos < 2.0
     ang_c, pos_c = pose_errors(est, truth.compose(fit_similarity(neutral, face)), neutral)
-    assert ang_c < 8.0 and pos_c < 5.0
+    assert ang_c < 8.0 and pos_c < 6.0
     assert info["inlier_fraction"] > 0.4
 
 

@@ -25,6 +25,7 @@ def _match_frames(a, b):
     """Align flattened shape set b onto a by one global similarity; return max residual."""
     from shapespace.align.procrustes import batch_rotations
     fa, fb = a.reshape(-1, 3), b.reshape(-1, 3)
+    fa, fb = fa - fa.mean(0), fb - fb.mean(0)
     rot = batch_rotations(fb[None], fa)[0]
     fb = fb @ rot.T
     s = (fb * fa).sum() / (fb ** 2).sum()

@@ -10,14 +10,22 @@ the flattened face of the default identity, ``p`` towards the subject's left,
 ``q`` up, nose tip at ``(0, 0)``):
 
 1. an in-surface warp ``(p, q) -> (X, Y)`` moves anatomical regions (eye
-   spacing, nose width and length, mouth width, forehead height), so the same
-   vertex always sits on the same anatomical point;
-2. a base head ``B(X, Y)`` wraps the flattened face around an ellipsoid-like
-   front (curving back towards the sides, forehead sloping back, chin turning
-   under), then scales it to the face and jaw widths;
+   spacing, nose width and length, mouth width, forehead and face height), so
+   the same vertex always sits on the same anatomical point;
+2. a base head ``B(X, Y)`` wraps the flattened face by arc length around a
+   curved front of parameter-dependent radius (curving back towards the
+   sides, forehead sloping back, chin turning under), then scales it to the
+   face and jaw widths;
 3. smooth localised features (Gaussian bumps, ridges and grooves for brows,
-   eye sockets, eyeballs, nose, alae, cheekbones, lips, mouth line, chin, jaw
-   line) displace the base along its unit normal.
+   eye sockets, eyeballs and open lids, nose, alae, cheekbones, lips, mouth
+   line, chin, jaw line) displace the base along its unit normal; several
+   change width or position with their amplitude;
+4. the forehead and the lower face are rotated about horizontal axes (brow
+   line, subnasale) with smoothly blended angles.
+
+Every step is nonlinear in the parameters, so the faces do not lie in a
+low-dimensional linear space (the mean of two parameter sets is not the mean
+of the two faces).
 
 Coordinates are millimetres, x towards the subject's left, y up and z out of
 the face; the origin is near the middle of the face volume, the nose tip of
@@ -42,7 +50,7 @@ __all__ = [
 #: ``forehead_slope`` in degrees, ``lip_fullness`` a dimensionless factor.
 PARAMETERS: dict[str, tuple[float, float]] = {
     "face_width": (140.0, 6.0),        # x extent of the face region
-    "face_height": (190.0, 8.0),       # vertical scale of the whole face
+    "face_height": (190.0, 8.0),       # vertical scale of the face region
     "forehead_height": (46.0, 5.0),    # brow ridge to top of the region
     "forehead_slope": (14.0, 4.0),     # backwards lean of the forehead, deg
     "brow_ridge": (3.5, 1.2),          # height of the brow ridge
@@ -57,7 +65,7 @@ PARAMETERS: dict[str, tuple[float, float]] = {
     "mouth_width": (50.0, 3.5),        # corner to corner
     "chin_prominence": (6.0, 2.0),     # forward projection of the chin
     "jaw_width": (118.0, 6.0),         # lower-face width
-    "face_radius": (74.0, 6.0),        # horizontal curvature radius (small: round)
+    "face_radius": (74.0, 4.0),        # horizontal curvature radius (small: round)
     "lower_face_angle": (0.0, 4.0),    # lower face rotated forward about subnasale, deg
 }
 
@@ -74,8 +82,8 @@ LANDMARK_NAMES: tuple[str, ...] = (
 # Template domain: an ellipse in (p, q), mm of the default flattened face.
 _RINGS = 50                # concentric rings -> 1 + 3 K (K + 1) vertices
 _P_HALF = 95.0             # half arc-width of the domain
-_Q_HALF = 96.0             # half height of the domain
-_Q_CENTRE = -6.0           # q of the domain centre
+_Q_TOP = 90.0              # q of the top of the domain (forehead)
+_Q_BOTTOM = -102.0         # q of the bottom of the domain (under the chin)
 
 # Canonical (p, q) of the anatomical anchors of the default identity.
 _EYE_Q = 30.0              # eye centre height
@@ -84,6 +92,7 @@ _BROW_Q = 44.0
 _NASION_Q = 34.0
 _SUBNASALE_Q = -15.0
 _MOUTH_Q = -37.0
+_MOUTH_HALF = 25.0         # half mouth width
 _CHIN_Q = -68.0
 _MENTON_Q = -84.0
 
@@ -93,15 +102,14 @@ _LANDMARK_PQ = {
     "left_eye_inner": (31.5 - _EYE_HALF, _EYE_Q - 0.5),
     "left_eye_outer": (31.5 + _EYE_HALF, _EYE_Q + 1.5),
     "nose_tip": (0.0, 0.0),
-    "mouth_right": (-25.0, _MOUTH_Q),
-    "mouth_left": (25.0, _MOUTH_Q),
+    "mouth_right": (-_MOUTH_HALF, _MOUTH_Q - 1.2),
+    "mouth_left": (_MOUTH_HALF, _MOUTH_Q - 1.2),
     "chin": (0.0, _MENTON_Q),
     "nose_bridge": (0.0, _NASION_Q - 2.0),
     "subnasale": (0.0, _SUBNASALE_Q),
 }
 
-# z of the default face's nose tip before the origin shift; see _Z_SHIFT.
-_Z_SHIFT = -42.0           # puts the origin near the middle of the face volume
+_Z_SHIFT = 20.0            # depth offset: origin near the middle of the face volume
 
 
 # ----------------------------------------------------------------------------
@@ -117,20 +125,26 @@ def _sigmoid(x, s):
     return 0.5 * (1.0 + np.tanh(x / (2.0 * s)))
 
 
+def _bell_sq(r2):
+    """``exp(-r2 / 2)``, floored at ``exp(-50)`` (avoids slow denormals)."""
+    return np.exp(-0.5 * np.minimum(r2, 100.0))
+
+
+def _bell(u):
+    """Unit Gaussian profile ``exp(-u**2 / 2)`` (floored at ``exp(-50)``)."""
+    return _bell_sq(u * u)
+
+
 def _gauss(p, q, cp, cq, sp, sq):
     """Anisotropic Gaussian bump of height 1 centred at ``(cp, cq)``."""
-    return np.exp(-0.5 * (((p - cp) / sp) ** 2 + ((q - cq) / sq) ** 2))
+    u, v = (p - cp) / sp, (q - cq) / sq
+    return _bell_sq(u * u + v * v)
 
 
 def _pair(p, q, cp, cq, sp, sq):
-    """Two mirror-symmetric Gaussians at ``(+-cp, cq)``."""
-    return _gauss(np.abs(p), q, cp, cq, sp, sq)
-
-
-def _odd_bump(p, pc):
-    """Odd, localised profile equal to 1 at ``p = pc`` (a local stretch)."""
-    t = p / pc
-    return t * np.exp(0.5 * (1.0 - t * t))
+    """Sum of two mirror-symmetric Gaussians at ``(+-cp, cq)`` (smooth at 0)."""
+    v = ((q - cq) / sq) ** 2
+    return _bell_sq(((p - cp) / sp) ** 2 + v) + _bell_sq(((p + cp) / sp) ** 2 + v)
 
 
 def _band_integral(q, lo, hi, s):
@@ -148,7 +162,7 @@ def _segment_distance(p, q, a, b):
     """
     a = np.asarray(a, dtype=np.float64)
     d = np.asarray(b, dtype=np.float64) - a
-    t = np.clip(((p - a[0]) * d[0] + (q - a[1]) * d[1]) / (d @ d), 0.0, 1.0)
+    t = np.minimum(np.maximum(((p - a[0]) * d[0] + (q - a[1]) * d[1]) / (d @ d), 0.0), 1.0)
     return np.hypot(p - a[0] - t * d[0], q - a[1] - t * d[1]), t
 
 
@@ -210,6 +224,7 @@ def _disc_mesh(rings):
 
 @functools.lru_cache(maxsize=1)
 def _template_cached():
+    """The template ``(uv, faces)``, built once, read-only."""
     uv, faces = _disc_mesh(_RINGS)
     uv.setflags(write=False)
     faces.setflags(write=False)
@@ -239,7 +254,9 @@ def _canonical():
     v = uv[:, 1]
     widen = 1.0 + 0.45 * np.maximum(v, 0.0) ** 2 - 0.1 * np.maximum(-v, 0.0) ** 2
     p = _P_HALF * uv[:, 0] * widen
-    q = _Q_CENTRE + _Q_HALF * v
+    # q(0) = 0 puts the centre vertex on the nose tip; dq/dv > 0 throughout
+    half, skew = 0.5 * (_Q_TOP - _Q_BOTTOM), 0.5 * (_Q_TOP + _Q_BOTTOM)
+    q = half * v + skew * v * v
     p.setflags(write=False)
     q.setflags(write=False)
     return p, q
@@ -249,8 +266,11 @@ def _canonical():
 # identities
 # ----------------------------------------------------------------------------
 def _limits(name):
+    """Hard limits of a parameter: default +- 4 std, never below 0 for the
+    parameters whose default is positive (lengths, depths, slopes)."""
     default, std = PARAMETERS[name]
-    return default - _LIMIT_STD * std, default + _LIMIT_STD * std
+    lo = default - _LIMIT_STD * std
+    return (max(lo, 0.0) if default > 0 else lo), default + _LIMIT_STD * std
 
 
 def default_identity() -> dict:
@@ -331,7 +351,7 @@ _TABLE_SIZE = 1024
 
 
 def _height_warp(q, prm):
-    """Flattened height ``Y(q)`` (mm): nose length, forehead height, face height.
+    """Flattened height ``Y(q)`` (mm): nose length and forehead height.
 
     Increasing in ``q`` within the parameter limits; the eyes stay fixed under
     a nose-length change, the lower face moves.
@@ -358,7 +378,7 @@ def _width_warp(p, q, prm):
             continue
         t = p / pc
         env = np.exp(0.5 * (1.0 - t * t))
-        g = np.exp(-0.5 * ((q - qc) / qs) ** 2)
+        g = _bell((q - qc) / qs)
         x += shift * t * env * g
         xp += shift * (1.0 - t * t) * env * g / pc
         xq -= shift * t * env * g * (q - qc) / qs ** 2
@@ -388,7 +408,7 @@ def _profiles(q, prm):
     above = _softplus(y - 36.0, 8.0)
     below = _softplus(-(y + 45.0), 10.0)
     under = _softplus(-(y + 86.0), 5.0)
-    depth = -slope * above - above ** 2 / 600.0 - below ** 2 / 400.0 - under ** 2 / 20.0
+    depth = -slope * above - above ** 2 / 600.0 - below ** 2 / 300.0 - under ** 2 / 20.0
     return np.stack([y, radius, scale, depth])
 
 
@@ -414,9 +434,9 @@ def _profiles_at_template(prm):
     """
     grid, i0, w = _table_grid()
     table = _profiles(grid, prm)
-    slope = np.gradient(table, grid, axis=1)
+    slope = np.gradient(table, grid[1] - grid[0], axis=1)
     both = np.concatenate([table, slope])
-    out = both[:, i0] * (1.0 - w) + both[:, i0 + 1] * w
+    out = np.take(both, i0, axis=1) * (1.0 - w) + np.take(both, i0 + 1, axis=1) * w
     return out[:4], out[4:]
 
 
@@ -438,14 +458,20 @@ def _base_with_normals(p, q, prm):
     theta = x / r
     sin, cos = np.sin(theta), np.cos(theta)
     c = 1.18
-    pts = np.stack([s * r * sin, y, z0 - c * r * (1.0 - cos)], axis=-1)
-    # derivatives with respect to p and q
-    d_p = np.stack([s * cos * x_p, np.zeros_like(p), -c * sin * x_p], axis=-1)
+    pts = np.empty((len(p), 3))
+    pts[:, 0] = s * r * sin
+    pts[:, 1] = y
+    pts[:, 2] = z0 - c * r * (1.0 - cos)
+    # tangents d/dp = (a0, 0, a2) and d/dq = (b0, b1, b2); normal = d/dp x d/dq
+    a0, a2 = s * cos * x_p, -c * sin * x_p
     theta_q = (x_q * r - x * r_q) / (r * r)
-    d_q = np.stack([s_q * r * sin + s * r_q * sin + s * r * cos * theta_q, y_q,
-                    z0_q - c * r_q * (1.0 - cos) - c * r * sin * theta_q], axis=-1)
-    nrm = np.cross(d_p, d_q)
-    nrm /= np.linalg.norm(nrm, axis=-1, keepdims=True)
+    b0 = (s_q * r + s * r_q) * sin + s * r * cos * theta_q
+    b2 = z0_q - c * r_q * (1.0 - cos) - c * r * sin * theta_q
+    nrm = np.empty_like(pts)
+    nrm[:, 0] = -a2 * y_q
+    nrm[:, 1] = a2 * b0 - a0 * b2
+    nrm[:, 2] = a0 * y_q
+    nrm /= np.sqrt(np.einsum("ij,ij->i", nrm, nrm))[:, None]
     return pts, nrm
 
 
@@ -454,41 +480,14 @@ def _smooth_box(q, lo, hi, s_lo, s_hi):
     return _sigmoid(q - lo, s_lo) * _sigmoid(hi - q, s_hi)
 
 
-def _nose(p, q, prm):
-    """Nose height field (mm): dorsum, tip lobe, columella and alae."""
-    proj = prm["nose_projection"]
-    bridge = prm["nose_bridge"]
-    grow = np.sqrt(proj / PARAMETERS["nose_projection"][0])   # bigger nose, wider
-    # midline profile: nasion -> tip rising, tip -> subnasale falling steeply
-    t = np.clip((_NASION_Q - q) / _NASION_Q, 0.0, 1.0)
-    rise = bridge + (proj - 3.0 - bridge) * (1.0 - (1.0 - t) ** 1.7)
-    top = _sigmoid(_NASION_Q + 5.0 - q, 3.0)               # fade into the glabella
-    bottom = _sigmoid(q + 5.0, 1.8)                        # underside of the tip
-    height = rise * top * bottom
-    width = grow * (5.0 + 3.0 * np.clip(1.0 - q / _NASION_Q, 0.0, 1.2))
-    dorsum = height * np.exp(-0.5 * (p / width) ** 2)
-    lobe = 3.0 * grow * _gauss(p, q, 0.0, 0.5, 6.5 * grow, 4.5)
-    columella = 0.3 * proj * _gauss(p, q, 0.0, -8.0, 3.5, 3.5)
-    ala_p = 11.5
-    alae = 7.0 * grow * _pair(p, q, ala_p, -6.5, 4.8 * grow, 4.2)
-    ring = np.hypot(np.abs(p) - ala_p, (q + 6.5) * 1.1)
-    alar_crease = -1.8 * np.exp(-0.5 * ((ring - 6.2 * grow) / 1.3) ** 2) \
-        * _sigmoid(np.abs(p) - ala_p - 1.0, 1.5)
-    nose_base = 4.0 * _gauss(p, q, 0.0, -6.0, 12.0, 6.5)
-    return dorsum + lobe + columella + alae + alar_crease + nose_base
-
-
-def _eyes(p, q, prm):
-    """Eye sockets, eyeballs, open lids and lid creases (mm)."""
-    depth = prm["eye_depth"]
+# --- features whose shape does not depend on the identity -------------------
+def _eye_opening(p, q):
+    """Open palpebral fissures: lids, eyeball surface and lid creases (mm)."""
     a = np.abs(p)
-    socket = -depth * _pair(p, q, 31.5, _EYE_Q + 1.5, 14.0 + 0.4 * depth, 10.0)
-    ball = 0.45 * depth * _pair(p, q, 31.5, _EYE_Q + 0.5, 10.0, 6.5)
-    # palpebral fissure: an almond between the corners
     inner = (31.5 - _EYE_HALF, _EYE_Q - 0.5)
     outer = (31.5 + _EYE_HALF, _EYE_Q + 1.5)
     t_raw = (a - inner[0]) / (outer[0] - inner[0])
-    t = np.clip(t_raw, 0.0, 1.0)
+    t = np.minimum(np.maximum(t_raw, 0.0), 1.0)
     line = inner[1] + t * (outer[1] - inner[1])
     shape = np.sin(np.pi * t) ** 0.8
     upper_margin = line + 4.2 * shape * (1.0 + 0.25 * np.sin(np.pi * t) * (0.5 - t))
@@ -496,79 +495,154 @@ def _eyes(p, q, prm):
     inside = np.minimum(upper_margin - q, q - lower_margin)
     opening = _sigmoid(inside, 0.55) * _smooth_box(t_raw, 0.0, 1.0, 0.02, 0.02)
     cornea = 0.8 * _pair(p, q, 31.0, _EYE_Q + 1.0, 4.5, 4.5)
-    globe = (cornea - 1.6) * opening
-    upper_lid = 1.0 * _smooth_box(q, upper_margin, upper_margin + 6.0, 0.6, 1.6) \
-        * np.exp(-0.5 * ((a - 31.5) / 10.0) ** 2)
-    crease = -1.1 * np.exp(-0.5 * ((q - upper_margin - 6.5) / 1.4) ** 2) \
-        * np.exp(-0.5 * ((a - 32.5) / 9.0) ** 2)
-    lower_lid = 0.5 * np.exp(-0.5 * ((q - lower_margin + 1.5) / 1.4) ** 2) \
-        * np.exp(-0.5 * ((a - 31.5) / 9.0) ** 2)
-    return socket + ball + globe + upper_lid + crease + lower_lid
+    near = _bell((a - 31.5) / 10.0)
+    upper_lid = 1.0 * _smooth_box(q, upper_margin, upper_margin + 6.0, 0.6, 1.6) * near
+    crease = -1.1 * _bell((q - upper_margin - 6.5) / 1.4) \
+        * _bell((a - 32.5) / 9.0)
+    lower_lid = 0.5 * _bell((q - lower_margin + 1.5) / 1.4) * near
+    return (cornea - 1.6) * opening + upper_lid + crease + lower_lid
 
 
-def _upper_face(p, q, prm):
-    """Forehead, brows, glabella, temples and cheekbones (mm)."""
-    brow = prm["brow_ridge"]
-    a = np.abs(p)
-    ridge = brow * _gauss(a, q + 0.06 * (a - 28.0) ** 2 / 8.0, 28.0, _BROW_Q, 16.0, 5.5)
-    glabella = 1.0 * brow * _gauss(p, q, 0.0, _BROW_Q - 1.0, 9.0, 7.0)
+def _static_upper(p, q):
+    """Glabella-free upper face: forehead bossing, temples, under-eye (mm)."""
     bossing = 2.0 * _pair(p, q, 24.0, 70.0, 17.0, 15.0)
     temples = -3.5 * _pair(p, q, 63.0, 42.0, 10.0, 15.0)
-    cheek = prm["cheekbones"]
-    # cheekbone: elongated up and outwards
-    u = (a - 46.0) * 0.85 + (q - 8.0) * 0.53
-    w = -(a - 46.0) * 0.53 + (q - 8.0) * 0.85
-    cheekbone = cheek * np.exp(-0.5 * ((u / 15.0) ** 2 + (w / 9.0) ** 2))
     under_eye = 1.2 * _pair(p, q, 25.0, 12.0, 10.0, 6.0)
     hollow = -2.0 * _pair(p, q, 52.0, -30.0, 13.0, 14.0)
-    return ridge + glabella + bossing + temples + cheekbone + under_eye + hollow
+    nose_base = 4.0 * _gauss(p, q, 0.0, -6.0, 12.0, 6.5)
+    nasion = -2.0 * _gauss(p, q, 0.0, _NASION_Q + 1.0, 9.0, 4.5)
+    return nasion + bossing + temples + under_eye + hollow + nose_base
+
+
+def _static_lower(p, q):
+    """Muzzle, philtrum, nasolabial folds, mouth line, jaw line (mm)."""
+    a = np.abs(p)
+    muzzle = 7.5 * _gauss(p, q, 0.0, -33.0, 25.0, 18.0)
+    philtrum = 0.8 * _pair(p, q, 5.5, -21.0, 1.8, 5.5) - 0.4 * _gauss(p, q, 0.0, -22.0, 2.2, 5.0)
+    fold, t = _segment_distance(a, q, (18.5, -8.0), (33.0, -46.0))
+    nasolabial = -1.3 * _bell(fold / 2.3) * np.sin(np.pi * (0.1 + 0.9 * t))
+    fat_pad = 2.2 * _pair(p, q, 33.0, -17.0, 9.0, 13.0)
+    c = np.minimum(a / _MOUTH_HALF, 1.0)
+    stomion = _MOUTH_Q - 1.2 * c ** 2
+    mouth_line = -1.8 * _sigmoid(_MOUTH_HALF + 1.0 - a, 1.2) \
+        * _bell((q - stomion) / 0.9)
+    corners = -1.0 * _pair(p, q, _MOUTH_HALF + 0.5, _MOUTH_Q - 1.2, 2.5, 2.5)
+    mandible = 3.0 * _gauss(p, q, 0.0, -72.0, 26.0, 13.0)
+    jaw_d, jaw_t = _segment_distance(a, q, (18.0, -86.0), (62.0, -58.0))
+    jaw = 1.5 * _bell(jaw_d / 5.0) * np.sin(np.pi * (0.15 + 0.85 * jaw_t))
+    return muzzle + philtrum + nasolabial + fat_pad + mouth_line + corners + mandible + jaw
+
+
+def _brow_shape(p, q):
+    """Unit brow ridge with glabella (peak about 1)."""
+    a = np.abs(p)
+    ridge = _gauss(a, q + 0.06 * (a - 28.0) ** 2 / 8.0, 28.0, _BROW_Q, 16.0, 5.5)
+    return ridge + 1.2 * _gauss(p, q, 0.0, _BROW_Q + 1.0, 9.0, 6.0)
+
+
+@functools.lru_cache(maxsize=1)
+def _basis():
+    """Identity-independent feature shapes on the template (cached, read-only).
+
+    Returns
+    -------
+    dict of str to ndarray, shape (n,)
+        ``static`` (fixed displacement, mm), ``brow`` (unit brow ridge) and
+        ``ball`` (unit eyeball bulge).
+    """
+    p, q = _canonical()
+    out = {"static": _eye_opening(p, q) + _static_upper(p, q) + _static_lower(p, q),
+           "brow": _brow_shape(p, q),
+           "ball": _pair(p, q, 31.5, _EYE_Q + 0.5, 10.0, 6.5)}
+    for v in out.values():
+        v.setflags(write=False)
+    return out
+
+
+# --- features whose shape depends on the identity ---------------------------
+def _nose(p, q, prm):
+    """Nose height field (mm): dorsum, tip lobe, columella, alae, alar creases.
+
+    Tip projection and bridge height set the midline profile; a larger nose
+    is also wider (widths grow with the square root of the projection).
+    """
+    proj = prm["nose_projection"]
+    bridge = prm["nose_bridge"]
+    grow = np.sqrt(proj / PARAMETERS["nose_projection"][0])
+    t = np.minimum(np.maximum((_NASION_Q - q) / _NASION_Q, 0.0), 1.0)
+    rise = bridge + (proj - 3.0 - bridge) * (1.0 - (1.0 - t) ** 1.7)
+    height = rise * _sigmoid(_NASION_Q + 5.0 - q, 3.0) * _sigmoid(q + 5.0, 1.8)
+    width = grow * (5.0 + 3.0 * np.minimum(np.maximum(1.0 - q / _NASION_Q, 0.0), 1.2))
+    dorsum = height * _bell(p / width)
+    lobe = 3.0 * grow * _gauss(p, q, 0.0, 0.5, 6.5 * grow, 4.5)
+    columella = 0.3 * proj * _gauss(p, q, 0.0, -8.0, 3.5, 3.5)
+    ala_p = 11.5
+    alae = 7.0 * grow * _pair(p, q, ala_p, -6.5, 4.8 * grow, 4.2)
+    ring = np.hypot(np.abs(p) - ala_p, (q + 6.5) * 1.1)
+    crease = -1.8 * _bell((ring - 6.2 * grow) / 1.3) \
+        * _sigmoid(np.abs(p) - ala_p - 1.0, 1.5)
+    return dorsum + lobe + columella + alae + crease
+
+
+def _sockets(p, q, prm):
+    """Eye sockets (mm); deeper sockets are also wider and reach higher."""
+    depth = prm["eye_depth"]
+    k = depth / PARAMETERS["eye_depth"][0]
+    return -depth * _pair(p, q, 31.5, _EYE_Q + 1.5 + 1.5 * (k - 1.0),
+                          14.0 + 4.0 * k, 10.0 * k ** 0.5)
+
+
+def _cheekbones(p, q, prm):
+    """Cheekbones (mm), elongated up and outwards; prominent ones sit higher."""
+    cheek = prm["cheekbones"]
+    k = cheek / PARAMETERS["cheekbones"][0]
+    a = np.abs(p)
+    cq = 8.0 + 3.0 * (k - 1.0)
+    u = (a - 46.0) * 0.85 + (q - cq) * 0.53
+    w = -(a - 46.0) * 0.53 + (q - cq) * 0.85
+    return cheek * _bell_sq((u / 15.0) ** 2 + (w / 9.0) ** 2)
 
 
 def _lips(p, q, prm):
-    """Upper and lower lip vermilion and the mouth line (mm)."""
+    """Upper and lower lip vermilion (mm); fuller lips are taller too."""
     full = prm["lip_fullness"]
     a = np.abs(p)
-    corner = 25.0
-    c = np.clip(a / corner, 0.0, 1.0)
+    c = np.minimum(a / _MOUTH_HALF, 1.0)
     stomion = _MOUTH_Q - 1.2 * c ** 2                      # corners slightly lower
-    h_up = 7.5 * full ** 0.6 * np.sqrt(np.clip(1.0 - c ** 2, 0.0, None)) \
-        - 1.0 * np.exp(-0.5 * (a / 2.5) ** 2) + 0.6 * np.exp(-0.5 * ((a - 6.0) / 3.0) ** 2)
-    h_lo = 9.5 * full ** 0.6 * np.sqrt(np.clip(1.0 - c ** 1.8, 0.0, None))
-    lateral = _sigmoid(corner - 2.0 - a, 2.0)
-    recede = 1.0 - 0.5 * c ** 2                             # lips follow the dental arch
-    upper = 3.6 * full * lateral * recede * (
-        0.5 * _smooth_box(q, stomion, stomion + h_up, 1.1, 1.0)
-        + 0.6 * np.exp(-0.5 * ((q - stomion - 0.45 * h_up) / (0.35 * h_up + 0.5)) ** 2))
-    lower = 4.2 * full * lateral * recede * (
-        0.4 * _smooth_box(q, stomion - h_lo, stomion, 1.4, 1.1)
-        + 0.7 * np.exp(-0.5 * ((q - stomion + 0.5 * h_lo) / (0.35 * h_lo + 0.5)) ** 2))
-    mouth_line = -1.8 * _sigmoid(corner + 1.0 - a, 1.2) \
-        * np.exp(-0.5 * ((q - stomion) / 0.9) ** 2)
-    corners = -1.0 * _pair(p, q, corner + 0.5, _MOUTH_Q - 1.2, 2.5, 2.5)
-    return upper + lower + mouth_line + corners
+    h_up = 7.5 * full ** 0.6 * np.sqrt(np.maximum(1.0 - c * c, 0.0)) \
+        - 1.0 * _bell(a / 2.5) + 0.6 * _bell((a - 6.0) / 3.0)
+    h_lo = 9.5 * full ** 0.6 * np.sqrt(np.maximum(1.0 - c ** 1.8, 0.0))
+    weight = full * _sigmoid(_MOUTH_HALF - 2.0 - a, 2.0) * (1.0 - 0.5 * c ** 2)
+    upper = 4.2 * (0.5 * _smooth_box(q, stomion, stomion + h_up, 1.1, 1.0)
+                   + 0.6 * _bell((q - stomion - 0.45 * h_up) / (0.35 * h_up + 0.5)))
+    lower = 3.4 * (0.4 * _smooth_box(q, stomion - h_lo, stomion, 1.4, 1.1)
+                   + 0.7 * _bell((q - stomion + 0.5 * h_lo) / (0.35 * h_lo + 0.5)))
+    return weight * (upper + lower)
 
 
-def _lower_face(p, q, prm):
-    """Muzzle, philtrum, lips, nasolabial folds, chin and jaw line (mm)."""
-    a = np.abs(p)
-    muzzle = 7.5 * _gauss(p, q, 0.0, -36.0, 25.0, 19.0)
-    philtrum = 0.8 * _pair(p, q, 5.5, -21.0, 1.8, 5.5) - 0.4 * _gauss(p, q, 0.0, -22.0, 2.2, 5.0)
-    fold, t = _segment_distance(a, q, (18.5, -8.0), (33.0, -46.0))
-    nasolabial = -1.3 * np.exp(-0.5 * (fold / 2.3) ** 2) * np.sin(np.pi * (0.1 + 0.9 * t))
-    fat_pad = 2.2 * _pair(p, q, 33.0, -17.0, 9.0, 13.0)
-    sulcus = -1.8 * _gauss(p, q, 0.0, -54.0, 12.0, 3.5)
-    chin = prm["chin_prominence"] * _gauss(p, q, 0.0, _CHIN_Q, 12.5, 9.0)
-    mandible = 6.0 * _gauss(p, q, 0.0, -72.0, 26.0, 13.0)
-    jaw_d, jaw_t = _segment_distance(a, q, (18.0, -86.0), (62.0, -58.0))
-    jaw = 1.5 * np.exp(-0.5 * (jaw_d / 5.0) ** 2) * np.sin(np.pi * (0.15 + 0.85 * jaw_t))
-    return (muzzle + philtrum + _lips(p, q, prm) + nasolabial + fat_pad + sulcus
-            + chin + mandible + jaw)
+def _chin(p, q, prm):
+    """Chin (mm) with the mentolabial sulcus above it; a prominent chin is broader."""
+    chin = prm["chin_prominence"]
+    k = max(chin / PARAMETERS["chin_prominence"][0], 0.1)
+    sulcus = -(1.2 + 0.1 * chin) * _gauss(p, q, 0.0, -54.0, 12.0, 3.5)
+    return chin * _gauss(p, q, 0.0, _CHIN_Q - 1.5 * (k - 1.0), 12.5 * k ** 0.25, 9.0) + sulcus
 
 
 def _displacement(p, q, prm):
     """Total feature displacement along the base normal (mm), shape (n,)."""
-    return (_nose(p, q, prm) + _eyes(p, q, prm) + _upper_face(p, q, prm)
-            + _lower_face(p, q, prm))
+    basis = _basis()
+    return (basis["static"] + prm["brow_ridge"] * basis["brow"]
+            + 0.45 * prm["eye_depth"] * basis["ball"]
+            + _nose(p, q, prm) + _sockets(p, q, prm) + _cheekbones(p, q, prm)
+            + _lips(p, q, prm) + _chin(p, q, prm))
+
+
+@functools.lru_cache(maxsize=8)
+def _midline_vertex(q0):
+    """Index of the template vertex on the midline nearest to height ``q0``."""
+    p, q = _canonical()
+    mid = np.flatnonzero(np.abs(p) < 1e-6)
+    return int(mid[np.argmin(np.abs(q[mid] - q0))])
 
 
 def _bend(vertices, q, pivot_q, weight, angle_deg):
@@ -593,8 +667,7 @@ def _bend(vertices, q, pivot_q, weight, angle_deg):
     """
     if angle_deg == 0.0:
         return vertices
-    p, _ = _canonical()
-    pivot = vertices[np.argmin(p ** 2 + (q - pivot_q) ** 2)]
+    pivot = vertices[_midline_vertex(pivot_q)]
     phi = np.radians(angle_deg) * weight
     c, s = np.cos(phi), np.sin(phi)
     dy, dz = vertices[:, 1] - pivot[1], vertices[:, 2] - pivot[2]
@@ -624,9 +697,9 @@ def face(identity: dict | None = None):
     p, q = _canonical()
     base, normal = _base_with_normals(p, q, prm)
     vertices = base + _displacement(p, q, prm)[:, None] * normal
-    vertices = _bend(vertices, q, _BROW_Q, _sigmoid(q - _BROW_Q, 7.0),
+    vertices = _bend(vertices, q, _BROW_Q, _sigmoid(q - _BROW_Q - 4.0, 9.0),
                      PARAMETERS["forehead_slope"][0] - prm["forehead_slope"])
-    vertices = _bend(vertices, q, _SUBNASALE_Q, _sigmoid(_SUBNASALE_Q - 6.0 - q, 6.0),
+    vertices = _bend(vertices, q, _SUBNASALE_Q, _sigmoid(_SUBNASALE_Q - 10.0 - q, 9.0),
                      -prm["lower_face_angle"])
     vertices[:, 2] += _Z_SHIFT
     return vertices, _template_cached()[1].copy()
@@ -634,15 +707,17 @@ def face(identity: dict | None = None):
 
 @functools.lru_cache(maxsize=1)
 def _landmarks_cached():
+    """Nearest template vertex to each landmark's canonical ``(p, q)``.
+
+    Midline landmarks are taken among the vertices exactly on the midline.
+    """
     p, q = _canonical()
+    midline = np.flatnonzero(np.abs(p) < 1e-6)
     out = {}
     for name in LANDMARK_NAMES:
         cp, cq = _LANDMARK_PQ[name]
-        out[name] = int(np.argmin((p - cp) ** 2 + (q - cq) ** 2))
-    verts, _ = face(None)
-    central = (np.abs(p) < 20.0) & (np.abs(q) < 20.0)
-    idx = np.flatnonzero(central)
-    out["nose_tip"] = int(idx[np.argmax(verts[idx, 2])])
+        pool = midline if cp == 0.0 else np.arange(len(p))
+        out[name] = int(pool[np.argmin((p[pool] - cp) ** 2 + (q[pool] - cq) ** 2)])
     return out
 
 
@@ -651,13 +726,22 @@ def landmark_indices() -> dict:
 
     Chosen once on the template at the anatomical positions of the default
     face; the warp keeps them on the same anatomical points for every
-    identity. ``nose_tip`` is the most forward vertex of the default face.
+    identity. ``nose_tip`` is the template's centre vertex, the most forward
+    vertex of the default face.
 
     Returns
     -------
     dict of str to int
     """
     return dict(_landmarks_cached())
+
+
+def _generator(seed, what):
+    """``np.random.default_rng(seed)``, with a one-line error for a bad seed."""
+    try:
+        return np.random.default_rng(seed)
+    except (TypeError, ValueError) as exc:
+        raise ShapespaceError(f"{what}: bad seed {seed!r} ({exc})") from None
 
 
 def training_set(n: int, seed: int = 0):
@@ -682,7 +766,7 @@ def training_set(n: int, seed: int = 0):
 
     if isinstance(n, bool) or not isinstance(n, (int, np.integer)) or n < 2:
         raise ShapespaceError(f"synthetic training set: n must be an integer >= 2, got {n!r}")
-    rng = np.random.default_rng(seed)
+    rng = _generator(seed, "synthetic training set")
     shapes = np.stack([face(random_identity(rng))[0] for _ in range(int(n))])
     return TrainingSet(shapes=shapes, faces=_template_cached()[1].copy(),
                        landmarks=landmark_indices(), units="mm",
@@ -722,17 +806,7 @@ def sample_surface(vertices, faces, n_points, rng):
     return np.einsum("ij,ijk->ik", w, tri[fi]), fi.astype(np.int64)
 
 
-def _disc_points(rng, centre, radius, n, normal_z=True):
-    """``n`` uniform points on a disc of ``radius`` mm facing +z at ``centre``."""
-    r = radius * np.sqrt(rng.random(n))
-    a = 2.0 * np.pi * rng.random(n)
-    pts = np.repeat(np.asarray(centre, dtype=np.float64)[None], n, axis=0)
-    pts[:, 0] += r * np.cos(a)
-    pts[:, 1] += r * np.sin(a)
-    return pts
-
-
-def _occlude(kind, points, lm, vertices, rng):
+def _occlude(kind, points, lm, vertices, faces, rng):
     """Apply an occlusion; returns (kept points, added occluder points)."""
     xy = points[:, :2]
     empty = np.zeros((0, 3))
@@ -747,7 +821,7 @@ def _occlude(kind, points, lm, vertices, rng):
     if kind == "glasses":
         return _glasses(points, lm, rng)
     if kind == "hair":
-        return _hair(points, lm, vertices, rng)
+        return _hair(points, lm, vertices, faces, rng)
     raise ShapespaceError(
         f"synthetic scan: occlusion must be one of None, 'eye', 'mouth', 'glasses', 'hair', "
         f"got {kind!r}")
@@ -777,18 +851,43 @@ def _glasses(points, lm, rng):
     return points[keep], np.vstack(frames)
 
 
-def _hair(points, lm, vertices, rng):
-    """Cut the top of the forehead, add a fringe-like blob in front of it."""
+def _hair(points, lm, vertices, faces, rng):
+    """Cut the top of the forehead, add a fringe of hair in front of it.
+
+    The fringe is a lumpy layer 3 to 15 mm in front of the forehead surface
+    above ``cut - 8`` mm (its thickness varies smoothly across the forehead).
+    """
     brow_y = 0.5 * (lm["right_eye_outer"][1] + lm["left_eye_outer"][1]) + 14.0
     cut = brow_y + 22.0
     keep = points[:, 1] < cut
-    top = vertices[vertices[:, 1] > cut - 10.0]
-    n = 2500
-    centre = np.array([0.0, 0.5 * (cut + vertices[:, 1].max()) + 3.0, top[:, 2].max() + 6.0])
-    u = rng.normal(size=(n, 3))
-    u /= np.linalg.norm(u, axis=1, keepdims=True)
-    radii = np.array([55.0, 22.0, 10.0]) * (0.85 + 0.15 * rng.random((n, 1)))
-    return points[keep], centre + u * radii
+    region = faces[(vertices[faces][:, :, 1] > cut - 8.0).all(1)]
+    fringe, fi = sample_surface(vertices, region, 2500, rng)
+    normal = np.cross(*(vertices[region[fi, k]] - vertices[region[fi, 0]] for k in (1, 2)))
+    normal /= np.linalg.norm(normal, axis=1, keepdims=True)
+    phase = rng.uniform(0.0, 2.0 * np.pi, 2)
+    lumps = 0.5 + 0.5 * np.sin(fringe[:, 0] / 9.0 + phase[0]) * np.cos(fringe[:, 1] / 7.0 + phase[1])
+    offset = 3.0 + 8.0 * lumps + 4.0 * rng.random(len(fringe))
+    return points[keep], fringe + offset[:, None] * normal
+
+
+def _check_scan_args(n_points, noise_mm, outliers, occlusion):
+    """Validate the scalar arguments of :func:`scan`; returns them converted."""
+    try:
+        n_points, noise_mm, outliers = int(n_points), float(noise_mm), float(outliers)
+    except (TypeError, ValueError):
+        raise ShapespaceError("synthetic scan: n_points, noise_mm and outliers must be "
+                              "numbers") from None
+    if n_points < 1:
+        raise ShapespaceError(f"synthetic scan: n_points must be >= 1, got {n_points}")
+    if not (np.isfinite(noise_mm) and noise_mm >= 0):
+        raise ShapespaceError(f"synthetic scan: noise_mm must be >= 0, got {noise_mm}")
+    if not (np.isfinite(outliers) and outliers >= 0):
+        raise ShapespaceError(f"synthetic scan: outliers must be a fraction >= 0, got {outliers}")
+    if occlusion not in OCCLUSIONS:
+        raise ShapespaceError(
+            f"synthetic scan: occlusion must be one of None, 'eye', 'mouth', 'glasses', "
+            f"'hair', got {occlusion!r}")
+    return n_points, noise_mm, outliers
 
 
 def _check_pose(pose):
@@ -825,8 +924,8 @@ def scan(identity=None, seed=0, n_points=20000, noise_mm=0.3, occlusion=None,
         ``'eye'``: no points within 24 mm (in x, y) of the subject's right
         eye centre; ``'mouth'``: none within 22 mm of the mouth centre;
         ``'glasses'``: none behind two lenses, frame points 14 mm in front of
-        the eyes; ``'hair'``: none above 36 mm over the eye corners, a fringe
-        blob in front of the forehead.
+        the eyes; ``'hair'``: none above 36 mm over the outer eye corners and
+        a fringe 3-15 mm in front of the forehead there.
     outliers : float
         Extra uniform random points in the bounding box enlarged by 20 mm,
         as a fraction of ``n_points``.
@@ -840,34 +939,26 @@ def scan(identity=None, seed=0, n_points=20000, noise_mm=0.3, occlusion=None,
         2 outlier); ``landmarks`` name -> (3,) position on the noise-free
         face; ``vertices`` (n, 3) ground-truth face; ``faces`` (F, 3).
     """
-    n_points = int(n_points)
-    if n_points < 1:
-        raise ShapespaceError(f"synthetic scan: n_points must be >= 1, got {n_points}")
-    noise_mm, outliers = float(noise_mm), float(outliers)
-    if not (np.isfinite(noise_mm) and noise_mm >= 0):
-        raise ShapespaceError(f"synthetic scan: noise_mm must be >= 0, got {noise_mm}")
-    if not (np.isfinite(outliers) and outliers >= 0):
-        raise ShapespaceError(f"synthetic scan: outliers must be a fraction >= 0, got {outliers}")
-    if occlusion not in OCCLUSIONS:
-        raise ShapespaceError(
-            f"synthetic scan: occlusion must be one of None, 'eye', 'mouth', 'glasses', "
-            f"'hair', got {occlusion!r}")
-    rng = np.random.default_rng(seed)
+    n_points, noise_mm, outliers = _check_scan_args(n_points, noise_mm, outliers, occlusion)
+    posed = None if pose is None else _check_pose(pose)
+    rng = _generator(seed, "synthetic scan")
     vertices, faces = face(identity)
     lm = {k: vertices[i].copy() for k, i in landmark_indices().items()}
     points, _ = sample_surface(vertices, faces, n_points, rng)
-    points = points + rng.normal(0.0, noise_mm, points.shape) if noise_mm > 0 else points
     added = np.zeros((0, 3))
     if occlusion is not None:
-        points, added = _occlude(occlusion, points, lm, vertices, rng)
+        points, added = _occlude(occlusion, points, lm, vertices, faces, rng)
+    if noise_mm > 0:
+        points = points + rng.normal(0.0, noise_mm, points.shape)
+        added = added + rng.normal(0.0, noise_mm, added.shape)
     n_out = int(round(outliers * n_points))
     lo, hi = vertices.min(0) - 20.0, vertices.max(0) + 20.0
     extra = lo + (hi - lo) * rng.random((n_out, 3))
     labels = np.concatenate([np.zeros(len(points), np.int8), np.ones(len(added), np.int8),
                              np.full(n_out, 2, np.int8)])
     points = np.vstack([points, added, extra])
-    if pose is not None:
-        s, rot, t = _check_pose(pose)
+    if posed is not None:
+        s, rot, t = posed
         points = s * points @ rot.T + t
         vertices = s * vertices @ rot.T + t
         lm = {k: s * rot @ v + t for k, v in lm.items()}

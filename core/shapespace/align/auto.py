@@ -14,7 +14,7 @@ from scipy.spatial import cKDTree
 
 from shapespace.align.icp import icp
 from shapespace.align.ransac import match_descriptors, ransac_similarity
-from shapespace.align.similarity import Similarity, _as_points, fit_similarity  # noqa: F401
+from shapespace.align.similarity import Similarity, _as_points, fit_similarity
 from shapespace.align.spin import (estimate_normals, farthest_point_sampling, spin_images,
                                    support_offset, voxel_downsample)
 from shapespace.errors import ShapespaceError

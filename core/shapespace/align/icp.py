@@ -4,7 +4,10 @@ Each iteration pairs every moved source point with its nearest target point,
 drops pairs farther than ``tau_mm`` (the truncation of the paper's Eq. 12),
 keeps the ``trim`` fraction of the closest remaining pairs (trimmed ICP,
 Chetverikov et al.), optionally drops pairs whose normals disagree or that
-are not mutual nearest neighbours, and re-estimates the similarity. Since
+are not mutual nearest neighbours, and re-estimates the similarity: by a
+linearised point-to-plane step (default; a few iterations suffice) or by the
+closed-form point-to-point fit (slow to converge, biased by the target's
+sampling). Since
 the source is matched to the target, extra target surface (hair, neck,
 shoulders) is ignored unless it lies within ``tau_mm`` of the source.
 """
@@ -15,6 +18,7 @@ from scipy.spatial import cKDTree
 
 from shapespace.align.similarity import (Similarity, _as_points, axis_angle_matrix, fit_similarity,
                                          rotation_angle_deg)
+from shapespace.align.spin import unoriented_normals
 from shapespace.errors import ShapespaceError
 
 
@@ -36,6 +40,20 @@ def _select_pairs(moved, dist, j, tau_mm, trim, moved_normals, target_normals, m
         cut = np.partition(dist[idx], n_keep - 1)[n_keep - 1]
         keep &= dist <= cut
     return keep
+
+
+class _LazyNormals:
+    """Target normals estimated by PCA only where nearest-neighbour pairs need them."""
+
+    def __init__(self, points, tree, k: int = 12):
+        self.points, self.tree, self.k = points, tree, k
+        self.cache = np.full(points.shape, np.nan)
+
+    def __getitem__(self, idx):
+        missing = np.unique(idx[np.isnan(self.cache[idx, 0])])
+        if len(missing):
+            self.cache[missing] = unoriented_normals(self.points, missing, self.k, self.tree)
+        return self.cache[idx]
 
 
 def _plane_step(x, y, n, scale: bool, damping: float = 1e-6) -> Similarity:
@@ -61,7 +79,7 @@ def _plane_step(x, y, n, scale: bool, damping: float = 1e-6) -> Similarity:
 
 
 def icp(source, target, init: Similarity | None = None, *, scale: bool = True, max_iter: int = 50,
-        trim: float = 0.9, tau_mm: float = 10.0, method: str = "auto", source_normals=None,
+        trim: float = 0.9, tau_mm: float = 10.0, method: str = "plane", source_normals=None,
         target_normals=None, max_normal_deg: float = 60.0, reciprocal: bool = False,
         tol_deg: float = 1e-2, tol_mm: float = 1e-2, target_tree: cKDTree | None = None,
         min_pairs: int = 10):
@@ -83,22 +101,23 @@ def icp(source, target, init: Similarity | None = None, *, scale: bool = True, m
         Fraction of the pairs within ``tau_mm`` that are kept (the closest).
     tau_mm : float
         Pairs farther apart than this are ignored, mm.
-    method : {"auto", "point", "plane"}
-        Point-to-point (closed-form similarity on the pairs) or
-        point-to-plane (linearised, needs ``target_normals``; converges in
-        far fewer iterations and is not biased by the target's sampling).
-        ``"auto"``: plane when ``target_normals`` is given, else point.
+    method : {"plane", "point"}
+        Point-to-plane (linearised Gauss-Newton steps; converges in far
+        fewer iterations and is not biased by the target's sampling; uses
+        ``target_normals`` or, when None, PCA normals of the 12 nearest
+        target points, estimated only where needed) or point-to-point
+        (closed-form similarity on the pairs). ``"auto"`` is ``"plane"``.
     source_normals, target_normals : array_like, shape (n, 3) and (m, 3), optional
-        Unit normals. With both, pairs whose normals differ by more than
-        ``max_normal_deg`` are dropped.
+        Consistently oriented unit normals. With both, pairs whose normals
+        differ by more than ``max_normal_deg`` are dropped.
     reciprocal : bool
         Keep only mutual nearest neighbours.
     tol_deg, tol_mm : float
         Stop when one iteration changes the rotation by less than ``tol_deg``
         degrees and moves every source point by less than ``tol_mm``
-        (bounded via the source's bounding radius), or when the RMS of the
-        kept pairs has not improved for 5 iterations (a limit cycle of
-        switching nearest neighbours).
+        (bounded via the source's bounding radius); or after 5 successive
+        steps below 3 times these (a limit cycle of switching nearest
+        neighbours).
     target_tree : cKDTree, optional
         Prebuilt tree of ``target``.
     min_pairs : int
@@ -127,17 +146,18 @@ def icp(source, target, init: Similarity | None = None, *, scale: bool = True, m
         raise ShapespaceError(f"tau_mm must be > 0, got {tau_mm}")
     if method not in ("auto", "point", "plane"):
         raise ShapespaceError(f"unknown ICP method {method!r}; use 'auto', 'point' or 'plane'")
-    if method == "auto":
-        method = "point" if target_normals is None else "plane"
-    if method == "plane" and target_normals is None:
-        raise ShapespaceError("point-to-plane ICP needs target_normals")
+    if len(dst) < 3:
+        raise ShapespaceError(f"ICP target has {len(dst)} points; need at least 3")
     sn = None if source_normals is None else np.asarray(source_normals, dtype=np.float64)
     tn = None if target_normals is None else np.asarray(target_normals, dtype=np.float64)
+    if tn is not None and tn.shape != dst.shape:
+        raise ShapespaceError(f"target_normals shape {tn.shape} does not match target shape {dst.shape}")
     tree = cKDTree(dst) if target_tree is None else target_tree
+    plane_normals = tn if tn is not None else _LazyNormals(dst, tree)
     cur = Similarity.identity() if init is None else init
     radius = float(np.linalg.norm(src - src.mean(axis=0), axis=1).max())
     stop = "max_iter"
-    history = []
+    small = 0
     it = 0
     for it in range(1, max_iter + 1):
         moved = cur.apply(src)
@@ -153,16 +173,16 @@ def icp(source, target, init: Similarity | None = None, *, scale: bool = True, m
         if method == "point":
             new = fit_similarity(src[keep], dst[j[keep]], scale=scale)
         else:
-            new = _plane_step(moved[keep], dst[j[keep]], tn[j[keep]], scale).compose(cur)
+            new = _plane_step(moved[keep], dst[j[keep]], plane_normals[j[keep]], scale).compose(cur)
         d_rot = rotation_angle_deg(cur.rotation, new.rotation)
         d_pos = np.linalg.norm(new.apply(src.mean(axis=0)) - cur.apply(src.mean(axis=0)))
         d_pos += abs(new.scale - cur.scale) * radius + np.radians(d_rot) * radius * cur.scale
         cur = new
-        history.append(float(np.sqrt(np.mean(np.sum((moved[keep] - dst[j[keep]]) ** 2, axis=1)))))
         if d_rot < tol_deg and d_pos < tol_mm:
             stop = "tolerance"
             break
-        if len(history) > 5 and min(history[-5:]) >= (1.0 - 1e-6) * min(history[:-5]):
+        small = small + 1 if (d_rot < 3 * tol_deg and d_pos < 3 * tol_mm) else 0
+        if small >= 5:
             stop = "stalled"
             break
     moved = cur.apply(src)

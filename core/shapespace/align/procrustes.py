@@ -22,8 +22,9 @@ class ProcrustesResult:
     aligned : ndarray, shape (T, n, 3)
         Shapes after alignment: ``aligned[i] = scales[i] * shapes[i] @ rotations[i].T + translations[i]``.
     mean : ndarray, shape (n, 3)
-        Mean of the aligned shapes (centred at the origin; with scale
-        alignment, of the same centroid size as the first input shape).
+        Mean of the aligned shapes, its centroid at the average centroid of
+        the input shapes, oriented like the first shape and (with scale
+        alignment) of the same centroid size as the first shape.
     rotations : ndarray, shape (T, 3, 3)
     translations : ndarray, shape (T, 3)
     scales : ndarray, shape (T,)
@@ -120,7 +121,10 @@ def generalized_procrustes(shapes, scale: bool = True, tol: float = 1e-9,
     rotated = np.einsum("tnj,tij->tni", xc, rotations)
     if scale:
         scales = np.einsum("tni,ni->t", rotated, mean) / sizes ** 2
-    aligned = rotated * scales[:, None, None]
-    translations = -scales[:, None] * np.einsum("tij,tj->ti", rotations, centroids)
+    # place the aligned set where the input set was on average, so that the
+    # model frame is the training data's frame (not only its orientation)
+    offset = centroids.mean(axis=0)
+    aligned = rotated * scales[:, None, None] + offset
+    translations = offset - scales[:, None] * np.einsum("tij,tj->ti", rotations, centroids)
     return ProcrustesResult(aligned, aligned.mean(axis=0), rotations, translations,
                             scales, n_iter, converged)

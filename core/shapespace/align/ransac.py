@@ -15,7 +15,8 @@ from dataclasses import dataclass
 import numpy as np
 from scipy.spatial import cKDTree
 
-from shapespace.align.similarity import Similarity, fit_similarity_batch, rotation_angle_deg
+from shapespace.align.similarity import (Similarity, fit_similarity, fit_similarity_batch,
+                                         rotation_angle_deg)
 from shapespace.errors import ShapespaceError
 
 
@@ -211,7 +212,8 @@ def ransac_similarity(src, dst, rng, *, src_normals=None, dst_normals=None, weig
     -------
     list of Hypothesis
         Up to ``top_k`` hypotheses, best first (by surface score when
-        ``verify_points`` is given, else by correspondence inliers).
+        ``verify_points`` is given, else by correspondence inliers), each
+        refitted by least squares on its correspondence inliers.
     dict
         Counts: ``samples``, ``plausible``, ``fitted``.
 
@@ -258,7 +260,7 @@ def ransac_similarity(src, dst, rng, *, src_normals=None, dst_normals=None, weig
     centre = src.mean(axis=0)
     chosen: list[Hypothesis] = []
     for h in order:  # loop over a few hundred hypotheses, stops after top_k
-        cand = Similarity(s[h], rot[h], t[h])
+        cand = _refit_on_inliers(Similarity(s[h], rot[h], t[h]), src, dst, inlier_mm, scale_range)
         c = cand.apply(centre)
         if any(rotation_angle_deg(cand.rotation, o.transform.rotation) < distinct_deg
                and np.linalg.norm(c - o.transform.apply(centre)) < distinct_mm for o in chosen):
@@ -267,3 +269,15 @@ def ransac_similarity(src, dst, rng, *, src_normals=None, dst_normals=None, weig
         if len(chosen) >= top_k:
             break
     return chosen, info
+
+
+def _refit_on_inliers(transform, src, dst, inlier_mm, scale_range):
+    """Least-squares refit of a sample's similarity on all its inlier pairs (if sound)."""
+    inl = np.linalg.norm(transform.apply(src) - dst, axis=1) <= inlier_mm
+    if np.count_nonzero(inl) < 4:
+        return transform
+    try:
+        refit = fit_similarity(src[inl], dst[inl])
+    except ShapespaceError:
+        return transform
+    return refit if scale_range[0] <= refit.scale <= scale_range[1] else transform

@@ -109,10 +109,7 @@ def estimate_normals(points, k: int = 16, orient: str = "propagate", viewpoint=N
         raise ShapespaceError(f"need more than k={k} points to estimate normals, got {len(pts)}")
     tree = cKDTree(pts)
     _, nbr = tree.query(pts, k=k, workers=-1)
-    local = pts[nbr] - pts[nbr].mean(axis=1, keepdims=True)
-    cov = np.einsum("nki,nkj->nij", local, local)
-    _, vecs = np.linalg.eigh(cov)
-    normals = vecs[:, :, 0]
+    normals = _pca_normals(pts, nbr)
     outward = pts - pts.mean(axis=0)
     if orient == "centroid":
         flip = np.einsum("ij,ij->i", normals, outward) < 0
@@ -126,6 +123,39 @@ def estimate_normals(points, k: int = 16, orient: str = "propagate", viewpoint=N
         raise ShapespaceError(f"unknown normal orientation {orient!r}; use 'propagate', 'centroid' or 'viewpoint'")
     normals[flip] *= -1.0
     return normals
+
+
+def _pca_normals(pts, nbr) -> np.ndarray:
+    """Unoriented unit normals (p, 3): least-variance direction of each neighbour set nbr (p, k)."""
+    local = pts[nbr] - pts[nbr].mean(axis=1, keepdims=True)
+    cov = np.einsum("nki,nkj->nij", local, local)
+    return np.linalg.eigh(cov)[1][:, :, 0]
+
+
+def unoriented_normals(points, idx, k: int = 12, tree=None) -> np.ndarray:
+    """PCA normals of selected points, sign arbitrary (enough for point-to-plane distances).
+
+    Parameters
+    ----------
+    points : ndarray, shape (n, 3)
+        Point cloud, mm.
+    idx : array_like of int, shape (p,)
+        Points whose normals are wanted.
+    k : int
+        Neighbourhood size (clipped to n).
+    tree : cKDTree, optional
+        Prebuilt tree of ``points``.
+
+    Returns
+    -------
+    ndarray, shape (p, 3)
+    """
+    pts = np.asarray(points, dtype=np.float64)
+    idx = np.asarray(idx, dtype=np.int64).reshape(-1)
+    tree = cKDTree(pts) if tree is None else tree
+    k = int(min(k, len(pts)))
+    _, nbr = tree.query(pts[idx], k=k, workers=-1)
+    return _pca_normals(pts, nbr.reshape(len(idx), k))
 
 
 def _propagated_flips(normals, nbr, outward) -> np.ndarray:

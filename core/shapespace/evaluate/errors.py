@@ -36,6 +36,10 @@ __all__ = [
 
 # pairs (point, triangle) evaluated per block: bounds temporary memory
 _PAIR_BLOCK = 1 << 20
+# pairs per vectorised distance evaluation: temporaries stay in cache
+_CACHE_BLOCK = 8192
+# samples cover at most this multiple of the median triangle radius
+_COVER_FACTOR = 1.0
 # a triangle whose smallest height is below this fraction of its longest
 # edge is treated as the union of its edges (error <= that height)
 _DEGENERATE_HEIGHT = 1e-8
@@ -191,32 +195,39 @@ def landmark_distance(fitted_landmarks, scan_landmarks) -> np.ndarray:
 # ----------------------------------------------------------------------------
 # exact point-to-triangle distance, vectorised over pairs
 # ----------------------------------------------------------------------------
-def _segment_sq(ap: np.ndarray, ab: np.ndarray, inv_len2: np.ndarray) -> np.ndarray:
-    """Squared distance of points to segments [a, a + ab].
+def _dot(u, v) -> np.ndarray:
+    """Row-wise dot product of coordinate triples ``(x, y, z)`` of 1-D arrays."""
+    return u[0] * v[0] + u[1] * v[1] + u[2] * v[2]
+
+
+def _segment_sq(ap, ab, inv_len2: np.ndarray) -> np.ndarray:
+    """Squared distance of points to segments ``[a, a + ab]``.
 
     Parameters
     ----------
-    ap : ndarray (q, 3)
-        Point minus segment start.
-    ab : ndarray (q, 3)
-        Segment vector.
+    ap : tuple of 3 ndarray (q,)
+        Point minus segment start, by coordinate.
+    ab : tuple of 3 ndarray (q,)
+        Segment vector, by coordinate.
     inv_len2 : ndarray (q,)
         ``1 / |ab|^2``, 0 for a zero-length segment (a point).
     """
-    t = np.clip(np.einsum("ij,ij->i", ap, ab) * inv_len2, 0.0, 1.0)
-    r = ap - t[:, None] * ab
-    return np.einsum("ij,ij->i", r, r)
+    t = _dot(ap, ab) * inv_len2
+    np.clip(t, 0.0, 1.0, out=t)
+    rx, ry, rz = (ap[i] - t * ab[i] for i in range(3))
+    return rx * rx + ry * ry + rz * rz
 
 
 class _Triangles:
     """Per-triangle data for exact distance queries, packed in one array.
 
-    Row ``t`` of :attr:`data` (F, 28) holds corner ``a``; edges
-    ``e0 = b - a``, ``e1 = c - b``, ``e2 = a - c``; their reciprocal squared
-    lengths (0 for zero-length edges); the unit normal (zero for degenerate
-    triangles); the inward in-plane edge normals ``normal x e_i``; and 1.0
-    where the triangle has a usable plane. One gather per query pair then
-    fetches everything.
+    Column ``t`` of :attr:`data` (28, F) holds corner ``a`` (rows 0-2);
+    edges ``e0 = b - a``, ``e1 = c - b``, ``e2 = a - c`` (3-11); their
+    reciprocal squared lengths, 0 for zero-length edges (12-14); the unit
+    normal, zero for degenerate triangles (15-17); the inward in-plane edge
+    normals ``normal x e_i`` (18-26); and 1.0 where the triangle has a usable
+    plane (27). One gather per query pair fetches everything, and every
+    quantity is a contiguous 1-D array.
     """
 
     def __init__(self, corners: np.ndarray):
@@ -232,7 +243,7 @@ class _Triangles:
         unit[flat] = normal[flat] / nlen[flat, None]
         self.data = np.ascontiguousarray(np.concatenate(
             [a, e0, e1, e2, inv, unit, np.cross(unit, e0), np.cross(unit, e1),
-             np.cross(unit, e2), flat[:, None].astype(np.float64)], axis=1))
+             np.cross(unit, e2), flat[:, None].astype(np.float64)], axis=1).T)
 
     def distance(self, p: np.ndarray, tri: np.ndarray) -> np.ndarray:
         """Exact distance of points ``p`` (q, 3) to triangles ``tri`` (q,), mm.
@@ -243,94 +254,141 @@ class _Triangles:
         which stays accurate for thin triangles; degenerate triangles (no
         usable plane) are the union of their edges.
         """
-        g = self.data[tri]
-        e0, e1, e2 = g[:, 3:6], g[:, 6:9], g[:, 9:12]
-        ap = p - g[:, 0:3]
-        bp = ap - e0
-        cp = bp - e1
-        d2 = np.minimum(_segment_sq(ap, e0, g[:, 12]), _segment_sq(bp, e1, g[:, 13]))
-        d2 = np.minimum(d2, _segment_sq(cp, e2, g[:, 14]))
-        inside = ((g[:, 27] > 0)
-                  & (np.einsum("ij,ij->i", ap, g[:, 18:21]) >= 0)
-                  & (np.einsum("ij,ij->i", bp, g[:, 21:24]) >= 0)
-                  & (np.einsum("ij,ij->i", cp, g[:, 24:27]) >= 0))
-        plane = np.einsum("ij,ij->i", ap[inside], g[inside, 15:18])
-        d2[inside] = np.minimum(d2[inside], plane * plane)
-        return np.sqrt(d2)
+        g = self.data[:, tri]
+        e0, e1, e2 = g[3:6], g[6:9], g[9:12]
+        ap = tuple(p[:, i] - g[i] for i in range(3))
+        bp = tuple(ap[i] - e0[i] for i in range(3))
+        cp = tuple(bp[i] - e1[i] for i in range(3))
+        d2 = np.minimum(_segment_sq(ap, e0, g[12]), _segment_sq(bp, e1, g[13]))
+        np.minimum(d2, _segment_sq(cp, e2, g[14]), out=d2)
+        inside = ((g[27] > 0) & (_dot(ap, g[18:21]) >= 0)
+                  & (_dot(bp, g[21:24]) >= 0) & (_dot(cp, g[24:27]) >= 0))
+        plane = _dot(ap, g[15:18])
+        return np.sqrt(np.where(inside, np.minimum(d2, plane * plane), d2))
 
 
-def _subdivision_samples(corners: np.ndarray, m: np.ndarray):
-    """Centroids of the regular ``m``-fold subdivision of each triangle.
+def _enclosing_balls(corners: np.ndarray):
+    """Smallest enclosing ball of each triangle.
+
+    Its centre is the circumcentre of an acute triangle, else the midpoint
+    of the longest edge (this also covers degenerate triangles).
 
     Parameters
     ----------
     corners : ndarray (F, 3, 3)
         Triangle, corner, xyz.
+
+    Returns
+    -------
+    beta : ndarray (F, 3)
+        Barycentric weights of the centre (non-negative, summing to 1).
+    radius : ndarray (F,)
+        Largest distance from the centre to a corner, mm.
+    """
+    a, b, c = corners[:, 0], corners[:, 1], corners[:, 2]
+    # squared lengths of the sides opposite a, b, c
+    s2 = np.stack([((c - b) ** 2).sum(axis=1), ((a - c) ** 2).sum(axis=1),
+                   ((b - a) ** 2).sum(axis=1)], axis=1)
+    w = s2 * (s2.sum(axis=1, keepdims=True) - 2.0 * s2)
+    total = w.sum(axis=1, keepdims=True)
+    acute = (w > 0).all(axis=1) & (total[:, 0] > 0)
+    beta = np.full(w.shape, 1.0 / 3.0)
+    beta[acute] = w[acute] / total[acute]
+    mid = np.full(w.shape, 0.5)
+    mid[np.arange(len(w)), np.argmax(s2, axis=1)] = 0.0   # corner opposite the longest side
+    blunt = ~acute & (s2.max(axis=1) > 0)
+    beta[blunt] = mid[blunt]
+    centre = np.einsum("tk,tkx->tx", beta, corners)
+    radius = np.sqrt(((corners - centre[:, None]) ** 2).sum(axis=2)).max(axis=1)
+    return beta, radius
+
+
+def _subdivision_samples(corners, beta, radius, m):
+    """Cover points of the regular ``m``-fold subdivision of each triangle.
+
+    A triangle is split into ``m**2`` sub-triangles, all congruent to it
+    scaled by ``1 / m`` (half of them point-reflected); each gets the centre
+    of its smallest enclosing ball as sample.
+
+    Parameters
+    ----------
+    corners : ndarray (F, 3, 3)
+        Triangle, corner, xyz.
+    beta, radius : ndarray (F, 3), (F,)
+        Enclosing balls, from :func:`_enclosing_balls`.
     m : ndarray (F,) int >= 1
-        Subdivisions per edge; triangle ``t`` gets ``m[t]**2`` samples, the
-        centroids of congruent sub-triangles scaled by ``1 / m[t]``.
+        Subdivisions per edge.
 
     Returns
     -------
     samples : ndarray (S, 3)
     owner : ndarray (S,) int64
         Triangle index of each sample.
+    radius : ndarray (S,)
+        Largest distance from a sample to its sub-triangle's points, mm.
     """
-    samples, owners = [corners.mean(axis=1)[m == 1]], [np.flatnonzero(m == 1)]
-    for mm in np.unique(m[m > 1]):
+    samples, owners, radii = [], [], []
+    for mm in np.unique(m):
         tri = np.flatnonzero(m == mm)
         i, j = np.meshgrid(np.arange(mm), np.arange(mm), indexing="ij")
         up, down = (i + j <= mm - 1), (i + j <= mm - 2)
-        bu = np.concatenate([i[up] + 1 / 3, i[down] + 2 / 3]) / mm
-        bv = np.concatenate([j[up] + 1 / 3, j[down] + 2 / 3]) / mm
-        w = np.stack([1 - bu - bv, bu, bv], axis=1)          # (mm^2, 3)
-        pts = np.einsum("sk,tkx->tsx", w, corners[tri])      # (T, mm^2, 3)
+        bu, bv = beta[tri, 1][:, None], beta[tri, 2][:, None]   # (T, 1)
+        u = np.concatenate([i[up] + bu, i[down] + 1 - bu], axis=1) / mm
+        v = np.concatenate([j[up] + bv, j[down] + 1 - bv], axis=1) / mm
+        a = corners[tri, 0][:, None]
+        pts = (a + u[..., None] * (corners[tri, 1] - corners[tri, 0])[:, None]
+               + v[..., None] * (corners[tri, 2] - corners[tri, 0])[:, None])
         samples.append(pts.reshape(-1, 3))
-        owners.append(np.repeat(tri, len(w)))
-    return np.concatenate(samples), np.concatenate(owners).astype(np.int64)
+        owners.append(np.repeat(tri, u.shape[1]))
+        radii.append(np.repeat(radius[tri] / mm, u.shape[1]))
+    return (np.concatenate(samples), np.concatenate(owners).astype(np.int64),
+            np.concatenate(radii))
 
 
-def _cover_plan(radius: np.ndarray, max_per_edge: int = 16):
-    """Subdivisions so that each sample covers at most about the median radius.
+def _cover_plan(radius: np.ndarray, factor: float | None = None,
+                max_per_edge: int = 16) -> np.ndarray:
+    """Subdivisions per edge so that samples cover at most ``factor`` x median.
 
     Parameters
     ----------
     radius : ndarray (F,)
-        Largest distance from each triangle's centroid to its corners, mm.
+        Smallest enclosing radius of each triangle, mm.
+    factor : float, optional
+        Target cover radius relative to the median triangle radius (default
+        ``_COVER_FACTOR``).
     max_per_edge : int
         Cap on subdivisions per edge (bounds the sample count).
 
     Returns
     -------
-    m : ndarray (F,) int
-        Subdivisions per edge.
-    sample_radius : ndarray (F,)
-        ``radius / m``: every point of a sub-triangle is this close to its
-        sample, mm.
+    ndarray (F,) int
+        Subdivisions per edge (>= 1); triangle ``t`` gets ``m[t]**2`` samples,
+        each covering ``radius[t] / m[t]``.
     """
-    target = float(np.median(radius))
+    target = (factor or _COVER_FACTOR) * float(np.median(radius))
     if target <= 0.0:
         target = float(radius.max())
     if target <= 0.0:
-        return np.ones(len(radius), dtype=np.int64), radius.copy()
-    m = np.clip(np.ceil(radius / target), 1, max_per_edge).astype(np.int64)
-    return m, radius / m
+        return np.ones(len(radius), dtype=np.int64)
+    return np.clip(np.ceil(radius / target), 1, max_per_edge).astype(np.int64)
 
 
 class TriangleDistance:
     """Exact distance from query points to a triangle mesh, reusable.
 
-    Every triangle is covered by sample points (its centroid, or the
-    centroids of a regular subdivision for large triangles): every point of
-    triangle ``t`` lies within ``rho[t]`` of one of its samples, and
-    ``cover = max(rho)``. For a query point the triangles owning its ``k``
-    nearest samples are candidates; a candidate reached through a sample at
-    distance ``s`` is at least ``s - rho`` away, which prunes most exact
-    evaluations. Every triangle with no sample among the ``k`` is at least
-    ``D_k - cover`` away (``D_k`` the k-th sample distance); where that bound
-    is below the best distance found, the point is redone with four times
-    as many samples, up to all of them. The result therefore equals a search
-    over all triangles.
+    Every triangle is covered by sample points (the centre of its smallest
+    enclosing ball, or those of the sub-triangles of a regular subdivision
+    for triangles larger than the median): every point of the triangle lies
+    within ``rho`` of one of its samples (``cover`` the largest ``rho``). A triangle reached through a sample at distance ``s``
+    is therefore at least ``s - rho`` away.
+
+    For a query point the triangles of its ``k`` nearest samples are
+    candidates (pruned by that bound before the exact evaluation). A
+    triangle with no sample among them has all samples at least ``D_k`` (the
+    k-th sample distance) away, so it is at least ``D_k - cover`` away.
+    Where that bound is below the best distance ``d`` found, every triangle
+    with a sample within ``d + cover`` is checked in a second k-nearest
+    query. The result equals a search over all triangles.
 
     Parameters
     ----------
@@ -342,23 +400,23 @@ class TriangleDistance:
         Candidate samples per query point in the first round.
     """
 
-    def __init__(self, vertices, faces, k: int = 16):
+    def __init__(self, vertices, faces, k: int = 24):
         v = _points(vertices, "scan_points", allow_nan=False)
         f = _faces(faces, len(v))
         if len(f) == 0:
             raise ShapespaceError("scan_faces: no triangles")
         corners = v[f]
         self.triangles = _Triangles(corners)
-        radius = np.sqrt(((corners - corners.mean(axis=1)[:, None]) ** 2)
-                         .sum(axis=2)).max(axis=1)
-        m, rho = _cover_plan(radius)
-        samples, self.owner = _subdivision_samples(corners, m)
+        beta, radius = _enclosing_balls(corners)
+        samples, self.owner, rho = _subdivision_samples(
+            corners, beta, radius, _cover_plan(radius))
+        # rounding: every triangle point is within rho of a sample
+        self.sample_radius = rho * (1 + 1e-12)
         self.tree = cKDTree(samples)
-        self.sample_radius = rho[self.owner]
-        self.cover = float(rho.max())
+        self.cover = float(self.sample_radius.max())
         self.k = int(min(max(k, 1), self.tree.n))
-        # slack for rounding in the bounds, relative to the mesh size
         extent = float(np.ptp(v, axis=0).max())
+        # slack for rounding in the bounds, relative to the mesh size
         self._slack = 1e-9 * (extent + self.cover) + 1e-12
 
     def distance(self, points) -> np.ndarray:
@@ -376,46 +434,88 @@ class TriangleDistance:
         """
         p = _points(points, "points")
         out = np.full(len(p), np.nan)
-        todo = np.flatnonzero(np.isfinite(p).all(axis=1))
-        k = self.k
-        while todo.size:
-            best, sure = self._round(p[todo], k)
-            out[todo] = best
-            todo = todo[~sure]
-            k = min(4 * k, self.tree.n)
+        ok = np.flatnonzero(np.isfinite(p).all(axis=1))
+        if ok.size == 0:
+            return out
+        q = p[ok]
+        best, dk_last = self._nearest(q, self.k, None)
+        if self.k < self.tree.n:
+            unsure = np.flatnonzero(dk_last - self.cover - self._slack < best)
+            if unsure.size:
+                best[unsure] = self._second_round(q[unsure], best[unsure])
+        out[ok] = best
         return out
 
-    def _round(self, p: np.ndarray, k: int):
-        """Best distance over the ``k`` nearest samples, and whether it is final.
+    def _second_round(self, p: np.ndarray, best: np.ndarray) -> np.ndarray:
+        """Check every triangle with a sample within ``best + cover``.
+
+        Each point gets as many nearest samples as that ball holds (rounded
+        up to a power of two, so that points share k-d tree queries).
+        """
+        r = best + self.cover + self._slack
+        counts = self.tree.query_ball_point(p, r, return_length=True, workers=-1)
+        ks = np.minimum(2 ** np.ceil(np.log2(np.maximum(counts, 1))).astype(np.int64),
+                        self.tree.n)
+        out = best.copy()
+        for k in np.unique(ks):
+            idx = np.flatnonzero(ks == k)
+            out[idx] = self._nearest(p[idx], int(k), best[idx])[0]
+        return out
+
+    def _nearest(self, p: np.ndarray, k: int, best):
+        """Exact minimum over the triangles of the ``k`` nearest samples.
+
+        Parameters
+        ----------
+        p : ndarray (q, 3)
+        k : int
+        best : ndarray (q,) or None
+            Known upper bounds on the distances (prune with them).
 
         Returns
         -------
         best : ndarray (q,)
-        sure : ndarray (q,) bool
-            True where no triangle outside the candidates can be nearer.
+        dk_last : ndarray (q,)
+            Distance of each point's k-th nearest sample.
         """
-        best = np.empty(len(p))
-        sure = np.empty(len(p), dtype=bool)
+        out, last = np.empty(len(p)), np.empty(len(p))
         block = max(1, _PAIR_BLOCK // k)
         for s in range(0, len(p), block):
             q = p[s:s + block]
             dk, ik = self.tree.query(q, k=k, workers=-1)
             dk, ik = dk.reshape(len(q), k), ik.reshape(len(q), k)
-            best[s:s + block] = self._candidates(q, dk, ik)
-            sure[s:s + block] = ((k == self.tree.n)
-                                 | (dk[:, -1] - self.cover - self._slack >= best[s:s + block]))
-        return best, sure
+            known = None if best is None else best[s:s + block]
+            out[s:s + block] = self._candidates(q, dk, ik, known)
+            last[s:s + block] = dk[:, -1]
+        return out, last
 
-    def _candidates(self, q: np.ndarray, dk: np.ndarray, ik: np.ndarray) -> np.ndarray:
-        """Exact minimum over candidate triangles, pruned by sample bounds."""
+    def _candidates(self, q, dk, ik, best) -> np.ndarray:
+        """Exact minimum over candidate triangles, pruned by sample bounds.
+
+        A candidate is evaluated only if its bound ``s - rho`` beats the best
+        distance so far (``best``, or else that of the point's first few
+        candidates).
+        """
         tri = self.owner[ik]
-        best = self.triangles.distance(q, tri[:, 0])
-        lower = dk[:, 1:] - self.sample_radius[ik[:, 1:]] - self._slack
+        if best is None:
+            head = min(4, ik.shape[1])
+            rows = np.repeat(np.arange(len(q)), head)
+            best = self._pairs(q[rows], tri[:, :head].ravel()).reshape(len(q), head).min(axis=1)
+            dk, ik, tri = dk[:, head:], ik[:, head:], tri[:, head:]
+        best = best.copy()
+        lower = dk - self.sample_radius[ik] - self._slack
         row, col = np.nonzero(lower < best[:, None])
         if row.size:
-            d = self.triangles.distance(q[row], tri[row, col + 1])
-            np.minimum.at(best, row, d)
+            np.minimum.at(best, row, self._pairs(q[row], tri[row, col]))
         return best
+
+    def _pairs(self, p: np.ndarray, tri: np.ndarray) -> np.ndarray:
+        """Point-triangle distances in cache-sized blocks, (q,)."""
+        out = np.empty(len(p))
+        for s in range(0, len(p), _CACHE_BLOCK):
+            out[s:s + _CACHE_BLOCK] = self.triangles.distance(
+                p[s:s + _CACHE_BLOCK], tri[s:s + _CACHE_BLOCK])
+        return out
 
 
 def surface_distance(points, scan_points, scan_faces=None) -> np.ndarray:

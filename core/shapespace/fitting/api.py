@@ -65,12 +65,19 @@ def _scan_landmarks(landmarks, model, model_landmarks, scale_to_mm):
             f"{source}: cannot tell which model landmarks the {len(pts)} scan landmarks are: "
             f"name them in the file or give model_landmarks (default order: {','.join(DEFAULT_LANDMARKS)})")
     model.landmark_index(model_names)   # clear error for unknown names
+    if len(pts) < 3:
+        raise ShapespaceError(f"{source}: need at least 3 landmarks for an alignment, got {len(pts)}")
+    if not np.all(np.isfinite(pts)):
+        raise ShapespaceError(f"{source}: landmarks contain NaN or infinite values")
+    sv = np.linalg.svd(pts - pts.mean(axis=0), compute_uv=False)
+    if sv[0] == 0 or sv[1] < 1e-6 * sv[0]:
+        raise ShapespaceError(f"{source}: the scan landmarks are collinear or coincide (degenerate alignment)")
     return model_names, pts
 
 
 def fit(model, scan, landmarks=None, align: str = "landmarks", tau: float = 10.0, box: float = 1.0,
         max_level=None, samples: int = 50, model_landmarks=None, units=None, gaussian: float = 0.0,
-        refine: bool = True, max_evals: int = 1000, n_scan_samples: int = 80000, seed: int = 0,
+        refine: bool = False, rounds: int = 2, max_evals: int = 1000, n_scan_samples: int = 80000, seed: int = 0,
         progress=None) -> FitResult:
     """Fit a shape model to a scan (paper Sec. 4).
 
@@ -101,6 +108,10 @@ def fit(model, scan, landmarks=None, align: str = "landmarks", tau: float = 10.0
         Weight of an optional Gaussian prior (global model), 0 = off.
     refine : bool
         Refine a landmark alignment by robust ICP of the mean onto the scan.
+    rounds : int
+        Global model: rounds of the joint fit of shape and a pose correction
+        (a linearised similarity, re-linearised each round), followed by a
+        shape-only fit at the final pose. Not with ``align="none"``.
     max_evals : int
         Global model: energy evaluations allowed.
     n_scan_samples : int
@@ -158,31 +169,33 @@ def fit(model, scan, landmarks=None, align: str = "landmarks", tau: float = 10.0
         timings["refine"] = time.perf_counter() - t2
 
     # ---- energy minimisation in the model frame ------------------------------
-    inv = transform.inverse()
-    model_points = inv.apply(points)
-    model_normals = None if normals is None else inv.apply_vectors(normals)
-    if model_normals is not None:
-        model_normals /= np.linalg.norm(model_normals, axis=1, keepdims=True)
-    target = ScanTarget(model_points, model_normals)
-    energy = {"initial": target.energy(mean, tau, weights)}
+    stats = {"scan_points_used": int(len(points)), "nn_queries": 0}
+    energy = {}
     t3 = time.perf_counter()
-    stats = {"scan_points_used": int(len(points))}
-    if model.kind == "pca":
-        from .global_fit import fit_global
-        params, info = fit_global(model, target, tau=tau, box=box, gaussian=gaussian,
-                                  max_evals=max_evals, weights=weights)
-        stats.update(evaluations=info["evaluations"], iterations=info["iterations"])
-    else:
-        from .local_fit import fit_local
-        cb = None if progress is None else (lambda done, total: progress("fit", done, total))
-        params, info = fit_local(model, target, tau=tau, box=box, samples=int(samples),
-                                 max_level=max_level, weights=weights, progress=cb)
-        stats.update(batches=info["batches"], sampled_values=info["sampled_values"])
-        for lv, e in enumerate(info["energy_per_level"]):
-            energy[f"level{lv}"] = e
+    params, info = None, None
+    rounds = max(1, int(rounds)) if (align != "none" and model.kind == "pca") else 1
+    if model.kind == "pca" and align != "none":
+        # shape and a pose correction together, re-linearised each round
+        from .global_fit import fit_global_with_pose
+        for round_ in range(rounds):
+            target = _target_in_model_frame(transform, points, normals)
+            if round_ == 0:
+                energy["initial"] = target.energy(mean, tau, weights)
+            params, pose, pinfo = fit_global_with_pose(model, target, tau=tau, box=box,
+                                                       gaussian=gaussian, max_evals=max_evals,
+                                                       init=params, weights=weights)
+            transform = transform.compose(pose)
+            stats["evaluations"] = stats.get("evaluations", 0) + pinfo["evaluations"]
+            stats["nn_queries"] += int(target.n_queries)
+    target = _target_in_model_frame(transform, points, normals)
+    if "initial" not in energy:
+        energy["initial"] = target.energy(mean, tau, weights)
+    params, info = _optimise(model, target, params, tau, box, gaussian, max_evals, weights,
+                             samples, max_level, progress, stats, energy, rounds)
+    stats["nn_queries"] += int(target.n_queries)
+    stats["rounds"] = rounds
     timings["fit"] = time.perf_counter() - t3
     energy["final"] = info["energy"]
-    stats["nn_queries"] = int(target.n_queries)
 
     # ---- outputs ----------------------------------------------------------
     t4 = time.perf_counter()
@@ -210,6 +223,36 @@ def fit(model, scan, landmarks=None, align: str = "landmarks", tau: float = 10.0
     timings["outputs"] = time.perf_counter() - t4
     timings["total"] = time.perf_counter() - t0
     return result
+
+
+def _target_in_model_frame(transform, points, normals):
+    inv = transform.inverse()
+    model_points = inv.apply(points)
+    model_normals = None
+    if normals is not None:
+        model_normals = inv.apply_vectors(normals)
+        model_normals /= np.maximum(np.linalg.norm(model_normals, axis=1, keepdims=True), 1e-300)
+    return ScanTarget(model_points, model_normals)
+
+
+def _optimise(model, target, params, tau, box, gaussian, max_evals, weights, samples, max_level,
+              progress, stats, energy, round_):
+    if model.kind == "pca":
+        from .global_fit import fit_global
+        params, info = fit_global(model, target, tau=tau, box=box, gaussian=gaussian,
+                                  max_evals=max_evals, weights=weights, init=params)
+        stats["evaluations"] = stats.get("evaluations", 0) + info["evaluations"]
+        energy[f"round{round_}"] = info["energy"]
+        return params, info
+    from .local_fit import fit_local
+    cb = None if progress is None else (lambda done, total: progress("fit", done, total))
+    params, info = fit_local(model, target, tau=tau, box=box, samples=int(samples),
+                             max_level=max_level, weights=weights, progress=cb)
+    stats.update(batches=info["batches"], sampled_values=info["sampled_values"],
+                 seconds_per_level=info["seconds_per_level"])
+    for lv, e in enumerate(info["energy_per_level"]):
+        energy[f"level{lv}"] = e
+    return params, info
 
 
 def _fit_vertices(model):

@@ -34,7 +34,7 @@ from . import lifting
 from .base import ShapeModel
 from .geometry_image import GeometryImage
 
-__all__ = ["WaveletModel", "coefficient_pca"]
+__all__ = ["WaveletModel", "coefficient_pca", "principal_axes", "nearest_grid_nodes"]
 
 
 def coefficient_pca(coeffs) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -63,17 +63,39 @@ def coefficient_pca(coeffs) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     zero standard deviations along the unused directions.
     """
     s = np.asarray(coeffs, dtype=np.float64)
-    t = s.shape[0]
-    if s.ndim != 3 or s.shape[2] != 3 or t < 2:
+    if s.ndim != 3 or s.shape[2] != 3 or s.shape[0] < 2:
         raise ShapespaceError(f"coefficients must have shape (T, N, 3) with T >= 2, got {s.shape}")
     mean = s.mean(axis=0)
-    dev = s - mean
-    cov = np.einsum("tki,tkj->kij", dev, dev) / (t - 1)
+    dev = (s - mean).transpose(1, 2, 0)                  # (N, 3, T)
+    cov = dev @ dev.transpose(0, 2, 1) / (s.shape[0] - 1)
+    rotations, std = principal_axes(cov)
+    return mean, rotations, std
+
+
+def principal_axes(cov) -> tuple[np.ndarray, np.ndarray]:
+    """Principal directions and standard deviations of 3 x 3 covariances.
+
+    Parameters
+    ----------
+    cov : ndarray, shape (N, 3, 3)
+        Symmetric positive semi-definite covariances (mm^2).
+
+    Returns
+    -------
+    rotations : ndarray, shape (N, 3, 3)
+        Orthonormal, det +1, columns the eigenvectors by decreasing eigenvalue.
+    std : ndarray, shape (N, 3)
+        Square roots of the eigenvalues. Eigenvalues below ``1e-12`` times
+        the coefficient's largest one are rounding noise of ``eigh`` (its
+        error is about 1e-16 of the largest) and are set to 0, so
+        rank-deficient covariances give exact zeros.
+    """
     evals, evecs = np.linalg.eigh(cov)                   # ascending
     evals, evecs = evals[:, ::-1], evecs[:, :, ::-1]     # decreasing variance
-    sign = np.sign(np.linalg.det(evecs))
-    evecs[:, :, 2] *= np.where(sign == 0, 1.0, sign)[:, None]
-    return mean, np.ascontiguousarray(evecs), np.sqrt(np.clip(evals, 0.0, None))
+    evecs = np.ascontiguousarray(evecs)
+    evecs[:, :, 2] *= np.sign(np.linalg.det(evecs))[:, None]
+    evals = np.where(evals > 1e-12 * evals[:, :1], evals, 0.0)
+    return evecs, np.sqrt(evals)
 
 
 def nearest_grid_nodes(uv, base, levels) -> np.ndarray:

@@ -1,0 +1,176 @@
+"""``shapespace fit`` and ``shapespace bench fit``."""
+from __future__ import annotations
+
+import json
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+from ..errors import ShapespaceError
+
+
+class ProgressBar:
+    """A one-line progress bar on stderr, only when stderr is a terminal."""
+
+    def __init__(self, stream=None):
+        self.stream = stream or sys.stderr
+        self.enabled = hasattr(self.stream, "isatty") and self.stream.isatty()
+        self._last = -1
+
+    def __call__(self, stage, done, total):
+        if not self.enabled or total <= 0:
+            return
+        pct = int(100 * done / total)
+        if pct == self._last:
+            return
+        self._last = pct
+        bar = "#" * (pct // 4)
+        self.stream.write(f"\r{stage:<6} [{bar:<25}] {pct:3d}%")
+        if done >= total:
+            self.stream.write("\n")
+        self.stream.flush()
+
+
+def _out_path(path) -> Path:
+    out = Path(path)
+    parent = out.parent if str(out.parent) else Path(".")
+    if not parent.is_dir():
+        raise ShapespaceError(f"{out}: output folder {parent} does not exist")
+    return out
+
+
+def cmd_fit(args) -> int:
+    from ..io.modelfile import load_model
+    from .api import fit
+    out = _out_path(args.output)
+    report = _out_path(args.report) if args.report else None
+    template_out = _out_path(args.template_output) if args.template_output else None
+    model = load_model(args.model)
+    names = args.model_landmarks.split(",") if args.model_landmarks else None
+    if args.align == "landmarks" and not args.landmarks:
+        raise ShapespaceError("--align landmarks needs --landmarks FILE (or use --align auto)")
+    if args.max_level is not None and model.kind != "wavelet":
+        raise ShapespaceError("--max-level applies to wavelet models only")
+    result = fit(model, args.scan, landmarks=args.landmarks, align=args.align, tau=args.tau,
+                 box=args.box, max_level=args.max_level, samples=args.samples,
+                 model_landmarks=names, units=args.units, gaussian=args.gaussian,
+                 refine=args.refine, rounds=args.rounds, seed=args.seed, progress=ProgressBar())
+    # every output is checked before any is written; each write is atomic
+    result.save_ply(out, coords=args.coords)
+    if template_out is not None:
+        if result.template_vertices is None:
+            raise ShapespaceError("--template-output applies to wavelet models only")
+        result.save_ply(template_out, coords=args.coords, topology="template")
+    if report is not None:
+        result.save_report(report)
+    st = result.distance_stats()
+    inferred = " (inferred)" if result.scan["units_inferred"] else ""
+    print(f"fitted {model.kind} model to {args.scan} (units {result.scan['units']}{inferred}) "
+          f"in {result.timings['total']:.2f} s: surface distance median {st['median']:.3f} mm, "
+          f"mean {st['mean']:.3f} mm -> {out}")
+    return 0
+
+
+def cmd_bench_fit(args) -> int:
+    """Time the fit of both models on a synthetic or given scan; print ratios."""
+    from ..io.modelfile import load_model
+    from .api import fit
+    from .energy import ScanTarget
+    rows = []
+    for path in args.models:
+        model = load_model(path)
+        scan_pts, truth, lm = _bench_scan(model, args.points, args.seed, args.scan)
+        target = ScanTarget(scan_pts)
+        nn_times = []
+        for _ in range(5):
+            t = time.perf_counter()
+            target.nearest(model.mean_)
+            nn_times.append(time.perf_counter() - t)
+        nn = float(np.median(nn_times))
+        times, res = [], None
+        for _ in range(args.repeat):
+            t = time.perf_counter()
+            res = fit(model, scan_pts, landmarks=lm, align="landmarks" if lm else "none",
+                      max_level=args.max_level if model.kind == "wavelet" else None,
+                      samples=args.samples, seed=args.seed)
+            times.append(time.perf_counter() - t)
+        med = float(np.median(times))
+        row = {"model": str(path), "kind": model.kind, "vertices": model.n_vertices,
+               "params": model.n_params, "scan_points": int(len(scan_pts)), "fit_s": med,
+               "fit_s_runs": times, "fit_only_s": res.timings["fit"], "nn_pass_s": nn,
+               "ratio_to_nn_pass": med / nn, "nn_queries": res.stats["nn_queries"],
+               "surface_median_mm": res.distance_stats()["median"]}
+        if truth is not None:
+            row["v2v_mean_mm"] = float(np.linalg.norm(res.vertices - truth, axis=1).mean())
+        rows.append(row)
+        print(f"{model.kind:8s} n={model.n_vertices:6d} d={model.n_params:6d} scan={len(scan_pts)}: "
+              f"fit {med:.2f} s (median of {len(times)}), = {med / nn:.0f} x one NN pass "
+              f"({nn * 1000:.1f} ms), {res.stats['nn_queries']} NN queries, "
+              f"surface median {row['surface_median_mm']:.3f} mm"
+              + (f", v2v mean {row['v2v_mean_mm']:.3f} mm" if "v2v_mean_mm" in row else ""))
+    if args.json:
+        Path(args.json).write_text(json.dumps(rows, indent=2))
+    return 0
+
+
+def _bench_scan(model, n_points, seed, scan_path):
+    """A scan for benchmarking: a given file, or a noisy sample of the model."""
+    if scan_path:
+        from ..io.scans import read_scan
+        from .energy import scan_points_for_fit
+        pts, _ = scan_points_for_fit(read_scan(scan_path), n_points, rng=seed)
+        return pts, None, None
+    rng = np.random.default_rng(seed)
+    truth = model.sample(rng, sigma=0.8)
+    if hasattr(model, "template_mean_"):
+        verts, faces = model.to_template(truth), model.template_faces_
+        lm_src = {n: verts[i] for n, i in model.template_landmarks_.items()}
+    else:
+        verts, faces = truth, model.faces_
+        lm_src = {n: truth[i] for n, i in model.landmarks_.items()}
+    from ..io.scans import Scan
+    from .energy import scan_points_for_fit
+    pts, _ = scan_points_for_fit(Scan(verts, faces, "mm", 1.0, "<bench>", False), n_points, rng=seed)
+    pts = pts[:n_points] + rng.normal(scale=0.2, size=pts[:n_points].shape)
+    from .api import DEFAULT_LANDMARKS
+    lm = {n: lm_src[n] for n in DEFAULT_LANDMARKS if n in lm_src}
+    return pts, truth if not hasattr(model, "template_mean_") else None, (lm if len(lm) >= 3 else None)
+
+
+def add_commands(sub) -> None:
+    f = sub.add_parser("fit", help="fit a model to a scan")
+    f.add_argument("model", help="model file (.npz)")
+    f.add_argument("scan", help="scan: PLY, OBJ, OFF, STL, XYZ/TXT or VTK")
+    f.add_argument("-o", "--output", required=True, help="fitted mesh (.ply, with per-vertex distance)")
+    f.add_argument("--landmarks", help="scan landmarks: .txt (x y z per line), .csv, .json or MeshLab .pp")
+    f.add_argument("--model-landmarks", help="model landmark names matching the scan landmarks, e.g. "
+                   "right_eye_inner,left_eye_inner,nose_tip,mouth_right,mouth_left")
+    f.add_argument("--align", choices=("landmarks", "auto", "none"), default="landmarks")
+    f.add_argument("--tau", type=float, default=10.0, help="truncation distance, mm (default 10)")
+    f.add_argument("--box", type=float, default=1.0, help="hyper-box prior, multiples of sigma (default 1)")
+    f.add_argument("--max-level", type=int, help="wavelet: finest level fitted")
+    f.add_argument("--samples", type=int, default=50, help="wavelet: samples per coefficient (default 50)")
+    f.add_argument("--units", choices=("mm", "cm", "m"), help="scan units (default: inferred)")
+    f.add_argument("--gaussian", type=float, default=0.0, help="PCA: Gaussian prior weight (default 0)")
+    f.add_argument("--refine", action="store_true", help="ICP of the mean after landmark alignment")
+    f.add_argument("--rounds", type=int, default=2, help="PCA: rounds of the joint pose+shape fit (default 2)")
+    f.add_argument("--coords", choices=("scan", "model"), default="scan", help="output coordinates")
+    f.add_argument("--report", help="JSON report")
+    f.add_argument("--template-output", help="wavelet: the fit on the original template mesh (.ply)")
+    f.add_argument("--seed", type=int, default=0)
+    f.set_defaults(func=cmd_fit)
+
+    b = sub.add_parser("bench", help="benchmarks")
+    bsub = b.add_subparsers(dest="bench", required=True)
+    bf = bsub.add_parser("fit", help="time fits; ratios to one nearest-neighbour pass")
+    bf.add_argument("models", nargs="+", help="model files")
+    bf.add_argument("--scan", help="scan file (default: a noisy sample of each model)")
+    bf.add_argument("--points", type=int, default=35000, help="scan points (default 35000)")
+    bf.add_argument("--samples", type=int, default=50)
+    bf.add_argument("--max-level", type=int, default=5)
+    bf.add_argument("--repeat", type=int, default=3)
+    bf.add_argument("--seed", type=int, default=0)
+    bf.add_argument("--json", help="write the rows as JSON")
+    bf.set_defaults(func=cmd_bench_fit)
