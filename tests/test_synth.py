@@ -315,5 +315,7 @@ def test_render_png(tmp_path):
     assert [p.name for p in tmp_path.iterdir()] == ["face.png"]    # no temp left
     synth.render_png(v, f, tmp_path / "err.png", views=("front",), values=v[:, 2],
                      title="depth")
+    with pytest.raises(ShapespaceError, match="does not exist"):
+        synth.render_png(v, f, tmp_path / "nope" / "x.png")
     with pytest.raises(ShapespaceError, match="unknown view"):
         synth.render_png(v, f, tmp_path / "x.png", views=("top",))

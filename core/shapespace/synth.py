@@ -865,7 +865,8 @@ def _hair(points, lm, vertices, faces, rng):
     normal = np.cross(*(vertices[region[fi, k]] - vertices[region[fi, 0]] for k in (1, 2)))
     normal /= np.linalg.norm(normal, axis=1, keepdims=True)
     phase = rng.uniform(0.0, 2.0 * np.pi, 2)
-    lumps = 0.5 + 0.5 * np.sin(fringe[:, 0] / 9.0 + phase[0]) * np.cos(fringe[:, 1] / 7.0 + phase[1])
+    lumps = 0.5 + 0.5 * (np.sin(fringe[:, 0] / 9.0 + phase[0])
+                         * np.cos(fringe[:, 1] / 7.0 + phase[1]))
     offset = 3.0 + 8.0 * lumps + 4.0 * rng.random(len(fringe))
     return points[keep], fringe + offset[:, None] * normal
 
@@ -1106,6 +1107,8 @@ def render_png(vertices, faces, path, views=("front", "three_quarter"), values=N
         fig.suptitle(title, fontsize=10)
     path = os.fspath(path)
     folder = os.path.dirname(os.path.abspath(path))
+    if not os.path.isdir(folder):
+        raise ShapespaceError(f"render_png: folder {folder} does not exist")
     fd, tmp = tempfile.mkstemp(suffix=".png", prefix=".render-", dir=folder)
     os.close(fd)
     try:

@@ -67,7 +67,7 @@ def _prepare(points, normals, spacing_mm, name, k_normals):
 
 
 def auto_align(model_points, scan_points, model_normals=None, scan_normals=None, rng=None, *,
-               spacing_mm: float = 3.0, support_mm: float = 40.0, bin_mm: float = 5.0,
+               spacing_mm: float = 4.0, support_mm: float = 40.0, bin_mm: float = 5.0,
                n_model_basis: int = 300, scan_basis_mm: float = 6.0, max_scan_basis: int = 4000,
                matches_per_point: int = 3, scale_range=(0.7, 1.4), n_trials: int = 20000,
                n_candidates: int = 4, icp_tau_mm: float = 10.0, icp_trim: float = 0.9,

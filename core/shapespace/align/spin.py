@@ -191,7 +191,7 @@ def _propagated_flips(normals, nbr, outward) -> np.ndarray:
 
 def _ball_pairs(tree: cKDTree, centres, radius: float):
     """Flattened ball query: owner (e,) index into centres, nbr (e,) index into the tree."""
-    lists = tree.query_ball_point(centres, r=radius, workers=-1)
+    lists = tree.query_ball_point(centres, r=radius, workers=-1, return_sorted=False)
     lengths = np.fromiter((len(x) for x in lists), dtype=np.int64, count=len(centres))
     if lengths.sum() == 0:
         return np.zeros(0, dtype=np.int64), np.zeros(0, dtype=np.int64)

@@ -19,6 +19,7 @@ paper's occlusion conditions (a hole over an eye or the mouth, half a face).
 """
 from __future__ import annotations
 
+import itertools
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -387,8 +388,8 @@ class TriangleDistance:
     triangle with no sample among them has all samples at least ``D_k`` (the
     k-th sample distance) away, so it is at least ``D_k - cover`` away.
     Where that bound is below the best distance ``d`` found, every triangle
-    with a sample within ``d + cover`` is checked in a second k-nearest
-    query. The result equals a search over all triangles.
+    with a sample within ``d + cover`` is checked too (a ball query). The
+    result equals a search over all triangles.
 
     Parameters
     ----------
@@ -447,19 +448,26 @@ class TriangleDistance:
         return out
 
     def _second_round(self, p: np.ndarray, best: np.ndarray) -> np.ndarray:
-        """Check every triangle with a sample within ``best + cover``.
-
-        Each point gets as many nearest samples as that ball holds (rounded
-        up to a power of two, so that points share k-d tree queries).
-        """
+        """Check every triangle with a sample within ``best + cover``."""
         r = best + self.cover + self._slack
         counts = self.tree.query_ball_point(p, r, return_length=True, workers=-1)
-        ks = np.minimum(2 ** np.ceil(np.log2(np.maximum(counts, 1))).astype(np.int64),
-                        self.tree.n)
+        ends = np.cumsum(counts)
         out = best.copy()
-        for k in np.unique(ks):
-            idx = np.flatnonzero(ks == k)
-            out[idx] = self._nearest(p[idx], int(k), best[idx])[0]
+        s = 0
+        while s < len(p):
+            # a run of points whose balls together hold about one pair block
+            base = ends[s - 1] if s else 0
+            e = max(s + 1, int(np.searchsorted(ends, base + _PAIR_BLOCK, side="right")))
+            lists = self.tree.query_ball_point(p[s:e], r[s:e], workers=-1)
+            n = counts[s:e]
+            samp = np.fromiter(itertools.chain.from_iterable(lists), np.int64, int(n.sum()))
+            rows = np.repeat(np.arange(s, e), n)
+            gap = p[rows] - self.tree.data[samp]
+            lower = np.sqrt((gap * gap).sum(axis=1)) - self.sample_radius[samp] - self._slack
+            keep = np.flatnonzero(lower < out[rows])
+            if keep.size:
+                np.minimum.at(out, rows[keep], self._pairs(p[rows[keep]], self.owner[samp[keep]]))
+            s = e
         return out
 
     def _nearest(self, p: np.ndarray, k: int, best):

@@ -77,7 +77,7 @@ def _scan_landmarks(landmarks, model, model_landmarks, scale_to_mm):
 
 def fit(model, scan, landmarks=None, align: str = "landmarks", tau: float = 10.0, box: float = 1.0,
         max_level=None, samples: int = 50, model_landmarks=None, units=None, gaussian: float = 0.0,
-        refine: bool = False, rounds: int = 2, max_evals: int = 1000, n_scan_samples: int = 80000, seed: int = 0,
+        refine: bool = False, rounds: int = 2, pose_evals: int = 150, max_evals: int = 1000, n_scan_samples: int = 80000, seed: int = 0,
         progress=None) -> FitResult:
     """Fit a shape model to a scan (paper Sec. 4).
 
@@ -112,6 +112,8 @@ def fit(model, scan, landmarks=None, align: str = "landmarks", tau: float = 10.0
         Global model: rounds of the joint fit of shape and a pose correction
         (a linearised similarity, re-linearised each round), followed by a
         shape-only fit at the final pose. Not with ``align="none"``.
+    pose_evals : int
+        Global model: energy evaluations allowed per joint pose+shape round.
     max_evals : int
         Global model: energy evaluations allowed.
     n_scan_samples : int
@@ -182,7 +184,8 @@ def fit(model, scan, landmarks=None, align: str = "landmarks", tau: float = 10.0
             if round_ == 0:
                 energy["initial"] = target.energy(mean, tau, weights)
             params, pose, pinfo = fit_global_with_pose(model, target, tau=tau, box=box,
-                                                       gaussian=gaussian, max_evals=max_evals,
+                                                       gaussian=gaussian,
+                                                       max_evals=min(max_evals, pose_evals),
                                                        init=params, weights=weights)
             transform = transform.compose(pose)
             stats["evaluations"] = stats.get("evaluations", 0) + pinfo["evaluations"]
