@@ -109,19 +109,24 @@ def _plausible(src, dst, scale_range, min_side_mm, ratio_tol, min_sine):
         ratio = ld / ls
     ok &= np.all((ratio >= scale_range[0]) & (ratio <= scale_range[1]), axis=1)
     ok &= ratio.max(axis=1) <= (1.0 + ratio_tol) * ratio.min(axis=1)
-    # Non-degenerate: sine of the largest angle's complement, via area / longest side^2.
+    # Reject slivers: twice the area over the longest side squared (0.87 if equilateral).
     area2 = np.linalg.norm(np.cross(src[:, 1] - src[:, 0], src[:, 2] - src[:, 0]), axis=1)
     ok &= area2 >= min_sine * ls.max(axis=1) ** 2
     return ok
 
 
-def _count_within(pts_h, targets, tol_mm, chunk=2_000_000):
-    """Per-hypothesis count of points (h, c, 3) within ``tol_mm`` of targets (c, 3)."""
-    out = np.empty(len(pts_h), dtype=np.int64)
-    step = max(1, chunk // max(1, pts_h.shape[1]))
-    for s in range(0, len(pts_h), step):
-        d2 = np.sum((pts_h[s:s + step] - targets) ** 2, axis=2)
-        out[s:s + step] = np.count_nonzero(d2 <= tol_mm**2, axis=1)
+def _count_within(s, rot, t, src, dst, tol_mm, chunk=1_000_000):
+    """Per-hypothesis count (h,) of pairs with ``|s R src + t - dst| <= tol_mm``.
+
+    Hypotheses: s (h,), rot (h, 3, 3), t (h, 3); pairs src, dst (c, 3).
+    Processed in chunks of about ``chunk`` moved points to bound memory.
+    """
+    out = np.empty(len(s), dtype=np.int64)
+    step = max(1, chunk // max(1, len(src)))
+    for a in range(0, len(s), step):  # loop over chunks of hypotheses
+        b = slice(a, a + step)
+        moved = s[b, None, None] * np.einsum("hij,cj->hci", rot[b], src) + t[b, None, :]
+        out[b] = np.count_nonzero(np.sum((moved - dst) ** 2, axis=2) <= tol_mm**2, axis=1)
     return out
 
 
@@ -247,8 +252,7 @@ def ransac_similarity(src, dst, rng, *, src_normals=None, dst_normals=None, weig
     info["fitted"] = int(len(s))
     if len(s) == 0:
         raise ShapespaceError("RANSAC found no correspondence triple with a consistent pose")
-    moved = s[:, None, None] * np.einsum("hij,cj->hci", rot, src) + t[:, None, :]
-    n_in = _count_within(moved, dst, inlier_mm)
+    n_in = _count_within(s, rot, t, src, dst, inlier_mm)
     order = np.argsort(-n_in, kind="stable")[: max(n_verify, top_k)]
     s, rot, t, n_in = s[order], rot[order], t[order], n_in[order]
     if verify_points is not None and verify_tree is not None:

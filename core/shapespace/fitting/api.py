@@ -145,7 +145,7 @@ def fit(model, scan, landmarks=None, align: str = "landmarks", tau: float = 10.0
     # ---- initial alignment (model -> scan) -------------------------------
     t1 = time.perf_counter()
     mean = model.mean_
-    weights = getattr(model, "fit_weights_", None)
+    weights = fit_weights(model)
     align_info = {"method": align}
     if align == "landmarks":
         if landmarks is None:
@@ -258,8 +258,17 @@ def _optimise(model, target, params, tau, box, gaussian, max_evals, weights, sam
     return params, info
 
 
+def fit_weights(model):
+    """Per-vertex energy weights (n,): 0 for wavelet grid points inside filled template holes."""
+    gi = getattr(model, "geometry_image_", None)
+    mask = getattr(gi, "hole_mask", None)
+    if mask is None or not np.any(mask):
+        return None
+    return (~np.asarray(mask, bool).ravel()).astype(np.float64)
+
+
 def _fit_vertices(model):
     """Model mean vertices used for rigid alignment (hole fill excluded)."""
-    weights = getattr(model, "fit_weights_", None)
+    weights = fit_weights(model)
     mean = model.mean_
     return mean if weights is None else mean[weights > 0]

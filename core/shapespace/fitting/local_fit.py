@@ -58,11 +58,21 @@ def disjoint_batches(synthesis_csc: sp.csc_matrix, columns: np.ndarray) -> list:
     return [columns[colour == c] for c in range(colour.max() + 1)]
 
 
+def synthesis_csc(model) -> sp.csc_matrix:
+    """The model's synthesis matrix D^-1 (N, N) in CSC form (cached on the model)."""
+    cache = model.__dict__.setdefault("_batch_cache", {})
+    if "csc" not in cache:
+        s = model.synthesis_matrix
+        s = s() if callable(s) else s
+        cache["csc"] = sp.csc_matrix(s)
+    return cache["csc"]
+
+
 def coefficient_batches(model, level: int, csc=None) -> list:
     """Disjoint-support batches of the level-``level`` coefficients (cached on the model)."""
     cache = model.__dict__.setdefault("_batch_cache", {})
     if level not in cache:
-        csc = model.synthesis_matrix().tocsc() if csc is None else csc
+        csc = synthesis_csc(model) if csc is None else csc
         cols = np.flatnonzero(model.levels_of_coef_ == level)
         cache[level] = disjoint_batches(csc, cols)
     return cache[level]
@@ -143,7 +153,7 @@ def fit_local(model, target, tau: float = 10.0, box: float = 1.0, samples: int =
         ``nn_queries``, ``seconds_per_level``.
     """
     st = _State(model, target, tau, weights, init)
-    csc = model.synthesis_matrix().tocsc()
+    csc = synthesis_csc(model)
     levels = model.levels_of_coef_
     top = int(levels.max()) if max_level is None else min(int(max_level), int(levels.max()))
     rot = model.rotations_
@@ -207,7 +217,7 @@ def fit_local_reference(model, target, tau: float = 10.0, box: float = 1.0, samp
     Same parameters and returns as :func:`fit_local`.
     """
     st = _State(model, target, tau, weights, init)
-    csc = model.synthesis_matrix().tocsc()
+    csc = synthesis_csc(model)
     levels = model.levels_of_coef_
     top = int(levels.max()) if max_level is None else min(int(max_level), int(levels.max()))
     rot, std = model.rotations_, model.std_.reshape(-1, 3)

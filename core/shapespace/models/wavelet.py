@@ -57,7 +57,7 @@ def coefficient_pca(coeffs) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
 
     Notes
     -----
-    The covariances are formed in one ``einsum`` and diagonalised by one
+    The covariances are formed by one batched matmul and diagonalised by one
     batched ``numpy.linalg.eigh``. Rank-deficient covariances (T <= 3, or
     coefficients that never vary) still give a full orthonormal U^k, with
     zero standard deviations along the unused directions.
