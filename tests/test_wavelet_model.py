@@ -380,7 +380,7 @@ def ict_model():
 
 
 def test_ict_training_time_and_exactness(ict_model):
-    """Measured: about 1.0-1.3 s for 100 faces (target < 5 s)."""
+    """Measured: 1.0-1.3 s for 100 faces on an idle machine, up to 3.3 s under load (target < 5 s)."""
     model, ts, seconds = ict_model
     assert seconds < 30.0, seconds
     assert model.describe()["grid"] == "193x129" and model.n_params == 3 * 193 * 129

@@ -414,6 +414,8 @@ class TriangleDistance:
         # rounding: every triangle point is within rho of a sample
         self.sample_radius = rho * (1 + 1e-12)
         self.tree = cKDTree(samples)
+        self._leaf_rank = np.empty(self.tree.n, dtype=np.int64)
+        self._leaf_rank[self.tree.indices] = np.arange(self.tree.n)
         self.cover = float(self.sample_radius.max())
         self.k = int(min(max(k, 1), self.tree.n))
         extent = float(np.ptp(v, axis=0).max())
@@ -439,9 +441,11 @@ class TriangleDistance:
         if ok.size == 0:
             return out
         q = p[ok]
-        best, dk_last = self._nearest(q, self.k, None)
+        best, dk_last, first = self._nearest(q, self.k, None)
         if self.k < self.tree.n:
             unsure = np.flatnonzero(dk_last - self.cover - self._slack < best)
+            # in k-d tree leaf order of their nearest sample: coherent queries
+            unsure = unsure[np.argsort(self._leaf_rank[first[unsure]], kind="stable")]
             if unsure.size:
                 best[unsure] = self._second_round(q[unsure], best[unsure])
         out[ok] = best
@@ -485,8 +489,11 @@ class TriangleDistance:
         best : ndarray (q,)
         dk_last : ndarray (q,)
             Distance of each point's k-th nearest sample.
+        first : ndarray (q,) int
+            Index of each point's nearest sample.
         """
         out, last = np.empty(len(p)), np.empty(len(p))
+        first = np.empty(len(p), dtype=np.int64)
         block = max(1, _PAIR_BLOCK // k)
         for s in range(0, len(p), block):
             q = p[s:s + block]
@@ -495,7 +502,8 @@ class TriangleDistance:
             known = None if best is None else best[s:s + block]
             out[s:s + block] = self._candidates(q, dk, ik, known)
             last[s:s + block] = dk[:, -1]
-        return out, last
+            first[s:s + block] = ik[:, 0]
+        return out, last, first
 
     def _candidates(self, q, dk, ik, best) -> np.ndarray:
         """Exact minimum over candidate triangles, pruned by sample bounds.
