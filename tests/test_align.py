@@ -349,8 +349,8 @@ def test_auto_align_ict_neutral_onto_random_identity(seed, ict_npz):
     """Model = ICT neutral, scan = another face: recover the applied similarity.
 
     The best fit of the mean onto a different face is itself uncertain by a
-    few degrees (measured 0.6-6 deg between closest-point and corresponded
-    Procrustes fits over 20 random identities), so the applied similarity T
+    few degrees (closest-point vs corresponded Procrustes fits differ by up
+    to 6 deg and 4 mm over 15 random identities), so the applied similarity T
     is checked as ``est ≈ T ∘ est0`` with ``est0`` the alignment of the
     untransformed scan, and the pose against the corresponded fit loosely.
     """
@@ -382,8 +382,8 @@ def demo_face():
 def test_auto_align_ict_neutral_onto_demo_face(rot_seed, ict_npz, demo_face):
     """Finds the face on a head-and-shoulders scan with hair, neck and clothes.
 
-    Measured: landmark errors 2.9-6.6 mm (eye inner corners worst; landmark
-    alignment itself leaves 1.5-2 mm), about 1.2-1.8 s on 2 shared cores.
+    Measured: landmark errors 3.0-6.9 mm (right inner eye corner worst; the
+    5-landmark similarity fit itself leaves 1.5-2 mm), about 1 s on 2 cores.
     """
     scan, landmarks = demo_face
     data = np.load(ict_npz)

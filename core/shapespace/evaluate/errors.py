@@ -377,19 +377,20 @@ def _cover_plan(radius: np.ndarray, factor: float | None = None,
 class TriangleDistance:
     """Exact distance from query points to a triangle mesh, reusable.
 
-    Every triangle is covered by sample points (the centre of its smallest
-    enclosing ball, or those of the sub-triangles of a regular subdivision
-    for triangles larger than the median): every point of the triangle lies
-    within ``rho`` of one of its samples (``cover`` the largest ``rho``). A triangle reached through a sample at distance ``s``
-    is therefore at least ``s - rho`` away.
+    Every triangle is covered by sample points: the centre of its smallest
+    enclosing ball, or for triangles larger than the median those of the
+    sub-triangles ("pieces") of a regular subdivision. Every point of a
+    piece lies within ``rho`` of its sample (``cover`` is the largest
+    ``rho``), so a piece whose sample is ``s`` away is at least ``s - rho``
+    away, and a triangle is as near as its nearest piece.
 
     For a query point the triangles of its ``k`` nearest samples are
-    candidates (pruned by that bound before the exact evaluation). A
-    triangle with no sample among them has all samples at least ``D_k`` (the
-    k-th sample distance) away, so it is at least ``D_k - cover`` away.
-    Where that bound is below the best distance ``d`` found, every triangle
-    with a sample within ``d + cover`` is checked too (a ball query). The
-    result equals a search over all triangles.
+    candidates (pruned by that bound before the exact evaluation). A piece
+    whose sample is not among them is at least ``D_k - cover`` away (``D_k``
+    the k-th sample distance). Where that bound is below the best distance
+    ``d`` found, the triangles of all samples within ``d + cover`` are
+    checked too (a ball query). The result equals a search over all
+    triangles.
 
     Parameters
     ----------

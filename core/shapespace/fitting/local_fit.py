@@ -11,12 +11,14 @@ Two samplers:
 * :func:`fit_local` (fast): coefficients of one level whose supports are
   disjoint are processed together, vectorised. Each sampled value is scored
   with a local model of the energy around the current nearest neighbours:
-  the part of a vertex's offset that the move changes is measured against the
-  tangent plane of the scan at its nearest point (point-to-plane), the rest
-  is kept, and the sum is truncated at tau^2 as in Eq. 12. The nearest
-  neighbours of the moved vertices are recomputed exactly (KD-tree) after
-  every batch, so the model of the energy is never older than one batch. The
-  final energy is exact.
+  the squared distance of a moved vertex to its current nearest scan point,
+  with the normal and tangential parts of the move weighted separately, and
+  the sum truncated at tau^2 as in Eq. 12 (no nearest-neighbour query per
+  sample: the 50 samples cost a few multiply-adds per support vertex). The
+  nearest neighbours (and scan normals) of the moved vertices are recomputed
+  exactly (KD-tree) after every batch, and the coarsest levels are swept
+  twice with refreshed neighbours. Energies reported per level and at the
+  end are exact.
 * :func:`fit_local_reference` (straightforward): coefficients one at a time,
   every sampled value scored with exact KD-tree nearest neighbours of its
   support. Slow; kept as the reference the fast sampler must match.
@@ -121,7 +123,8 @@ class _State:
 
 # ------------------------------------------------------------ fast sampler
 def fit_local(model, target, tau: float = 10.0, box: float = 1.0, samples: int = 50,
-              max_level=None, weights=None, init=None, progress=None):
+              max_level=None, weights=None, init=None, progress=None, sweeps: int = 2,
+              coarse_levels: int = 3, tangential: float = 1.0):
     """Coarse-to-fine sampling of the wavelet model's parameters (fast sampler).
 
     Parameters
@@ -143,6 +146,17 @@ def fit_local(model, target, tau: float = 10.0, box: float = 1.0, samples: int =
     init : ndarray (3n,), optional
         Starting parameters (default the mean, r = 0).
     progress : callable(done, total), optional
+    sweeps : int
+        Sweeps over each of the ``coarse_levels`` coarsest levels (their
+        large moves change the nearest neighbours most; a second sweep with
+        refreshed neighbours lowers the energy markedly at little cost).
+        Finer levels get one sweep.
+    coarse_levels : int
+        How many of the coarsest levels get ``sweeps`` sweeps.
+    tangential : float
+        Weight of the tangential part of a move in the local energy model:
+        1 = point-to-point to the current nearest neighbour (default; it also
+        sees vertices sliding off the scan's border), 0 = point-to-plane.
 
     Returns
     -------
@@ -153,6 +167,7 @@ def fit_local(model, target, tau: float = 10.0, box: float = 1.0, samples: int =
         ``nn_queries``, ``seconds_per_level``.
     """
     st = _State(model, target, tau, weights, init)
+    st.tangential = float(tangential)
     csc = synthesis_csc(model)
     levels = model.levels_of_coef_
     top = int(levels.max()) if max_level is None else min(int(max_level), int(levels.max()))
@@ -160,7 +175,8 @@ def fit_local(model, target, tau: float = 10.0, box: float = 1.0, samples: int =
     std = model.std_.reshape(-1, 3)
     q0 = target.n_queries
     info = {"energy_per_level": [], "seconds_per_level": [], "batches": 0, "sampled_values": 0}
-    plan = [(lv, coefficient_batches(model, lv, csc)) for lv in range(top + 1)]
+    plan = [(lv, coefficient_batches(model, lv, csc) * (int(sweeps) if lv < coarse_levels else 1))
+            for lv in range(top + 1)]
     total = sum(len(b) for _, b in plan)
     done = 0
     for lv, batches in plan:
@@ -174,37 +190,43 @@ def fit_local(model, target, tau: float = 10.0, box: float = 1.0, samples: int =
                 progress(done, total)
         info["seconds_per_level"].append(time.perf_counter() - t0)
         info["energy_per_level"].append(st.exact_energy())
-    info["energy"] = st.exact_energy() if not info["energy_per_level"] else info["energy_per_level"][-1]
+    info["energy"] = info["energy_per_level"][-1] if info["energy_per_level"] else st.exact_energy()
     info["nn_queries"] = target.n_queries - q0
     return st.r.ravel().copy(), info
 
 
 def _sample_batch(st, csc, cols, rot, std, box, samples):
+    """Sample the three components of the coefficients ``cols`` (disjoint supports)."""
     rows, wts, owner, counts = _gather(csc, cols)
     starts = np.r_[0, np.cumsum(counts)[:-1]]
+    nb = len(cols)
     vw = st.w[rows]
     normal = st.normal[rows]
-    offset = st.offset[rows]
-    e2 = (offset ** 2).sum(axis=1)
+    offset = st.offset[rows].copy()
     for c in range(3):
-        direction = rot[cols, :, c]                              # (B, 3)
-        a = wts[:, None] * direction[owner]                      # (P, 3) move per unit
-        an = (a * normal).sum(axis=1)
-        en = (offset * normal).sum(axis=1)
+        lam = st.tangential
+        a = wts[:, None] * rot[cols, :, c][owner]                # (P, 3) move per unit parameter
         values = sample_values(std[cols, c], box, samples)       # (B, s)
         current = st.r[cols, c]
         cand = np.concatenate([values, current[:, None]], axis=1)
         delta = cand - current[:, None]                          # (B, s+1)
         dp = delta[owner]                                        # (P, s+1)
-        q = e2[:, None] + dp * (2.0 * an * en)[:, None] + dp * dp * (an * an)[:, None]
-        cost = np.minimum(q, st.tau2) * vw[:, None]
-        per_coef = np.add.reduceat(cost, starts, axis=0)         # (B, s+1)
-        best = np.argmin(per_coef, axis=1)
-        step = delta[np.arange(len(cols)), best]                 # (B,)
-        move = a * step[owner][:, None]
-        st.r[cols, c] = cand[np.arange(len(cols)), best]
-        offset = offset + move
+        # local quadratic model of each vertex's squared distance (see module doc)
+        an = (a * normal).sum(axis=1)
+        en = (offset * normal).sum(axis=1)
+        if lam is None:   # per vertex: plane model where the offset is normal, point model where tangential
+            lam = 1.0 - en * en / np.maximum(e2_now := (offset ** 2).sum(axis=1), 1e-12)
+            lam = np.where(e2_now > 1e-12, lam, 0.0)
+        lin = an * en + lam * ((a * offset).sum(axis=1) - an * en)
+        quad = an * an + lam * ((a * a).sum(axis=1) - an * an)
         e2 = (offset ** 2).sum(axis=1)
+        q = e2[:, None] + dp * (2.0 * lin)[:, None] + dp * dp * quad[:, None]
+        per_coef = np.add.reduceat(np.minimum(q, st.tau2) * vw[:, None], starts, axis=0)
+        choice = np.argmin(per_coef, axis=1)
+        step = delta[np.arange(nb), choice]
+        move = a * step[owner][:, None]
+        st.r[cols, c] = cand[np.arange(nb), choice]
+        offset += move
         st.shape[rows] += move
     st.refresh(np.unique(rows))
 
@@ -224,7 +246,9 @@ def fit_local_reference(model, target, tau: float = 10.0, box: float = 1.0, samp
     q0 = target.n_queries
     energies = []
     for lv in range(top + 1):
-        for k in np.flatnonzero(levels == lv):
+        # same visiting order as the fast sampler's batches (any fixed order is
+        # a valid sequential sampler; sharing it isolates the fast one's approximations)
+        for k in np.concatenate(coefficient_batches(model, lv, csc)):
             rows = csc.indices[csc.indptr[k]:csc.indptr[k + 1]]
             wts = csc.data[csc.indptr[k]:csc.indptr[k + 1]]
             for c in range(3):
