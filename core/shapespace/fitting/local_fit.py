@@ -17,7 +17,7 @@ Two samplers:
   sample: the 50 samples cost a few multiply-adds per support vertex). The
   nearest neighbours (and scan normals) of the moved vertices are recomputed
   exactly (KD-tree) after every batch, and the coarsest levels are swept
-  twice with refreshed neighbours. Energies reported per level and at the
+  three times with refreshed neighbours. Energies reported per level and at the
   end are exact.
 * :func:`fit_local_reference` (straightforward): coefficients one at a time,
   every sampled value scored with exact KD-tree nearest neighbours of its
@@ -123,7 +123,7 @@ class _State:
 
 # ------------------------------------------------------------ fast sampler
 def fit_local(model, target, tau: float = 10.0, box: float = 1.0, samples: int = 50,
-              max_level=None, weights=None, init=None, progress=None, sweeps: int = 2,
+              max_level=None, weights=None, init=None, progress=None, sweeps: int = 3,
               coarse_levels: int = 3, tangential: float = 1.0):
     """Coarse-to-fine sampling of the wavelet model's parameters (fast sampler).
 
@@ -148,8 +148,8 @@ def fit_local(model, target, tau: float = 10.0, box: float = 1.0, samples: int =
     progress : callable(done, total), optional
     sweeps : int
         Sweeps over each of the ``coarse_levels`` coarsest levels (their
-        large moves change the nearest neighbours most; a second sweep with
-        refreshed neighbours lowers the energy markedly at little cost).
+        large moves change the nearest neighbours most; further sweeps with
+        refreshed neighbours lower the energy markedly at little cost).
         Finer levels get one sweep.
     coarse_levels : int
         How many of the coarsest levels get ``sweeps`` sweeps.
@@ -196,36 +196,51 @@ def fit_local(model, target, tau: float = 10.0, box: float = 1.0, samples: int =
 
 
 def _sample_batch(st, csc, cols, rot, std, box, samples):
-    """Sample the three components of the coefficients ``cols`` (disjoint supports)."""
+    """Sample the three components of the coefficients ``cols`` (disjoint supports).
+
+    Each support vertex's squared distance is a quadratic in the sampled
+    step ``delta``: ``q(delta) = e2 + 2 delta lin + delta^2 quad``. Where
+    ``q`` stays below tau^2 over the whole sampled range (most vertices; a
+    convex quadratic peaks at an end of the range) the truncation is inactive
+    and the vertex adds its three coefficients to the coefficient's own
+    quadratic; only the others are evaluated sample by sample.
+    """
     rows, wts, owner, counts = _gather(csc, cols)
-    starts = np.r_[0, np.cumsum(counts)[:-1]]
     nb = len(cols)
+    ar = np.arange(nb)
     vw = st.w[rows]
     normal = st.normal[rows]
     offset = st.offset[rows].copy()
+    lam = st.tangential
     for c in range(3):
-        lam = st.tangential
         a = wts[:, None] * rot[cols, :, c][owner]                # (P, 3) move per unit parameter
-        values = sample_values(std[cols, c], box, samples)       # (B, s)
         current = st.r[cols, c]
-        cand = np.concatenate([values, current[:, None]], axis=1)
+        cand = np.concatenate([sample_values(std[cols, c], box, samples), current[:, None]], axis=1)
         delta = cand - current[:, None]                          # (B, s+1)
-        dp = delta[owner]                                        # (P, s+1)
         # local quadratic model of each vertex's squared distance (see module doc)
         an = (a * normal).sum(axis=1)
         en = (offset * normal).sum(axis=1)
-        if lam is None:   # per vertex: plane model where the offset is normal, point model where tangential
-            lam = 1.0 - en * en / np.maximum(e2_now := (offset ** 2).sum(axis=1), 1e-12)
-            lam = np.where(e2_now > 1e-12, lam, 0.0)
         lin = an * en + lam * ((a * offset).sum(axis=1) - an * en)
         quad = an * an + lam * ((a * a).sum(axis=1) - an * an)
         e2 = (offset ** 2).sum(axis=1)
-        q = e2[:, None] + dp * (2.0 * lin)[:, None] + dp * dp * quad[:, None]
-        per_coef = np.add.reduceat(np.minimum(q, st.tau2) * vw[:, None], starts, axis=0)
+        lo, hi = delta.min(axis=1)[owner], delta.max(axis=1)[owner]
+        q_lo = e2 + 2.0 * lo * lin + lo * lo * quad
+        q_hi = e2 + 2.0 * hi * lin + hi * hi * quad
+        free = np.maximum(q_lo, q_hi) <= st.tau2                 # never truncated in the range
+        wf = vw * free
+        s0 = np.bincount(owner, wf * e2, minlength=nb)
+        s1 = np.bincount(owner, wf * lin, minlength=nb)
+        s2 = np.bincount(owner, wf * quad, minlength=nb)
+        per_coef = s0[:, None] + 2.0 * delta * s1[:, None] + delta * delta * s2[:, None]
+        clipped = np.flatnonzero(~free & (vw > 0))
+        if len(clipped):
+            o = owner[clipped]
+            dp = delta[o]
+            q = e2[clipped, None] + dp * (2.0 * lin[clipped])[:, None] + dp * dp * quad[clipped, None]
+            np.add.at(per_coef, o, np.minimum(q, st.tau2) * vw[clipped, None])
         choice = np.argmin(per_coef, axis=1)
-        step = delta[np.arange(nb), choice]
-        move = a * step[owner][:, None]
-        st.r[cols, c] = cand[np.arange(nb), choice]
+        move = a * delta[ar, choice][owner][:, None]
+        st.r[cols, c] = cand[ar, choice]
         offset += move
         st.shape[rows] += move
     st.refresh(np.unique(rows))

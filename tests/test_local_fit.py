@@ -1,0 +1,110 @@
+"""The wavelet model's coarse-to-fine sampler: fast vs reference, bounds, levels, real scans."""
+import numpy as np
+import pytest
+
+import shapespace
+from shapespace import synth
+from shapespace.data import load_training_set
+from shapespace.fitting.api import fit_weights
+from shapespace.fitting.energy import ScanTarget, scan_points_for_fit
+from shapespace.fitting.local_fit import (coefficient_batches, fit_local, fit_local_reference,
+                                          synthesis_csc)
+from shapespace.io.scans import Scan
+from shapespace.models.wavelet import WaveletModel
+
+from conftest import shared_data
+
+
+@pytest.fixture(scope="module")
+def training():
+    return load_training_set("synthetic:20", seed=0)
+
+
+def _cloud(verts, faces, n=20000, noise=0.3, seed=0):
+    pts, _ = scan_points_for_fit(Scan(verts, faces, "mm", 1.0, "<t>", False), n, rng=seed)
+    return pts + np.random.default_rng(seed).normal(scale=noise, size=pts.shape)
+
+
+def _held_out(seed):
+    return synth.face(synth.random_identity(np.random.default_rng(seed), scale=0.8))
+
+
+@pytest.mark.parametrize("base, levels", [((3, 4), 4), ((5, 7), 4)])
+@pytest.mark.parametrize("seed", [1, 2, 3])
+def test_fast_sampler_matches_or_beats_reference(training, base, levels, seed):
+    model = WaveletModel(base=base, levels=levels).fit(training)
+    target = ScanTarget(_cloud(*_held_out(seed), seed=seed))
+    w = fit_weights(model)
+    _, ref = fit_local_reference(model, target, samples=11, weights=w)
+    _, fast = fit_local(model, target, samples=11, weights=w)
+    print(f"grid {model.grid_shape} seed {seed}: fast {fast['energy']:.1f} ({fast['nn_queries']} NN queries)"
+          f" vs reference {ref['energy']:.1f} ({ref['nn_queries']} queries)")
+    assert fast["energy"] <= ref["energy"]
+    assert fast["nn_queries"] < 0.25 * ref["nn_queries"]
+
+
+def test_batches_have_disjoint_supports(training):
+    model = WaveletModel(base=(5, 7), levels=4).fit(training)
+    csc = synthesis_csc(model)
+    for level in range(4):
+        batches = coefficient_batches(model, level)
+        cols = np.concatenate(batches)
+        assert sorted(cols) == sorted(np.flatnonzero(model.levels_of_coef_ == level))
+        for batch in batches[:5]:
+            rows = np.concatenate([csc.indices[csc.indptr[k]:csc.indptr[k + 1]] for k in batch])
+            assert len(rows) == len(np.unique(rows))
+
+
+def test_bounds_levels_and_recovery(training):
+    model = WaveletModel(base=(5, 7), levels=4).fit(training)
+    rng = np.random.default_rng(4)
+    std = model.std_
+    truth_params = rng.uniform(-0.7, 0.7, std.size) * std
+    truth = model.reconstruct(truth_params)
+    target = ScanTarget(_cloud(truth, model.faces_, noise=0.1))
+    params, info = fit_local(model, target, samples=21, box=1.0, weights=fit_weights(model))
+    assert np.all(np.abs(params) <= std + 1e-12)
+    err = np.linalg.norm(model.reconstruct(params) - truth, axis=1).mean()
+    mean_err = np.linalg.norm(model.mean_ - truth, axis=1).mean()
+    print(f"wavelet recovery: v2v {err:.3f} mm (mean {mean_err:.3f} mm)")
+    assert err < 0.4 * mean_err and err < 0.4
+    # energies fall level by level
+    assert np.all(np.diff(info["energy_per_level"]) <= 1e-9)
+    coarse, cinfo = fit_local(model, target, samples=21, max_level=1)
+    finer = model.levels_of_coef_ > 1
+    assert np.all(coarse.reshape(-1, 3)[finer] == 0)
+    assert cinfo["energy"] >= info["energy"]
+    small, _ = fit_local(model, target, samples=21, box=0.2)
+    assert np.all(np.abs(small) <= 0.2 * std + 1e-12)
+
+
+def test_fit_api_wavelet_outputs(training, tmp_path):
+    model = WaveletModel(base=(5, 7), levels=4).fit(training)
+    verts, faces = _held_out(9)
+    lm = {n: verts[synth.landmark_indices()[n]] for n in shapespace.fitting.DEFAULT_LANDMARKS}
+    res = shapespace.fit(model, _cloud(verts, faces), landmarks=lm, samples=11)
+    assert res.template_vertices.shape == verts.shape
+    err = np.linalg.norm(res.template_vertices - verts, axis=1).mean()
+    print(f"wavelet fit, held-out synthetic face on the template: v2v {err:.3f} mm")
+    assert err < 2.0
+    res.save_ply(tmp_path / "grid.ply")
+    res.save_ply(tmp_path / "template.ply", topology="template")
+    assert set(res.energy) >= {"initial", "level0", "level3", "final"}
+
+
+@pytest.fixture(scope="module")
+def ict_wavelet():
+    return WaveletModel().fit(load_training_set(shared_data("ict-facekit", "ict_narrow_face_mm.npz"),
+                                                samples=100, seed=0))
+
+
+def test_real_scan_demoface_wavelet(ict_wavelet):
+    scan = shared_data("scans", "meshmonk", "DemoFace_10K.obj")
+    lm = shared_data("scans", "meshmonk", "DemoFaceLandmarks.csv")
+    res = shapespace.fit(ict_wavelet, scan, landmarks=lm, max_level=5, samples=50,
+                         model_landmarks=["right_eye_inner", "left_eye_inner", "nose_tip",
+                                          "mouth_right", "mouth_left"])
+    st = res.distance_stats()
+    print(f"DemoFace wavelet fit to level 5: surface median {st['median']:.3f} mm, "
+          f"mean {st['mean']:.3f} mm, {res.timings['fit']:.1f} s, {res.stats['nn_queries']} NN queries")
+    assert st["median"] <= 0.5
