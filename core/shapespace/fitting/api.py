@@ -77,7 +77,8 @@ def _scan_landmarks(landmarks, model, model_landmarks, scale_to_mm):
 
 def fit(model, scan, landmarks=None, align: str = "landmarks", tau: float = 10.0, box: float = 1.0,
         max_level=None, samples: int = 50, model_landmarks=None, units=None, gaussian: float = 0.0,
-        refine: bool = False, rounds: int = 2, pose_evals: int = 150, max_evals: int = 1000, n_scan_samples: int = 80000, seed: int = 0,
+        refine: bool = False, gauss_newton: int = 30, max_evals: int = 1000,
+        n_scan_samples: int = 80000, seed: int = 0,
         progress=None) -> FitResult:
     """Fit a shape model to a scan (paper Sec. 4).
 
@@ -108,12 +109,11 @@ def fit(model, scan, landmarks=None, align: str = "landmarks", tau: float = 10.0
         Weight of an optional Gaussian prior (global model), 0 = off.
     refine : bool
         Refine a landmark alignment by robust ICP of the mean onto the scan.
-    rounds : int
-        Global model: rounds of the joint fit of shape and a pose correction
-        (a linearised similarity, re-linearised each round), followed by a
-        shape-only fit at the final pose. Not with ``align="none"``.
-    pose_evals : int
-        Global model: energy evaluations allowed per joint pose+shape round.
+    gauss_newton : int
+        Global model: iterations of the bounded Gauss-Newton stage (shape and,
+        unless ``align="none"``, a pose correction; see
+        :func:`~shapespace.fitting.global_fit.fit_global_gauss_newton`) before
+        L-BFGS-B minimises Eq. 12 itself; 0 skips it.
     max_evals : int
         Global model: energy evaluations allowed.
     n_scan_samples : int
@@ -175,28 +175,22 @@ def fit(model, scan, landmarks=None, align: str = "landmarks", tau: float = 10.0
     energy = {}
     t3 = time.perf_counter()
     params, info = None, None
-    rounds = max(1, int(rounds)) if (align != "none" and model.kind == "pca") else 1
-    if model.kind == "pca" and align != "none":
-        # shape and a pose correction together, re-linearised each round
-        from .global_fit import fit_global_with_pose
-        for round_ in range(rounds):
-            target = _target_in_model_frame(transform, points, normals)
-            if round_ == 0:
-                energy["initial"] = target.energy(mean, tau, weights)
-            params, pose, pinfo = fit_global_with_pose(model, target, tau=tau, box=box,
-                                                       gaussian=gaussian,
-                                                       max_evals=min(max_evals, pose_evals),
-                                                       init=params, weights=weights)
-            transform = transform.compose(pose)
-            stats["evaluations"] = stats.get("evaluations", 0) + pinfo["evaluations"]
-            stats["nn_queries"] += int(target.n_queries)
+    if model.kind == "pca":
+        # shape and pose by bounded Gauss-Newton on re-linearised correspondences
+        from .global_fit import fit_global_gauss_newton
+        scan_target = ScanTarget(points, normals)
+        energy["initial"] = scan_target.energy(transform.apply(mean), tau, weights)
+        params, transform, gn = fit_global_gauss_newton(
+            model, scan_target, transform, tau=tau, box=box, weights=weights,
+            iterations=gauss_newton, fit_pose=align != "none")
+        stats["gauss_newton_iterations"] = gn["iterations"]
+        stats["nn_queries"] += int(scan_target.n_queries)
     target = _target_in_model_frame(transform, points, normals)
     if "initial" not in energy:
         energy["initial"] = target.energy(mean, tau, weights)
     params, info = _optimise(model, target, params, tau, box, gaussian, max_evals, weights,
-                             samples, max_level, progress, stats, energy, rounds)
+                             samples, max_level, progress, stats, energy)
     stats["nn_queries"] += int(target.n_queries)
-    stats["rounds"] = rounds
     timings["fit"] = time.perf_counter() - t3
     energy["final"] = info["energy"]
 
@@ -239,13 +233,13 @@ def _target_in_model_frame(transform, points, normals):
 
 
 def _optimise(model, target, params, tau, box, gaussian, max_evals, weights, samples, max_level,
-              progress, stats, energy, round_):
+              progress, stats, energy):
     if model.kind == "pca":
         from .global_fit import fit_global
         params, info = fit_global(model, target, tau=tau, box=box, gaussian=gaussian,
                                   max_evals=max_evals, weights=weights, init=params)
         stats["evaluations"] = stats.get("evaluations", 0) + info["evaluations"]
-        energy[f"round{round_}"] = info["energy"]
+        energy["lbfgsb"] = info["energy"]
         return params, info
     from .local_fit import fit_local
     cb = None if progress is None else (lambda done, total: progress("fit", done, total))

@@ -56,7 +56,7 @@ def cmd_fit(args) -> int:
     result = fit(model, args.scan, landmarks=args.landmarks, align=args.align, tau=args.tau,
                  box=args.box, max_level=args.max_level, samples=args.samples,
                  model_landmarks=names, units=args.units, gaussian=args.gaussian,
-                 refine=args.refine, rounds=args.rounds, seed=args.seed, progress=ProgressBar())
+                 refine=args.refine, gauss_newton=args.gauss_newton, seed=args.seed, progress=ProgressBar())
     # every output is checked before any is written; each write is atomic
     result.save_ply(out, coords=args.coords)
     if template_out is not None:
@@ -155,7 +155,8 @@ def add_commands(sub) -> None:
     f.add_argument("--units", choices=("mm", "cm", "m"), help="scan units (default: inferred)")
     f.add_argument("--gaussian", type=float, default=0.0, help="PCA: Gaussian prior weight (default 0)")
     f.add_argument("--refine", action="store_true", help="ICP of the mean after landmark alignment")
-    f.add_argument("--rounds", type=int, default=2, help="PCA: rounds of the joint pose+shape fit (default 2)")
+    f.add_argument("--gauss-newton", type=int, default=30,
+                   help="PCA: Gauss-Newton iterations before L-BFGS-B (default 30, 0 = off)")
     f.add_argument("--coords", choices=("scan", "model"), default="scan", help="output coordinates")
     f.add_argument("--report", help="JSON report")
     f.add_argument("--template-output", help="wavelet: the fit on the original template mesh (.ply)")

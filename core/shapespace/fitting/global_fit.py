@@ -72,90 +72,98 @@ def fit_global(model, target, tau: float = 10.0, box: float = 1.0, gaussian: flo
                     "message": str(res.message)}
 
 
-def fit_global_with_pose(model, target, tau: float = 10.0, box: float = 1.0, gaussian: float = 0.0,
-                         max_evals: int = 1000, init=None, weights=None, max_angle: float = 0.35,
-                         max_scale: float = 0.25):
-    """Minimise the energy over the PCA parameters and a small similarity jointly.
+def _skew_rows(y):
+    """Jacobian (n, 3, 3) of ``omega x y`` with respect to omega: ``-[y]x``."""
+    z = np.zeros(len(y))
+    return -np.stack([np.stack([z, -y[:, 2], y[:, 1]], 1), np.stack([y[:, 2], z, -y[:, 0]], 1),
+                      np.stack([-y[:, 1], y[:, 0], z], 1)], 1)
 
-    The model shape ``x(s)`` is moved by a linearised similarity about the
-    mean's centroid ``c``: ``f = (1 + sigma) (x - c) + omega x (x - c) + c + t``
-    (7 pose parameters, analytic gradient), so that the pose left by the
-    initial alignment is corrected while the shape is fitted. The result is
-    projected onto the nearest true similarity (polar decomposition).
+
+def fit_global_gauss_newton(model, target, pose, tau: float = 10.0, box: float = 1.0,
+                            iterations: int = 30, tangential: float = 0.1, init=None,
+                            weights=None, tol: float = 1e-4, fit_pose: bool = True):
+    """Shape and pose by bounded Gauss-Newton steps on re-linearised correspondences.
+
+    Each iteration takes every model vertex's nearest scan point and the scan
+    normal there, and solves a bounded linear least-squares problem for the
+    change of the shape parameters (box bounds, Eq. 14) and of a similarity
+    (rotation about the shape's centroid, translation, scale), weighting
+    the normal part of each residual by 1 and the tangential part by
+    ``tangential`` (a point-to-plane ICP that also fits the shape). Vertices
+    farther than ``tau`` are left out, as the truncation of Eq. 12 does. It
+    converges in a few iterations where sliding along the surface makes
+    plain nearest-neighbour descent slow; the caller then polishes Eq. 12
+    itself with :func:`fit_global`.
 
     Parameters
     ----------
-    model, target, tau, box, gaussian, max_evals, init, weights
+    model : PCAModel
+    target : ScanTarget
+        The scan, in the frame in which ``pose`` places the model.
+    pose : Similarity
+        Initial model -> target-frame transform.
+    tau, box, init, weights
         As :func:`fit_global`.
-    max_angle : float
-        Bound on each rotation-vector component, radians.
-    max_scale : float
-        Bound on the relative scale change.
+    iterations : int
+        Maximum Gauss-Newton iterations.
+    tangential : float
+        Weight of the tangential residual (0 = pure point-to-plane).
+    tol : float
+        Stop when no vertex moves by more than ``tol`` mm in an iteration
+        (bounded via the parameter steps).
+    fit_pose : bool
+        Also correct the pose (else only the shape moves).
 
     Returns
     -------
     params : ndarray (d,)
     pose : Similarity
-        Correction in the model frame (apply it after the model).
     info : dict
     """
-    from ..align.similarity import Similarity
+    from scipy.optimize import lsq_linear
+
+    from ..align.similarity import Similarity, axis_angle_matrix
     d = model.n_params
-    phi = model.components_.reshape(d, -1)
-    mean = model.mean_.ravel()
+    phi = model.components_.transpose(1, 2, 0)          # (n, 3, d)
     std = model.std_
-    centre = model.mean_.mean(axis=0)
-    radius = float(np.sqrt(((model.mean_ - centre) ** 2).sum(1).mean()))
-    w = None if weights is None else np.asarray(weights, dtype=np.float64)
-    x0 = np.zeros(d + 7)
-    if init is not None:
-        x0[:d] = init
-    evals = {"n": 0}
-
-    def unpack(z):
-        return z[:d], z[d:d + 3] / radius, z[d + 3:d + 6], z[d + 6] / radius
-
-    def fun(z):
-        evals["n"] += 1
-        s, omega, t, sig = unpack(z)
-        y = (mean + s @ phi).reshape(-1, 3) - centre
-        f = (1.0 + sig) * y + np.cross(omega, y) + centre + t
-        energy, residual, d2, _ = target.residuals(f, tau)
-        if w is not None:
-            energy = float((w * np.minimum(d2, tau * tau)).sum())
-            residual = residual * w[:, None]
-        g = 2.0 * residual
-        gy = (1.0 + sig) * g - np.cross(omega, g)
-        grad = np.empty_like(z)
-        grad[:d] = phi @ gy.ravel()
-        grad[d:d + 3] = np.cross(y, g).sum(axis=0) / radius
-        grad[d + 3:d + 6] = g.sum(axis=0)
-        grad[d + 6] = float((y * g).sum()) / radius
-        if gaussian:
-            zs = s / std
-            energy += gaussian * float(zs @ zs)
-            grad[:d] += 2.0 * gaussian * zs / std
-        return energy, grad
-
-    big = np.inf
-    bounds = ([(None, None)] * d if box is None else [(-box * sg, box * sg) for sg in std])
-    bounds += [(-max_angle * radius, max_angle * radius)] * 3 + [(-big, big)] * 3
-    bounds += [(-max_scale * radius, max_scale * radius)]
-    bounds = [(lo if lo is None or np.isfinite(lo) else None, hi if hi is None or np.isfinite(hi) else None)
-              for lo, hi in bounds]
-    if box is not None:
-        x0[:d] = np.clip(x0[:d], -box * std, box * std)
-    res = minimize(fun, x0, jac=True, method="L-BFGS-B", bounds=bounds,
-                   options={"maxfun": int(max_evals), "maxiter": int(max_evals), "ftol": 1e-9,
-                            "gtol": 1e-7, "maxcor": 20})
-    s, omega, t, sig = unpack(res.x)
-    a = (1.0 + sig) * np.eye(3) + np.array([[0, -omega[2], omega[1]], [omega[2], 0, -omega[0]],
-                                            [-omega[1], omega[0], 0]])
-    u, sv, vt = np.linalg.svd(a)
-    rot = u @ vt
-    if np.linalg.det(rot) < 0:
-        u[:, -1] *= -1
-        rot = u @ vt
-    scale = float(sv.mean())
-    pose = Similarity(scale, rot, centre + t - scale * rot @ centre)
-    return s, pose, {"evaluations": evals["n"], "iterations": int(res.nit), "message": str(res.message)}
+    s = np.zeros(d) if init is None else np.clip(np.asarray(init, float), -box * std, box * std)
+    w = np.ones(model.n_vertices) if weights is None else np.asarray(weights, float)
+    normals = target.normals
+    sq = np.sqrt(tangential)
+    it = 0
+    for it in range(1, iterations + 1):
+        x = model.reconstruct(s)
+        f = pose.apply(x)
+        _, idx = target.nearest(f)
+        r = f - target.points[idx]
+        keep = (np.einsum("ij,ij->i", r, r) < tau * tau) & (w > 0)
+        if keep.sum() < d + 7:
+            break
+        nrm = normals[idx[keep]]
+        m = sq * np.eye(3)[None] + (1.0 - sq) * nrm[:, :, None] * nrm[:, None, :]   # M, M^2 = W
+        centre = f[keep].mean(axis=0)
+        y = f[keep] - centre
+        jac = np.concatenate([
+            pose.scale * np.einsum("ij,njk->nik", pose.rotation, phi[keep]),     # shape
+            _skew_rows(y), np.broadcast_to(np.eye(3), (len(y), 3, 3)), y[:, :, None],
+        ], axis=2)                                                               # (k, 3, d+7)
+        a = np.einsum("nij,njk->nik", m, jac).reshape(-1, d + 7) * np.repeat(np.sqrt(w[keep]), 3)[:, None]
+        b = -np.einsum("nij,nj->ni", m, r[keep]).ravel() * np.repeat(np.sqrt(w[keep]), 3)
+        lo = np.r_[-box * std - s, np.full(7, -np.inf)]
+        hi = np.r_[box * std - s, np.full(7, np.inf)]
+        lo[d:d + 3], hi[d:d + 3] = -0.2, 0.2
+        lo[d + 6], hi[d + 6] = -0.2, 0.2
+        if not fit_pose:
+            lo[d:], hi[d:] = -1e-12, 1e-12
+        step = lsq_linear(a, b, bounds=(lo, hi), method="bvls", lsmr_tol="auto").x
+        s = np.clip(s + step[:d], -box * std, box * std)
+        omega, t, sig = step[d:d + 3], step[d + 3:d + 6], step[d + 6]
+        angle = float(np.linalg.norm(omega))
+        rot = axis_angle_matrix(omega / angle, angle) if angle > 0 else np.eye(3)
+        delta = Similarity(1.0 + sig, rot, centre + t - (1.0 + sig) * rot @ centre)
+        pose = delta.compose(pose)
+        radius = float(np.sqrt((y ** 2).sum(1).max()))
+        moved = np.abs(step[:d]).sum() + radius * (angle + abs(sig)) + np.linalg.norm(t)
+        if moved < tol:
+            break
+    return s, pose, {"iterations": it}
