@@ -1,0 +1,1 @@
+"""Model statistics (compactness, generalization, specificity), fit error measures, figures."""

@@ -72,6 +72,22 @@ def fit_global(model, target, tau: float = 10.0, box: float = 1.0, gaussian: flo
                     "message": str(res.message)}
 
 
+def _bounded_least_squares(a, b, lo, hi):
+    """argmin ||a x - b|| subject to lo <= x <= hi, through the normal equations.
+
+    ``a`` is tall (thousands of rows, tens of columns): the problem is reduced
+    to its Cholesky factor (a square system of the column count) and solved by
+    bounded-variable least squares there.
+    """
+    from scipy.optimize import lsq_linear
+    h = a.T @ a
+    g = a.T @ b
+    h[np.diag_indices_from(h)] += 1e-9 * max(float(np.trace(h)) / len(h), 1e-300)
+    chol = np.linalg.cholesky(h)
+    rhs = np.linalg.solve(chol, g)
+    return lsq_linear(chol.T, rhs, bounds=(lo, hi), method="bvls").x
+
+
 def _skew_rows(y):
     """Jacobian (n, 3, 3) of ``omega x y`` with respect to omega: ``-[y]x``."""
     z = np.zeros(len(y))
@@ -81,7 +97,8 @@ def _skew_rows(y):
 
 def fit_global_gauss_newton(model, target, pose, tau: float = 10.0, box: float = 1.0,
                             iterations: int = 30, tangential: float = 0.1, init=None,
-                            weights=None, tol: float = 1e-4, fit_pose: bool = True):
+                            weights=None, tol: float = 1e-3, rel_tol: float = 1e-3,
+                            fit_pose: bool = True):
     """Shape and pose by bounded Gauss-Newton steps on re-linearised correspondences.
 
     Each iteration takes every model vertex's nearest scan point and the scan
@@ -111,6 +128,9 @@ def fit_global_gauss_newton(model, target, pose, tau: float = 10.0, box: float =
     tol : float
         Stop when no vertex moves by more than ``tol`` mm in an iteration
         (bounded via the parameter steps).
+    rel_tol : float
+        Also stop when the linearised objective (with fresh correspondences)
+        fell by less than this fraction in the last iteration.
     fit_pose : bool
         Also correct the pose (else only the shape moves).
 
@@ -120,8 +140,6 @@ def fit_global_gauss_newton(model, target, pose, tau: float = 10.0, box: float =
     pose : Similarity
     info : dict
     """
-    from scipy.optimize import lsq_linear
-
     from ..align.similarity import Similarity, axis_angle_matrix
     d = model.n_params
     phi = model.components_.transpose(1, 2, 0)          # (n, 3, d)
@@ -131,6 +149,7 @@ def fit_global_gauss_newton(model, target, pose, tau: float = 10.0, box: float =
     normals = target.normals
     sq = np.sqrt(tangential)
     it = 0
+    last, moved = np.inf, np.inf
     for it in range(1, iterations + 1):
         x = model.reconstruct(s)
         f = pose.apply(x)
@@ -147,15 +166,20 @@ def fit_global_gauss_newton(model, target, pose, tau: float = 10.0, box: float =
             pose.scale * np.einsum("ij,njk->nik", pose.rotation, phi[keep]),     # shape
             _skew_rows(y), np.broadcast_to(np.eye(3), (len(y), 3, 3)), y[:, :, None],
         ], axis=2)                                                               # (k, 3, d+7)
-        a = np.einsum("nij,njk->nik", m, jac).reshape(-1, d + 7) * np.repeat(np.sqrt(w[keep]), 3)[:, None]
-        b = -np.einsum("nij,nj->ni", m, r[keep]).ravel() * np.repeat(np.sqrt(w[keep]), 3)
+        sw = np.sqrt(w[keep])[:, None, None]
+        a = (np.einsum("nij,njk->nik", m, jac) * sw).reshape(-1, d + 7)
+        b = (np.einsum("nij,nj->ni", m, r[keep]) * sw[:, :, 0]).ravel()
         lo = np.r_[-box * std - s, np.full(7, -np.inf)]
         hi = np.r_[box * std - s, np.full(7, np.inf)]
         lo[d:d + 3], hi[d:d + 3] = -0.2, 0.2
         lo[d + 6], hi[d + 6] = -0.2, 0.2
         if not fit_pose:
             lo[d:], hi[d:] = -1e-12, 1e-12
-        step = lsq_linear(a, b, bounds=(lo, hi), method="bvls", lsmr_tol="auto").x
+        objective = float(b @ b)
+        if it > 1 and objective > (1.0 - rel_tol) * last:
+            break
+        last = objective
+        step = _bounded_least_squares(a, -b, lo, hi)
         s = np.clip(s + step[:d], -box * std, box * std)
         omega, t, sig = step[d:d + 3], step[d + 3:d + 6], step[d + 6]
         angle = float(np.linalg.norm(omega))
