@@ -1,0 +1,142 @@
+"""The command line: every command runs, every error is one line and exit status 1."""
+import json
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+from shapespace.cli import main
+
+
+def _err_line(capsys):
+    err = capsys.readouterr().err
+    assert err.startswith("shapespace: error: ") and err.count("\n") == 1, err
+    return err
+
+
+@pytest.fixture(scope="module")
+def models(tmp_path_factory):
+    folder = tmp_path_factory.mktemp("models")
+    pca, wav = folder / "pca.npz", folder / "wavelet.npz"
+    assert main(["train", "synthetic:25", "-o", str(pca), "--components", "10"]) == 0
+    assert main(["train", "--kind", "wavelet", "synthetic:12", "-o", str(wav), "--levels", "4"]) == 0
+    return pca, wav
+
+
+def test_train_info_sample_export(models, tmp_path, capsys):
+    pca, wav = models
+    capsys.readouterr()
+    assert main(["info", str(pca)]) == 0
+    out = capsys.readouterr().out
+    assert "pca model" in out and "compactness" in out and "C(10)" in out
+    assert main(["info", "--json", str(wav)]) == 0
+    info = json.loads(capsys.readouterr().out)
+    assert info["kind"] == "wavelet" and info["grid"] == "49x33" and info["levels"] == 4
+    for model in (pca, wav):
+        out_ply = tmp_path / f"{model.stem}_sample.ply"
+        assert main(["sample", str(model), "-o", str(out_ply), "--seed", "3", "--sigma", "0.5"]) == 0
+        assert out_ply.stat().st_size > 1000
+    assert main(["export", str(pca), "--out", str(tmp_path / "exp"), "--component", "0", "-k", "3"]) == 0
+    assert sorted(p.name for p in (tmp_path / "exp").iterdir()) == [
+        "component0_minus3sigma.ply", "component0_plus3sigma.ply", "mean.ply"]
+
+
+def test_variance_option(tmp_path, capsys):
+    out = tmp_path / "v.npz"
+    assert main(["train", "synthetic:20", "-o", str(out), "--variance", "0.9"]) == 0
+    capsys.readouterr()
+    assert main(["info", "--json", str(out)]) == 0
+    assert json.loads(capsys.readouterr().out)["compactness"] >= 0.9
+
+
+def test_stats_writes_figure_and_json(tmp_path, capsys):
+    fig, js = tmp_path / "fig8.png", tmp_path / "stats.json"
+    assert main(["stats", "synthetic:12", "--n-samples", "50", "--figure", str(fig), "--json", str(js)]) == 0
+    assert fig.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    data = json.loads(js.read_text())
+    assert data["compactness"]["mean"][-1] == pytest.approx(1.0)
+
+
+def test_fit_and_report(models, tmp_path, capsys):
+    from shapespace import synth
+    from shapespace.fitting import DEFAULT_LANDMARKS
+    from shapespace.io.landmarks import write_landmarks
+    from shapespace.io.meshes import write_ply
+    scan = synth.scan(synth.random_identity(np.random.default_rng(5), scale=0.5), seed=5, n_points=8000)
+    scan_path, lm_path = tmp_path / "scan.ply", tmp_path / "lm.txt"
+    write_ply(scan_path, scan["points"])
+    write_landmarks(lm_path, None, np.array([scan["landmarks"][n] for n in DEFAULT_LANDMARKS]))
+    for model in models:
+        out, rep = tmp_path / f"{model.stem}_fit.ply", tmp_path / f"{model.stem}.json"
+        args = ["fit", str(model), str(scan_path), "--landmarks", str(lm_path), "-o", str(out),
+                "--report", str(rep), "--samples", "11"]
+        if model.stem == "wavelet":
+            args += ["--max-level", "2", "--template-output", str(tmp_path / "template.ply")]
+        assert main(args) == 0
+        report = json.loads(rep.read_text())
+        assert set(report["landmarks"]) >= set(DEFAULT_LANDMARKS)
+        assert report["scan"]["units"] == "mm"
+        assert report["surface_distance_mm"]["median"] < 1.5
+    assert (tmp_path / "template.ply").is_file()
+
+
+def test_bench_fit(models, tmp_path, capsys):
+    js = tmp_path / "bench.json"
+    assert main(["bench", "fit", str(models[0]), "--points", "5000", "--repeat", "1", "--json", str(js)]) == 0
+    row = json.loads(js.read_text())[0]
+    assert row["ratio_to_nn_pass"] > 1 and row["nn_queries"] > 0
+
+
+@pytest.mark.parametrize("argv, message", [
+    (["info", "missing.npz"], "no such model file"),
+    (["train", "synthetic:x", "-o", "m.npz"], "synthetic source needs a count"),
+    (["train", "synthetic:10", "-o", "nofolder/m.npz"], "does not exist"),
+    (["train", "synthetic:10", "-o", "m.npz", "--kind", "wavelet", "--base", "5by7"], "--base"),
+    (["train", "synthetic:10", "-o", "m.npz", "--components", "50"], None),
+])
+def test_errors_are_one_line(argv, message, tmp_path, capsys, monkeypatch):
+    monkeypatch.chdir(tmp_path)
+    code = main(argv)
+    if message is None:      # components are capped at T-1 for small sets: not an error
+        assert code == 0
+        return
+    assert code == 1
+    assert message in _err_line(capsys)
+    assert not (tmp_path / "m.npz").exists()
+
+
+def test_fit_errors(models, tmp_path, capsys):
+    pca = str(models[0])
+    pts = tmp_path / "p.xyz"
+    np.savetxt(pts, np.random.default_rng(0).normal(size=(500, 3)) * 50)
+    out = tmp_path / "o.ply"
+    assert main(["fit", pca, str(pts), "-o", str(out)]) == 1
+    assert "--landmarks" in _err_line(capsys)
+    lm = tmp_path / "lm.txt"
+    lm.write_text("0 0 0\n1 1 1\n")
+    assert main(["fit", pca, str(pts), "-o", str(out), "--landmarks", str(lm),
+                 "--model-landmarks", "nose_tip,chin,mouth_left"]) == 1
+    assert "2 scan landmarks for 3 model landmarks" in _err_line(capsys)
+    assert main(["fit", pca, str(pts), "-o", str(out), "--align", "none", "--max-level", "2"]) == 1
+    assert "wavelet models only" in _err_line(capsys)
+    assert not out.exists()
+
+
+def test_console_script_and_debug(tmp_path):
+    proc = subprocess.run([sys.executable, "-m", "shapespace.cli", "info", str(tmp_path / "x.npz")],
+                          capture_output=True, text=True, timeout=120)
+    assert proc.returncode == 1 and "Traceback" not in proc.stderr
+    proc = subprocess.run([sys.executable, "-m", "shapespace.cli", "--debug", "info", str(tmp_path / "x.npz")],
+                          capture_output=True, text=True, timeout=120)
+    assert proc.returncode == 1 and "Traceback" in proc.stderr
+
+
+def test_demo_runs_on_a_fresh_machine(tmp_path):
+    from shapespace.demo import run_demo
+    summary = run_demo(tmp_path / "demo", verbose=False, n_train=30)
+    assert {"pca", "wavelet"} <= set(summary)
+    for kind in ("pca", "wavelet"):
+        assert summary[kind]["surface_median_mm"] < 1.0
+        assert (tmp_path / "demo" / f"fit_{kind}.ply").is_file()
+        assert (tmp_path / "demo" / f"fit_{kind}.png").is_file()
