@@ -140,3 +140,14 @@ def test_demo_runs_on_a_fresh_machine(tmp_path):
         assert summary[kind]["surface_median_mm"] < 1.0
         assert (tmp_path / "demo" / f"fit_{kind}.ply").is_file()
         assert (tmp_path / "demo" / f"fit_{kind}.png").is_file()
+
+
+def test_wavelet_stats_and_variability_figure(tmp_path, capsys):
+    fig, js = tmp_path / "fig3.png", tmp_path / "w.json"
+    assert main(["stats", "--kind", "wavelet", "synthetic:10", "--levels", "3", "--n-samples", "20",
+                 "--figure", str(fig), "--ply-prefix", str(tmp_path / "var"), "--json", str(js)]) == 0
+    data = json.loads(js.read_text())
+    assert data["compactness_by_level"]["mean"][-1] == pytest.approx(1.0)
+    assert data["generalization_by_level"]["mean"][-1] == pytest.approx(0.0, abs=1e-9)
+    assert fig.read_bytes()[:4] == b"\x89PNG"
+    assert len(list(tmp_path.glob("var_level*.ply"))) == 3

@@ -137,6 +137,8 @@ def cmd_export(args) -> int:
 
 
 def cmd_stats(args) -> int:
+    if args.kind == "wavelet":
+        return cmd_stats_wavelet(args)
     from .data import load_training_set
     from .evaluate import measures
     from .models.pca import PCAModel
@@ -161,6 +163,30 @@ def cmd_stats(args) -> int:
     if args.figure:
         measures.figure_model_statistics(comp, gen, spec, args.figure, title=ts.source)
         print(f"figure -> {args.figure}")
+    return 0
+
+
+def cmd_stats_wavelet(args) -> int:
+    from .data import load_training_set
+    from .evaluate import wavelet_stats as ws
+    from .models.wavelet import WaveletModel
+    ts = load_training_set(args.source, samples=args.samples, seed=args.seed)
+    model = WaveletModel(base=_parse_base(args.base), levels=args.levels, scale=not args.no_scale).fit(ts)
+    comp = ws.compactness_by_level(model, ts)
+    gen = ws.generalization_by_level(model, ts)
+    spec = ws.wavelet_specificity(model, ts, n_samples=args.n_samples, seed=args.seed)
+    for lv in range(len(comp.d)):
+        print(f"levels 0..{comp.d[lv]}  compactness {100 * comp.mean[lv]:6.2f} %  generalization "
+              f"{gen.mean[lv]:.3f} +/- {gen.std[lv]:.3f} mm")
+    s, ss = float(spec.mean[0]), float(spec.std[0])
+    print(f"specificity (all levels, {args.n_samples} samples) {s:.3f} +/- {ss:.3f} mm")
+    if args.json:
+        Path(args.json).write_text(json.dumps({"compactness_by_level": comp.to_dict(),
+                                               "generalization_by_level": gen.to_dict(),
+                                               "specificity": spec.to_dict()}, indent=2))
+    if args.figure:
+        ws.figure_variability(model, args.figure, ply_prefix=args.ply_prefix)
+        print(f"per-level variability figure -> {args.figure}")
     return 0
 
 
@@ -208,13 +234,17 @@ def build_parser() -> argparse.ArgumentParser:
     e.add_argument("-k", type=float, default=3.0, help="multiples of sigma (default 3)")
     e.set_defaults(func=cmd_export)
 
-    st = sub.add_parser("stats", help="compactness, generalization, specificity of a PCA model")
+    st = sub.add_parser("stats", help="compactness, generalization, specificity (Sec. 3.1)")
     st.add_argument("source")
+    st.add_argument("--kind", choices=("pca", "wavelet"), default="pca")
+    st.add_argument("--base", default="5x7", help="wavelet: base grid WxH")
+    st.add_argument("--levels", type=int, default=6, help="wavelet: levels")
+    st.add_argument("--ply-prefix", help="wavelet: also write per-level variability PLYs with this prefix")
     st.add_argument("--samples", type=int, default=100)
     st.add_argument("--seed", type=int, default=0)
     st.add_argument("--no-scale", action="store_true")
     st.add_argument("--n-samples", type=int, default=1000, help="random samples for specificity")
-    st.add_argument("--figure", help="PNG like the paper's Figure 8")
+    st.add_argument("--figure", help="PNG: like the paper's Figure 8 (pca) or Figure 3 (wavelet)")
     st.add_argument("--json", help="write the curves as JSON")
     st.set_defaults(func=cmd_stats)
 
