@@ -151,3 +151,20 @@ def test_wavelet_stats_and_variability_figure(tmp_path, capsys):
     assert data["generalization_by_level"]["mean"][-1] == pytest.approx(0.0, abs=1e-9)
     assert fig.read_bytes()[:4] == b"\x89PNG"
     assert len(list(tmp_path.glob("var_level*.ply"))) == 3
+
+
+def test_bench_accuracy_on_real_data(tmp_path, capsys):
+    from conftest import shared_data
+    npz = shared_data("ict-facekit", "ict_narrow_face_mm.npz")
+    scan = shared_data("scans", "meshmonk", "DemoFace_10K.obj")
+    lm = shared_data("scans", "meshmonk", "DemoFaceLandmarks.csv")
+    model = tmp_path / "ict.npz"
+    assert main(["train", str(npz), "-o", str(model), "--samples", "40"]) == 0
+    js = tmp_path / "acc.json"
+    assert main(["bench", "accuracy", str(model), "--ict", str(npz), "--scan", str(scan),
+                 "--landmarks", str(lm), "--model-landmarks",
+                 "right_eye_inner,left_eye_inner,nose_tip,mouth_right,mouth_left", "--json", str(js)]) == 0
+    row = json.loads(js.read_text())[0]
+    assert row["ict_heldout_v2v_mm"]["mean"] < 3.0
+    assert row["scan_auto_surface_mm"]["median"] < 1.5
+    assert np.mean(row["scan_auto_landmark_mm"]) < 8.0

@@ -115,6 +115,56 @@ def cmd_bench_fit(args) -> int:
     return 0
 
 
+def cmd_bench_accuracy(args) -> int:
+    """Accuracy on a held-out ICT face (vertex-to-vertex) and on a real scan (surface distance)."""
+    from ..data import ict
+    from ..evaluate.errors import error_stats, landmark_distance
+    from ..io.landmarks import read_landmarks
+    from ..io.modelfile import load_model
+    from ..io.scans import Scan
+    from .api import DEFAULT_LANDMARKS, fit
+    from .energy import scan_points_for_fit
+    rows = []
+    for path in args.models:
+        model = load_model(path)
+        row = {"model": str(path), "kind": model.kind}
+        level = args.max_level if model.kind == "wavelet" else None
+        if args.ict:
+            neutral, modes, faces, lms = ict.load_ict_npz(args.ict)
+            rng = np.random.default_rng(args.seed)
+            truth = neutral + np.tensordot(rng.standard_normal(modes.shape[0]), modes, axes=1)
+            pts, _ = scan_points_for_fit(Scan(truth, faces, "mm", 1.0, "<ict>", False), args.points,
+                                         rng=args.seed)
+            pts = pts + rng.normal(scale=args.noise, size=pts.shape)
+            lm = {n: truth[lms[n]] for n in DEFAULT_LANDMARKS}
+            res = fit(model, pts, landmarks=lm, max_level=level, samples=args.samples)
+            fitted = res.template_vertices if res.template_vertices is not None else res.vertices
+            v2v = error_stats(np.linalg.norm(fitted - truth, axis=1)).to_dict()
+            row["ict_heldout_v2v_mm"] = v2v
+            print(f"{model.kind:8s} held-out ICT face (seed {args.seed}, noise {args.noise} mm): "
+                  f"v2v mean {v2v['mean']:.3f}, median {v2v['median']:.3f} mm ({res.timings['fit']:.2f} s)")
+        if args.scan:
+            names = args.model_landmarks.split(",") if args.model_landmarks else None
+            for align in ("landmarks", "auto") if args.landmarks else ("auto",):
+                res = fit(model, args.scan, landmarks=args.landmarks if align == "landmarks" else None,
+                          align=align, model_landmarks=names, max_level=level, samples=args.samples)
+                st = res.distance_stats()
+                row[f"scan_{align}_surface_mm"] = st
+                line = (f"{model.kind:8s} {args.scan} ({align} alignment): surface distance median "
+                        f"{st['median']:.3f} mm, mean {st['mean']:.3f} mm ({res.timings['fit']:.2f} s)")
+                if args.landmarks and names and align == "auto":
+                    _, scan_lm = read_landmarks(args.landmarks)
+                    fitted_lm = np.array([res.landmarks[n] for n in names])
+                    d = landmark_distance(fitted_lm, scan_lm * res.scan["scale_to_mm"])
+                    row["scan_auto_landmark_mm"] = d.tolist()
+                    line += f"; landmarks not used for alignment: mean {np.nanmean(d):.2f} mm"
+                print(line)
+        rows.append(row)
+    if args.json:
+        Path(args.json).write_text(json.dumps(rows, indent=2))
+    return 0
+
+
 def _bench_scan(model, n_points, seed, scan_path):
     """A scan for benchmarking: a given file, or a noisy sample of the model."""
     if scan_path:
@@ -175,3 +225,16 @@ def add_commands(sub) -> None:
     bf.add_argument("--seed", type=int, default=0)
     bf.add_argument("--json", help="write the rows as JSON")
     bf.set_defaults(func=cmd_bench_fit)
+    ba = bsub.add_parser("accuracy", help="held-out ICT face (v2v) and a real scan (surface distance)")
+    ba.add_argument("models", nargs="+", help="model files")
+    ba.add_argument("--ict", help="ICT npz: fit a face sampled from it (seed --seed)")
+    ba.add_argument("--scan", help="a real scan (surface distance; landmarks error after auto alignment)")
+    ba.add_argument("--landmarks", help="the scan's landmarks")
+    ba.add_argument("--model-landmarks", help="model landmark names of the scan landmarks")
+    ba.add_argument("--points", type=int, default=35000)
+    ba.add_argument("--noise", type=float, default=0.3, help="noise added to the ICT face, mm")
+    ba.add_argument("--samples", type=int, default=50)
+    ba.add_argument("--max-level", type=int, default=5)
+    ba.add_argument("--seed", type=int, default=12345)
+    ba.add_argument("--json")
+    ba.set_defaults(func=cmd_bench_accuracy)
