@@ -74,39 +74,49 @@ def cmd_fit(args) -> int:
 
 
 def cmd_bench_fit(args) -> int:
-    """Time the fit of both models on a synthetic or given scan; print ratios."""
+    """Time the fit of each model on a synthetic or given scan; print ratios to one NN pass."""
     from ..io.modelfile import load_model
     from .api import fit
-    from .energy import ScanTarget
+    from .energy import ScanTarget, scan_points_for_fit
     rows = []
     for path in args.models:
         model = load_model(path)
-        scan_pts, truth, lm = _bench_scan(model, args.points, args.seed, args.scan)
-        target = ScanTarget(scan_pts)
-        nn_times = []
-        for _ in range(5):
-            t = time.perf_counter()
-            target.nearest(model.mean_)
-            nn_times.append(time.perf_counter() - t)
-        nn = float(np.median(nn_times))
+        if args.scan:
+            from ..io.scans import read_scan
+            scan = read_scan(args.scan)
+            truth, lm, align = None, None, "auto"
+            n_used = len(scan_points_for_fit(scan, args.points, rng=args.seed)[0])
+        else:
+            scan, truth, lm = _bench_scan(model, args.points, args.seed, None)
+            align = "landmarks" if lm else "none"
+            n_used = len(scan)
         times, res = [], None
         for _ in range(args.repeat):
             t = time.perf_counter()
-            res = fit(model, scan_pts, landmarks=lm, align="landmarks" if lm else "none",
+            res = fit(model, scan, landmarks=lm, align=align, n_scan_samples=args.points,
                       max_level=args.max_level if model.kind == "wavelet" else None,
                       samples=args.samples, seed=args.seed)
             times.append(time.perf_counter() - t)
+        # one nearest-neighbour pass: all model vertices, placed where the fit put them
+        pts = scan if not args.scan else scan_points_for_fit(scan, args.points, rng=args.seed)[0]
+        target = ScanTarget(pts)
+        nn_times = []
+        for _ in range(7):
+            t = time.perf_counter()
+            target.nearest(res.vertices)
+            nn_times.append(time.perf_counter() - t)
+        nn = float(np.median(nn_times))
         med = float(np.median(times))
         row = {"model": str(path), "kind": model.kind, "vertices": model.n_vertices,
-               "params": model.n_params, "scan_points": int(len(scan_pts)), "fit_s": med,
+               "params": model.n_params, "scan_points": int(n_used), "align": align, "fit_s": med,
                "fit_s_runs": times, "fit_only_s": res.timings["fit"], "nn_pass_s": nn,
                "ratio_to_nn_pass": med / nn, "nn_queries": res.stats["nn_queries"],
                "surface_median_mm": res.distance_stats()["median"]}
         if truth is not None:
             row["v2v_mean_mm"] = float(np.linalg.norm(res.vertices - truth, axis=1).mean())
         rows.append(row)
-        print(f"{model.kind:8s} n={model.n_vertices:6d} d={model.n_params:6d} scan={len(scan_pts)}: "
-              f"fit {med:.2f} s (median of {len(times)}), = {med / nn:.0f} x one NN pass "
+        print(f"{model.kind:8s} n={model.n_vertices:6d} d={model.n_params:6d} scan={n_used} ({align}): "
+              f"fit {med:.2f} s (median of {len(times)}) = {med / nn:.0f} x one NN pass "
               f"({nn * 1000:.1f} ms), {res.stats['nn_queries']} NN queries, "
               f"surface median {row['surface_median_mm']:.3f} mm"
               + (f", v2v mean {row['v2v_mean_mm']:.3f} mm" if "v2v_mean_mm" in row else ""))
@@ -217,7 +227,7 @@ def add_commands(sub) -> None:
     bsub = b.add_subparsers(dest="bench", required=True)
     bf = bsub.add_parser("fit", help="time fits; ratios to one nearest-neighbour pass")
     bf.add_argument("models", nargs="+", help="model files")
-    bf.add_argument("--scan", help="scan file (default: a noisy sample of each model)")
+    bf.add_argument("--scan", help="scan file, aligned automatically (default: a noisy sample of each model)")
     bf.add_argument("--points", type=int, default=35000, help="scan points (default 35000)")
     bf.add_argument("--samples", type=int, default=50)
     bf.add_argument("--max-level", type=int, default=5)
