@@ -168,3 +168,22 @@ def test_bench_accuracy_on_real_data(tmp_path, capsys):
     assert row["ict_heldout_v2v_mm"]["mean"] < 3.0
     assert row["scan_auto_surface_mm"]["median"] < 1.5
     assert np.mean(row["scan_auto_landmark_mm"]) < 8.0
+
+
+def test_fit_with_evaluation_landmarks(tmp_path, capsys):
+    from conftest import shared_data
+    npz = shared_data("ict-facekit", "ict_narrow_face_mm.npz")
+    scan = shared_data("scans", "meshmonk", "DemoFace_10K.obj")
+    lm = shared_data("scans", "meshmonk", "DemoFaceLandmarks.csv")
+    model = tmp_path / "ict.npz"
+    assert main(["train", str(npz), "-o", str(model), "--samples", "40"]) == 0
+    rep = tmp_path / "r.json"
+    assert main(["fit", str(model), str(scan), "--align", "auto", "-o", str(tmp_path / "f.ply"),
+                 "--eval-landmarks", str(lm), "--eval-model-landmarks",
+                 "right_eye_inner,left_eye_inner,nose_tip,mouth_right,mouth_left", "--report", str(rep)]) == 0
+    errs = json.loads(rep.read_text())["stats"]["landmark_errors_mm"]
+    assert errs["stats"]["n"] == 5 and errs["stats"]["mean"] < 8.0
+    assert main(["fit", str(model), str(scan), "--align", "auto", "-o", str(tmp_path / "g.ply"),
+                 "--eval-landmarks", str(lm)]) == 1
+    assert "--eval-model-landmarks" in capsys.readouterr().err
+    assert not (tmp_path / "g.ply").exists()

@@ -57,6 +57,16 @@ def cmd_fit(args) -> int:
                  box=args.box, max_level=args.max_level, samples=args.samples,
                  model_landmarks=names, units=args.units, gaussian=args.gaussian,
                  refine=args.refine, gauss_newton=args.gauss_newton, seed=args.seed, progress=ProgressBar())
+    if args.eval_landmarks:
+        from ..io.landmarks import read_landmarks
+        enames, epts = read_landmarks(args.eval_landmarks)
+        if args.eval_model_landmarks:
+            enames = args.eval_model_landmarks.split(",")
+        if enames is None or len(enames) != len(epts):
+            raise ShapespaceError(f"{args.eval_landmarks}: name the {len(epts)} evaluation landmarks "
+                                  "in the file or with --eval-model-landmarks")
+        errs = result.landmark_errors(epts * result.scan["scale_to_mm"], enames)
+        print(f"landmark distance: mean {errs['stats']['mean']:.2f} mm over {errs['stats']['n']} landmarks")
     # every output is checked before any is written; each write is atomic
     result.save_ply(out, coords=args.coords)
     if template_out is not None:
@@ -219,6 +229,9 @@ def add_commands(sub) -> None:
                    help="PCA: Gauss-Newton iterations before L-BFGS-B (default 30, 0 = off)")
     f.add_argument("--coords", choices=("scan", "model"), default="scan", help="output coordinates")
     f.add_argument("--report", help="JSON report")
+    f.add_argument("--eval-landmarks", help="scan landmarks for evaluation (not alignment): their "
+                   "distances to the fitted model landmarks go into the report")
+    f.add_argument("--eval-model-landmarks", help="model landmark names of --eval-landmarks")
     f.add_argument("--template-output", help="wavelet: the fit on the original template mesh (.ply)")
     f.add_argument("--seed", type=int, default=0)
     f.set_defaults(func=cmd_fit)

@@ -84,6 +84,35 @@ class FitResult:
         return {"mean": float(d.mean()), "median": float(np.median(d)), "std": float(d.std()),
                 "max": float(d.max()), "n": int(d.size)}
 
+    def landmark_errors(self, scan_landmarks, names) -> dict:
+        """Distances (mm) of fitted model landmarks to scan landmarks (paper Sec. 5.2).
+
+        Parameters
+        ----------
+        scan_landmarks : ndarray (k, 3)
+            Landmarks on the scan (scan coordinates, mm; NaN rows = missing),
+            ideally ones not used for the alignment.
+        names : sequence of str
+            The model landmarks they correspond to.
+
+        Returns
+        -------
+        dict
+            name -> distance (mm), and ``"stats"`` with mean, median, std, max.
+        """
+        from ..errors import ShapespaceError
+        from ..evaluate.errors import error_stats, landmark_distance
+        names = list(names)
+        missing = [n for n in names if n not in self.landmarks]
+        if missing:
+            raise ShapespaceError(f"fit result has no landmark {missing[0]!r}")
+        fitted = np.array([self.landmarks[n] for n in names])
+        d = landmark_distance(fitted, np.asarray(scan_landmarks, dtype=np.float64))
+        out = {n: float(v) for n, v in zip(names, d)}
+        out["stats"] = error_stats(d).to_dict()
+        self.stats["landmark_errors_mm"] = out
+        return out
+
     def to_report(self) -> dict:
         """A JSON-serialisable report."""
         return {
