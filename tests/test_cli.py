@@ -187,3 +187,18 @@ def test_fit_with_evaluation_landmarks(tmp_path, capsys):
                  "--eval-landmarks", str(lm)]) == 1
     assert "--eval-model-landmarks" in capsys.readouterr().err
     assert not (tmp_path / "g.ply").exists()
+
+
+def test_bench_occlusion(tmp_path, capsys):
+    from conftest import shared_data
+    npz = shared_data("ict-facekit", "ict_narrow_face_mm.npz")
+    model = tmp_path / "ict.npz"
+    assert main(["train", str(npz), "-o", str(model), "--samples", "40", "--components", "20"]) == 0
+    js, fig = tmp_path / "occ.json", tmp_path / "cum.png"
+    assert main(["bench", "occlusion", str(model), "--ict", str(npz), "--faces", "1", "--points", "8000",
+                 "--conditions", "none,half", "--json", str(js), "--figure", str(fig)]) == 0
+    rows = {r["condition"]: r for r in json.loads(js.read_text())}
+    assert rows["none"]["v2v"]["mean"] < rows["half"]["v2v"]["mean"] < 8.0
+    assert fig.read_bytes()[:4] == b"\x89PNG"
+    assert main(["bench", "occlusion", str(model), "--ict", str(npz), "--conditions", "hat"]) == 1
+    assert "unknown condition 'hat'" in capsys.readouterr().err

@@ -185,6 +185,81 @@ def cmd_bench_accuracy(args) -> int:
     return 0
 
 
+#: synthesised test conditions of the paper's Sec. 5.4 (on held-out ICT faces)
+OCCLUSIONS = ("none", "eye", "mouth", "half")
+
+
+def _occluded_ict_scan(truth, faces, lms, condition, n_points, noise, rng):
+    """Points of a held-out face under one condition (hole over an eye, the mouth, half missing)."""
+    from ..evaluate.errors import crop_half, occlusion_mask
+    from ..io.scans import Scan
+    from .energy import scan_points_for_fit
+    pts, _ = scan_points_for_fit(Scan(truth, faces, "mm", 1.0, "<ict>", False), n_points,
+                                 rng=int(rng.integers(1 << 30)))
+    pts = pts + rng.normal(scale=noise, size=pts.shape)
+    if condition == "eye":
+        eye = truth[[lms["36"], lms["39"]]].mean(axis=0)
+        pts = pts[~occlusion_mask(pts, eye, 25.0)]
+    elif condition == "mouth":
+        mouth = truth[[lms["48"], lms["54"]]].mean(axis=0)
+        pts = pts[~occlusion_mask(pts, mouth, 28.0)]
+    elif condition == "half":
+        midline = truth[lms["30"], 0]
+        pts = pts[crop_half(pts, axis=0, keep="positive", at=midline - 5.0)]
+    return pts
+
+
+def cmd_bench_occlusion(args) -> int:
+    """Both models on held-out ICT faces under synthesised occlusions: errors and cumulative curves."""
+    from ..data import ict
+    from ..evaluate.errors import error_stats, figure_cumulative, fraction_below
+    from ..io.modelfile import load_model
+    from .api import DEFAULT_LANDMARKS, fit
+    neutral, modes, faces, lms = ict.load_ict_npz(args.ict)
+    models = [load_model(p) for p in args.models]
+    conditions = args.conditions.split(",")
+    bad = [c for c in conditions if c not in OCCLUSIONS]
+    if bad:
+        raise ShapespaceError(f"--conditions: unknown condition {bad[0]!r} (known: {', '.join(OCCLUSIONS)})")
+    # landmarks for evaluation: the Multi-PIE points not used for the alignment
+    align_idx = {lms[n] for n in DEFAULT_LANDMARKS}
+    eval_names = [str(i) for i in range(68) if lms[str(i)] not in align_idx]
+    rng = np.random.default_rng(args.seed)
+    v2v = {(m.kind, c): [] for m in models for c in conditions}
+    lmd = {(m.kind, c): [] for m in models for c in conditions}
+    for face in range(args.faces):
+        truth = neutral + np.tensordot(rng.standard_normal(modes.shape[0]), modes, axes=1)
+        lm = {n: truth[lms[n]] for n in DEFAULT_LANDMARKS}
+        for cond in conditions:
+            pts = _occluded_ict_scan(truth, faces, lms, cond, args.points, args.noise, rng)
+            for model in models:
+                res = fit(model, pts, landmarks=lm, samples=args.samples,
+                          max_level=args.max_level if model.kind == "wavelet" else None)
+                fitted = res.template_vertices if res.template_vertices is not None else res.vertices
+                v2v[(model.kind, cond)].append(np.linalg.norm(fitted - truth, axis=1))
+                got = np.array([res.landmarks[n] for n in eval_names])
+                lmd[(model.kind, cond)].append(np.linalg.norm(got - truth[[lms[n] for n in eval_names]], axis=1))
+    rows = []
+    print(f"{args.faces} held-out ICT faces, {args.points} points, noise {args.noise} mm; "
+          f"errors in mm (v2v on the template; {len(eval_names)} landmarks not used for alignment)")
+    for (kind, cond), values in v2v.items():
+        e = error_stats(np.concatenate(values))
+        le = error_stats(np.concatenate(lmd[(kind, cond)]))
+        below = fraction_below(np.concatenate(values), 2.0)
+        rows.append({"kind": kind, "condition": cond, "v2v": e.to_dict(), "landmarks": le.to_dict(),
+                     "fraction_v2v_below_2mm": float(below)})
+        print(f"{kind:8s} {cond:6s} v2v mean {e.mean:.3f} median {e.median:.3f} max {e.max:.2f}  "
+              f"landmarks mean {le.mean:.2f} median {le.median:.2f}  v2v<=2mm {100 * below:.0f} %")
+    if args.figure:
+        curves = {f"{k} {c}": np.concatenate(v) for (k, c), v in v2v.items()}
+        figure_cumulative(curves, args.figure, title="vertex-to-vertex error, held-out ICT faces",
+                          max_mm=8.0)
+        print(f"cumulative error curves -> {args.figure}")
+    if args.json:
+        Path(args.json).write_text(json.dumps(rows, indent=2))
+    return 0
+
+
 def _bench_scan(model, n_points, seed, scan_path):
     """A scan for benchmarking: a given file, or a noisy sample of the model."""
     if scan_path:
@@ -261,3 +336,17 @@ def add_commands(sub) -> None:
     ba.add_argument("--seed", type=int, default=12345)
     ba.add_argument("--json")
     ba.set_defaults(func=cmd_bench_accuracy)
+    bo = bsub.add_parser("occlusion", help="held-out ICT faces under synthesised occlusions (Sec. 5.4)")
+    bo.add_argument("models", nargs="+", help="model files (trained on other ICT identities)")
+    bo.add_argument("--ict", required=True, help="ICT npz to draw held-out faces from")
+    bo.add_argument("--faces", type=int, default=3)
+    bo.add_argument("--conditions", default=",".join(OCCLUSIONS),
+                    help=f"comma-separated, of {', '.join(OCCLUSIONS)}")
+    bo.add_argument("--points", type=int, default=35000)
+    bo.add_argument("--noise", type=float, default=0.3)
+    bo.add_argument("--samples", type=int, default=50)
+    bo.add_argument("--max-level", type=int, default=5)
+    bo.add_argument("--seed", type=int, default=2024)
+    bo.add_argument("--figure", help="PNG of cumulative error curves")
+    bo.add_argument("--json")
+    bo.set_defaults(func=cmd_bench_occlusion)
