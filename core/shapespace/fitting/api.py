@@ -94,7 +94,9 @@ def fit(model, scan, landmarks=None, align: str = "landmarks", tau: float = 10.0
         ``refine``), automatic (spin images + RANSAC + ICP), or none (the
         scan is already in model coordinates).
     tau : float
-        Truncation distance of Eq. 12, mm.
+        Truncation distance of Eq. 12, in scan millimetres (the model frame
+        differs from the scan's by the alignment's scale; energies in the
+        result are in scan mm^2 too).
     box : float
         Hyper-box prior ``|s_i| <= box * sigma_i`` (Eq. 14).
     max_level : int, optional
@@ -185,14 +187,18 @@ def fit(model, scan, landmarks=None, align: str = "landmarks", tau: float = 10.0
             iterations=gauss_newton, fit_pose=align != "none")
         stats["gauss_newton_iterations"] = gn["iterations"]
         stats["nn_queries"] += int(scan_target.n_queries)
+    # tau and the energies are in scan millimetres; the model frame differs by the scale
+    scale = transform.scale
     target = _target_in_model_frame(transform, points, normals)
     if "initial" not in energy:
-        energy["initial"] = target.energy(mean, tau, weights)
-    params, info = _optimise(model, target, params, tau, box, gaussian, max_evals, weights,
+        energy["initial"] = target.energy(mean, tau / scale, weights) * scale ** 2
+    params, info = _optimise(model, target, params, tau / scale, box, gaussian, max_evals, weights,
                              samples, max_level, progress, stats, energy)
+    for key in [k for k in energy if k != "initial"]:
+        energy[key] *= scale ** 2
     stats["nn_queries"] += int(target.n_queries)
     timings["fit"] = time.perf_counter() - t3
-    energy["final"] = info["energy"]
+    energy["final"] = info["energy"] * scale ** 2
 
     # ---- outputs ----------------------------------------------------------
     t4 = time.perf_counter()
