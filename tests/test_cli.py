@@ -202,3 +202,16 @@ def test_bench_occlusion(tmp_path, capsys):
     assert fig.read_bytes()[:4] == b"\x89PNG"
     assert main(["bench", "occlusion", str(model), "--ict", str(npz), "--conditions", "hat"]) == 1
     assert "unknown condition 'hat'" in capsys.readouterr().err
+
+
+def test_more_bad_fit_arguments(models, tmp_path, capsys):
+    pca, wav = map(str, models)
+    scan = str(tmp_path / "s.xyz")
+    np.savetxt(scan, np.random.default_rng(1).normal(size=(300, 3)) * 50)
+    assert main(["fit", wav, scan, "--align", "none", "--max-level", "9", "-o", str(tmp_path / "o.ply")]) == 1
+    assert "max_level must be within 0..3" in _err_line(capsys)
+    assert main(["fit", pca, scan, "--align", "none", "-o", str(tmp_path)]) == 1
+    assert "is a folder" in _err_line(capsys)
+    assert main(["fit", scan, scan, "--align", "none", "-o", str(tmp_path / "o.ply")]) == 1
+    assert "not an .npz archive" in _err_line(capsys)
+    assert not (tmp_path / "o.ply").exists()

@@ -136,6 +136,12 @@ def fit(model, scan, landmarks=None, align: str = "landmarks", tau: float = 10.0
         raise ShapespaceError(f"box must be > 0, got {box}")
     if int(samples) < 2:
         raise ShapespaceError(f"samples must be >= 2, got {samples}")
+    if max_level is not None:
+        top = int(np.max(model.levels_of_coef_)) if hasattr(model, "levels_of_coef_") else None
+        if top is None:
+            raise ShapespaceError("max_level applies to wavelet models only")
+        if not 0 <= int(max_level) <= top:
+            raise ShapespaceError(f"max_level must be within 0..{top} for this model, got {max_level}")
     timings = {}
     t0 = time.perf_counter()
     scan_obj = _as_scan(scan, units)

@@ -35,6 +35,8 @@ class ProgressBar:
 
 def _out_path(path) -> Path:
     out = Path(path)
+    if out.is_dir():
+        raise ShapespaceError(f"{out}: is a folder, expected a file name")
     parent = out.parent if str(out.parent) else Path(".")
     if not parent.is_dir():
         raise ShapespaceError(f"{out}: output folder {parent} does not exist")

@@ -62,6 +62,8 @@ def load_model(path):
     path = Path(path)
     if not path.is_file():
         raise ShapespaceError(f"{path}: no such model file")
+    if not zipfile.is_zipfile(path):
+        raise ShapespaceError(f"{path}: not a shapespace model file (not an .npz archive)")
     try:
         with np.load(path, allow_pickle=False) as data:
             arrays = {k: data[k] for k in data.files}
