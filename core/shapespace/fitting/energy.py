@@ -48,8 +48,17 @@ class ScanTarget:
             self._normals = estimate_normals(self.points, self.tree, self.k_normals)
         return self._normals
 
-    def nearest(self, x):
+    def nearest(self, x, bound: float = np.inf):
         """Nearest scan point of every row of ``x`` (n, 3).
+
+        Parameters
+        ----------
+        x : ndarray (n, 3)
+        bound : float
+            Only neighbours closer than this (mm) are searched for; farther
+            rows get an infinite distance and the index ``m`` (the number of
+            scan points). Bounded queries are much faster for points far from
+            the scan, and exact for the truncated energy when ``bound >= tau``.
 
         Returns
         -------
@@ -58,13 +67,13 @@ class ScanTarget:
         index : ndarray (n,)
             Index of the nearest scan point.
         """
-        d, i = self.tree.query(x, k=1, workers=-1)
+        d, i = self.tree.query(x, k=1, workers=-1, distance_upper_bound=bound)
         self.n_queries += len(x)
         return d * d, i
 
     def energy(self, x, tau: float, weights=None) -> float:
         """Truncated energy (Eq. 12) of the shape ``x`` (n, 3); mm^2."""
-        d2, _ = self.nearest(x)
+        d2, _ = self.nearest(x, bound=tau)
         t = np.minimum(d2, tau * tau)
         return float(t.sum() if weights is None else (weights * t).sum())
 
@@ -79,9 +88,10 @@ class ScanTarget:
         d2 : ndarray (n,)
         index : ndarray (n,)
         """
-        d2, idx = self.nearest(x)
+        d2, idx = self.nearest(x, bound=tau)
         inside = d2 < tau * tau
-        residual = np.where(inside[:, None], x - self.points[idx], 0.0)
+        residual = np.zeros_like(x)
+        residual[inside] = x[inside] - self.points[idx[inside]]
         energy = float(np.where(inside, d2, tau * tau).sum())
         return energy, residual, d2, idx
 

@@ -153,9 +153,10 @@ def fit_global_gauss_newton(model, target, pose, tau: float = 10.0, box: float =
     for it in range(1, iterations + 1):
         x = model.reconstruct(s)
         f = pose.apply(x)
-        _, idx = target.nearest(f)
-        r = f - target.points[idx]
-        keep = (np.einsum("ij,ij->i", r, r) < tau * tau) & (w > 0)
+        d2, idx = target.nearest(f, bound=tau)
+        keep = (d2 < tau * tau) & (w > 0)
+        r = np.zeros_like(f)
+        r[keep] = f[keep] - target.points[idx[keep]]
         if keep.sum() < d + 7:
             break
         nrm = normals[idx[keep]]

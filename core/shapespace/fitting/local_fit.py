@@ -112,10 +112,21 @@ class _State:
         self.refresh(np.arange(n))
 
     def refresh(self, rows):
-        """Exact nearest neighbours (and their normals) of the vertices ``rows``."""
-        _, idx = self.target.nearest(self.shape[rows])
-        self.offset[rows] = self.shape[rows] - self.target.points[idx]
-        self.normal[rows] = self.target.normals[idx]
+        """Exact nearest neighbours (and their normals) of the vertices ``rows``.
+
+        Vertices with no scan point within 2 tau get a stand-in offset of
+        length 2 tau (fully truncated for any move below tau) until a later
+        refresh finds them closer.
+        """
+        far = 2.0 * np.sqrt(self.tau2)
+        _, idx = self.target.nearest(self.shape[rows], bound=far)
+        found = idx < len(self.target.points)
+        hit = rows[found]
+        self.offset[hit] = self.shape[hit] - self.target.points[idx[found]]
+        self.normal[hit] = self.target.normals[idx[found]]
+        miss = rows[~found]
+        self.offset[miss] = (0.0, 0.0, far)
+        self.normal[miss] = (0.0, 0.0, 1.0)
 
     def exact_energy(self) -> float:
         return self.target.energy(self.shape, np.sqrt(self.tau2), self.w)
@@ -227,12 +238,16 @@ def _sample_batch(st, csc, cols, rot, std, box, samples):
         q_lo = e2 + 2.0 * lo * lin + lo * lo * quad
         q_hi = e2 + 2.0 * hi * lin + hi * hi * quad
         free = np.maximum(q_lo, q_hi) <= st.tau2                 # never truncated in the range
+        # smallest q over the range (a convex quadratic: at its vertex or an end)
+        t_star = np.clip(-lin / np.where(quad > 0, quad, 1.0), lo, hi)
+        q_min = np.minimum(np.minimum(q_lo, q_hi), e2 + 2.0 * t_star * lin + t_star * t_star * quad)
         wf = vw * free
         s0 = np.bincount(owner, wf * e2, minlength=nb)
         s1 = np.bincount(owner, wf * lin, minlength=nb)
         s2 = np.bincount(owner, wf * quad, minlength=nb)
         per_coef = s0[:, None] + 2.0 * delta * s1[:, None] + delta * delta * s2[:, None]
-        clipped = np.flatnonzero(~free & (vw > 0))
+        # vertices truncated for every sample add the same tau^2 to each: left out
+        clipped = np.flatnonzero(~free & (q_min < st.tau2) & (vw > 0))
         if len(clipped):
             o = owner[clipped]
             dp = delta[o]
@@ -271,7 +286,7 @@ def fit_local_reference(model, target, tau: float = 10.0, box: float = 1.0, samp
                 cand = np.r_[sample_values(std[k:k + 1, c], box, samples)[0], st.r[k, c]]
                 delta = cand - st.r[k, c]
                 pts = st.shape[rows][None] + delta[:, None, None] * a[None]      # (s+1, P, 3)
-                d2, _ = target.nearest(pts.reshape(-1, 3))
+                d2, _ = target.nearest(pts.reshape(-1, 3), bound=np.sqrt(st.tau2))
                 cost = (np.minimum(d2, st.tau2).reshape(len(cand), -1) * st.w[rows]).sum(axis=1)
                 best = int(np.argmin(cost))
                 st.r[k, c] = cand[best]
