@@ -223,3 +223,19 @@ def test_half_face_in_metres(ict_model):
     near = np.sort(res.distances)[: len(res.distances) // 3]
     print(f"fran half face: surface median {st['median']:.2f} mm, best third mean {near.mean():.2f} mm")
     assert near.mean() < 1.5
+
+
+def test_named_landmarks_are_matched_by_name(synth_model, tmp_path):
+    from shapespace.io.landmarks import write_landmarks
+    verts, faces = _test_face(5)
+    cloud = _cloud(verts, faces, 5000)
+    names = ["chin", "nose_tip", "left_eye_outer", "right_eye_outer"]          # any order
+    pts = np.array([verts[synth.landmark_indices()[n]] for n in names])
+    path = tmp_path / "lm.json"
+    write_landmarks(path, names, pts)
+    res = shapespace.fit(synth_model, cloud, landmarks=path)
+    assert res.settings["alignment"]["landmarks"] == names
+    assert res.settings["alignment"]["landmark_rms_mm"] < 5
+    write_landmarks(path, names[:3] + ["left_ear"], pts)
+    with pytest.raises(ShapespaceError, match="'left_ear' is not a landmark of the model"):
+        shapespace.fit(synth_model, cloud, landmarks=path)

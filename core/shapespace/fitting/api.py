@@ -58,6 +58,11 @@ def _scan_landmarks(landmarks, model, model_landmarks, scale_to_mm):
                 f"{source}: {len(pts)} scan landmarks for {len(model_names)} model landmarks")
     elif names is not None and all(n in model.landmarks_ for n in names):
         model_names = names
+    elif names is not None and not all(n.isdigit() for n in names):
+        unknown = [n for n in names if n not in model.landmarks_]
+        raise ShapespaceError(
+            f"{source}: landmark {unknown[0]!r} is not a landmark of the model; rename it or give "
+            f"model_landmarks (e.g. {','.join(DEFAULT_LANDMARKS[:3])},...)")
     elif len(pts) == len(DEFAULT_LANDMARKS) and all(n in model.landmarks_ for n in DEFAULT_LANDMARKS):
         model_names = list(DEFAULT_LANDMARKS)
     else:
