@@ -6,7 +6,7 @@ import pytest
 
 import shapespace
 from shapespace import synth
-from shapespace.align.similarity import Similarity, rotation_angle_deg
+from shapespace.align.similarity import Similarity
 from shapespace.data import load_training_set
 from shapespace.errors import ShapespaceError
 from shapespace.fitting import DEFAULT_LANDMARKS

@@ -27,8 +27,11 @@ def _parse_base(text: str):
     return w, h
 
 
-def _out_path(path: str) -> Path:
+def _out_path(path) -> Path:
+    """The output path, checked before any work: its folder exists and it is no folder."""
     out = Path(path)
+    if out.is_dir():
+        raise ShapespaceError(f"{out}: is a folder, expected a file name")
     parent = out.parent if str(out.parent) else Path(".")
     if not parent.is_dir():
         raise ShapespaceError(f"{out}: output folder {parent} does not exist")

@@ -1,0 +1,219 @@
+"""``shapespace bench ...``: timing and accuracy benchmarks (commands, not timed tests).
+
+* ``bench fit``: fit times, also as a ratio to one nearest-neighbour pass of
+  the model vertices (which does not drift with the machine's speed);
+* ``bench accuracy``: vertex-to-vertex error on a held-out ICT face, surface
+  and landmark distances on a real scan;
+* ``bench occlusion``: held-out ICT faces under synthesised occlusions (the
+  paper's Sec. 5.4), with cumulative error curves.
+"""
+from __future__ import annotations
+
+import json
+import time
+from pathlib import Path
+
+import numpy as np
+
+from .errors import ShapespaceError
+
+
+def cmd_bench_fit(args) -> int:
+    """Time the fit of each model on a synthetic or given scan; print ratios to one NN pass."""
+    from .io.modelfile import load_model
+    from .fitting.api import fit
+    from .fitting.energy import ScanTarget, scan_points_for_fit
+    rows = []
+    for path in args.models:
+        model = load_model(path)
+        if args.scan:
+            from .io.scans import read_scan
+            scan = read_scan(args.scan)
+            truth, lm, align = None, None, "auto"
+            n_used = len(scan_points_for_fit(scan, args.points, rng=args.seed)[0])
+        else:
+            scan, truth, lm = _bench_scan(model, args.points, args.seed, None)
+            align = "landmarks" if lm else "none"
+            n_used = len(scan)
+        times, res = [], None
+        for _ in range(args.repeat):
+            t = time.perf_counter()
+            res = fit(model, scan, landmarks=lm, align=align, n_scan_samples=args.points,
+                      max_level=args.max_level if model.kind == "wavelet" else None,
+                      samples=args.samples, seed=args.seed)
+            times.append(time.perf_counter() - t)
+        # one nearest-neighbour pass: all model vertices, placed where the fit put them
+        pts = scan if not args.scan else scan_points_for_fit(scan, args.points, rng=args.seed)[0]
+        target = ScanTarget(pts)
+        nn_times = []
+        for _ in range(7):
+            t = time.perf_counter()
+            target.nearest(res.vertices)
+            nn_times.append(time.perf_counter() - t)
+        nn = float(np.median(nn_times))
+        med = float(np.median(times))
+        row = {"model": str(path), "kind": model.kind, "vertices": model.n_vertices,
+               "params": model.n_params, "scan_points": int(n_used), "align": align, "fit_s": med,
+               "fit_s_runs": times, "fit_only_s": res.timings["fit"], "nn_pass_s": nn,
+               "ratio_to_nn_pass": med / nn, "nn_queries": res.stats["nn_queries"],
+               "surface_median_mm": res.distance_stats()["median"]}
+        if truth is not None:
+            row["v2v_mean_mm"] = float(np.linalg.norm(res.vertices - truth, axis=1).mean())
+        rows.append(row)
+        print(f"{model.kind:8s} n={model.n_vertices:6d} d={model.n_params:6d} scan={n_used} ({align}): "
+              f"fit {med:.2f} s (median of {len(times)}) = {med / nn:.0f} x one NN pass "
+              f"({nn * 1000:.1f} ms), {res.stats['nn_queries']} NN queries, "
+              f"surface median {row['surface_median_mm']:.3f} mm"
+              + (f", v2v mean {row['v2v_mean_mm']:.3f} mm" if "v2v_mean_mm" in row else ""))
+    if args.json:
+        Path(args.json).write_text(json.dumps(rows, indent=2))
+    return 0
+
+
+def cmd_bench_accuracy(args) -> int:
+    """Accuracy on a held-out ICT face (vertex-to-vertex) and on a real scan (surface distance)."""
+    from .data import ict
+    from .evaluate.errors import error_stats, landmark_distance
+    from .io.landmarks import read_landmarks
+    from .io.modelfile import load_model
+    from .io.scans import Scan
+    from .fitting.api import DEFAULT_LANDMARKS, fit
+    from .fitting.energy import scan_points_for_fit
+    rows = []
+    for path in args.models:
+        model = load_model(path)
+        row = {"model": str(path), "kind": model.kind}
+        level = args.max_level if model.kind == "wavelet" else None
+        if args.ict:
+            neutral, modes, faces, lms = ict.load_ict_npz(args.ict)
+            rng = np.random.default_rng(args.seed)
+            truth = neutral + np.tensordot(rng.standard_normal(modes.shape[0]), modes, axes=1)
+            pts, _ = scan_points_for_fit(Scan(truth, faces, "mm", 1.0, "<ict>", False), args.points,
+                                         rng=args.seed)
+            pts = pts + rng.normal(scale=args.noise, size=pts.shape)
+            lm = {n: truth[lms[n]] for n in DEFAULT_LANDMARKS}
+            res = fit(model, pts, landmarks=lm, max_level=level, samples=args.samples)
+            fitted = res.template_vertices if res.template_vertices is not None else res.vertices
+            v2v = error_stats(np.linalg.norm(fitted - truth, axis=1)).to_dict()
+            row["ict_heldout_v2v_mm"] = v2v
+            print(f"{model.kind:8s} held-out ICT face (seed {args.seed}, noise {args.noise} mm): "
+                  f"v2v mean {v2v['mean']:.3f}, median {v2v['median']:.3f} mm ({res.timings['fit']:.2f} s)")
+        if args.scan:
+            names = args.model_landmarks.split(",") if args.model_landmarks else None
+            for align in ("landmarks", "auto") if args.landmarks else ("auto",):
+                res = fit(model, args.scan, landmarks=args.landmarks if align == "landmarks" else None,
+                          align=align, model_landmarks=names, max_level=level, samples=args.samples)
+                st = res.distance_stats()
+                row[f"scan_{align}_surface_mm"] = st
+                line = (f"{model.kind:8s} {args.scan} ({align} alignment): surface distance median "
+                        f"{st['median']:.3f} mm, mean {st['mean']:.3f} mm ({res.timings['fit']:.2f} s)")
+                if args.landmarks and names and align == "auto":
+                    _, scan_lm = read_landmarks(args.landmarks)
+                    fitted_lm = np.array([res.landmarks[n] for n in names])
+                    d = landmark_distance(fitted_lm, scan_lm * res.scan["scale_to_mm"])
+                    row["scan_auto_landmark_mm"] = d.tolist()
+                    line += f"; landmarks not used for alignment: mean {np.nanmean(d):.2f} mm"
+                print(line)
+        rows.append(row)
+    if args.json:
+        Path(args.json).write_text(json.dumps(rows, indent=2))
+    return 0
+
+
+#: synthesised test conditions of the paper's Sec. 5.4 (on held-out ICT faces)
+OCCLUSIONS = ("none", "eye", "mouth", "half")
+
+
+def _occluded_ict_scan(truth, faces, lms, condition, n_points, noise, rng):
+    """Points of a held-out face under one condition (hole over an eye, the mouth, half missing)."""
+    from .evaluate.errors import crop_half, occlusion_mask
+    from .io.scans import Scan
+    from .fitting.energy import scan_points_for_fit
+    pts, _ = scan_points_for_fit(Scan(truth, faces, "mm", 1.0, "<ict>", False), n_points,
+                                 rng=int(rng.integers(1 << 30)))
+    pts = pts + rng.normal(scale=noise, size=pts.shape)
+    if condition == "eye":
+        eye = truth[[lms["36"], lms["39"]]].mean(axis=0)
+        pts = pts[~occlusion_mask(pts, eye, 25.0)]
+    elif condition == "mouth":
+        mouth = truth[[lms["48"], lms["54"]]].mean(axis=0)
+        pts = pts[~occlusion_mask(pts, mouth, 28.0)]
+    elif condition == "half":
+        midline = truth[lms["30"], 0]
+        pts = pts[crop_half(pts, axis=0, keep="positive", at=midline - 5.0)]
+    return pts
+
+
+def cmd_bench_occlusion(args) -> int:
+    """Both models on held-out ICT faces under synthesised occlusions: errors and cumulative curves."""
+    from .data import ict
+    from .evaluate.errors import error_stats, figure_cumulative, fraction_below
+    from .io.modelfile import load_model
+    from .fitting.api import DEFAULT_LANDMARKS, fit
+    neutral, modes, faces, lms = ict.load_ict_npz(args.ict)
+    models = [load_model(p) for p in args.models]
+    conditions = args.conditions.split(",")
+    bad = [c for c in conditions if c not in OCCLUSIONS]
+    if bad:
+        raise ShapespaceError(f"--conditions: unknown condition {bad[0]!r} (known: {', '.join(OCCLUSIONS)})")
+    # landmarks for evaluation: the Multi-PIE points not used for the alignment
+    align_idx = {lms[n] for n in DEFAULT_LANDMARKS}
+    eval_names = [str(i) for i in range(68) if lms[str(i)] not in align_idx]
+    rng = np.random.default_rng(args.seed)
+    v2v = {(m.kind, c): [] for m in models for c in conditions}
+    lmd = {(m.kind, c): [] for m in models for c in conditions}
+    for face in range(args.faces):
+        truth = neutral + np.tensordot(rng.standard_normal(modes.shape[0]), modes, axes=1)
+        lm = {n: truth[lms[n]] for n in DEFAULT_LANDMARKS}
+        for cond in conditions:
+            pts = _occluded_ict_scan(truth, faces, lms, cond, args.points, args.noise, rng)
+            for model in models:
+                res = fit(model, pts, landmarks=lm, samples=args.samples,
+                          max_level=args.max_level if model.kind == "wavelet" else None)
+                fitted = res.template_vertices if res.template_vertices is not None else res.vertices
+                v2v[(model.kind, cond)].append(np.linalg.norm(fitted - truth, axis=1))
+                got = np.array([res.landmarks[n] for n in eval_names])
+                lmd[(model.kind, cond)].append(np.linalg.norm(got - truth[[lms[n] for n in eval_names]], axis=1))
+    rows = []
+    print(f"{args.faces} held-out ICT faces, {args.points} points, noise {args.noise} mm; "
+          f"errors in mm (v2v on the template; {len(eval_names)} landmarks not used for alignment)")
+    for (kind, cond), values in v2v.items():
+        e = error_stats(np.concatenate(values))
+        le = error_stats(np.concatenate(lmd[(kind, cond)]))
+        below = fraction_below(np.concatenate(values), 2.0)
+        rows.append({"kind": kind, "condition": cond, "v2v": e.to_dict(), "landmarks": le.to_dict(),
+                     "fraction_v2v_below_2mm": float(below)})
+        print(f"{kind:8s} {cond:6s} v2v mean {e.mean:.3f} median {e.median:.3f} max {e.max:.2f}  "
+              f"landmarks mean {le.mean:.2f} median {le.median:.2f}  v2v<=2mm {100 * below:.0f} %")
+    if args.figure:
+        curves = {f"{k} {c}": np.concatenate(v) for (k, c), v in v2v.items()}
+        figure_cumulative(curves, args.figure, title="vertex-to-vertex error, held-out ICT faces",
+                          max_mm=8.0)
+        print(f"cumulative error curves -> {args.figure}")
+    if args.json:
+        Path(args.json).write_text(json.dumps(rows, indent=2))
+    return 0
+
+
+def _bench_scan(model, n_points, seed, scan_path):
+    """A scan for benchmarking: a given file, or a noisy sample of the model."""
+    if scan_path:
+        from .io.scans import read_scan
+        from .fitting.energy import scan_points_for_fit
+        pts, _ = scan_points_for_fit(read_scan(scan_path), n_points, rng=seed)
+        return pts, None, None
+    rng = np.random.default_rng(seed)
+    truth = model.sample(rng, sigma=0.8)
+    if hasattr(model, "template_mean_"):
+        verts, faces = model.to_template(truth), model.template_faces_
+        lm_src = {n: verts[i] for n, i in model.template_landmarks_.items()}
+    else:
+        verts, faces = truth, model.faces_
+        lm_src = {n: truth[i] for n, i in model.landmarks_.items()}
+    from .io.scans import Scan
+    from .fitting.energy import scan_points_for_fit
+    pts, _ = scan_points_for_fit(Scan(verts, faces, "mm", 1.0, "<bench>", False), n_points, rng=seed)
+    pts = pts[:n_points] + rng.normal(scale=0.2, size=pts[:n_points].shape)
+    from .fitting.api import DEFAULT_LANDMARKS
+    lm = {n: lm_src[n] for n in DEFAULT_LANDMARKS if n in lm_src}
+    return pts, truth if not hasattr(model, "template_mean_") else None, (lm if len(lm) >= 3 else None)
