@@ -11,10 +11,13 @@ Two samplers:
 * :func:`fit_local` (fast): coefficients of one level whose supports are
   disjoint are processed together, vectorised. Each sampled value is scored
   with a local model of the energy around the current nearest neighbours:
-  the squared distance of a moved vertex to its current nearest scan point,
-  with the normal and tangential parts of the move weighted separately, and
-  the sum truncated at tau^2 as in Eq. 12 (no nearest-neighbour query per
-  sample: the 50 samples cost a few multiply-adds per support vertex). The
+  the squared distance of a moved vertex to its current nearest scan point
+  (point-to-point; ``tangential < 1`` down-weights sliding along the scan),
+  truncated at tau^2 as in Eq. 12. No nearest-neighbour query is made per
+  sample: a vertex's squared distance is a quadratic in the sampled step, so
+  vertices never truncated over the sampled range add three numbers to their
+  coefficient's quadratic, vertices truncated for every sample are constant
+  and skipped, and only the rest are evaluated sample by sample. The
   nearest neighbours (and scan normals) of the moved vertices are recomputed
   exactly (KD-tree) after every batch, and the coarsest levels are swept
   three times with refreshed neighbours. Energies reported per level and at the
