@@ -72,13 +72,16 @@ def test_fit_and_report(models, tmp_path, capsys):
         args = ["fit", str(model), str(scan_path), "--landmarks", str(lm_path), "-o", str(out),
                 "--report", str(rep), "--samples", "11"]
         if model.stem == "wavelet":
-            args += ["--max-level", "2", "--template-output", str(tmp_path / "template.ply")]
+            args += ["--max-level", "2", "--template-output", str(tmp_path / "template.ply"),
+                     "--params", str(tmp_path / "params.npz")]
         assert main(args) == 0
         report = json.loads(rep.read_text())
         assert set(report["landmarks"]) >= set(DEFAULT_LANDMARKS)
         assert report["scan"]["units"] == "mm"
         assert report["surface_distance_mm"]["median"] < 1.5
     assert (tmp_path / "template.ply").is_file()
+    with np.load(tmp_path / "params.npz", allow_pickle=False) as data:
+        assert data["params"].shape == (3 * 49 * 33,) and data["transform"].shape == (4, 4)
 
 
 def test_bench_fit(models, tmp_path, capsys):

@@ -35,6 +35,7 @@ def cmd_fit(args) -> int:
     out = _out_path(args.output)
     report = _out_path(args.report) if args.report else None
     template_out = _out_path(args.template_output) if args.template_output else None
+    params_out = _out_path(args.params) if args.params else None
     model = load_model(args.model)
     names = args.model_landmarks.split(",") if args.model_landmarks else None
     if args.align == "landmarks" and not args.landmarks:
@@ -63,6 +64,8 @@ def cmd_fit(args) -> int:
         result.save_ply(template_out, coords=args.coords, topology="template")
     if report is not None:
         result.save_report(report)
+    if params_out is not None:
+        result.save_params(params_out)
     st = result.distance_stats()
     inferred = " (inferred)" if result.scan["units_inferred"] else ""
     print(f"fitted {model.kind} model to {args.scan} (units {result.scan['units']}{inferred}) "
@@ -91,6 +94,7 @@ def add_commands(sub) -> None:
                    help="PCA: Gauss-Newton iterations before L-BFGS-B (default 30, 0 = off)")
     f.add_argument("--coords", choices=("scan", "model"), default="scan", help="output coordinates")
     f.add_argument("--report", help="JSON report")
+    f.add_argument("--params", help="parameters, transform and vertices as .npz (any model size)")
     f.add_argument("--eval-landmarks", help="scan landmarks for evaluation (not alignment): their "
                    "distances to the fitted model landmarks go into the report")
     f.add_argument("--eval-model-landmarks", help="model landmark names of --eval-landmarks")

@@ -129,6 +129,24 @@ class FitResult:
             "params": [float(x) for x in self.params] if self.params.size <= 200 else None,
         }
 
+    def save_params(self, path) -> None:
+        """Write the parameters, the transform (4 x 4) and the fitted vertices as ``.npz``, atomically.
+
+        The JSON report lists parameters only for models with at most 200 of
+        them; this file holds them for any model (loads with ``allow_pickle=False``).
+        """
+        path = Path(path)
+        fd, tmp = tempfile.mkstemp(suffix=".npz", dir=path.parent if str(path.parent) else ".")
+        try:
+            with os.fdopen(fd, "wb") as fh:
+                np.savez_compressed(fh, kind=np.array(self.kind), params=self.params,
+                                    transform=self.transform.matrix(), vertices=self.vertices,
+                                    vertices_model=self.vertices_model)
+            os.replace(tmp, path)
+        finally:
+            if os.path.exists(tmp):
+                os.unlink(tmp)
+
     def save_report(self, path) -> None:
         """Write :meth:`to_report` as JSON, atomically."""
         _atomic_text(Path(path), json.dumps(self.to_report(), indent=2))
