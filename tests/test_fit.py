@@ -239,3 +239,16 @@ def test_named_landmarks_are_matched_by_name(synth_model, tmp_path):
     write_landmarks(path, names[:3] + ["left_ear"], pts)
     with pytest.raises(ShapespaceError, match="'left_ear' is not a landmark of the model"):
         shapespace.fit(synth_model, cloud, landmarks=path)
+
+
+@pytest.mark.parametrize("seed", [1, 2])
+def test_automatic_alignment_end_to_end(synth_model, seed):
+    from shapespace.align.similarity import random_rotation
+    verts, faces = _test_face(30 + seed)
+    rng = np.random.default_rng(seed)
+    pose = Similarity(1.0, random_rotation(rng, max_angle_deg=60.0), rng.uniform(-100, 100, 3))
+    cloud = pose.apply(_cloud(verts, faces, 20000, seed=seed))
+    res = shapespace.fit(synth_model, cloud, align="auto", seed=seed)
+    err = float(np.linalg.norm(res.vertices - pose.apply(verts), axis=1).mean())
+    print(f"auto alignment, rotation up to 60 deg: v2v {err:.3f} mm")
+    assert err < 0.5
