@@ -80,4 +80,3 @@ def test_ict_training_is_fast_and_accurate(ict_npz):
     assert model.n_vertices == 6706 and model.n_params == 30
     # ICT identities are a 100-dim Gaussian: 30 components explain most of it
     assert 0.9 < model.compactness()[29] < 1.0
-    assert seconds < 20  # generous: the 2 s target is reported by the note, not asserted

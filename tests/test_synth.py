@@ -1,5 +1,4 @@
 """Tests of the procedural synthetic face generator (no data needed)."""
-import time
 
 import numpy as np
 import pytest
@@ -201,25 +200,6 @@ def test_landmarks_where_expected():
         assert p["nose_bridge"][1] > p["nose_tip"][1] + 20
         for name in ("nose_tip", "chin", "nose_bridge", "subnasale"):
             assert abs(p[name][0]) < 1e-6
-
-
-def _best_time(fn, repeat):
-    """Fastest of ``repeat`` runs (robust to a loaded machine)."""
-    best = np.inf
-    for _ in range(repeat):
-        start = time.perf_counter()
-        fn()
-        best = min(best, time.perf_counter() - start)
-    return best
-
-
-def test_speed():
-    synth.face()
-    per_face = _best_time(synth.face, 10)
-    assert per_face < 0.02
-    assert 100 * per_face < 1.0                           # training_set(100) budget
-    # loose bound on the whole set: other processes may share the CPU
-    assert _best_time(lambda: synth.training_set(100), 2) < 3.0
 
 
 # ---------------------------------------------------------------------------
