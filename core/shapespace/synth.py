@@ -35,11 +35,11 @@ from __future__ import annotations
 
 import functools
 import os
-import tempfile
 
 import numpy as np
 
 from .errors import ShapespaceError
+from .io.atomic import atomic_file
 
 __all__ = [
     "PARAMETERS", "LANDMARK_NAMES", "template", "random_identity", "face",
@@ -1106,16 +1106,6 @@ def render_png(vertices, faces, path, views=("front", "three_quarter"), values=N
     if title:
         fig.suptitle(title, fontsize=10)
     path = os.fspath(path)
-    folder = os.path.dirname(os.path.abspath(path))
-    if not os.path.isdir(folder):
-        raise ShapespaceError(f"render_png: folder {folder} does not exist")
-    fd, tmp = tempfile.mkstemp(suffix=".png", prefix=".render-", dir=folder)
-    os.close(fd)
-    try:
-        fig.savefig(tmp, format="png", facecolor="white")
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.remove(tmp)
-        raise
+    with atomic_file(path) as fh:
+        fig.savefig(fh, format="png", facecolor="white")
     return path

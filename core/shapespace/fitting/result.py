@@ -2,14 +2,12 @@
 from __future__ import annotations
 
 import json
-import os
-import tempfile
 from dataclasses import dataclass, field
-from pathlib import Path
 
 import numpy as np
 
 from ..align.similarity import Similarity
+from ..io.atomic import atomic_file
 
 
 @dataclass
@@ -135,21 +133,15 @@ class FitResult:
         The JSON report lists parameters only for models with at most 200 of
         them; this file holds them for any model (loads with ``allow_pickle=False``).
         """
-        path = Path(path)
-        fd, tmp = tempfile.mkstemp(suffix=".npz", dir=path.parent if str(path.parent) else ".")
-        try:
-            with os.fdopen(fd, "wb") as fh:
-                np.savez_compressed(fh, kind=np.array(self.kind), params=self.params,
-                                    transform=self.transform.matrix(), vertices=self.vertices,
-                                    vertices_model=self.vertices_model)
-            os.replace(tmp, path)
-        finally:
-            if os.path.exists(tmp):
-                os.unlink(tmp)
+        with atomic_file(path) as fh:
+            np.savez_compressed(fh, kind=np.array(self.kind), params=self.params,
+                                transform=self.transform.matrix(), vertices=self.vertices,
+                                vertices_model=self.vertices_model)
 
     def save_report(self, path) -> None:
         """Write :meth:`to_report` as JSON, atomically."""
-        _atomic_text(Path(path), json.dumps(self.to_report(), indent=2))
+        with atomic_file(path, "w") as fh:
+            fh.write(json.dumps(self.to_report(), indent=2))
 
     def save_ply(self, path, coords: str = "scan", topology: str = "model", vmax: float = 5.0) -> None:
         """Write the fitted mesh as PLY with per-vertex quality (distance, mm) and error colours."""
@@ -157,14 +149,3 @@ class FitResult:
         verts, faces = self.mesh(coords, topology)
         dist = self.distances if topology == "model" else self.template_distances
         write_ply(path, verts, faces, colors=error_colors(dist, vmax=vmax), quality=dist)
-
-
-def _atomic_text(path: Path, text: str) -> None:
-    fd, tmp = tempfile.mkstemp(suffix=path.suffix, dir=path.parent if str(path.parent) else ".")
-    try:
-        with os.fdopen(fd, "w") as fh:
-            fh.write(text)
-        os.replace(tmp, path)
-    finally:
-        if os.path.exists(tmp):
-            os.unlink(tmp)

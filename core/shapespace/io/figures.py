@@ -1,11 +1,8 @@
 """Optional matplotlib support: import on demand, save atomically."""
 from __future__ import annotations
 
-import os
-import tempfile
-from pathlib import Path
-
 from ..errors import ShapespaceError
+from .atomic import atomic_file
 
 
 def pyplot():
@@ -22,13 +19,8 @@ def pyplot():
 
 def save_figure(fig, path) -> None:
     """Save a matplotlib figure as PNG atomically, then close it."""
-    path = Path(path)
-    fd, tmp = tempfile.mkstemp(suffix=".png", dir=path.parent if str(path.parent) else ".")
-    os.close(fd)
     try:
-        fig.savefig(tmp, dpi=110, format="png")
-        os.replace(tmp, path)
+        with atomic_file(path) as fh:
+            fig.savefig(fh, dpi=110, format="png")
     finally:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
         pyplot().close(fig)

@@ -22,7 +22,8 @@ from xml.sax.saxutils import quoteattr
 import numpy as np
 
 from ..errors import ShapespaceError
-from .meshes import _atomic_write, _existing_file, _one_line, _read_text
+from ..errors import one_line as _one_line
+from .meshes import _atomic_write, _existing_file, _read_text
 
 __all__ = ["read_landmarks", "write_landmarks"]
 

@@ -11,13 +11,13 @@ with one line that names the file.
 """
 from __future__ import annotations
 
-import os
-import secrets
 from pathlib import Path
 
 import numpy as np
 
 from ..errors import ShapespaceError
+from ..errors import one_line as _one_line
+from .atomic import atomic_file
 
 __all__ = ["read_mesh", "read_ply_vertex_data", "write_ply", "error_colors"]
 
@@ -27,12 +27,6 @@ MESH_SUFFIXES = (".obj", ".ply", ".off", ".stl", ".vtk")
 # ----------------------------------------------------------------------------
 # small shared helpers (also used by scans.py and landmarks.py)
 # ----------------------------------------------------------------------------
-def _one_line(exc: BaseException) -> str:
-    """Return an exception's message squeezed onto one line."""
-    text = " ".join(str(exc).split())
-    return text or type(exc).__name__
-
-
 def _existing_file(path) -> Path:
     """Return ``path`` as a Path, or raise if it is not a readable file."""
     p = Path(path)
@@ -57,45 +51,9 @@ def _read_text(path: Path) -> str:
 
 
 def _atomic_write(path, data: bytes) -> None:
-    """Write ``data`` to ``path`` through a temporary file and ``os.replace``.
-
-    The temporary file lives in the target folder, so the final rename is
-    atomic: readers see either the old file or the complete new one, never a
-    half-written file. On any failure the temporary file is removed.
-
-    Parameters
-    ----------
-    path : str or Path
-        Destination file.
-    data : bytes
-        Complete file contents.
-    """
-    path = Path(path)
-    folder = path.parent
-    if not folder.is_dir():
-        raise ShapespaceError(f"{path}: folder {folder} does not exist")
-    if path.is_dir():
-        raise ShapespaceError(f"{path}: is a folder")
-    tmp = folder / f".{path.name}.{secrets.token_hex(6)}.tmp"
-    try:
-        # os.open with 0o666 lets the process umask set the final permissions
-        fd = os.open(tmp, os.O_WRONLY | os.O_CREAT | os.O_EXCL | getattr(os, "O_BINARY", 0), 0o666)
-    except OSError as exc:
-        raise ShapespaceError(f"{path}: cannot write ({exc.strerror or _one_line(exc)})") from exc
-    try:
-        with os.fdopen(fd, "wb") as fh:
-            fh.write(data)
-            fh.flush()
-            os.fsync(fh.fileno())
-        os.replace(tmp, path)
-    except BaseException as exc:
-        try:
-            os.unlink(tmp)
-        except OSError:
-            pass
-        if isinstance(exc, OSError):
-            raise ShapespaceError(f"{path}: cannot write ({exc.strerror or _one_line(exc)})") from exc
-        raise
+    """Write ``data`` (bytes) to ``path`` atomically (see :func:`~shapespace.io.atomic.atomic_file`)."""
+    with atomic_file(path) as fh:
+        fh.write(data)
 
 
 def _group_index(counts: np.ndarray) -> np.ndarray:

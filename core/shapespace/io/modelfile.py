@@ -8,14 +8,13 @@ the training settings). Each kind adds its own arrays (see the model classes'
 """
 from __future__ import annotations
 
-import os
-import tempfile
 import zipfile
 from pathlib import Path
 
 import numpy as np
 
-from ..errors import ShapespaceError
+from ..errors import ShapespaceError, one_line
+from .atomic import atomic_file
 
 COMMON_KEYS = ("format_version", "kind", "units", "mean", "faces", "landmark_names",
                "landmark_indices", "std", "training")
@@ -34,20 +33,9 @@ def _model_classes() -> dict:
 
 def save_model(model, path) -> None:
     """Write ``model`` to ``path`` atomically (a temp file, then rename)."""
-    path = Path(path)
     arrays = model.to_arrays()
-    folder = path.parent if str(path.parent) else Path(".")
-    if not folder.is_dir():
-        raise ShapespaceError(f"{path}: folder {folder} does not exist")
-    fd, tmp = tempfile.mkstemp(suffix=".npz", dir=folder)
-    try:
-        with os.fdopen(fd, "wb") as fh:
-            np.savez_compressed(fh, **arrays)
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
+    with atomic_file(path) as fh:
+        np.savez_compressed(fh, **arrays)
 
 
 def load_model(path):
@@ -68,7 +56,7 @@ def load_model(path):
         with np.load(path, allow_pickle=False) as data:
             arrays = {k: data[k] for k in data.files}
     except (zipfile.BadZipFile, OSError, ValueError, EOFError) as exc:
-        raise ShapespaceError(f"{path}: not a shapespace model file ({_short(exc)})") from None
+        raise ShapespaceError(f"{path}: not a shapespace model file ({one_line(exc)})") from None
     if not isinstance(arrays, dict) or "format_version" not in arrays or "kind" not in arrays:
         raise ShapespaceError(f"{path}: not a shapespace model file (no format_version/kind)")
     try:
@@ -97,7 +85,7 @@ def load_model(path):
     except ShapespaceError as exc:
         raise ShapespaceError(f"{path}: {exc}") from None
     except (KeyError, ValueError, TypeError, IndexError) as exc:
-        raise ShapespaceError(f"{path}: corrupt {kind} model ({_short(exc)})") from None
+        raise ShapespaceError(f"{path}: corrupt {kind} model ({one_line(exc)})") from None
 
 
 def _check_common(path, arrays):
@@ -125,7 +113,3 @@ def _check_shape(path, key, array, shape):
     if not ok:
         want = "(" + ", ".join("*" if s is None else str(s) for s in shape) + ")"
         raise ShapespaceError(f"{path}: {key} has shape {array.shape}, expected {want}")
-
-
-def _short(exc) -> str:
-    return str(exc).splitlines()[0][:200] if str(exc) else type(exc).__name__
