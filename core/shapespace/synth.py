@@ -40,6 +40,8 @@ import numpy as np
 
 from .errors import ShapespaceError
 from .io.atomic import atomic_file
+from .surface import sample_triangles as sample_surface
+from .surface import vertex_normals
 
 __all__ = [
     "PARAMETERS", "LANDMARK_NAMES", "template", "random_identity", "face",
@@ -780,32 +782,6 @@ def training_set(n: int, seed: int = 0):
 OCCLUSIONS = (None, "eye", "mouth", "glasses", "hair")
 
 
-def sample_surface(vertices, faces, n_points, rng):
-    """Area-uniform random points on a triangle mesh.
-
-    Parameters
-    ----------
-    vertices : ndarray, shape (n, 3)
-    faces : ndarray, shape (F, 3)
-    n_points : int
-    rng : numpy.random.Generator
-
-    Returns
-    -------
-    points : ndarray, shape (n_points, 3)
-    face_index : ndarray, shape (n_points,), int64
-    """
-    tri = vertices[faces]
-    area = 0.5 * np.linalg.norm(np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0]), axis=1)
-    cdf = np.cumsum(area)
-    fi = np.searchsorted(cdf, rng.random(n_points) * cdf[-1], side="right")
-    fi = np.minimum(fi, len(faces) - 1)
-    r1 = np.sqrt(rng.random(n_points))
-    r2 = rng.random(n_points)
-    w = np.column_stack([1.0 - r1, r1 * (1.0 - r2), r1 * r2])
-    return np.einsum("ij,ijk->ik", w, tri[fi]), fi.astype(np.int64)
-
-
 def _occlude(kind, points, lm, vertices, faces, rng):
     """Apply an occlusion; returns (kept points, added occluder points)."""
     xy = points[:, :2]
@@ -978,27 +954,6 @@ def _view_rotation(yaw_deg):
     a = np.radians(yaw_deg)
     c, s = np.cos(a), np.sin(a)
     return np.array([[c, 0.0, s], [0.0, 1.0, 0.0], [-s, 0.0, c]])
-
-
-def vertex_normals(vertices, faces):
-    """Area-weighted unit vertex normals.
-
-    Parameters
-    ----------
-    vertices : ndarray, shape (n, 3)
-    faces : ndarray, shape (F, 3)
-
-    Returns
-    -------
-    ndarray, shape (n, 3)
-        Unit normals (zero for vertices in no triangle).
-    """
-    tri = vertices[faces]
-    fn = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
-    out = np.zeros_like(vertices)
-    for k in range(3):
-        out[:, k] = sum(np.bincount(faces[:, c], fn[:, k], len(vertices)) for c in range(3))
-    return out / np.maximum(np.linalg.norm(out, axis=1, keepdims=True), 1e-12)
 
 
 def _shade(vertices, faces, values=None, cmap=None, norm=None):

@@ -10,6 +10,7 @@ import numpy as np
 from scipy.spatial import cKDTree
 
 from ..errors import ShapespaceError
+from ..surface import face_cross, sample_triangles
 
 
 class ScanTarget:
@@ -128,21 +129,13 @@ def scan_points_for_fit(scan, n_samples: int = 80000, rng=0):
     """
     if scan.faces is None:
         return scan.points, None
-    rng = np.random.default_rng(rng)
-    tri = scan.points[scan.faces]
-    cross = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
+    cross = face_cross(scan.points, scan.faces)
     area = np.linalg.norm(cross, axis=1)
     good = area > 0
     if not np.any(good):
         return scan.points, None
-    tri, cross, area = tri[good], cross[good], area[good]
-    pick = np.minimum(np.searchsorted(np.cumsum(area), rng.random(n_samples) * area.sum(),
-                                      side="right"), len(area) - 1)
-    r1 = np.sqrt(rng.random(n_samples))[:, None]
-    r2 = rng.random(n_samples)[:, None]
-    t = tri[pick]
-    samples = (1 - r1) * t[:, 0] + r1 * (1 - r2) * t[:, 1] + r1 * r2 * t[:, 2]
-    normals = cross[pick] / area[pick, None]
+    samples, pick = sample_triangles(scan.points, scan.faces[good], n_samples, rng)
+    normals = cross[good][pick] / area[good][pick, None]
     vn = scan.normals()
     used = np.zeros(len(scan.points), bool)
     used[scan.faces.ravel()] = True

@@ -12,6 +12,7 @@ from pathlib import Path
 import numpy as np
 
 from ..errors import ShapespaceError
+from ..surface import face_cross, sample_triangles, vertex_normals
 from .meshes import (_checked, _existing_file, _fan_triangles, _number_rows,
                      _read_bytes, _read_text, _read_obj, _read_with_trimesh,
                      _strip_triangles)
@@ -65,12 +66,6 @@ class Scan:
             if len(self.faces) == 0:
                 self.faces = None
 
-    def _face_vectors(self) -> tuple[np.ndarray, np.ndarray]:
-        """Corner positions (F, 3, 3) and cross products (F, 3) of the faces."""
-        tri = self.points[self.faces]
-        cross = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
-        return tri, cross
-
     def surface_samples(self, n: int, rng=None) -> np.ndarray:
         """Points spread uniformly (by area) over the scanned surface.
 
@@ -92,15 +87,9 @@ class Scan:
             raise ShapespaceError(f"{self.path}: sample count must be a positive integer, got {n!r}")
         rng = np.random.default_rng(rng)
         if self.faces is not None:
-            tri, cross = self._face_vectors()
-            cum = np.cumsum(np.linalg.norm(cross, axis=1))
-            if cum[-1] > 0 and np.isfinite(cum[-1]):
-                pick = np.searchsorted(cum, rng.random(n) * cum[-1], side="right")
-                pick = np.minimum(pick, len(cum) - 1)
-                r1 = np.sqrt(rng.random(n))[:, None]
-                r2 = rng.random(n)[:, None]
-                t = tri[pick]
-                return (1.0 - r1) * t[:, 0] + r1 * (1.0 - r2) * t[:, 1] + r1 * r2 * t[:, 2]
+            total = np.linalg.norm(face_cross(self.points, self.faces), axis=1).sum()
+            if total > 0 and np.isfinite(total):
+                return sample_triangles(self.points, self.faces, n, rng)[0]
         if len(self.points) <= n:
             return self.points.copy()
         return self.points[np.sort(rng.choice(len(self.points), size=n, replace=False))]
@@ -116,13 +105,7 @@ class Scan:
         """
         if self.faces is None:
             return None
-        _, cross = self._face_vectors()
-        m = len(self.points)
-        idx = self.faces.ravel()
-        acc = np.stack([np.bincount(idx, weights=np.repeat(cross[:, k], 3), minlength=m)
-                        for k in range(3)], axis=1)
-        length = np.linalg.norm(acc, axis=1, keepdims=True)
-        return np.divide(acc, length, out=np.zeros_like(acc), where=length > 0)
+        return vertex_normals(self.points, self.faces)
 
 
 # ----------------------------------------------------------------------------

@@ -1,0 +1,58 @@
+"""Triangle surfaces: area-uniform sampling and vertex normals.
+
+Shared by scans (fitting against a mesh's surface), the synthetic scan
+generator and the benchmarks.
+"""
+from __future__ import annotations
+
+import numpy as np
+
+
+def sample_triangles(vertices, faces, n: int, rng=None):
+    """Area-uniform random points on a triangle mesh.
+
+    A triangle is picked with probability proportional to its area, then a
+    point uniformly inside it (``r1 = sqrt(u1)``, ``r2 = u2``: barycentric
+    weights ``1 - r1``, ``r1 (1 - r2)``, ``r1 r2``).
+
+    Parameters
+    ----------
+    vertices : ndarray, shape (m, 3)
+    faces : ndarray, shape (F, 3)
+        At least one with non-zero area.
+    n : int
+        Number of samples.
+    rng : numpy.random.Generator or int or None
+
+    Returns
+    -------
+    points : ndarray, shape (n, 3)
+    face_index : ndarray, shape (n,), int64
+        The triangle each sample lies on.
+    """
+    rng = np.random.default_rng(rng)
+    tri = np.asarray(vertices, dtype=np.float64)[faces]
+    cdf = np.cumsum(np.linalg.norm(np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0]), axis=1))
+    pick = np.minimum(np.searchsorted(cdf, rng.random(n) * cdf[-1], side="right"), len(cdf) - 1)
+    r1 = np.sqrt(rng.random(n))[:, None]
+    r2 = rng.random(n)[:, None]
+    t = tri[pick]
+    points = (1.0 - r1) * t[:, 0] + r1 * (1.0 - r2) * t[:, 1] + r1 * r2 * t[:, 2]
+    return points, pick.astype(np.int64)
+
+
+def face_cross(vertices, faces) -> np.ndarray:
+    """Cross products (F, 3) of the triangles' edges: normal times twice the area."""
+    tri = np.asarray(vertices, dtype=np.float64)[faces]
+    return np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
+
+
+def vertex_normals(vertices, faces) -> np.ndarray:
+    """Area-weighted unit vertex normals (m, 3); zero for vertices in no triangle."""
+    cross = face_cross(vertices, faces)
+    m = len(vertices)
+    idx = np.asarray(faces).ravel()
+    acc = np.stack([np.bincount(idx, weights=np.repeat(cross[:, k], 3), minlength=m)
+                    for k in range(3)], axis=1)
+    length = np.linalg.norm(acc, axis=1, keepdims=True)
+    return np.divide(acc, length, out=np.zeros_like(acc), where=length > 0)
