@@ -9,6 +9,7 @@ from __future__ import annotations
 import numpy as np
 from scipy.spatial import cKDTree
 
+from ..align.spin import unoriented_normals
 from ..errors import ShapespaceError
 from ..surface import face_cross, sample_triangles
 
@@ -22,7 +23,8 @@ class ScanTarget:
         Scan points in the frame where the energy is evaluated (mm).
     normals : ndarray, shape (m, 3), optional
         Unit normals of the scan at the points (estimated by local PCA of
-        ``k_normals`` neighbours when None; their sign is irrelevant here).
+        ``k_normals`` neighbours when None; their sign is irrelevant: the fits
+        use them only through products in which it cancels).
     k_normals : int
         Neighbours for normal estimation.
 
@@ -46,7 +48,8 @@ class ScanTarget:
     def normals(self) -> np.ndarray:
         """Unit normals (m, 3), estimated on first use when not given."""
         if self._normals is None:
-            self._normals = estimate_normals(self.points, self.tree, self.k_normals)
+            self._normals = unoriented_normals(self.points, np.arange(len(self.points)),
+                                               k=self.k_normals, tree=self.tree)
         return self._normals
 
     def nearest(self, x, bound: float = np.inf):
@@ -95,23 +98,6 @@ class ScanTarget:
         residual[inside] = x[inside] - self.points[idx[inside]]
         energy = float(np.where(inside, d2, tau * tau).sum())
         return energy, residual, d2, idx
-
-
-def estimate_normals(points, tree=None, k: int = 12) -> np.ndarray:
-    """Unit normals (m, 3) by PCA of the ``k`` nearest neighbours (unsigned)."""
-    tree = cKDTree(points) if tree is None else tree
-    k = int(min(k, len(points)))
-    if k < 3:
-        return np.tile([0.0, 0.0, 1.0], (len(points), 1))
-    _, nb = tree.query(points, k=k, workers=-1)
-    nbr = points[nb]
-    centred = nbr - nbr.mean(axis=1, keepdims=True)
-    cov = np.einsum("mki,mkj->mij", centred, centred)
-    _, vecs = np.linalg.eigh(cov)
-    normals = vecs[:, :, 0]
-    flip = normals[:, 2] < 0          # a face looks along +z: orient for readability
-    normals[flip] *= -1
-    return normals
 
 
 def scan_points_for_fit(scan, n_samples: int = 80000, rng=0):
