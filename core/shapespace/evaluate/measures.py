@@ -9,7 +9,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from ..align.procrustes import batch_rotations, generalized_procrustes
+from ..align.procrustes import generalized_procrustes
 from ..errors import ShapespaceError
 
 
@@ -50,16 +50,6 @@ def compactness(model) -> Curve:
     c = model.compactness()
     d = np.arange(1, len(c) + 1)
     return Curve(d, c, np.zeros_like(c))
-
-
-def _similarity_onto(shape, target, scale=True):
-    """Align ``shape`` (n, 3) onto ``target`` (n, 3) by a similarity (least squares)."""
-    sc = shape - shape.mean(axis=0)
-    tc = target.mean(axis=0)
-    rot = batch_rotations(sc[None], target - tc)[0]
-    rotated = sc @ rot.T
-    s = (rotated * (target - tc)).sum() / (rotated ** 2).sum() if scale else 1.0
-    return s * rotated + tc
 
 
 def generalization(training_set, ds=None, scale: bool = True) -> Curve:

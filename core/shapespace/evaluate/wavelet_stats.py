@@ -18,7 +18,8 @@ from __future__ import annotations
 
 import numpy as np
 
-from ..align.procrustes import batch_rotations, generalized_procrustes
+from ..align.procrustes import generalized_procrustes
+from ..align.similarity import fit_similarity
 from ..errors import ShapespaceError
 from ..models import lifting
 from ..models.wavelet import WaveletModel, principal_axes
@@ -68,13 +69,8 @@ def aligned_grids(model, training_set) -> np.ndarray:
         raise ShapespaceError(
             f"training set has {training_set.n_vertices} vertices, the model's template {n_t}")
     gpa = generalized_procrustes(training_set.shapes, scale=bool(getattr(model, "scale", True)))
-    src = gpa.mean - gpa.mean.mean(axis=0)
-    target = model.template_mean_
-    centre = target.mean(axis=0)
-    rot = batch_rotations(src[None], target - centre)[0]
-    rotated = src @ rot.T
-    s = (rotated * (target - centre)).sum() / (rotated ** 2).sum() if model.scale else 1.0
-    faces = s * (gpa.aligned - gpa.mean.mean(axis=0)) @ rot.T + centre
+    sim = fit_similarity(gpa.mean, model.template_mean_, scale=bool(model.scale))
+    faces = sim.apply(gpa.aligned.reshape(-1, 3)).reshape(gpa.aligned.shape)
     return model.resample(faces)
 
 
