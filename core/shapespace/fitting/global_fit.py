@@ -149,18 +149,17 @@ def fit_global_gauss_newton(model, target, pose, tau: float = 10.0, box: float =
     normals = target.normals
     sq = np.sqrt(tangential)
     it = 0
-    last, moved = np.inf, np.inf
+    last = np.inf
     for it in range(1, iterations + 1):
         x = model.reconstruct(s)
         f = pose.apply(x)
         d2, idx = target.nearest(f, bound=tau)
         keep = (d2 < tau * tau) & (w > 0)
-        r = np.zeros_like(f)
-        r[keep] = f[keep] - target.points[idx[keep]]
         if keep.sum() < d + 7:
             break
         nrm = normals[idx[keep]]
         m = sq * np.eye(3)[None] + (1.0 - sq) * nrm[:, :, None] * nrm[:, None, :]   # M, M^2 = W
+        r = f[keep] - target.points[idx[keep]]
         centre = f[keep].mean(axis=0)
         y = f[keep] - centre
         jac = np.concatenate([
@@ -169,7 +168,7 @@ def fit_global_gauss_newton(model, target, pose, tau: float = 10.0, box: float =
         ], axis=2)                                                               # (k, 3, d+7)
         sw = np.sqrt(w[keep])[:, None, None]
         a = (np.einsum("nij,njk->nik", m, jac) * sw).reshape(-1, d + 7)
-        b = (np.einsum("nij,nj->ni", m, r[keep]) * sw[:, :, 0]).ravel()
+        b = (np.einsum("nij,nj->ni", m, r) * sw[:, :, 0]).ravel()
         lo = np.r_[-box * std - s, np.full(7, -np.inf)]
         hi = np.r_[box * std - s, np.full(7, np.inf)]
         lo[d:d + 3], hi[d:d + 3] = -0.2, 0.2
