@@ -156,13 +156,19 @@ def test_wavelet_stats_and_variability_figure(tmp_path, capsys):
     assert len(list(tmp_path.glob("var_level*.ply"))) == 3
 
 
-def test_bench_accuracy_on_real_data(tmp_path, capsys):
+@pytest.fixture(scope="module")
+def ict_demoface(tmp_path_factory):
+    """A PCA model of 40 ICT identities (file), the ICT npz, the DemoFace scan and its landmarks."""
     from conftest import shared_data
     npz = shared_data("ict-facekit", "ict_narrow_face_mm.npz")
-    scan = shared_data("scans", "meshmonk", "DemoFace_10K.obj")
-    lm = shared_data("scans", "meshmonk", "DemoFaceLandmarks.csv")
-    model = tmp_path / "ict.npz"
+    model = tmp_path_factory.mktemp("ict") / "ict.npz"
     assert main(["train", str(npz), "-o", str(model), "--samples", "40"]) == 0
+    return (model, npz, shared_data("scans", "meshmonk", "DemoFace_10K.obj"),
+            shared_data("scans", "meshmonk", "DemoFaceLandmarks.csv"))
+
+
+def test_bench_accuracy_on_real_data(ict_demoface, tmp_path, capsys):
+    model, npz, scan, lm = ict_demoface
     js = tmp_path / "acc.json"
     assert main(["bench", "accuracy", str(model), "--ict", str(npz), "--scan", str(scan),
                  "--landmarks", str(lm), "--model-landmarks",
@@ -173,13 +179,8 @@ def test_bench_accuracy_on_real_data(tmp_path, capsys):
     assert np.mean(row["scan_auto_landmark_mm"]) < 8.0
 
 
-def test_fit_with_evaluation_landmarks(tmp_path, capsys):
-    from conftest import shared_data
-    npz = shared_data("ict-facekit", "ict_narrow_face_mm.npz")
-    scan = shared_data("scans", "meshmonk", "DemoFace_10K.obj")
-    lm = shared_data("scans", "meshmonk", "DemoFaceLandmarks.csv")
-    model = tmp_path / "ict.npz"
-    assert main(["train", str(npz), "-o", str(model), "--samples", "40"]) == 0
+def test_fit_with_evaluation_landmarks(ict_demoface, tmp_path, capsys):
+    model, _, scan, lm = ict_demoface
     rep = tmp_path / "r.json"
     assert main(["fit", str(model), str(scan), "--align", "auto", "-o", str(tmp_path / "f.ply"),
                  "--eval-landmarks", str(lm), "--eval-model-landmarks",
