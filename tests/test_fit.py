@@ -252,3 +252,15 @@ def test_automatic_alignment_end_to_end(synth_model, seed):
     err = float(np.linalg.norm(res.vertices - pose.apply(verts), axis=1).mean())
     print(f"auto alignment, rotation up to 60 deg: v2v {err:.3f} mm")
     assert err < 0.5
+
+
+def test_array_scans_get_their_units_inferred(synth_model):
+    verts, faces = _test_face(6)
+    cloud = _cloud(verts, faces, 3000)
+    res = shapespace.fit(synth_model, cloud / 1000.0, align="none")
+    assert res.scan["units"] == "m" and res.scan["units_inferred"]
+    assert res.distance_stats()["median"] < 1.0
+    given = shapespace.fit(synth_model, cloud, align="none", units="mm")
+    assert given.scan["units"] == "mm" and not given.scan["units_inferred"]
+    with pytest.raises(ShapespaceError, match="unknown units 'inch'"):
+        shapespace.fit(synth_model, cloud, align="none", units="inch")

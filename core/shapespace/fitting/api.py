@@ -17,7 +17,7 @@ DEFAULT_LANDMARKS = ("right_eye_outer", "right_eye_inner", "left_eye_inner", "le
 
 
 def _as_scan(scan, units):
-    from ..io.scans import Scan, read_scan
+    from ..io.scans import UNIT_SCALES, Scan, _infer_units, _unit_name, read_scan
     if isinstance(scan, Scan):
         return scan
     if isinstance(scan, (str, Path)):
@@ -28,10 +28,9 @@ def _as_scan(scan, units):
     pts = pts[np.all(np.isfinite(pts), axis=1)]
     if len(pts) == 0:
         raise ShapespaceError("scan has no finite points")
-    factor = {"mm": 1.0, "cm": 10.0, "m": 1000.0, None: 1.0}.get(units)
-    if factor is None:
-        raise ShapespaceError(f"unknown units {units!r} (use mm, cm or m)")
-    return Scan(pts * factor, None, units or "mm", factor, "<array>", units is None)
+    name = Path("<array>")
+    unit = _unit_name(name, units) if units is not None else _infer_units(name, pts)
+    return Scan(pts * UNIT_SCALES[unit], None, unit, UNIT_SCALES[unit], str(name), units is None)
 
 
 def _scan_landmarks(landmarks, model, model_landmarks, scale_to_mm):
@@ -111,7 +110,8 @@ def fit(model, scan, landmarks=None, align: str = "landmarks", tau: float = 10.0
     model_landmarks : sequence of str, optional
         Names of the model landmarks matching the scan landmarks, in order.
     units : {"mm", "cm", "m"}, optional
-        Scan units (inferred from its size when None; always reported).
+        Scan units (inferred from its size when None, for files and arrays
+        alike; always reported).
     gaussian : float
         Weight of an optional Gaussian prior (global model), 0 = off.
     refine : bool
