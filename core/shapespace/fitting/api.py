@@ -183,33 +183,40 @@ def fit(model, scan, landmarks=None, align: str = "landmarks", tau: float = 10.0
         align_info["icp_rms_mm"] = float(icp_info.get("rms_mm", np.nan))
         timings["refine"] = time.perf_counter() - t2
 
-    # ---- energy minimisation in the model frame ------------------------------
-    stats = {"scan_points_used": int(len(points)), "nn_queries": 0}
+    # ---- energy minimisation ----------------------------------------------------
+    # tau and the energies are in scan millimetres
+    stats = {"scan_points_used": int(len(points))}
     energy = {}
     t3 = time.perf_counter()
-    params, info = None, None
     if model.kind == "pca":
-        # shape and pose by bounded Gauss-Newton on re-linearised correspondences
-        from .global_fit import fit_global_gauss_newton
-        scan_target = ScanTarget(points, normals)
-        energy["initial"] = scan_target.energy(transform.apply(mean), tau, weights)
+        # in the scan frame: shape and pose by bounded Gauss-Newton on re-linearised
+        # correspondences, then L-BFGS-B on Eq. 12 at that pose
+        from .global_fit import fit_global, fit_global_gauss_newton
+        target = ScanTarget(points, normals)
+        energy["initial"] = target.energy(transform.apply(mean), tau, weights)
         params, transform, gn = fit_global_gauss_newton(
-            model, scan_target, transform, tau=tau, box=box, weights=weights,
+            model, target, transform, tau=tau, box=box, weights=weights,
             iterations=gauss_newton, fit_pose=align != "none")
-        stats["gauss_newton_iterations"] = gn["iterations"]
-        stats["nn_queries"] += int(scan_target.n_queries)
-    # tau and the energies are in scan millimetres; the model frame differs by the scale
-    scale = transform.scale
-    target = _target_in_model_frame(transform, points, normals)
-    if "initial" not in energy:
+        params, info = fit_global(model, target, tau=tau, box=box, gaussian=gaussian,
+                                  max_evals=max_evals, weights=weights, init=params, pose=transform)
+        stats.update(gauss_newton_iterations=gn["iterations"], evaluations=info["evaluations"])
+        energy["lbfgsb"] = energy["final"] = info["energy"]
+    else:
+        # in the model frame, where distances are scan distances divided by the scale
+        from .local_fit import fit_local
+        scale = transform.scale
+        target = _target_in_model_frame(transform, points, normals)
         energy["initial"] = target.energy(mean, tau / scale, weights) * scale ** 2
-    params, info = _optimise(model, target, params, tau / scale, box, gaussian, max_evals, weights,
-                             samples, max_level, progress, stats, energy)
-    for key in [k for k in energy if k != "initial"]:
-        energy[key] *= scale ** 2
-    stats["nn_queries"] += int(target.n_queries)
+        cb = None if progress is None else (lambda done, total: progress("fit", done, total))
+        params, info = fit_local(model, target, tau=tau / scale, box=box, samples=int(samples),
+                                 max_level=max_level, weights=weights, progress=cb)
+        stats.update(batches=info["batches"], sampled_values=info["sampled_values"],
+                     seconds_per_level=info["seconds_per_level"])
+        for lv, e in enumerate(info["energy_per_level"]):
+            energy[f"level{lv}"] = e * scale ** 2
+        energy["final"] = info["energy"] * scale ** 2
+    stats["nn_queries"] = int(target.n_queries)
     timings["fit"] = time.perf_counter() - t3
-    energy["final"] = info["energy"] * scale ** 2
 
     # ---- outputs ----------------------------------------------------------
     t4 = time.perf_counter()
@@ -247,26 +254,6 @@ def _target_in_model_frame(transform, points, normals):
         model_normals = inv.apply_vectors(normals)
         model_normals /= np.maximum(np.linalg.norm(model_normals, axis=1, keepdims=True), 1e-300)
     return ScanTarget(model_points, model_normals)
-
-
-def _optimise(model, target, params, tau, box, gaussian, max_evals, weights, samples, max_level,
-              progress, stats, energy):
-    if model.kind == "pca":
-        from .global_fit import fit_global
-        params, info = fit_global(model, target, tau=tau, box=box, gaussian=gaussian,
-                                  max_evals=max_evals, weights=weights, init=params)
-        stats["evaluations"] = stats.get("evaluations", 0) + info["evaluations"]
-        energy["lbfgsb"] = info["energy"]
-        return params, info
-    from .local_fit import fit_local
-    cb = None if progress is None else (lambda done, total: progress("fit", done, total))
-    params, info = fit_local(model, target, tau=tau, box=box, samples=int(samples),
-                             max_level=max_level, weights=weights, progress=cb)
-    stats.update(batches=info["batches"], sampled_values=info["sampled_values"],
-                 seconds_per_level=info["seconds_per_level"])
-    for lv, e in enumerate(info["energy_per_level"]):
-        energy[f"level{lv}"] = e
-    return params, info
 
 
 def fit_weights(model):

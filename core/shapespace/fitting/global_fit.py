@@ -6,16 +6,16 @@ from scipy.optimize import minimize
 
 
 def fit_global(model, target, tau: float = 10.0, box: float = 1.0, gaussian: float = 0.0,
-               max_evals: int = 1000, init=None, weights=None):
+               max_evals: int = 1000, init=None, weights=None, pose=None):
     """Minimise the truncated energy over the PCA parameters.
 
     Parameters
     ----------
     model : PCAModel
     target : ScanTarget
-        The scan in the model's frame.
+        The scan, in the frame into which ``pose`` maps the model.
     tau : float
-        Truncation distance, mm.
+        Truncation distance, mm (in the target's frame).
     box : float or None
         Hyper-box prior ``|s_i| <= box * sigma_i`` (Eq. 14) as L-BFGS-B
         bounds; None for no bounds.
@@ -29,6 +29,8 @@ def fit_global(model, target, tau: float = 10.0, box: float = 1.0, gaussian: flo
         Starting parameters (zeros: the mean).
     weights : ndarray (n,), optional
         Per-vertex weights of the data term (e.g. 0 to ignore vertices).
+    pose : Similarity, optional
+        Fixed model -> target transform (identity when None).
 
     Returns
     -------
@@ -45,13 +47,18 @@ def fit_global(model, target, tau: float = 10.0, box: float = 1.0, gaussian: flo
     w = None if weights is None else np.asarray(weights, dtype=np.float64)
     evals = {"n": 0}
 
+    def place(shape):
+        return shape if pose is None else pose.apply(shape)
+
     def fun(s):
         evals["n"] += 1
         shape = (mean + s @ phi).reshape(-1, 3)
-        energy, residual, d2, _ = target.residuals(shape, tau)
+        energy, residual, d2, _ = target.residuals(place(shape), tau)
         if w is not None:
             energy = float((w * np.minimum(d2, tau * tau)).sum())
             residual = residual * w[:, None]
+        if pose is not None:       # back to the model frame: s R^T g for each row g
+            residual = pose.scale * (residual @ pose.rotation)
         grad = 2.0 * (phi @ residual.ravel())
         if gaussian:
             z = s / std
@@ -66,8 +73,7 @@ def fit_global(model, target, tau: float = 10.0, box: float = 1.0, gaussian: flo
                    options={"maxfun": int(max_evals), "maxiter": int(max_evals), "ftol": 1e-10,
                             "gtol": 1e-8, "maxcor": 20})
     params = res.x
-    shape = model.reconstruct(params)
-    final = target.energy(shape, tau, w)
+    final = target.energy(place(model.reconstruct(params)), tau, w)
     return params, {"energy": final, "evaluations": evals["n"], "iterations": int(res.nit),
                     "message": str(res.message)}
 
