@@ -30,11 +30,12 @@ def cmd_bench_fit(args) -> int:
             from .io.scans import read_scan
             scan = read_scan(args.scan)
             truth, lm, align = None, None, "auto"
-            n_used = len(scan_points_for_fit(scan, args.points, rng=args.seed)[0])
+            pts = scan_points_for_fit(scan, args.points, rng=args.seed)[0]   # what the fit uses
         else:
-            scan, truth, lm = _bench_scan(model, args.points, args.seed, None)
+            scan, truth, lm = _bench_scan(model, args.points, args.seed)
             align = "landmarks" if lm else "none"
-            n_used = len(scan)
+            pts = scan
+        n_used = len(pts)
         times, res = [], None
         for _ in range(args.repeat):
             t = time.perf_counter()
@@ -43,7 +44,6 @@ def cmd_bench_fit(args) -> int:
                       samples=args.samples, seed=args.seed)
             times.append(time.perf_counter() - t)
         # one nearest-neighbour pass: all model vertices, placed where the fit put them
-        pts = scan if not args.scan else scan_points_for_fit(scan, args.points, rng=args.seed)[0]
         target = ScanTarget(pts)
         nn_times = []
         for _ in range(7):
@@ -195,13 +195,8 @@ def cmd_bench_occlusion(args) -> int:
     return 0
 
 
-def _bench_scan(model, n_points, seed, scan_path):
-    """A scan for benchmarking: a given file, or a noisy sample of the model."""
-    if scan_path:
-        from .io.scans import read_scan
-        from .fitting.energy import scan_points_for_fit
-        pts, _ = scan_points_for_fit(read_scan(scan_path), n_points, rng=seed)
-        return pts, None, None
+def _bench_scan(model, n_points, seed):
+    """A noisy point sample (n_points, 3) of a random face of the model, its truth and landmarks."""
     rng = np.random.default_rng(seed)
     truth = model.sample(rng, sigma=0.8)
     if hasattr(model, "template_mean_"):
