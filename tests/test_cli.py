@@ -218,4 +218,7 @@ def test_more_bad_fit_arguments(models, tmp_path, capsys):
     assert "is a folder" in _err_line(capsys)
     assert main(["fit", scan, scan, "--align", "none", "-o", str(tmp_path / "o.ply")]) == 1
     assert "not an .npz archive" in _err_line(capsys)
-    assert not (tmp_path / "o.ply").exists()
+    assert main(["fit", pca, scan, "--align", "none", "-o", str(tmp_path / "o.ply"),
+                 "--template-output", str(tmp_path / "t.ply")]) == 1
+    assert "wavelet models only" in _err_line(capsys)
+    assert not (tmp_path / "o.ply").exists() and not (tmp_path / "t.ply").exists()

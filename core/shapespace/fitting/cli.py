@@ -38,29 +38,22 @@ def cmd_fit(args) -> int:
     params_out = _out_path(args.params) if args.params else None
     model = load_model(args.model)
     names = args.model_landmarks.split(",") if args.model_landmarks else None
+    # every input and output is checked before the fit; each write is atomic
     if args.align == "landmarks" and not args.landmarks:
         raise ShapespaceError("--align landmarks needs --landmarks FILE (or use --align auto)")
-    if args.max_level is not None and model.kind != "wavelet":
-        raise ShapespaceError("--max-level applies to wavelet models only")
+    if template_out is not None and model.kind != "wavelet":
+        raise ShapespaceError("--template-output applies to wavelet models only")
+    evaluation = _evaluation_landmarks(args) if args.eval_landmarks else None
     result = fit(model, args.scan, landmarks=args.landmarks, align=args.align, tau=args.tau,
                  box=args.box, max_level=args.max_level, samples=args.samples,
                  model_landmarks=names, units=args.units, gaussian=args.gaussian,
                  refine=args.refine, gauss_newton=args.gauss_newton, seed=args.seed, progress=ProgressBar())
-    if args.eval_landmarks:
-        from ..io.landmarks import read_landmarks
-        enames, epts = read_landmarks(args.eval_landmarks)
-        if args.eval_model_landmarks:
-            enames = args.eval_model_landmarks.split(",")
-        if enames is None or len(enames) != len(epts):
-            raise ShapespaceError(f"{args.eval_landmarks}: name the {len(epts)} evaluation landmarks "
-                                  "in the file or with --eval-model-landmarks")
+    if evaluation is not None:
+        enames, epts = evaluation
         errs = result.landmark_errors(epts * result.scan["scale_to_mm"], enames)
         print(f"landmark distance: mean {errs['stats']['mean']:.2f} mm over {errs['stats']['n']} landmarks")
-    # every output is checked before any is written; each write is atomic
     result.save_ply(out, coords=args.coords)
     if template_out is not None:
-        if result.template_vertices is None:
-            raise ShapespaceError("--template-output applies to wavelet models only")
         result.save_ply(template_out, coords=args.coords, topology="template")
     if report is not None:
         result.save_report(report)
@@ -72,6 +65,18 @@ def cmd_fit(args) -> int:
           f"in {result.timings['total']:.2f} s: surface distance median {st['median']:.3f} mm, "
           f"mean {st['mean']:.3f} mm -> {out}")
     return 0
+
+
+def _evaluation_landmarks(args):
+    """Names and points (file units) of ``--eval-landmarks``, checked."""
+    from ..io.landmarks import read_landmarks
+    enames, epts = read_landmarks(args.eval_landmarks)
+    if args.eval_model_landmarks:
+        enames = args.eval_model_landmarks.split(",")
+    if enames is None or len(enames) != len(epts):
+        raise ShapespaceError(f"{args.eval_landmarks}: name the {len(epts)} evaluation landmarks "
+                              "in the file or with --eval-model-landmarks")
+    return enames, epts
 
 
 def add_commands(sub) -> None:
