@@ -260,10 +260,7 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def _add_fit_commands(sub) -> None:
-    try:
-        from .fitting.cli import add_commands
-    except ImportError:  # fitting not built yet
-        return
+    from .fitting.cli import add_commands
     add_commands(sub)
 
 

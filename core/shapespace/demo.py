@@ -46,13 +46,9 @@ def run_demo(out: Path, verbose: bool = True, n_train: int = 60, wavelet: bool =
     say(f"trained a PCA model on {ts.n_shapes} synthetic faces: {models['pca'].n_params} components, "
         f"C(20) = {100 * models['pca'].compactness()[19]:.1f} %")
     if wavelet:
-        try:
-            from .models.wavelet import WaveletModel
-        except ImportError:  # pragma: no cover
-            WaveletModel = None
-        if WaveletModel is not None:
-            models["wavelet"] = WaveletModel(base=(5, 7), levels=5).fit(ts)
-            say(f"trained a wavelet model: {models['wavelet'].n_vertices} grid points")
+        from .models.wavelet import WaveletModel
+        models["wavelet"] = WaveletModel(base=(5, 7), levels=5).fit(ts)
+        say(f"trained a wavelet model: {models['wavelet'].n_vertices} grid points")
     for kind, model in models.items():
         model.save(out / f"model_{kind}.npz")
     scan = make_demo_scan()

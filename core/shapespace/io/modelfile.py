@@ -22,13 +22,8 @@ COMMON_KEYS = ("format_version", "kind", "units", "mean", "faces", "landmark_nam
 
 def _model_classes() -> dict:
     from ..models.pca import PCAModel
-    classes = {"pca": PCAModel}
-    try:
-        from ..models.wavelet import WaveletModel
-        classes["wavelet"] = WaveletModel
-    except ImportError:  # pragma: no cover - while the wavelet model is absent
-        pass
-    return classes
+    from ..models.wavelet import WaveletModel
+    return {"pca": PCAModel, "wavelet": WaveletModel}
 
 
 def save_model(model, path) -> None:
