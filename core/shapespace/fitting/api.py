@@ -222,8 +222,12 @@ def fit(model, scan, landmarks=None, align: str = "landmarks", tau: float = 10.0
     t4 = time.perf_counter()
     fitted_model = model.reconstruct(params)
     fitted = transform.apply(fitted_model)
+    template = (transform.apply(model.to_template(fitted_model))
+                if hasattr(model, "to_template") else np.empty((0, 3)))
+    # one distance query (one index of the scan) for both topologies
     from ..evaluate.errors import surface_distance
-    distances = surface_distance(fitted, scan_obj.points, scan_obj.faces)
+    all_distances = surface_distance(np.vstack([fitted, template]), scan_obj.points, scan_obj.faces)
+    distances = all_distances[:len(fitted)]
     result = FitResult(
         kind=model.kind, vertices=fitted, vertices_model=fitted_model, faces=model.faces_,
         params=np.asarray(params), transform=transform, distances=distances,
@@ -235,11 +239,10 @@ def fit(model, scan, landmarks=None, align: str = "landmarks", tau: float = 10.0
               "scale_to_mm": scan_obj.scale_to_mm, "points": int(len(scan_obj.points)),
               "triangles": 0 if scan_obj.faces is None else int(len(scan_obj.faces))})
     if hasattr(model, "to_template"):
-        result.template_vertices = transform.apply(model.to_template(fitted_model))
+        result.template_vertices = template
         result.template_faces = model.template_faces_
-        result.template_distances = surface_distance(result.template_vertices, scan_obj.points,
-                                                     scan_obj.faces)
-        result.landmarks.update({n: result.template_vertices[i]
+        result.template_distances = all_distances[len(fitted):]
+        result.landmarks.update({n: template[i]
                                  for n, i in getattr(model, "template_landmarks_", {}).items()})
     timings["outputs"] = time.perf_counter() - t4
     timings["total"] = time.perf_counter() - t0

@@ -7,6 +7,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from ..align.similarity import Similarity
+from ..errors import ShapespaceError
 from ..io.atomic import atomic_file
 
 
@@ -69,7 +70,7 @@ class FitResult:
         """Vertices and faces in ``coords`` ("scan" or "model") and ``topology`` ("model" or "template")."""
         if topology == "template":
             if self.template_vertices is None:
-                raise ValueError("only wavelet fits have a template-topology result")
+                raise ShapespaceError("only wavelet fits have a template-topology result")
             verts = self.template_vertices
             if coords == "model":
                 verts = self.transform.inverse().apply(verts)
@@ -98,7 +99,6 @@ class FitResult:
         dict
             name -> distance (mm), and ``"stats"`` with mean, median, std, max.
         """
-        from ..errors import ShapespaceError
         from ..evaluate.errors import error_stats, landmark_distance
         names = list(names)
         missing = [n for n in names if n not in self.landmarks]
