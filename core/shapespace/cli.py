@@ -68,10 +68,11 @@ def cmd_train(args) -> int:
 
 def model_summary(model) -> dict:
     """Facts shown by ``shapespace info`` (JSON-serialisable)."""
+    from .models.base import landmark_sort_key
     info = {
         "kind": model.kind, "vertices": model.n_vertices, "triangles": int(model.faces_.shape[0]),
         "parameters": model.n_params, "units": model.units_,
-        "landmarks": sorted(model.landmarks_, key=lambda n: (0, int(n)) if n.isdigit() else (1, n)),
+        "landmarks": sorted(model.landmarks_, key=landmark_sort_key),
         "training": model.training_,
     }
     if model.kind == "pca":

@@ -89,7 +89,7 @@ class ShapeModel:
         """Vertex indices (k,) of the landmarks called ``names``."""
         missing = [n for n in names if n not in self.landmarks_]
         if missing:
-            known = ", ".join(sorted(self.landmarks_, key=_natural_key)[:20])
+            known = ", ".join(sorted(self.landmarks_, key=landmark_sort_key)[:20])
             raise ShapespaceError(
                 f"model has no landmark {missing[0]!r} (known: {known}{', ...' if len(self.landmarks_) > 20 else ''})")
         return np.array([self.landmarks_[n] for n in names], dtype=np.int64)
@@ -133,5 +133,6 @@ class ShapeModel:
             raise ShapespaceError(f"{type(self).__name__} is not fitted: call fit() first")
 
 
-def _natural_key(name: str):
+def landmark_sort_key(name: str):
+    """Sort key putting numbered landmarks ("0".."67") first, in numeric order, then named ones."""
     return (0, int(name)) if name.isdigit() else (1, name)
