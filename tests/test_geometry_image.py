@@ -241,6 +241,7 @@ def test_ict_round_trip_error(ict):
     image, v = ict["image"], ict["v"]
     for face in [v, *ict["random"]]:
         err = np.linalg.norm(image.to_template(image.resample(face)) - face, axis=1)
+        print(f"ICT grid round trip: mean {err.mean():.3f} mm, max {err.max():.3f} mm")
         assert err.mean() < 0.15 and err.max() < 2.0, (err.mean(), err.max())
     lm = ict["landmarks"]
     err = np.linalg.norm(image.G[lm] @ image.resample(v) - v[lm], axis=1)

@@ -216,6 +216,7 @@ def test_finer_grid_represents_fine_detail(synth, model4, model6, train):
     pca = PCAModel(n_components=None).fit(train)
     target = _onto(bumped, pca.mean_)
     errors["pca"] = np.linalg.norm(pca.reconstruct(pca.project(target)) - target, axis=1).mean()
+    print(f"bumped held-out face, mean error on the template (mm): {errors}")
     assert errors["fine"] < 0.4 * errors["coarse"], errors
     assert errors["fine"] < 0.5 * np.abs(bump).mean(), errors
     assert errors["pca"] > 5 * errors["fine"], errors
