@@ -1,0 +1,79 @@
+# shapespace MeshLab filter plugin (GPL-3.0-or-later, see LICENSE).
+#
+# Builds libfilter_shapespace.so against the libmeshlab-common.so and Qt 5.15
+# libraries that ship in a MeshLab binary (pymeshlab's wheel: pymeshlab/lib),
+# with MeshLab's and VCGlib's headers from a source tree at the matching
+# commit, and Debian's Qt 5 headers and moc. Normally run by
+# `python -m shapespace_meshlab build`, which fills in the paths:
+#
+#   cmake -S meshlab_plugin -B build \
+#     -DMESHLAB_LIB_DIR=.../site-packages/pymeshlab/lib \
+#     -DMESHLAB_SOURCE_DIR=.../meshlab-2025.07   (holds meshlab/ and vcglib/)
+#   cmake --build build -j2
+cmake_minimum_required(VERSION 3.16)
+project(shapespace_meshlab_plugin LANGUAGES CXX)
+
+set(MESHLAB_LIB_DIR "" CACHE PATH "folder with libmeshlab-common.so and libQt5*.so.5 (pymeshlab/lib)")
+set(MESHLAB_SOURCE_DIR "" CACHE PATH "folder holding meshlab/ (src/common headers) and vcglib/")
+set(MESHLAB_VERSION "2025.07d" CACHE STRING "MeshLab version the host reports (2025.07d: double precision)")
+set(MESHLAB_SCALAR "double" CACHE STRING "MeshLab's Scalarm: double (pymeshlab, MeshLab2025.07d) or float")
+option(SHAPESPACE_NO_UNDEFINED "link with --no-undefined (every symbol must be in MESHLAB_LIB_DIR)" ON)
+option(SHAPESPACE_BUILD_LOADER_TEST "build the PluginManager loader test program" ON)
+
+if(NOT MESHLAB_LIB_DIR OR NOT EXISTS "${MESHLAB_LIB_DIR}/libmeshlab-common.so")
+  message(FATAL_ERROR "MESHLAB_LIB_DIR must hold libmeshlab-common.so (got '${MESHLAB_LIB_DIR}')")
+endif()
+if(NOT EXISTS "${MESHLAB_SOURCE_DIR}/meshlab/src/common/plugins/interfaces/filter_plugin.h")
+  message(FATAL_ERROR "MESHLAB_SOURCE_DIR must hold meshlab/src/common and vcglib/ (got '${MESHLAB_SOURCE_DIR}')")
+endif()
+
+set(CMAKE_CXX_STANDARD 17)
+set(CMAKE_CXX_STANDARD_REQUIRED ON)
+set(CMAKE_POSITION_INDEPENDENT_CODE ON)
+set(CMAKE_AUTOMOC ON)
+
+# Qt 5 headers and moc only; the libraries linked are the host's (MESHLAB_LIB_DIR).
+find_package(Qt5 5.15 REQUIRED COMPONENTS Core Gui Widgets OpenGL Xml)
+find_package(Eigen3 3.3 REQUIRED NO_MODULE)
+find_path(GLEW_INCLUDE_DIR GL/glew.h REQUIRED)
+
+set(QT_INCLUDES ${Qt5Core_INCLUDE_DIRS} ${Qt5Gui_INCLUDE_DIRS} ${Qt5Widgets_INCLUDE_DIRS}
+                ${Qt5OpenGL_INCLUDE_DIRS} ${Qt5Xml_INCLUDE_DIRS})
+set(HOST_LIBS "${MESHLAB_LIB_DIR}/libmeshlab-common.so"
+              "${MESHLAB_LIB_DIR}/libQt5Core.so.5" "${MESHLAB_LIB_DIR}/libQt5Gui.so.5"
+              "${MESHLAB_LIB_DIR}/libQt5Widgets.so.5" "${MESHLAB_LIB_DIR}/libQt5OpenGL.so.5"
+              "${MESHLAB_LIB_DIR}/libQt5Xml.so.5")
+
+function(shapespace_meshlab_target target)
+  target_include_directories(${target} PRIVATE
+    "${CMAKE_CURRENT_SOURCE_DIR}/src"
+    "${MESHLAB_SOURCE_DIR}/meshlab/src"
+    "${MESHLAB_SOURCE_DIR}/vcglib"
+    ${QT_INCLUDES} ${GLEW_INCLUDE_DIR})
+  target_link_libraries(${target} PRIVATE Eigen3::Eigen)
+  target_compile_definitions(${target} PRIVATE
+    MESHLAB_VERSION=${MESHLAB_VERSION} MESHLAB_SCALAR=${MESHLAB_SCALAR}
+    _GLIBCXX_USE_CXX11_ABI=1 QT_NO_DEBUG)
+endfunction()
+
+add_library(filter_shapespace MODULE
+  src/filter_shapespace.cpp src/filter_shapespace.h
+  src/ply_io.cpp src/ply_io.h)
+shapespace_meshlab_target(filter_shapespace)
+if(SHAPESPACE_NO_UNDEFINED)
+  target_link_libraries(filter_shapespace PRIVATE ${HOST_LIBS})
+  target_link_options(filter_shapespace PRIVATE "-Wl,--no-undefined")
+endif()
+# MeshLab's loader looks for lib<name>.so
+set_target_properties(filter_shapespace PROPERTIES PREFIX "lib" SUFFIX ".so")
+
+if(SHAPESPACE_BUILD_LOADER_TEST)
+  # Loads a plugin folder with MeshLab's PluginManager, as the GUI does, and
+  # runs the fit filter (tests/test_meshlab_gui_loader.py runs it).
+  add_executable(shapespace_plugin_loader_test tests/plugin_loader_test.cpp src/ply_io.cpp src/ply_io.h)
+  shapespace_meshlab_target(shapespace_plugin_loader_test)
+  target_link_libraries(shapespace_plugin_loader_test PRIVATE ${HOST_LIBS})
+  set_target_properties(shapespace_plugin_loader_test PROPERTIES
+    BUILD_RPATH "${MESHLAB_LIB_DIR}" INSTALL_RPATH "${MESHLAB_LIB_DIR}")
+  target_link_options(shapespace_plugin_loader_test PRIVATE "-Wl,--disable-new-dtags")
+endif()

@@ -1,0 +1,496 @@
+// SPDX-License-Identifier: GPL-3.0-or-later
+// Copyright (C) 2026 the shapespace authors
+//
+// This program is free software: you can redistribute it and/or modify it
+// under the terms of the GNU General Public License as published by the Free
+// Software Foundation, either version 3 of the License, or (at your option)
+// any later version. See LICENSE in this folder.
+#include "filter_shapespace.h"
+#include "ply_io.h"
+
+#include <common/mlexception.h>
+#include <vcg/complex/algorithms/update/bounding.h>
+#include <vcg/complex/algorithms/update/normal.h>
+
+#include <QDir>
+#include <QFileInfo>
+#include <QJsonDocument>
+#include <QJsonObject>
+#include <QProcess>
+#include <QProcessEnvironment>
+#include <QStandardPaths>
+#include <QTemporaryDir>
+
+namespace {
+
+// Parameter names: lower case, so that pymeshlab's keywords are the same.
+const char* P_MODEL = "model";
+const char* P_ALIGNMENT = "alignment";
+const char* P_LANDMARKS = "landmarks";
+const char* P_MODEL_LANDMARKS = "model_landmarks";
+const char* P_TAU = "tau";
+const char* P_BOX = "box";
+const char* P_MAX_LEVEL = "max_level";
+const char* P_SAMPLES = "samples";
+const char* P_UNITS = "units";
+const char* P_SEED = "seed";
+const char* P_SIGMA = "sigma";
+const char* P_OUTPUT = "output";
+const char* P_KIND = "kind";
+const char* P_COMPONENTS = "components";
+const char* P_BASE = "base";
+const char* P_LEVELS = "levels";
+const char* P_PYTHON = "python";
+
+const QStringList ALIGNMENTS = {"automatic", "landmarks", "none"};
+const QStringList ALIGN_ARGS = {"auto", "landmarks", "none"};
+const QStringList UNITS = {"auto", "mm", "cm", "m"};
+const QStringList KINDS = {"global", "wavelet"};
+const QStringList KIND_ARGS = {"pca", "wavelet"};
+
+const char* CITATION =
+	"<p>Method: A. Brunton, A. Salazar, T. Bolkart, S. Wuhrer, <i>Review of statistical "
+	"shape spaces for 3D data with comparative analysis for human faces</i>, Computer Vision "
+	"and Image Understanding 128 (2014) 1-17.</p>";
+
+const char* PYTHON_HELP =
+	"Python interpreter with the shapespace package. Empty: the environment variable "
+	"SHAPESPACE_PYTHON (pymeshlab sets it when shapespace_meshlab is imported), else the "
+	"'shapespace' command on PATH.";
+
+RichParameter& pythonParam(RichParameterList& p)
+{
+	return p.addParam(RichString(P_PYTHON, "", "Python interpreter", PYTHON_HELP));
+}
+
+QString requireFile(const RichParameterList& par, const char* name, const QString& what)
+{
+	const QString path = par.getString(name).trimmed();
+	if (path.isEmpty())
+		throw MLException(QString("parameter '%1' is empty: give %2").arg(name, what));
+	if (!QFileInfo(path).isFile())
+		throw MLException(QString("parameter '%1': file not found: %2").arg(name, path));
+	return QFileInfo(path).absoluteFilePath();
+}
+
+QJsonObject readJson(const QString& path)
+{
+	QFile f(path);
+	if (!f.open(QIODevice::ReadOnly))
+		throw MLException("shapespace wrote no report " + path);
+	QJsonParseError err;
+	QJsonDocument doc = QJsonDocument::fromJson(f.readAll(), &err);
+	if (!doc.isObject())
+		throw MLException("cannot parse the shapespace report: " + err.errorString());
+	return doc.object();
+}
+
+QJsonObject parseJsonText(const QByteArray& text)
+{
+	QJsonParseError err;
+	QJsonDocument doc = QJsonDocument::fromJson(text, &err);
+	if (!doc.isObject())
+		throw MLException("cannot parse the output of shapespace info: " + err.errorString());
+	return doc.object();
+}
+
+// Copies of a layer's vertices, faces, quality and colour are made into a new
+// layer only after everything has been read: a failure leaves md as it was.
+MeshModel* addLayer(MeshDocument& md, const CMeshO& mesh, const QString& label, const Matrix44m& tr,
+                    bool hasQuality, bool hasColor)
+{
+	MeshModel* mm = md.addNewMesh(mesh, label, true);
+	int mask = MeshModel::MM_VERTCOORD | MeshModel::MM_VERTNORMAL;
+	if (mesh.fn > 0) mask |= MeshModel::MM_FACENORMAL;
+	if (hasQuality) mask |= MeshModel::MM_VERTQUALITY;
+	if (hasColor) mask |= MeshModel::MM_VERTCOLOR;
+	mm->updateDataMask(mask);
+	mm->cm.Tr = tr;
+	vcg::tri::UpdateBounding<CMeshO>::Box(mm->cm);
+	if (mm->cm.fn > 0) vcg::tri::UpdateNormal<CMeshO>::PerVertexNormalizedPerFace(mm->cm);
+	return mm;
+}
+
+bool sameTopology(const CMeshO& a, const CMeshO& b)
+{
+	if (a.vn != b.vn || a.fn != b.fn || a.vert.size() != b.vert.size() || a.face.size() != b.face.size())
+		return false;
+	for (size_t i = 0; i < a.face.size(); ++i) {
+		if (a.face[i].IsD() != b.face[i].IsD()) return false;
+		if (a.face[i].IsD()) continue;
+		for (int k = 0; k < 3; ++k)
+			if (vcg::tri::Index(a, a.face[i].cV(k)) != vcg::tri::Index(b, b.face[i].cV(k)))
+				return false;
+	}
+	return true;
+}
+
+}  // namespace
+
+FilterShapespacePlugin::FilterShapespacePlugin()
+{
+	typeList = {FP_FIT, FP_SAMPLE, FP_TRAIN};
+	for (ActionIDType t : types())
+		actionList.push_back(new QAction(filterName(t), this));
+}
+
+QString FilterShapespacePlugin::pluginName() const
+{
+	return "FilterShapespace";
+}
+
+QString FilterShapespacePlugin::filterName(ActionIDType f) const
+{
+	switch (f) {
+	case FP_FIT: return "Fit Statistical Shape Model";
+	case FP_SAMPLE: return "Generate Statistical Shape Model Sample";
+	case FP_TRAIN: return "Train Statistical Shape Model";
+	default: assert(0); return QString();
+	}
+}
+
+QString FilterShapespacePlugin::pythonFilterName(ActionIDType f) const
+{
+	switch (f) {
+	case FP_FIT: return "fit_statistical_shape_model";
+	case FP_SAMPLE: return "generate_statistical_shape_model_sample";
+	case FP_TRAIN: return "train_statistical_shape_model";
+	default: assert(0); return QString();
+	}
+}
+
+QString FilterShapespacePlugin::filterInfo(ActionIDType f) const
+{
+	switch (f) {
+	case FP_FIT:
+		return QString(
+			"Fits a statistical face shape model (a shapespace <tt>.npz</tt> file: global PCA or "
+			"local wavelet-PCA) to the current layer, a face scan (mesh or point cloud), and adds "
+			"the fitted face as a new layer '&lt;layer&gt; fit' in the scan's frame and units, "
+			"with the per-vertex distance to the scan (mm) as vertex quality and an error colour "
+			"map (blue 0 mm to red 5 mm). The scan layer is not changed.<br>"
+			"Initial alignment: automatic (spin images + RANSAC + ICP), from landmarks (a MeshLab "
+			"picked-points <tt>.pp</tt> file with named points, or a CSV/JSON/TXT file), or none. "
+			"Then the truncated nearest-neighbour energy (truncation <i>tau</i>, mm) is minimised "
+			"with every parameter in the hyper-box |s_i| &le; <i>box</i> &sigma;_i.<br>"
+			"Returns median_distance_mm, mean_distance_mm, max_distance_mm, std_distance_mm, "
+			"energy, seconds, scale_to_mm and vertices.<br>"
+			"Runs the shapespace command line (Python) in a child process.") + CITATION;
+	case FP_SAMPLE:
+		return QString(
+			"Adds a new layer with a face drawn from a statistical shape model: the mean face "
+			"(sigma 0) or a random face with parameters drawn from N(0, (sigma &sigma;_i)^2) "
+			"with the given seed. Returns vertices.") + CITATION;
+	case FP_TRAIN:
+		return QString(
+			"Trains a statistical shape model from all visible layers that have the same "
+			"topology (vertex count and triangles) as the current layer, and writes it to a "
+			"shapespace model file (.npz). Global: PCA after generalized Procrustes alignment; "
+			"wavelet: per-coefficient PCA of linear B-spline lifting wavelets on a geometry image "
+			"with the given base grid and levels. No layer is changed. Returns shapes, "
+			"vertices, parameters and compactness (global) or grid_rows, grid_cols (wavelet).") +
+			CITATION;
+	default: assert(0); return QString();
+	}
+}
+
+FilterPlugin::FilterClass FilterShapespacePlugin::getClass(const QAction* a) const
+{
+	switch (ID(a)) {
+	case FP_FIT: return FilterPlugin::FilterClass(FilterPlugin::Remeshing | FilterPlugin::Measure);
+	case FP_SAMPLE: return FilterPlugin::MeshCreation;
+	case FP_TRAIN: return FilterPlugin::Other;
+	default: assert(0); return FilterPlugin::Generic;
+	}
+}
+
+FilterPlugin::FilterArity FilterShapespacePlugin::filterArity(const QAction* a) const
+{
+	switch (ID(a)) {
+	case FP_FIT: return SINGLE_MESH;
+	case FP_SAMPLE: return NONE;
+	case FP_TRAIN: return VARIABLE;
+	default: assert(0); return NONE;
+	}
+}
+
+int FilterShapespacePlugin::getPreConditions(const QAction*) const
+{
+	return MeshModel::MM_NONE;
+}
+
+int FilterShapespacePlugin::postCondition(const QAction*) const
+{
+	// existing layers are never changed; new layers carry their own masks
+	return MeshModel::MM_NONE;
+}
+
+RichParameterList FilterShapespacePlugin::initParameterList(const QAction* a, const MeshModel&)
+{
+	RichParameterList p;
+	switch (ID(a)) {
+	case FP_FIT:
+		p.addParam(RichFileOpen(P_MODEL, "", {"*.npz"}, "Model file",
+			"A shapespace model (.npz), from 'shapespace train' or the Train filter."));
+		p.addParam(RichEnum(P_ALIGNMENT, 0, ALIGNMENTS, "Alignment",
+			"Initial model -> scan similarity: automatic (spin images + RANSAC + ICP), from "
+			"landmarks (needs the landmarks file), or none (the scan is already in the model's frame)."));
+		p.addParam(RichFileOpen(P_LANDMARKS, "", {"*.pp", "*.csv", "*.json", "*.txt"}, "Landmarks file",
+			"Scan landmarks for 'landmarks' alignment: MeshLab picked points (.pp) with the model's "
+			"landmark names (e.g. right_eye_inner, nose_tip), or CSV/JSON with names, or TXT in the "
+			"order of 'model_landmarks'."));
+		p.addParam(RichString(P_MODEL_LANDMARKS, "", "Model landmark names",
+			"Comma-separated model landmark names matching the landmarks file (empty: the names in "
+			"the file, or the default eight for a plain TXT file)."));
+		p.addParam(RichFloat(P_TAU, 10.0, "Truncation tau (mm)",
+			"Nearest-neighbour distances are truncated at tau (mm of the scan): larger values "
+			"pull harder on outliers."));
+		p.addParam(RichFloat(P_BOX, 1.0, "Hyper-box c",
+			"Every parameter is kept within +/- c standard deviations."));
+		p.addParam(RichInt(P_MAX_LEVEL, -1, "Finest wavelet level",
+			"Wavelet models: the finest level to fit (-1: all levels). Ignored for global models."));
+		p.addParam(RichInt(P_SAMPLES, 50, "Samples per coefficient",
+			"Wavelet models: values sampled per coefficient component and sweep."));
+		p.addParam(RichEnum(P_UNITS, 0, UNITS, "Scan units",
+			"Units of the scan's coordinates; auto infers them from the scan's size (reported as scale_to_mm)."));
+		pythonParam(p);
+		break;
+	case FP_SAMPLE:
+		p.addParam(RichFileOpen(P_MODEL, "", {"*.npz"}, "Model file", "A shapespace model (.npz)."));
+		p.addParam(RichInt(P_SEED, 0, "Random seed", "Seed of the random parameters."));
+		p.addParam(RichFloat(P_SIGMA, 1.0, "Sigma",
+			"Scale of the parameters' standard deviations: 0 gives the mean face."));
+		pythonParam(p);
+		break;
+	case FP_TRAIN:
+		p.addParam(RichFileSave(P_OUTPUT, "", "*.npz", "Model file",
+			"Where to write the trained model (.npz)."));
+		p.addParam(RichEnum(P_KIND, 0, KINDS, "Model kind",
+			"global: PCA of the whole face; wavelet: local wavelet-PCA on a geometry image."));
+		p.addParam(RichInt(P_COMPONENTS, 0, "Components (global)",
+			"Number of PCA components to keep (0: the core's default, at most shapes - 1)."));
+		p.addParam(RichString(P_BASE, "5x7", "Base grid (wavelet)", "Base grid of the geometry image, WxH."));
+		p.addParam(RichInt(P_LEVELS, 6, "Levels (wavelet)", "Wavelet levels of the geometry image."));
+		pythonParam(p);
+		break;
+	default: assert(0);
+	}
+	return p;
+}
+
+std::map<std::string, QVariant> FilterShapespacePlugin::applyFilter(
+	const QAction* action, const RichParameterList& par, MeshDocument& md, unsigned int&,
+	vcg::CallBackPos* cb)
+{
+	switch (ID(action)) {
+	case FP_FIT: return fit(par, md, cb);
+	case FP_SAMPLE: return sample(par, md, cb);
+	case FP_TRAIN: return train(par, md, cb);
+	default: wrongActionCalled(action);
+	}
+	return {};
+}
+
+QByteArray FilterShapespacePlugin::runCore(const QString& pythonParam, const QStringList& args)
+{
+	QString program = pythonParam.trimmed();
+	if (program.isEmpty())
+		program = QProcessEnvironment::systemEnvironment().value("SHAPESPACE_PYTHON").trimmed();
+	QStringList argv;
+	if (!program.isEmpty()) {
+		argv << "-m" << "shapespace";
+	} else {
+		program = QStandardPaths::findExecutable("shapespace");
+		if (program.isEmpty())
+			throw MLException(
+				"no shapespace to run: set the 'python' parameter or SHAPESPACE_PYTHON to a Python "
+				"interpreter with shapespace installed, or put the 'shapespace' command on PATH");
+	}
+	argv << args;
+	log("running %s %s", qUtf8Printable(program), qUtf8Printable(argv.join(' ')));
+
+	QProcess proc;
+	proc.setProcessChannelMode(QProcess::SeparateChannels);
+	proc.start(program, argv);
+	if (!proc.waitForStarted(-1))
+		throw MLException(QString("cannot start %1: %2").arg(program, proc.errorString()));
+	proc.closeWriteChannel();
+	proc.waitForFinished(-1);
+	const QByteArray out = proc.readAllStandardOutput();
+	const QString err = QString::fromUtf8(proc.readAllStandardError()).trimmed();
+	if (proc.exitStatus() != QProcess::NormalExit || proc.exitCode() != 0) {
+		// the core prints one line "shapespace: error: <what>" and exits 1
+		const QStringList lines = err.split('\n', Qt::SkipEmptyParts);
+		for (auto it = lines.crbegin(); it != lines.crend(); ++it)
+			if (it->startsWith("shapespace: error:"))
+				throw MLException(it->trimmed());
+		QString tail = lines.isEmpty() ? QString("no message") : lines.last().trimmed();
+		if (proc.exitStatus() != QProcess::NormalExit)
+			throw MLException(QString("shapespace (%1) crashed: %2").arg(program, tail));
+		throw MLException(QString("shapespace (%1) failed with exit code %2: %3")
+		                      .arg(program).arg(proc.exitCode()).arg(tail));
+	}
+	return out;
+}
+
+std::map<std::string, QVariant> FilterShapespacePlugin::fit(
+	const RichParameterList& par, MeshDocument& md, vcg::CallBackPos* cb)
+{
+	MeshModel* src = md.mm();
+	if (src == nullptr || src->cm.vn == 0)
+		throw MLException("the current layer is empty: load a scan first");
+	const QString model = requireFile(par, P_MODEL, "a shapespace model file (.npz)");
+	const int align = par.getEnum(P_ALIGNMENT);
+	if (align < 0 || align >= ALIGN_ARGS.size())
+		throw MLException("parameter 'alignment': must be automatic, landmarks or none");
+	const QString landmarksParam = par.getString(P_LANDMARKS).trimmed();
+	QString landmarks;
+	if (align == 1) {
+		landmarks = requireFile(par, P_LANDMARKS,
+			"a landmarks file (MeshLab .pp picked points, CSV, JSON or TXT) for landmark alignment");
+	} else if (!landmarksParam.isEmpty()) {
+		landmarks = requireFile(par, P_LANDMARKS, "a landmarks file");
+	}
+	const int units = par.getEnum(P_UNITS);
+	if (units < 0 || units >= UNITS.size())
+		throw MLException("parameter 'units': must be auto, mm, cm or m");
+
+	QTemporaryDir tmp;
+	if (!tmp.isValid())
+		throw MLException("cannot create a temporary folder: " + tmp.errorString());
+	const QString scanPly = tmp.filePath("scan.ply");
+	const QString fitPly = tmp.filePath("fit.ply");
+	const QString report = tmp.filePath("fit.json");
+	if (cb) cb(5, "shapespace: writing the scan");
+	shapespace_ply::write(src->cm, scanPly);
+
+	QStringList args = {"fit", model, scanPly, "-o", fitPly, "--report", report,
+	                    "--align", ALIGN_ARGS[align],
+	                    "--tau", QString::number(double(par.getFloat(P_TAU)), 'g', 17),
+	                    "--box", QString::number(double(par.getFloat(P_BOX)), 'g', 17),
+	                    "--samples", QString::number(par.getInt(P_SAMPLES))};
+	if (!landmarks.isEmpty()) args << "--landmarks" << landmarks;
+	const QString modelLms = par.getString(P_MODEL_LANDMARKS).trimmed();
+	if (!modelLms.isEmpty()) args << "--model-landmarks" << modelLms;
+	if (par.getInt(P_MAX_LEVEL) >= 0) args << "--max-level" << QString::number(par.getInt(P_MAX_LEVEL));
+	if (units > 0) args << "--units" << UNITS[units];
+
+	if (cb) cb(10, "shapespace: fitting");
+	runCore(par.getString(P_PYTHON), args);
+
+	if (cb) cb(90, "shapespace: reading the fit");
+	CMeshO fitted;
+	bool hasQ = false, hasC = false;
+	shapespace_ply::read(fitPly, fitted, hasQ, hasC);
+	const QJsonObject rep = readJson(report);
+	const QJsonObject dist = rep.value("surface_distance_mm").toObject();
+	const QJsonObject scan = rep.value("scan").toObject();
+	double scale = rep.contains("scale_to_mm") ? rep.value("scale_to_mm").toDouble()
+	                                           : scan.value("scale_to_mm").toDouble(1.0);
+	std::map<std::string, QVariant> out;
+	out["median_distance_mm"] = dist.value("median").toDouble();
+	out["mean_distance_mm"] = dist.value("mean").toDouble();
+	out["max_distance_mm"] = dist.value("max").toDouble();
+	out["std_distance_mm"] = dist.value("std").toDouble();
+	out["energy"] = rep.value("energy").toObject().value("final").toDouble();
+	out["seconds"] = rep.value("timings_s").toObject().value("total").toDouble();
+	out["scale_to_mm"] = scale;
+	out["vertices"] = int(fitted.vn);
+
+	addLayer(md, fitted, src->label() + " fit", src->cm.Tr, hasQ, hasC);
+	log("shapespace fit: median %.3f mm, mean %.3f mm, max %.3f mm, %.1f s",
+	    out["median_distance_mm"].toDouble(), out["mean_distance_mm"].toDouble(),
+	    out["max_distance_mm"].toDouble(), out["seconds"].toDouble());
+	if (cb) cb(100, "shapespace: done");
+	return out;
+}
+
+std::map<std::string, QVariant> FilterShapespacePlugin::sample(
+	const RichParameterList& par, MeshDocument& md, vcg::CallBackPos* cb)
+{
+	const QString model = requireFile(par, P_MODEL, "a shapespace model file (.npz)");
+	const double sigma = double(par.getFloat(P_SIGMA));
+	if (!(sigma >= 0))
+		throw MLException("parameter 'sigma': must be >= 0");
+	QTemporaryDir tmp;
+	if (!tmp.isValid())
+		throw MLException("cannot create a temporary folder: " + tmp.errorString());
+	const QString face = tmp.filePath("face.ply");
+	if (cb) cb(10, "shapespace: sampling");
+	runCore(par.getString(P_PYTHON), {"sample", model, "-o", face, "--seed", QString::number(par.getInt(P_SEED)),
+	                                  "--sigma", QString::number(sigma, 'g', 17)});
+	CMeshO mesh;
+	bool hasQ = false, hasC = false;
+	shapespace_ply::read(face, mesh, hasQ, hasC);
+	const QString stem = QFileInfo(model).completeBaseName();
+	const QString label = sigma == 0 ? stem + " mean" : QString("%1 sample %2").arg(stem).arg(par.getInt(P_SEED));
+	Matrix44m id;
+	id.SetIdentity();
+	addLayer(md, mesh, label, id, hasQ, hasC);
+	if (cb) cb(100, "shapespace: done");
+	return {{"vertices", int(mesh.vn)}};
+}
+
+std::map<std::string, QVariant> FilterShapespacePlugin::train(
+	const RichParameterList& par, MeshDocument& md, vcg::CallBackPos* cb)
+{
+	const QString output = par.getString(P_OUTPUT).trimmed();
+	if (output.isEmpty())
+		throw MLException("parameter 'output' is empty: give the model file to write (.npz)");
+	const int kind = par.getEnum(P_KIND);
+	if (kind < 0 || kind >= KIND_ARGS.size())
+		throw MLException("parameter 'kind': must be global or wavelet");
+	MeshModel* cur = md.mm();
+	if (cur == nullptr || cur->cm.fn == 0)
+		throw MLException("the current layer must be a triangle mesh (the training topology)");
+
+	QTemporaryDir tmp;
+	if (!tmp.isValid())
+		throw MLException("cannot create a temporary folder: " + tmp.errorString());
+	QDir folder(tmp.path());
+	folder.mkdir("shapes");
+	int n = 0, skipped = 0;
+	if (cb) cb(5, "shapespace: writing the training shapes");
+	for (MeshModel& m : md.meshIterator()) {
+		if (!m.isVisible()) continue;
+		if (!sameTopology(m.cm, cur->cm)) { ++skipped; continue; }
+		shapespace_ply::write(m.cm, folder.filePath(QString("shapes/%1.ply").arg(n, 4, 10, QChar('0'))));
+		++n;
+	}
+	if (n < 2)
+		throw MLException(QString("training needs at least 2 visible layers with the current layer's "
+		                          "topology, found %1").arg(n));
+	if (skipped) log("shapespace train: %d visible layer(s) with another topology skipped", skipped);
+
+	const QString outAbs = QFileInfo(output).absoluteFilePath();
+	QStringList args = {"train", folder.filePath("shapes"), "-o", outAbs, "--kind", KIND_ARGS[kind]};
+	if (kind == 0 && par.getInt(P_COMPONENTS) > 0)
+		args << "--components" << QString::number(par.getInt(P_COMPONENTS));
+	if (kind == 1)
+		args << "--base" << par.getString(P_BASE).trimmed() << "--levels" << QString::number(par.getInt(P_LEVELS));
+	if (cb) cb(10, "shapespace: training");
+	runCore(par.getString(P_PYTHON), args);
+	const QJsonObject info = parseJsonText(runCore(par.getString(P_PYTHON), {"info", outAbs, "--json"}));
+
+	std::map<std::string, QVariant> out;
+	out["shapes"] = n;
+	out["vertices"] = info.value("vertices").toInt();
+	out["parameters"] = info.value("parameters").toInt();
+	if (info.contains("compactness")) {
+		out["compactness"] = info.value("compactness").toDouble();
+		out["components"] = info.value("components").toInt();
+	}
+	if (info.contains("grid")) {
+		const QStringList rc = info.value("grid").toString().split('x');
+		if (rc.size() == 2) {
+			out["grid_rows"] = rc[0].toInt();
+			out["grid_cols"] = rc[1].toInt();
+		}
+		out["levels"] = info.value("levels").toInt();
+	}
+	log("shapespace train: %d shapes -> %s", n, qUtf8Printable(outAbs));
+	if (cb) cb(100, "shapespace: done");
+	return out;
+}
+
+MESHLAB_PLUGIN_NAME_EXPORTER(FilterShapespacePlugin)
