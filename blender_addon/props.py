@@ -1,0 +1,98 @@
+"""Settings: the scene's ``scene.shapespace`` PropertyGroup and the fit operator's own properties.
+
+Both are built from one table, so the operator takes the same names as the
+scene settings; an operator property that is given overrides the scene's.
+"""
+import bpy
+from bpy.props import (BoolProperty, EnumProperty, FloatProperty, FloatVectorProperty, IntProperty,
+                       StringProperty)
+
+from .convert import ALIGNMENT_ITEMS, DEFAULT_ERROR_RANGE_MM, UNIT_ITEMS
+
+#: settings shared by the scene and the fit operator, in panel order
+FIT_SETTINGS = ("model_path", "alignment", "units", "tau", "box", "max_level", "samples",
+                "shape_keys", "error_range")
+
+
+def _model_path_changed(settings, context):
+    from .ops import refresh_model_info
+    refresh_model_info(settings, settings.model_path)
+
+
+def fit_annotations(operator: bool) -> dict:
+    """bpy property definitions of :data:`FIT_SETTINGS` (operator ones are not remembered)."""
+    opts = {"options": {"SKIP_SAVE"}} if operator else {}
+    return {
+        "model_path": StringProperty(
+            name="Model", description="Shape model file (.npz) from 'shapespace train' or 'Train from selected'",
+            subtype="FILE_PATH", default="", **opts,
+            **({} if operator else {"update": _model_path_changed})),
+        "alignment": EnumProperty(
+            name="Alignment", description="Initial alignment of the model onto the scan",
+            items=ALIGNMENT_ITEMS, default="LANDMARKS_OR_AUTO", **opts),
+        "units": EnumProperty(
+            name="Scan units", description="Length unit of the scan's Blender coordinates",
+            items=UNIT_ITEMS, default="AUTO", **opts),
+        "tau": FloatProperty(
+            name="Tau (mm)", description="Truncation distance of the fit energy, in scan millimetres",
+            default=10.0, min=1e-3, soft_max=100.0, **opts),
+        "box": FloatProperty(
+            name="Box", description="Hyper-box prior: each parameter within box x its standard deviation",
+            default=1.0, min=1e-3, soft_max=5.0, **opts),
+        "max_level": IntProperty(
+            name="Max level", description="Wavelet model: finest level fitted (-1: all levels)",
+            default=-1, min=-1, soft_max=8, **opts),
+        "samples": IntProperty(
+            name="Samples", description="Wavelet model: values sampled per coefficient component",
+            default=50, min=2, soft_max=200, **opts),
+        "shape_keys": IntProperty(
+            name="Shape keys", description="Global model: the fitted face's leading components as shape "
+            "keys (value 1 = +1 standard deviation); 0 for none",
+            default=10, min=0, soft_max=50, **opts),
+        "error_range": FloatProperty(
+            name="Colour range (mm)", description="Distance shown as full red in the error colours",
+            default=DEFAULT_ERROR_RANGE_MM, min=1e-3, soft_max=50.0, **opts),
+    }
+
+
+def _legend_color(i):
+    return FloatVectorProperty(name=f"Legend {i}", subtype="COLOR_GAMMA", size=3, min=0.0, max=1.0,
+                               default=(0.5, 0.5, 0.5))
+
+
+class ShapespaceSettings(bpy.types.PropertyGroup):
+    """Shape Space settings of a scene (saved with the .blend)."""
+
+    __annotations__ = dict(
+        fit_annotations(operator=False),
+        # training and samples
+        train_kind=EnumProperty(name="Kind", description="Model to train from the selected meshes",
+                                items=(("PCA", "Global PCA", "One PCA of all vertices"),
+                                       ("WAVELET", "Wavelet PCA", "Local model: PCA per wavelet coefficient")),
+                                default="PCA"),
+        train_components=IntProperty(name="Components", description="Global PCA: components kept "
+                                     "(at most the number of meshes - 1)", default=20, min=1),
+        train_levels=IntProperty(name="Levels", description="Wavelet PCA: levels of the grid", default=4,
+                                 min=1, max=8),
+        train_output=StringProperty(name="Save as", description="Model file written by 'Train from selected'",
+                                    subtype="FILE_PATH", default="//shapespace_model.npz"),
+        sample_seed=IntProperty(name="Seed", description="Random face: seed", default=0, min=0),
+        sample_sigma=FloatProperty(name="Sigma", description="Random face: scale of the standard deviations",
+                                   default=1.0, min=0.0, soft_max=3.0),
+        # what the panel shows about the model (filled by the operators, not typed by users)
+        model_info=StringProperty(name="Model info", default=""),
+        model_info_path=StringProperty(name="Model info path", default=""),
+        # the last fit
+        last_object=StringProperty(name="Last fit", default=""),
+        last_median=FloatProperty(name="Median (mm)", default=0.0),
+        last_max=FloatProperty(name="Max (mm)", default=0.0),
+        last_time=FloatProperty(name="Time (s)", default=0.0),
+        last_alignment=StringProperty(name="Alignment used", default=""),
+        last_units=StringProperty(name="Detected units", default=""),
+        last_units_inferred=BoolProperty(name="Units inferred", default=False),
+        legend0=_legend_color(0), legend1=_legend_color(1), legend2=_legend_color(2),
+        legend3=_legend_color(3), legend4=_legend_color(4),
+    )
+
+
+CLASSES = (ShapespaceSettings,)
