@@ -1,0 +1,252 @@
+"""``shapespace batch``: fit a model to many scans (a thin layer over :func:`shapespace.batch.fit_many`)."""
+from __future__ import annotations
+
+import argparse
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+from ..errors import ShapespaceError, one_line
+
+EXAMPLE = ("shapespace batch ict_pca.npz scans/ '../more/*.obj' --out fits --workers 2 --resume\n"
+           "  shapespace batch ict_pca.npz /shared/scans --out /shared/fits --scheduler tcp://HOST:8786")
+
+
+def _add_fit_options(p) -> None:
+    """The fit options, shared with ``shapespace fit`` where the fit command offers them."""
+    try:
+        from ..fitting.cli import add_fit_options
+    except ImportError:
+        add_fit_options = None
+    if add_fit_options is not None:
+        add_fit_options(p)
+        return
+    # the same options as ``shapespace fit`` (fallback for a fit command without add_fit_options)
+    p.add_argument("--model-landmarks", help="model landmark names of unnamed scan landmarks, in order")
+    p.add_argument("--align", choices=("landmarks", "auto", "none"), default=None)
+    p.add_argument("--tau", type=float, default=10.0, help="truncation distance, mm")
+    p.add_argument("--box", type=float, default=1.0, help="hyper-box prior, multiples of sigma")
+    p.add_argument("--max-level", type=int, help="wavelet: finest level fitted")
+    p.add_argument("--samples", type=int, default=50, help="wavelet: values sampled per coefficient")
+    p.add_argument("--units", choices=("mm", "cm", "m"), help="scan units (default: inferred)")
+    p.add_argument("--gaussian", type=float, default=0.0, help="PCA: Gaussian prior weight")
+    p.add_argument("--refine", action="store_true", help="ICP of the mean after landmark alignment")
+    p.add_argument("--gauss-newton", type=int, default=30, help="PCA: Gauss-Newton iterations")
+    p.add_argument("--coords", choices=("scan", "model"), default="scan", help="output coordinates")
+    p.add_argument("--seed", type=int, default=0, help="seed of the surface sampling and RANSAC")
+
+
+def add_commands(sub) -> None:
+    """Register ``shapespace batch``."""
+    try:
+        from ..cli import add_parser
+        b = add_parser(sub, "batch", "fit a model to many scans (all cores, or a Dask cluster), resumable",
+                       EXAMPLE)
+    except ImportError:
+        b = sub.add_parser("batch", help="fit a model to many scans (all cores, or a Dask cluster), resumable",
+                           epilog=f"example:\n  {EXAMPLE}", formatter_class=argparse.RawDescriptionHelpFormatter)
+    b.add_argument("model", help="model file (.npz)")
+    b.add_argument("scans", nargs="+", metavar="SCAN",
+                   help="scan files, folders (their scan files) and quoted glob patterns")
+    b.add_argument("--out", required=True, help="output folder: <stem>.ply, <stem>.json, summary.csv/.json")
+    b.add_argument("--landmarks-dir", help="folder of landmark files <stem>.pp/.json/.csv/.txt, looked in "
+                   "before the scan's own folder")
+    _add_fit_options(b)
+    b.add_argument("--params", action="store_true", help="also write <stem>.npz (parameters, transform)")
+    b.add_argument("--template", action="store_true",
+                   help="wavelet: also write <stem>_template.ply (the fit on the original template)")
+    b.add_argument("--workers", type=int, default=None,
+                   help="worker processes (default: one per core; 0 = fit in this process)")
+    b.add_argument("--threads-per-worker", type=int, default=1,
+                   help="BLAS / OpenMP / KD-tree threads per worker process")
+    b.add_argument("--scheduler", help="run on Dask: 'local' (a LocalCluster of --workers processes) or "
+                   "a scheduler address tcp://HOST:PORT (scans and --out on paths the workers share)")
+    b.add_argument("--resume", action="store_true",
+                   help="skip scans whose outputs are complete and made from the same scan, landmarks, "
+                        "model and settings")
+    b.set_defaults(func=cmd_batch)
+
+
+# ------------------------------------------------------------------ helpers
+def _fit_options(args) -> dict:
+    names = args.model_landmarks.split(",") if args.model_landmarks else None
+    return {"align": args.align, "tau": args.tau, "box": args.box, "max_level": args.max_level,
+            "samples": args.samples, "units": args.units, "gaussian": args.gaussian,
+            "refine": args.refine, "gauss_newton": args.gauss_newton, "seed": args.seed,
+            "model_landmarks": names}
+
+
+def _check_options(args, model) -> None:
+    """Settings errors once, before any scan (fit() would report them for every scan)."""
+    if not args.tau > 0:
+        raise ShapespaceError(f"--tau must be > 0 mm, got {args.tau}")
+    if not args.box > 0:
+        raise ShapespaceError(f"--box must be > 0, got {args.box}")
+    if args.samples < 2:
+        raise ShapespaceError(f"--samples must be >= 2, got {args.samples}")
+    if args.gauss_newton < 0:
+        raise ShapespaceError(f"--gauss-newton must be >= 0, got {args.gauss_newton}")
+    if args.workers is not None and args.workers < 0:
+        raise ShapespaceError(f"--workers must be >= 0, got {args.workers}")
+    if args.threads_per_worker < 1:
+        raise ShapespaceError(f"--threads-per-worker must be >= 1, got {args.threads_per_worker}")
+    if args.scheduler is not None and args.workers == 0:
+        raise ShapespaceError("--workers 0 (this process) and --scheduler exclude each other")
+    if model.kind != "wavelet" and (args.max_level is not None or args.template):
+        raise ShapespaceError(f"{'--max-level' if args.max_level is not None else '--template'} "
+                              "applies to wavelet models only")
+    if args.max_level is not None:
+        import numpy as np
+        top = int(np.max(model.levels_of_coef_))
+        if not 0 <= args.max_level <= top:
+            raise ShapespaceError(f"--max-level must be within 0..{top} for this model, got {args.max_level}")
+    if args.landmarks_dir is not None and not Path(args.landmarks_dir).is_dir():
+        raise ShapespaceError(f"{args.landmarks_dir}: --landmarks-dir is not a folder")
+
+
+def _out_dir(path) -> Path:
+    out = Path(path)
+    if out.exists() and not out.is_dir():
+        raise ShapespaceError(f"{out}: --out must be a folder")
+    try:
+        out.mkdir(parents=True, exist_ok=True)
+        with tempfile.TemporaryFile(dir=out):
+            pass
+    except OSError as exc:
+        raise ShapespaceError(f"{out}: cannot write into this folder ({exc.strerror or one_line(exc)})") from None
+    return out
+
+
+class _Progress:
+    """One tqdm bar over scans on a terminal; one line per scan otherwise."""
+
+    def __init__(self, total: int, skipped: int):
+        self.total, self.ok, self.failed, self.skipped = total, 0, 0, skipped
+        self.tty = hasattr(sys.stderr, "isatty") and sys.stderr.isatty()
+        self.bar = None
+        if self.tty:
+            from tqdm import tqdm
+            self.bar = tqdm(total=total, initial=skipped, unit="scan", file=sys.stderr, dynamic_ncols=True,
+                            desc="batch")
+            self._postfix()
+
+    def _postfix(self):
+        left = self.total - self.skipped - self.ok - self.failed
+        self.bar.set_postfix_str(f"done {self.skipped + self.ok}, failed {self.failed}, left {left}")
+
+    def update(self, row: dict):
+        if row["status"] == "ok":
+            self.ok += 1
+        else:
+            self.failed += 1
+        k = self.skipped + self.ok + self.failed
+        if row["status"] == "ok":
+            med = row.get("distance_median_mm")
+            line = (f"[{k}/{self.total}] ok {row['scan']} ({row['seconds'] or 0:.1f} s, median distance "
+                    f"{med if med is not None else float('nan'):.3f} mm)")
+        else:
+            error = row["error"]
+            line = f"[{k}/{self.total}] failed " + (error if error.startswith(row["scan"]) else
+                                                    f"{row['scan']}: {error}")
+        if self.bar is not None:
+            if row["status"] != "ok":
+                self.bar.write(f"shapespace: {line}", file=sys.stderr)
+            self.bar.update(1)
+            self._postfix()
+        else:
+            print(line, flush=True)
+
+    def close(self):
+        if self.bar is not None:
+            self.bar.close()
+
+
+# ------------------------------------------------------------------ command
+def cmd_batch(args) -> int:
+    from ..io.modelfile import load_model
+    from . import plan
+    from .run import default_workers, fit_many
+    t0 = time.perf_counter()
+    model = load_model(args.model)
+    _check_options(args, model)
+    scans = plan.find_scans(args.scans)
+    out = _out_dir(args.out)
+    landmarks = {str(s): plan.find_landmarks(s, args.landmarks_dir) for s in scans}
+    plan.check_outputs(scans, out, landmarks.values(), args.params, args.template)
+    model_bytes = Path(args.model).read_bytes()
+    model_stamp = {"path": str(Path(args.model).resolve()), "sha256": plan.sha256_bytes(model_bytes)}
+    options = _fit_options(args)
+    settings = dict(options, coords=args.coords, params=args.params, template=args.template)
+
+    rows, provs, todo = {}, {}, []
+    for i, scan in enumerate(scans):
+        lm = landmarks[str(scan)]
+        provs[i] = plan.provenance(scan, lm, model_stamp, settings)
+        if args.resume:
+            report, _why = plan.completed_report(out, scan.stem, provs[i], args.params, args.template)
+            if report is not None:
+                rows[i] = plan.summary_row(scan, "skipped", report, landmarks=lm,
+                                           mesh=plan.output_names(scan.stem)["mesh"])
+                continue
+        todo.append(i)
+
+    workers = default_workers() if args.workers is None else args.workers
+    workers = min(workers, len(todo)) if todo else 0
+    client = cluster = None
+    where = "this process" if workers == 0 else f"{workers} worker process{'es' if workers != 1 else ''}"
+    if args.scheduler is not None and todo:
+        from ._dask import make_client
+        client, cluster = make_client(args.scheduler, max(1, workers), args.threads_per_worker)
+        where = f"Dask scheduler {client.scheduler.address}"
+    progress = _Progress(len(scans), len(rows))
+    t_fit = time.perf_counter()
+    items = fit_many(args.model, [scans[i] for i in todo], landmarks={str(scans[i]): landmarks[str(scans[i])]
+                                                                         for i in todo},
+                     workers=workers, client=client, threads=args.threads_per_worker, **options)
+    interrupted = False
+    try:
+        for item in items:
+            i = todo[item.index]
+            scan = scans[i]
+            row = None
+            if item.status == "ok":
+                try:
+                    report = plan.write_outputs(out, scan.stem, item.result, provs[i], coords=args.coords,
+                                                params=args.params, template=args.template)
+                    row = plan.summary_row(scan, "ok", report, landmarks=item.landmarks,
+                                           seconds=item.seconds, mesh=plan.output_names(scan.stem)["mesh"])
+                except ShapespaceError as exc:
+                    item.error = one_line(exc)
+            if row is None:
+                row = plan.summary_row(scan, "failed", error=item.error, landmarks=item.landmarks,
+                                       seconds=item.seconds)
+            rows[i] = row
+            progress.update(row)
+    except KeyboardInterrupt:
+        interrupted = True
+        raise
+    finally:
+        items.close()
+        progress.close()
+        if client is not None:
+            client.close()
+        if cluster is not None:
+            cluster.close()
+        seconds = time.perf_counter() - t0
+        fit_seconds = time.perf_counter() - t_fit
+        ordered = [rows.get(i) or plan.summary_row(s, "not run", landmarks=landmarks[str(s)])
+                   for i, s in enumerate(scans)]
+        counts = {k: sum(r["status"] == k for r in ordered) for k in ("ok", "skipped", "failed", "not run")}
+        fitted = counts["ok"]
+        meta = {"model": model_stamp, "settings": settings, "ran_on": where, "counts": counts,
+                "seconds": seconds, "fit_seconds": fit_seconds,
+                "scans_per_minute": 60.0 * fitted / fit_seconds if fitted and fit_seconds > 0 else None,
+                "interrupted": interrupted}
+        csv_path, _ = plan.write_summary(out, ordered, meta)
+    done = counts["ok"] + counts["skipped"]
+    rate = f", {meta['scans_per_minute']:.1f} scans/min" if meta["scans_per_minute"] else ""
+    earlier = f", {counts['skipped']} from an earlier run" if counts["skipped"] else ""
+    print(f"batch: {done} of {len(scans)} scans succeeded ({counts['failed']} failed{earlier}) "
+          f"in {seconds:.1f} s on {where}{rate} -> {csv_path}")
+    return 0 if done == len(scans) else 1
