@@ -8,13 +8,15 @@
 #
 #   cmake -S meshlab_plugin -B build \
 #     -DMESHLAB_LIB_DIR=.../site-packages/pymeshlab/lib \
-#     -DMESHLAB_SOURCE_DIR=.../meshlab-2025.07   (holds meshlab/ and vcglib/)
+#     -DMESHLAB_INCLUDE_DIR=.../meshlab/src   (holds common/) \
+#     -DVCGLIB_DIR=.../vcglib
 #   cmake --build build -j2
 cmake_minimum_required(VERSION 3.16)
 project(shapespace_meshlab_plugin LANGUAGES CXX)
 
 set(MESHLAB_LIB_DIR "" CACHE PATH "folder with libmeshlab-common.so and libQt5*.so.5 (pymeshlab/lib)")
-set(MESHLAB_SOURCE_DIR "" CACHE PATH "folder holding meshlab/ (src/common headers) and vcglib/")
+set(MESHLAB_INCLUDE_DIR "" CACHE PATH "MeshLab's src/ folder (holds common/), at the commit the host was built from")
+set(VCGLIB_DIR "" CACHE PATH "VCGlib (holds vcg/ and wrap/), MeshLab's submodule at that commit")
 set(MESHLAB_VERSION "2025.07d" CACHE STRING "MeshLab version the host reports (2025.07d: double precision)")
 set(MESHLAB_SCALAR "double" CACHE STRING "MeshLab's Scalarm: double (pymeshlab, MeshLab2025.07d) or float")
 option(SHAPESPACE_NO_UNDEFINED "link with --no-undefined (every symbol must be in MESHLAB_LIB_DIR)" ON)
@@ -23,8 +25,11 @@ option(SHAPESPACE_BUILD_LOADER_TEST "build the PluginManager loader test program
 if(NOT MESHLAB_LIB_DIR OR NOT EXISTS "${MESHLAB_LIB_DIR}/libmeshlab-common.so")
   message(FATAL_ERROR "MESHLAB_LIB_DIR must hold libmeshlab-common.so (got '${MESHLAB_LIB_DIR}')")
 endif()
-if(NOT EXISTS "${MESHLAB_SOURCE_DIR}/meshlab/src/common/plugins/interfaces/filter_plugin.h")
-  message(FATAL_ERROR "MESHLAB_SOURCE_DIR must hold meshlab/src/common and vcglib/ (got '${MESHLAB_SOURCE_DIR}')")
+if(NOT EXISTS "${MESHLAB_INCLUDE_DIR}/common/plugins/interfaces/filter_plugin.h")
+  message(FATAL_ERROR "MESHLAB_INCLUDE_DIR must hold MeshLab's common/ headers (got '${MESHLAB_INCLUDE_DIR}')")
+endif()
+if(NOT EXISTS "${VCGLIB_DIR}/vcg/complex/complex.h")
+  message(FATAL_ERROR "VCGLIB_DIR must hold VCGlib's vcg/ (got '${VCGLIB_DIR}')")
 endif()
 
 set(CMAKE_CXX_STANDARD 17)
@@ -47,13 +52,15 @@ set(HOST_LIBS "${MESHLAB_LIB_DIR}/libmeshlab-common.so"
 function(shapespace_meshlab_target target)
   target_include_directories(${target} PRIVATE
     "${CMAKE_CURRENT_SOURCE_DIR}/src"
-    "${MESHLAB_SOURCE_DIR}/meshlab/src"
-    "${MESHLAB_SOURCE_DIR}/vcglib"
+    "${MESHLAB_INCLUDE_DIR}"
+    "${VCGLIB_DIR}"
     ${QT_INCLUDES} ${GLEW_INCLUDE_DIR})
   target_link_libraries(${target} PRIVATE Eigen3::Eigen)
   target_compile_definitions(${target} PRIVATE
     MESHLAB_VERSION=${MESHLAB_VERSION} MESHLAB_SCALAR=${MESHLAB_SCALAR}
     _GLIBCXX_USE_CXX11_ABI=1 QT_NO_DEBUG)
+  # Qt 5 is built with -reduce-relocations: -fPIC everywhere, also for the executable
+  target_compile_options(${target} PRIVATE -fPIC)
 endfunction()
 
 add_library(filter_shapespace MODULE

@@ -13,6 +13,7 @@
 #include <vcg/complex/algorithms/update/normal.h>
 
 #include <QDir>
+#include <QFile>
 #include <QFileInfo>
 #include <QJsonDocument>
 #include <QJsonObject>
@@ -55,8 +56,9 @@ const char* CITATION =
 
 const char* PYTHON_HELP =
 	"Python interpreter with the shapespace package. Empty: the environment variable "
-	"SHAPESPACE_PYTHON (pymeshlab sets it when shapespace_meshlab is imported), else the "
-	"'shapespace' command on PATH.";
+	"SHAPESPACE_PYTHON (set by 'import shapespace_meshlab' in pymeshlab), else the interpreter "
+	"in shapespace_python.txt beside the plugin (written by 'python -m shapespace_meshlab "
+	"install-gui'), else the 'shapespace' command on PATH.";
 
 RichParameter& pythonParam(RichParameterList& p)
 {
@@ -296,6 +298,12 @@ QByteArray FilterShapespacePlugin::runCore(const QString& pythonParam, const QSt
 	QString program = pythonParam.trimmed();
 	if (program.isEmpty())
 		program = QProcessEnvironment::systemEnvironment().value("SHAPESPACE_PYTHON").trimmed();
+	if (program.isEmpty()) {
+		// written by `python -m shapespace_meshlab install-gui` beside the plugin
+		QFile cfg(QDir(pluginFileInfo().absolutePath()).filePath("shapespace_python.txt"));
+		if (!pluginFileInfo().filePath().isEmpty() && cfg.open(QIODevice::ReadOnly | QIODevice::Text))
+			program = QString::fromUtf8(cfg.readLine()).trimmed();
+	}
 	QStringList argv;
 	if (!program.isEmpty()) {
 		argv << "-m" << "shapespace";
@@ -304,7 +312,8 @@ QByteArray FilterShapespacePlugin::runCore(const QString& pythonParam, const QSt
 		if (program.isEmpty())
 			throw MLException(
 				"no shapespace to run: set the 'python' parameter or SHAPESPACE_PYTHON to a Python "
-				"interpreter with shapespace installed, or put the 'shapespace' command on PATH");
+				"interpreter with shapespace installed, run 'python -m shapespace_meshlab install-gui', "
+				"or put the 'shapespace' command on PATH");
 	}
 	argv << args;
 	log("running %s %s", qUtf8Printable(program), qUtf8Printable(argv.join(' ')));

@@ -1,0 +1,302 @@
+"""Find, build, load and install the shapespace MeshLab filter plugin.
+
+No pymeshlab import at module level: building only needs to know where the
+installed pymeshlab keeps its libraries (``pymeshlab/lib``), and ``fit`` to a
+MeshLab project needs no pymeshlab at all.
+"""
+from __future__ import annotations
+
+import hashlib
+import importlib.metadata
+import importlib.util
+import inspect
+import os
+import shutil
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+PLUGIN_FILE = "libfilter_shapespace.so"
+LOADER_TEST_FILE = "shapespace_plugin_loader_test"
+PYMESHLAB_VERSION = "2025.7.post1"
+DEBIAN_PACKAGES = "qtbase5-dev libqt5opengl5-dev libglew-dev libeigen3-dev"
+APT_COMMAND = f"sudo apt-get install -y cmake g++ {DEBIAN_PACKAGES}"
+
+#: The filters, with their Python parameters and defaults (as the plugin declares them).
+FILTERS = {
+    "fit_statistical_shape_model": dict(
+        model="", alignment="automatic", landmarks="", model_landmarks="", tau=10.0, box=1.0,
+        max_level=-1, samples=50, units="auto", python=""),
+    "generate_statistical_shape_model_sample": dict(model="", seed=0, sigma=1.0, python=""),
+    "train_statistical_shape_model": dict(
+        output="", kind="global", components=0, base="5x7", levels=6, python=""),
+}
+
+_DOCS = {
+    "fit_statistical_shape_model": (
+        "Fit a shapespace model to the current layer; adds the layer '<layer> fit' (vertex "
+        "quality = distance to the scan in mm, vertex colours = error colour map, in the scan's "
+        "frame and units) and makes it current. alignment: 'automatic', 'landmarks' (needs "
+        "landmarks: a MeshLab .pp picked-points file with the model's landmark names, or "
+        "CSV/JSON/TXT) or 'none'; units: 'auto', 'mm', 'cm' or 'm'; max_level -1 = all levels. "
+        "Returns {'median_distance_mm', 'mean_distance_mm', 'max_distance_mm', "
+        "'std_distance_mm', 'energy', 'seconds', 'scale_to_mm', 'vertices'}."),
+    "generate_statistical_shape_model_sample": (
+        "Add a layer with a face of the model: the mean face (sigma=0) or a random one "
+        "(parameters ~ N(0, (sigma * sigma_i)^2), seed). Returns {'vertices'}."),
+    "train_statistical_shape_model": (
+        "Train a model from all visible layers with the current layer's topology and write "
+        "it to output (.npz); kind 'global' (PCA, components 0 = default) or 'wavelet' (base "
+        "'WxH', levels). Returns {'shapes', 'vertices', 'parameters', 'compactness', "
+        "'components'} (global) or {..., 'grid_rows', 'grid_cols', 'levels'} (wavelet)."),
+}
+
+
+class PluginError(RuntimeError):
+    """The plugin cannot be found, built, loaded or installed (one-line message)."""
+
+
+# ---------------------------------------------------------------------------
+# where things are
+# ---------------------------------------------------------------------------
+def source_dir() -> Path:
+    """The plugin's C++ sources (``meshlab_plugin/``, the folder above this package)."""
+    here = Path(__file__).resolve().parent.parent
+    if (here / "CMakeLists.txt").is_file() and (here / "src" / "filter_shapespace.cpp").is_file():
+        return here
+    raise PluginError(
+        f"the plugin's C++ sources are not next to the package ({here}): install shapespace "
+        "from a source checkout (pip install -e '.[meshlab]')")
+
+
+def pymeshlab_dir() -> Path:
+    """The installed pymeshlab package folder (without importing it)."""
+    spec = importlib.util.find_spec("pymeshlab")
+    if spec is None or not spec.submodule_search_locations:
+        raise PluginError(f"pymeshlab is not installed: pip install pymeshlab=={PYMESHLAB_VERSION} "
+                          "(or pip install -e '.[meshlab]')")
+    return Path(list(spec.submodule_search_locations)[0])
+
+
+def pymeshlab_version() -> str:
+    try:
+        return importlib.metadata.version("pymeshlab")
+    except importlib.metadata.PackageNotFoundError:
+        raise PluginError("pymeshlab is not installed") from None
+
+
+def _variant(precision: str) -> tuple[str, str]:
+    """(MESHLAB_VERSION, MESHLAB_SCALAR) of a host build."""
+    if precision == "double":
+        return "2025.07d", "double"
+    if precision == "float":
+        return "2025.07", "float"
+    raise PluginError(f"precision must be double or float, got {precision!r}")
+
+
+def plugin_dir(precision: str = "double") -> Path:
+    """Where the plugin is built for the installed pymeshlab.
+
+    ``$SHAPESPACE_MESHLAB_PLUGIN_DIR`` if set; else inside the active virtual
+    environment (``<venv>/share/shapespace_meshlab/pymeshlab-<version>-<precision>``),
+    else ``~/.cache/shapespace_meshlab/...``: one build per pymeshlab.
+    """
+    env = os.environ.get("SHAPESPACE_MESHLAB_PLUGIN_DIR")
+    if env:
+        return Path(env).expanduser().resolve()
+    try:
+        tag = f"pymeshlab-{pymeshlab_version()}-{precision}"
+    except PluginError:
+        tag = f"no-pymeshlab-{precision}"
+    if sys.prefix != sys.base_prefix:
+        return Path(sys.prefix) / "share" / "shapespace_meshlab" / tag
+    return Path.home() / ".cache" / "shapespace_meshlab" / tag
+
+
+def _sources_hash() -> str:
+    src = source_dir()
+    h = hashlib.sha256()
+    for p in sorted([src / "CMakeLists.txt", *(src / "src").glob("*"), *(src / "tests").glob("*.cpp")]):
+        h.update(p.name.encode() + b"\0" + p.read_bytes())
+    return h.hexdigest()[:16]
+
+
+def find_plugin(precision: str = "double") -> Path | None:
+    """The built plugin for the installed pymeshlab, or None (missing or built from older sources)."""
+    folder = plugin_dir(precision)
+    so = folder / PLUGIN_FILE
+    stamp = folder / "sources.sha256"
+    if not so.is_file():
+        return None
+    try:
+        if stamp.read_text().strip() != _sources_hash():
+            return None
+    except (OSError, PluginError):
+        pass  # no sources to compare with (or no stamp): use what is there
+    return so
+
+
+def loader_test_program(precision: str = "double") -> Path | None:
+    p = plugin_dir(precision) / LOADER_TEST_FILE
+    return p if p.is_file() else None
+
+
+# ---------------------------------------------------------------------------
+# build
+# ---------------------------------------------------------------------------
+def _meshlab_headers(meshlab_source: str | os.PathLike | None) -> tuple[Path, Path]:
+    """(folder holding ``common/``, vcglib folder) from a vendor tree or a MeshLab clone."""
+    candidates = []
+    if meshlab_source:
+        candidates.append(Path(meshlab_source).expanduser())
+    elif os.environ.get("SHAPESPACE_MESHLAB_SOURCE"):
+        candidates.append(Path(os.environ["SHAPESPACE_MESHLAB_SOURCE"]).expanduser())
+    else:
+        repo = source_dir().parent
+        candidates.append(repo.parent / "shared" / "vendor" / "meshlab-2025.07")
+    for c in candidates:
+        layouts = [(c / "meshlab" / "src", c / "vcglib"),           # shapespace's vendor layout
+                   (c / "src", c / "src" / "vcglib"),                # a MeshLab clone with submodules
+                   (c / "src", c.parent / "vcglib")]
+        for inc, vcg in layouts:
+            if (inc / "common" / "plugins" / "interfaces" / "filter_plugin.h").is_file() \
+                    and (vcg / "vcg" / "complex" / "complex.h").is_file():
+                return inc.resolve(), vcg.resolve()
+    raise PluginError(
+        f"no MeshLab 2025.07 headers at {candidates[0]}: give --meshlab-source DIR (a MeshLab "
+        "clone at the commit pymeshlab was built from, with its vcglib submodule) or set "
+        "SHAPESPACE_MESHLAB_SOURCE")
+
+
+def _run(cmd: list[str], log) -> None:
+    proc = subprocess.run(cmd, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    if log is not None:
+        log.write(proc.stdout)
+    if proc.returncode != 0:
+        tail = "\n".join(proc.stdout.strip().splitlines()[-25:])
+        hint = ""
+        if "Qt5" in proc.stdout or "Eigen3" in proc.stdout or "glew" in proc.stdout.lower():
+            hint = f"\n(build dependencies missing? {APT_COMMAND})"
+        raise PluginError(f"{cmd[0]} failed ({proc.returncode}):\n{tail}{hint}")
+
+
+def build_plugin(meshlab_source=None, precision: str = "double", jobs: int = 2,
+                 build_dir=None, verbose: bool = False) -> Path:
+    """Configure and build the plugin (and the loader test) against the installed pymeshlab.
+
+    Returns the path of ``libfilter_shapespace.so`` in :func:`plugin_dir`.
+    The float variant (for the default single-precision MeshLab 2025.07 GUI)
+    links without ``--no-undefined`` (its symbols are the GUI's) and has no
+    loader test.
+    """
+    if shutil.which("cmake") is None:
+        raise PluginError(f"cmake not found: {APT_COMMAND}")
+    src = source_dir()
+    lib = pymeshlab_dir() / "lib"
+    if not (lib / "libmeshlab-common.so").is_file():
+        raise PluginError(f"no libmeshlab-common.so in {lib}: is pymeshlab {PYMESHLAB_VERSION} installed?")
+    inc, vcg = _meshlab_headers(meshlab_source)
+    version, scalar = _variant(precision)
+    out = plugin_dir(precision)
+    bdir = Path(build_dir) if build_dir else out / "build"
+    bdir.mkdir(parents=True, exist_ok=True)
+    double = precision == "double"
+    log = sys.stderr if verbose else None
+    t0 = time.perf_counter()
+    _run(["cmake", "-S", str(src), "-B", str(bdir), "-DCMAKE_BUILD_TYPE=Release",
+          f"-DMESHLAB_LIB_DIR={lib}", f"-DMESHLAB_INCLUDE_DIR={inc}", f"-DVCGLIB_DIR={vcg}",
+          f"-DMESHLAB_VERSION={version}", f"-DMESHLAB_SCALAR={scalar}",
+          f"-DSHAPESPACE_NO_UNDEFINED={'ON' if double else 'OFF'}",
+          f"-DSHAPESPACE_BUILD_LOADER_TEST={'ON' if double else 'OFF'}"], log)
+    _run(["cmake", "--build", str(bdir), "-j", str(jobs)], log)
+    out.mkdir(parents=True, exist_ok=True)
+    so = out / PLUGIN_FILE
+    tmp = out / (PLUGIN_FILE + ".tmp")
+    shutil.copy2(bdir / PLUGIN_FILE, tmp)
+    os.replace(tmp, so)  # never a half-copied plugin
+    if double and (bdir / LOADER_TEST_FILE).is_file():
+        shutil.copy2(bdir / LOADER_TEST_FILE, out / LOADER_TEST_FILE)
+    (out / "sources.sha256").write_text(_sources_hash() + "\n")
+    (out / "build_seconds.txt").write_text(f"{time.perf_counter() - t0:.1f}\n")
+    return so
+
+
+# ---------------------------------------------------------------------------
+# load into pymeshlab
+# ---------------------------------------------------------------------------
+def _signature(name: str) -> inspect.Signature:
+    params = [inspect.Parameter("self", inspect.Parameter.POSITIONAL_ONLY)]
+    params += [inspect.Parameter(k, inspect.Parameter.KEYWORD_ONLY, default=v)
+               for k, v in FILTERS[name].items()]
+    return inspect.Signature(params)
+
+
+def load(build: bool | None = None, precision: str = "double") -> Path:
+    """Load the plugin into pymeshlab and bind its filters as ``MeshSet`` methods.
+
+    Sets ``SHAPESPACE_PYTHON`` to this interpreter (the plugin runs the core
+    with it). Builds the plugin first when it is missing or out of date,
+    unless ``build`` is False (default: True, or ``$SHAPESPACE_MESHLAB_AUTOBUILD``
+    when set to 0/1). Returns the plugin's path.
+    """
+    try:
+        import pymeshlab
+    except ImportError as exc:
+        raise PluginError(f"pymeshlab is not installed ({exc}): pip install -e '.[meshlab]'") from None
+    os.environ["SHAPESPACE_PYTHON"] = sys.executable
+    if build is None:
+        build = os.environ.get("SHAPESPACE_MESHLAB_AUTOBUILD", "1") != "0"
+    so = find_plugin(precision)
+    if so is None:
+        if not build:
+            raise PluginError(f"the shapespace MeshLab plugin is not built (looked in "
+                              f"{plugin_dir(precision)}): python -m shapespace_meshlab build")
+        print("shapespace_meshlab: building the MeshLab plugin (once per pymeshlab, about 30 s)",
+              file=sys.stderr)
+        so = build_plugin(precision=precision)
+    names = set(pymeshlab.filter_list())
+    if not set(FILTERS) <= names:
+        try:
+            pymeshlab.load_plugin(str(so))
+        except pymeshlab.PyMeshLabException as exc:
+            raise PluginError(f"pymeshlab cannot load {so}: {exc}") from None
+    for name in FILTERS:
+        fn = pymeshlab.bind_function(name)
+        fn.__doc__ = _DOCS[name]
+        fn.__signature__ = _signature(name)
+        setattr(pymeshlab.MeshSet, name, fn)
+    return so
+
+
+# ---------------------------------------------------------------------------
+# MeshLab GUI
+# ---------------------------------------------------------------------------
+def gui_plugin_dir(precision: str = "double") -> Path:
+    """MeshLab 2025.07's extra plugins folder (Help > Plugin Info > Load Plugins copies there)."""
+    version, _ = _variant(precision)
+    flavour = "MeshLab_64bit_dp" if precision == "double" else "MeshLab_64bit_fp"
+    base = Path(os.environ.get("XDG_DATA_HOME", Path.home() / ".local" / "share"))
+    return base / "VCG" / flavour / "MeshLabExtraPlugins" / version
+
+
+def install_gui(target=None, precision: str = "double", build: bool = True) -> Path:
+    """Copy the plugin into the GUI's extra plugins folder (or ``target``); returns the copy.
+
+    Also writes ``shapespace_python.txt`` beside it with this interpreter, which
+    the plugin uses when neither its ``python`` parameter nor
+    ``SHAPESPACE_PYTHON`` is set (a GUI started from the desktop has no venv).
+    """
+    so = find_plugin(precision)
+    if so is None:
+        if not build:
+            raise PluginError("the plugin is not built: python -m shapespace_meshlab build")
+        so = build_plugin(precision=precision)
+    dest_dir = Path(target).expanduser() if target else gui_plugin_dir(precision)
+    dest_dir.mkdir(parents=True, exist_ok=True)
+    dest = dest_dir / PLUGIN_FILE
+    tmp = dest_dir / (PLUGIN_FILE + ".tmp")
+    shutil.copy2(so, tmp)
+    os.replace(tmp, dest)
+    (dest_dir / "shapespace_python.txt").write_text(sys.executable + "\n")
+    return dest
