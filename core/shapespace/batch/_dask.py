@@ -124,7 +124,7 @@ def make_client(scheduler: str, workers: int, threads: int = 1):
     if scheduler == "local":
         env = {k: str(threads) for k in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS")}
         cluster = distributed.LocalCluster(n_workers=workers, threads_per_worker=1, processes=True,
-                                           host="127.0.0.1", dashboard_address=None, env=env)
+                                           host="127.0.0.1", dashboard_address=":0", env=env)
         return distributed.Client(cluster), cluster
     if "://" not in scheduler:
         raise ShapespaceError(f"--scheduler must be 'local' or an address like tcp://HOST:8786, got {scheduler!r}")
