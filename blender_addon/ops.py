@@ -10,6 +10,7 @@ import traceback
 
 import bpy
 import numpy as np
+from mathutils import Matrix
 from bpy.props import BoolProperty, EnumProperty, FloatProperty, IntProperty, StringProperty
 
 from . import convert
@@ -52,7 +53,8 @@ def fit_problem(obj) -> str:
         if len(obj.data.points) == 0:
             return f"'{obj.name}' has no points"
         return ""
-    return f"'{obj.name}' is a {obj.type.lower()}, not a point cloud (a mesh or Point Cloud object)"
+    kind = obj.type.lower().replace("_", " ")
+    return f"'{obj.name}' ({kind}) is not a point cloud: make a mesh or Point Cloud object active"
 
 
 def object_points(obj, depsgraph) -> np.ndarray:
@@ -191,7 +193,7 @@ def create_fit_object(context, out: convert.FitOutput, scan_name: str, matrix, c
     me.color_attributes.render_color_index = me.color_attributes.active_color_index
     me.materials.append(error_material())
     obj = bpy.data.objects.new(name, me)
-    obj.matrix_world = [list(row) for row in np.asarray(matrix)]
+    obj.matrix_world = Matrix(np.asarray(matrix, dtype=np.float64).tolist())
     collection.objects.link(obj)
     add_shape_keys(obj, out.shape_keys, matrix)
     for key, value in out.figures.items():
