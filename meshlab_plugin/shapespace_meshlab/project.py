@@ -18,7 +18,7 @@ MESHLAB_FORMATS = {".ply", ".obj", ".off", ".stl"}
 
 ALIGN_ARGS = {"automatic": "auto", "landmarks": "landmarks", "none": "none"}
 
-_IDENTITY = "1 0 0 0 \n0 1 0 0 \n0 0 1 0 \n0 0 0 1 \n"
+_IDENTITY = "1 0 0 0 0 1 0 0 0 0 1 0 0 0 0 1 \n"
 
 
 class ProjectError(RuntimeError):
@@ -34,7 +34,7 @@ def write_mlp(path, layers) -> None:
     rows = ["<!DOCTYPE MeshLabDocument>", "<MeshLabProject>", " <MeshGroup>"]
     for label, mesh in layers:
         rel = os.path.relpath(Path(mesh).resolve(), path.resolve().parent)
-        rows.append(f"  <MLMesh label={quoteattr(str(label))} filename={quoteattr(rel)} visible=\"1\">")
+        rows.append(f"  <MLMesh label={quoteattr(str(label))} filename={quoteattr(rel)} idInFile=\"-1\" visible=\"1\">")
         rows.append(f"   <MLMatrix44>\n{_IDENTITY}</MLMatrix44>")
         rows.append("  </MLMesh>")
     rows += [" </MeshGroup>", " <RasterGroup/>", "</MeshLabProject>", ""]

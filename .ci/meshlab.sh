@@ -1,0 +1,30 @@
+#!/usr/bin/env bash
+# CI: pymeshlab and the shapespace MeshLab plugin in the given virtual environment.
+#   bash .ci/meshlab.sh VENV      (.ci/run calls it with .ci-venv activated)
+# Installs the Debian build dependencies (Qt 5 headers and moc, GLEW, Eigen),
+# pymeshlab from PyPI, and builds the plugin against pymeshlab's own
+# libmeshlab-common (python -m shapespace_meshlab build). The MeshLab tests
+# (tests/test_meshlab_*.py) then fail instead of skipping in this environment.
+set -euo pipefail
+cd "$(dirname "$0")/.."
+VENV=${1:?usage: .ci/meshlab.sh VENV}
+PY="$VENV/bin/python"
+
+# mark this environment first: from here on a missing plugin is a test failure
+mkdir -p "$VENV/share/shapespace_meshlab"
+echo "set up by .ci/meshlab.sh" > "$VENV/share/shapespace_meshlab/CI_REQUIRED"
+
+SUDO=""
+if [ "$(id -u)" != "0" ]; then SUDO="sudo"; fi
+PKGS="cmake g++ qtbase5-dev libqt5opengl5-dev libglew-dev libeigen3-dev"
+if ! dpkg -s $PKGS >/dev/null 2>&1; then
+  $SUDO apt-get update -q
+  DEBIAN_FRONTEND=noninteractive $SUDO apt-get install -y -q $PKGS
+fi
+
+"$PY" -m pip install --quiet "pymeshlab==2025.7.post1"
+start=$(date +%s)
+"$PY" -m shapespace_meshlab build --jobs 2
+echo "MeshLab plugin built in $(( $(date +%s) - start )) s: $("$PY" -m shapespace_meshlab path)"
+# smoke test: the plugin loads into pymeshlab and its filters are methods
+"$PY" -c "import pymeshlab, shapespace_meshlab; assert hasattr(pymeshlab.MeshSet, 'fit_statistical_shape_model'); print('pymeshlab', shapespace_meshlab.plugin_path)"
