@@ -127,12 +127,10 @@ def unit_arguments(choice: str, scale_length: float) -> tuple[float, str | None]
     return 1.0, units
 
 
-def infer_units(points) -> str:
+def infer_units(points, name: str = "selection") -> str:
     """The core's unit inference for (m, 3) points: 'mm', 'cm' or 'm'."""
-    from pathlib import Path
-
-    from shapespace.io.scans import _infer_units
-    return _infer_units(Path("<selection>"), np.asarray(points, dtype=np.float64))
+    from shapespace.io.scans import scan_units
+    return scan_units(name, np.asarray(points, dtype=np.float64))
 
 
 def unit_scale_to_mm(units: str) -> float:

@@ -154,6 +154,7 @@ def test_addon_in_blender(bpy_python, extension_zip, models, tmp_path):
 
     # a Point Cloud object; operator settings override the scene's without changing them
     assert f["pointcloud_type"] == "POINTCLOUD" and f["pointcloud_fit"]["vertices"] == 7651
+    assert f["pointcloud_fit"]["alignment"] == "landmarks (8)"
     assert f["pointcloud_fit"]["distance_max_abs_diff"] <= 1e-5 * max(1.0, f["distance_scale"])
     w = f["wavelet_fit"]
     assert w["kind"] == "wavelet" and w["vertices"] == w["model_vertices"] and not w["shape_keys"]
@@ -229,7 +230,7 @@ def test_sample_blender_batch(bpy_python, models, tmp_path):
 
 @pytest.mark.data
 def test_real_scan_in_blender(bpy_python, tmp_path):
-    """The MeshMonk scan (mm, OBJ) fitted in Blender by an ICT model, as the CLI fits it."""
+    """The MeshMonk scan (mm, OBJ) fitted in Blender by an ICT model, as the CLI fits its points."""
     ict = shared_data("ict-facekit", "ict_narrow_face_mm.npz")
     scan = shared_data("scans", "meshmonk", "DemoFace_10K.obj")
     model = tmp_path / "ict_pca.npz"
@@ -241,5 +242,19 @@ def test_real_scan_in_blender(bpy_python, tmp_path):
                    tmp_path)
     assert proc.returncode == 0, proc.stderr[-3000:]
     entry = json.loads((out / "summary.json").read_text())[0]
-    print(f"DemoFace_10K in Blender: median {entry['median_mm']:.3f} mm, fit {entry['fit_seconds']:.2f} s")
-    assert entry["units"] == "mm" and entry["median_mm"] < 2.0
+    assert entry["units"] == "mm" and entry["alignment"] == "auto"
+
+    # the add-on fits the scan's vertices as a point cloud: the CLI on the same points
+    from shapespace.io.meshes import read_mesh
+    verts, _ = read_mesh(scan)
+    xyz = tmp_path / "demoface_points.xyz"
+    np.savetxt(xyz, verts, fmt="%.6f")
+    proc = subprocess.run([sys.executable, "-m", "shapespace", "fit", str(model), str(xyz), "--align", "auto",
+                           "-o", str(tmp_path / "cli_fit.ply"), "--report", str(tmp_path / "cli.json")],
+                          capture_output=True, text=True, timeout=300)
+    assert proc.returncode == 0, proc.stderr
+    cli = json.loads((tmp_path / "cli.json").read_text())
+    print(f"DemoFace_10K points: in Blender median {entry['median_mm']:.3f} mm, fit {entry['fit_seconds']:.2f} s; "
+          f"CLI median {cli['surface_distance_mm']['median']:.3f} mm, fit {cli['timings_s']['total']:.2f} s")
+    assert entry["median_mm"] == pytest.approx(cli["surface_distance_mm"]["median"], abs=0.02)
+    assert entry["median_mm"] < 3.0

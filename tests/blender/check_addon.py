@@ -160,6 +160,20 @@ def main():
     bpy.ops.shapespace.fit_model(alignment="LANDMARKS")
     f = C.active_object
     facts["landmark_empties_fit"] = {"alignment": f["fit_alignment"], "median": f["fit_median_mm"]}
+    lm_fit_distances = attribute(f, "fit_distance")
+
+    # ---- a Point Cloud object (the same points, landmarks from the same empties) ------
+    select_only(scan)
+    bpy.ops.object.duplicate()
+    bpy.ops.object.convert(target="POINTCLOUD")
+    pc = C.active_object
+    pc.name = "scan_points"
+    facts["pointcloud_type"] = pc.type
+    bpy.ops.shapespace.fit_model()          # the scene's alignment: landmarks if any, else automatic
+    f = C.active_object
+    facts["pointcloud_fit"] = {"name": f.name, "vertices": len(f.data.vertices), "alignment": f["fit_alignment"],
+                               "distance_max_abs_diff": float(np.max(np.abs(attribute(f, "fit_distance")
+                                                                            - lm_fit_distances)))}
     for o in [o for o in bpy.data.objects if o.name.startswith("lmk.")]:
         bpy.data.objects.remove(o)
     for n, p in zip(names, lm_world):
@@ -170,18 +184,7 @@ def main():
     f = C.active_object
     facts["landmark_groups_fit"] = {"alignment": f["fit_alignment"], "median": f["fit_median_mm"]}
 
-    # ---- a Point Cloud object, and operator settings overriding the scene's --------
-    select_only(scan)
-    bpy.ops.object.duplicate()
-    bpy.ops.object.convert(target="POINTCLOUD")
-    pc = C.active_object
-    pc.name = "scan_points"
-    facts["pointcloud_type"] = pc.type
-    bpy.ops.shapespace.fit_model(alignment="AUTO")
-    f = C.active_object
-    facts["pointcloud_fit"] = {"name": f.name, "vertices": len(f.data.vertices),
-                               "distance_max_abs_diff": float(np.max(np.abs(attribute(f, "fit_distance")
-                                                                            - ref.distances)))}
+    # ---- operator settings override the scene's ---------------------------------------
     select_only(pc)
     bpy.ops.shapespace.fit_model(model_path=cfg["wavelet"], alignment="AUTO", max_level=1, samples=5)
     f = C.active_object
