@@ -138,6 +138,11 @@ def test_addon_in_blender(bpy_python, extension_zip, models, tmp_path):
     assert f["color_attribute"] == "fit_error" and f["material_uses_colors"]
     assert f["shape_keys"] == ["Basis"] + [f"PC{i:02d}" for i in range(1, 11)]
     assert f["panel_last_fit"]["object"] == "synthetic_scan_fit" and f["panel_last_fit"]["units"] == "mm"
+    problems = [e for e in f["panel_before"] + f["panel_after"] if not e.startswith("label: ")]
+    assert not problems, problems                          # property, operator and icon names of the panels
+    assert "label: No model: choose a .npz model file" in f["panel_before"]
+    assert "label: Last fit: synthetic_scan_fit" in f["panel_after"]
+    assert "label: mm (detected)" in f["panel_after"] and "label: auto" in f["panel_after"]
 
     # undo removes the fit (and only it), redo restores it
     assert f["after_undo"] == {"fit": False, "scan": True} and f["after_redo_fit"]

@@ -58,6 +58,51 @@ def refused(**kwargs):
     return None
 
 
+ICONS = set(bpy.types.UILayout.bl_rna.functions["label"].parameters["icon"].enum_items.keys())
+
+
+class FakeLayout:
+    """Stands in for UILayout (no windows headless): checks the names a panel's draw uses."""
+
+    def __init__(self, log):
+        self.log = log
+
+    def _icon(self, kw):
+        if "icon" in kw and kw["icon"] not in ICONS:
+            self.log.append(f"unknown icon {kw['icon']}")
+
+    def prop(self, data, name, **kw):
+        if not hasattr(data, name):
+            self.log.append(f"no property {name}")
+        self._icon(kw)
+
+    def operator(self, idname, **kw):
+        self._icon(kw)
+        cat, name = idname.split(".")
+        if not hasattr(bpy.types, f"{cat.upper()}_OT_{name}"):
+            self.log.append(f"no operator {idname}")
+        return type("Props", (), {})()
+
+    def label(self, **kw):
+        self._icon(kw)
+        self.log.append("label: " + kw.get("text", ""))
+
+    def separator(self, **kw):
+        pass
+
+    def box(self, **kw):
+        return FakeLayout(self.log)
+
+    row = column = grid_flow = split = box
+
+
+def draw_panels():
+    log = []
+    for name in ("VIEW3D_PT_shapespace", "VIEW3D_PT_shapespace_train"):
+        getattr(bpy.types, name).draw(type("Panel", (), {"layout": FakeLayout(log)})(), C)
+    return log
+
+
 def main():
     # ---- install the built zip, enabled -----------------------------------------
     t = time.perf_counter()
@@ -73,6 +118,7 @@ def main():
     facts["scene_settings"] = sorted(k for k in ("model_path", "alignment", "tau", "box", "max_level", "samples")
                                      if hasattr(s, k))
     import shapespace       # the core (the extension's wheel, or the interpreter's own)
+    facts["panel_before"] = draw_panels()
 
     # ---- an imported scan, moved and rotated --------------------------------------
     for o in list(bpy.data.objects):
@@ -125,6 +171,7 @@ def main():
         expect = np.asarray(ref.transform.apply(model.reconstruct(ref.params + np.eye(model.n_params)[0]
                                                                    * model.std_[0])))
         facts["shape_key_max_diff"] = float(np.max(np.abs(key_world - expect)))
+    facts["panel_after"] = draw_panels()
     facts["panel_last_fit"] = {"object": s.last_object, "median": s.last_median, "units": s.last_units,
                                "alignment": s.last_alignment}
 
