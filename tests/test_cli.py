@@ -114,8 +114,10 @@ def test_fit_errors(models, tmp_path, capsys):
     pts = tmp_path / "p.xyz"
     np.savetxt(pts, np.random.default_rng(0).normal(size=(500, 3)) * 50)
     out = tmp_path / "o.ply"
-    assert main(["fit", pca, str(pts), "-o", str(out)]) == 1
+    assert main(["fit", pca, str(pts), "-o", str(out), "--align", "landmarks"]) == 1
     assert "--landmarks" in _err_line(capsys)
+    assert main(["fit", pca, str(pts), "-o", str(out)]) == 1          # default: auto without landmarks
+    assert "automatic alignment" in _err_line(capsys)
     lm = tmp_path / "lm.txt"
     lm.write_text("0 0 0\n1 1 1\n")
     assert main(["fit", pca, str(pts), "-o", str(out), "--landmarks", str(lm),

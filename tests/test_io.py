@@ -381,13 +381,23 @@ def test_unit_inference_gives_same_mm_points(tmp_path, unit, scale):
 
 
 def test_explicit_units_override_inference(tmp_path):
-    v, f = grid_mesh()
+    v, f = grid_mesh(size=80.0)           # 113 mm across in mm (inferred), 1.1 m in cm: both plausible
     path = tmp_path / "s.ply"
     write_ply(path, v, f)
+    assert read_scan(path).units == "mm"
     scan = read_scan(path, units="cm")
     assert scan.units == "cm" and not scan.units_inferred
     np.testing.assert_allclose(scan.points, v * 10)
     expect_error(lambda: read_scan(path, units="inch"), path, "inch")
+
+
+def test_wrong_explicit_units_name_the_likely_unit(tmp_path):
+    v, f = grid_mesh()                    # 283 mm across: a metre scan read as mm is 0.28 mm across
+    path = tmp_path / "s.ply"
+    write_ply(path, v / 1000.0, f)
+    expect_error(lambda: read_scan(path, units="mm"), path, "looks like metres", "units 'm'")
+    write_ply(path, v, f)
+    expect_error(lambda: read_scan(path, units="cm"), path, "looks like millimetres", "units 'mm'")
 
 
 @pytest.mark.parametrize("size", [0.05, 3.0, 5e5])

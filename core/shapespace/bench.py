@@ -48,7 +48,7 @@ def cmd_bench_fit(args) -> int:
         nn_times = []
         for _ in range(7):
             t = time.perf_counter()
-            target.nearest(res.vertices)
+            target.nearest(res.vertices_mm)
             nn_times.append(time.perf_counter() - t)
         nn = float(np.median(nn_times))
         med = float(np.median(times))
@@ -58,7 +58,7 @@ def cmd_bench_fit(args) -> int:
                "ratio_to_nn_pass": med / nn, "nn_queries": res.stats["nn_queries"],
                "surface_median_mm": res.distance_stats()["median"]}
         if truth is not None:
-            row["v2v_mean_mm"] = float(np.linalg.norm(res.vertices - truth, axis=1).mean())
+            row["v2v_mean_mm"] = float(np.linalg.norm(res.vertices_mm - truth, axis=1).mean())
         rows.append(row)
         print(f"{model.kind:8s} n={model.n_vertices:6d} d={model.n_params:6d} scan={n_used} ({align}): "
               f"fit {med:.2f} s (median of {len(times)}) = {med / nn:.0f} x one NN pass "
@@ -93,7 +93,7 @@ def cmd_bench_accuracy(args) -> int:
             pts = pts + rng.normal(scale=args.noise, size=pts.shape)
             lm = {n: truth[lms[n]] for n in DEFAULT_LANDMARKS}
             res = fit(model, pts, landmarks=lm, max_level=level, samples=args.samples)
-            fitted = res.template_vertices if res.template_vertices is not None else res.vertices
+            fitted = res.template_vertices_mm if res.template_vertices is not None else res.vertices_mm
             v2v = error_stats(np.linalg.norm(fitted - truth, axis=1)).to_dict()
             row["ict_heldout_v2v_mm"] = v2v
             print(f"{model.kind:8s} held-out ICT face (seed {args.seed}, noise {args.noise} mm): "
@@ -109,8 +109,8 @@ def cmd_bench_accuracy(args) -> int:
                         f"{st['median']:.3f} mm, mean {st['mean']:.3f} mm ({res.timings['fit']:.2f} s)")
                 if args.landmarks and names and align == "auto":
                     _, scan_lm = read_landmarks(args.landmarks)
-                    fitted_lm = np.array([res.landmarks[n] for n in names])
-                    d = landmark_distance(fitted_lm, scan_lm * res.scan["scale_to_mm"])
+                    fitted_lm = np.array([res.landmarks[n] for n in names]) * res.scale_to_mm
+                    d = landmark_distance(fitted_lm, scan_lm * res.scale_to_mm)
                     row["scan_auto_landmark_mm"] = d.tolist()
                     line += f"; landmarks not used for alignment: mean {np.nanmean(d):.2f} mm"
                 print(line)
@@ -170,9 +170,9 @@ def cmd_bench_occlusion(args) -> int:
             for model in models:
                 res = fit(model, pts, landmarks=lm, samples=args.samples,
                           max_level=args.max_level if model.kind == "wavelet" else None)
-                fitted = res.template_vertices if res.template_vertices is not None else res.vertices
+                fitted = res.template_vertices_mm if res.template_vertices is not None else res.vertices_mm
                 v2v[(model.kind, cond)].append(np.linalg.norm(fitted - truth, axis=1))
-                got = np.array([res.landmarks[n] for n in eval_names])
+                got = np.array([res.landmarks[n] for n in eval_names]) * res.scale_to_mm
                 lmd[(model.kind, cond)].append(np.linalg.norm(got - truth[[lms[n] for n in eval_names]], axis=1))
     rows = []
     print(f"{args.faces} held-out ICT faces, {args.points} points, noise {args.noise} mm; "

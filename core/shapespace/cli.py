@@ -28,14 +28,9 @@ def _parse_base(text: str):
 
 
 def _out_path(path) -> Path:
-    """The output path, checked before any work: its folder exists and it is no folder."""
-    out = Path(path)
-    if out.is_dir():
-        raise ShapespaceError(f"{out}: is a folder, expected a file name")
-    parent = out.parent if str(out.parent) else Path(".")
-    if not parent.is_dir():
-        raise ShapespaceError(f"{out}: output folder {parent} does not exist")
-    return out
+    """The output path, checked before any work: its folder exists and accepts a new file."""
+    from .io.atomic import check_writable
+    return check_writable(path)
 
 
 def _train_model(args):
@@ -99,7 +94,13 @@ def cmd_info(args) -> int:
         if key in info:
             print(f"  {key:<12} {info[key]}")
     lms = info["landmarks"]
-    print(f"  landmarks    {len(lms)}: {', '.join(lms[:12])}{' ...' if len(lms) > 12 else ''}")
+    if args.landmarks:
+        print(f"  landmarks    {len(lms)} (name: model vertex index)")
+        for name in lms:
+            print(f"    {name:<18} {model.landmarks_[name]}")
+    else:
+        print(f"  landmarks    {len(lms)}: {', '.join(lms[:12])}{' ...' if len(lms) > 12 else ''}"
+              f"{'  (all: --landmarks)' if len(lms) > 12 else ''}")
     tr = info["training"]
     print(f"  trained on   {tr.get('n_shapes')} shapes from {tr.get('source')}")
     return 0
@@ -201,15 +202,43 @@ def cmd_demo(args) -> int:
 
 
 # ---------------------------------------------------------------- parser
-def build_parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(prog="shapespace", description=__doc__.splitlines()[0])
-    p.add_argument("--debug", action="store_true", help="show tracebacks")
-    sub = p.add_subparsers(dest="command", required=True)
+class _Parser(argparse.ArgumentParser):
+    """argparse with one-line errors: ``shapespace fit: error: argument --units: invalid choice ...``."""
 
-    t = sub.add_parser("train", help="train a model from registered meshes")
+    def error(self, message):
+        self.exit(2, f"{self.prog}: error: {' '.join(message.split())} (see {self.prog} --help)\n")
+
+
+class _Help(argparse.RawDescriptionHelpFormatter, argparse.ArgumentDefaultsHelpFormatter):
+    """Keeps the examples' line breaks and shows every option's default."""
+
+
+def add_parser(sub, name, help, example, **kw):
+    """A subcommand whose help ends with an example."""
+    return sub.add_parser(name, help=help, description=help[0].upper() + help[1:] + ".",
+                          epilog=f"example:\n  {example}", formatter_class=_Help, **kw)
+
+
+def build_parser() -> argparse.ArgumentParser:
+    from . import __version__
+    p = _Parser(prog="shapespace", formatter_class=_Help,
+                description="Statistical 3D shape spaces of human faces: train a global PCA or a local "
+                            "wavelet-PCA model from registered meshes and fit it to noisy, incomplete "
+                            "or occluded scans.",
+                epilog="example:\n  shapespace demo --out demo\n"
+                       "  shapespace fit model.npz scan.ply --align auto -o fit.ply\n"
+                       "Run 'shapespace COMMAND --help' for a command's options. Outputs: -o/--output "
+                       "names a file, --out a folder.")
+    p.add_argument("--debug", action="store_true", help="show tracebacks")
+    p.add_argument("--version", action="version", version=f"shapespace {__version__}")
+    sub = p.add_subparsers(dest="command", metavar="COMMAND", parser_class=_Parser)
+
+    t = add_parser(sub, "train", "train a model from registered meshes",
+                   "shapespace train ../shared/data/ict-facekit/ict_narrow_face_mm.npz -o ict_pca.npz")
     t.add_argument("source", help="mesh folder, ICT-FaceKit folder or npz, or synthetic:N")
     t.add_argument("-o", "--output", required=True, help="model file (.npz)")
-    t.add_argument("--kind", choices=("pca", "wavelet"), default="pca")
+    t.add_argument("--kind", choices=("pca", "wavelet"), default="pca",
+                   help="global PCA or local wavelet-PCA model")
     t.add_argument("--components", type=int, help="PCA: number of components (default 30)")
     t.add_argument("--variance", type=float, help="PCA: fraction of variance to keep, e.g. 0.98")
     t.add_argument("--base", default="5x7", help="wavelet: base grid WxH (default 5x7)")
@@ -219,40 +248,46 @@ def build_parser() -> argparse.ArgumentParser:
     t.add_argument("--seed", type=int, default=0, help="seed for sampled sources")
     t.set_defaults(func=cmd_train)
 
-    i = sub.add_parser("info", help="describe a model file")
-    i.add_argument("model")
+    i = add_parser(sub, "info", "describe a model file", "shapespace info ict_pca.npz --landmarks")
+    i.add_argument("model", help="model file (.npz)")
     i.add_argument("--json", action="store_true", help="print JSON")
+    i.add_argument("--landmarks", action="store_true", help="list every landmark with its vertex")
     i.set_defaults(func=cmd_info)
 
-    s = sub.add_parser("sample", help="write a random face of a model as PLY")
-    s.add_argument("model")
-    s.add_argument("-o", "--output", required=True)
-    s.add_argument("--seed", type=int, default=0)
-    s.add_argument("--sigma", type=float, default=1.0, help="scale of the standard deviations")
+    s = add_parser(sub, "sample", "write a random face of a model as a mesh",
+                   "shapespace sample ict_pca.npz -o face.ply --seed 3")
+    s.add_argument("model", help="model file (.npz)")
+    s.add_argument("-o", "--output", required=True, help="mesh file (.ply, .obj, .off or .stl)")
+    s.add_argument("--seed", type=int, default=0, help="random seed")
+    s.add_argument("--sigma", type=float, default=1.0,
+                   help="scale of the standard deviations (0 gives the mean face)")
     s.set_defaults(func=cmd_sample)
 
-    e = sub.add_parser("export", help="write the mean (and mean +/- k sigma of a component) as PLY")
-    e.add_argument("model")
+    e = add_parser(sub, "export", "write the mean (and mean +/- k sigma of a component) as PLY",
+                   "shapespace export ict_pca.npz --out modes --component 0 -k 3")
+    e.add_argument("model", help="model file (.npz)")
     e.add_argument("--out", required=True, help="output folder")
     e.add_argument("--component", type=int, help="component index")
     e.add_argument("-k", type=float, default=3.0, help="multiples of sigma (default 3)")
     e.set_defaults(func=cmd_export)
 
-    st = sub.add_parser("stats", help="compactness, generalization, specificity (Sec. 3.1)")
-    st.add_argument("source")
-    st.add_argument("--kind", choices=("pca", "wavelet"), default="pca")
+    st = add_parser(sub, "stats", "compactness, generalization, specificity (Sec. 3.1)",
+                    "shapespace stats synthetic:40 --figure fig8.png")
+    st.add_argument("source", help="training source, as for train")
+    st.add_argument("--kind", choices=("pca", "wavelet"), default="pca", help="model kind")
     st.add_argument("--base", default="5x7", help="wavelet: base grid WxH")
     st.add_argument("--levels", type=int, default=6, help="wavelet: levels")
     st.add_argument("--ply-prefix", help="wavelet: also write per-level variability PLYs with this prefix")
-    st.add_argument("--samples", type=int, default=100)
-    st.add_argument("--seed", type=int, default=0)
-    st.add_argument("--no-scale", action="store_true")
+    st.add_argument("--samples", type=int, default=100, help="ICT: identities to draw")
+    st.add_argument("--seed", type=int, default=0, help="seed for sampled sources and specificity")
+    st.add_argument("--no-scale", action="store_true", help="keep scale in the Procrustes alignment")
     st.add_argument("--n-samples", type=int, default=1000, help="random samples for specificity")
     st.add_argument("--figure", help="PNG: like the paper's Figure 8 (pca) or Figure 3 (wavelet)")
     st.add_argument("--json", help="write the curves as JSON")
     st.set_defaults(func=cmd_stats)
 
-    d = sub.add_parser("demo", help="train on synthetic faces, fit a noisy occluded scan, write results")
+    d = add_parser(sub, "demo", "train on synthetic faces, fit a noisy occluded scan, write results",
+                   "shapespace demo --out demo")
     d.add_argument("--out", default="shapespace-demo", help="output folder")
     d.set_defaults(func=cmd_demo)
 
@@ -263,10 +298,16 @@ def build_parser() -> argparse.ArgumentParser:
 def _add_fit_commands(sub) -> None:
     from .fitting.cli import add_commands
     add_commands(sub)
+    from .batch.cli import add_commands as add_batch_commands
+    add_batch_commands(sub)
 
 
 def main(argv=None) -> int:
     parser = build_parser()
+    argv = sys.argv[1:] if argv is None else list(argv)
+    if not [a for a in argv if a != "--debug"]:
+        parser.print_help()
+        return 0
     args = parser.parse_args(argv)
     try:
         return args.func(args)

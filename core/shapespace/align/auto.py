@@ -163,7 +163,7 @@ def auto_align(model_points, scan_points, model_normals=None, scan_normals=None,
             verify_tree=tree_s, verify_target_normals=ns, verify_mm=final_mm, top_k=n_candidates,
         )
     except ShapespaceError as exc:
-        raise ShapespaceError(f"automatic alignment failed: {exc}") from None
+        raise ShapespaceError(no_pose_message(f"RANSAC: {exc}")) from None
     t3 = time.perf_counter()
     icp_args = dict(method="plane", target_normals=ns, tau_mm=icp_tau_mm, trim=icp_trim,
                     max_iter=icp_iter, target_tree=tree_s, tol_deg=1e-3, tol_mm=1e-2)
@@ -172,10 +172,8 @@ def auto_align(model_points, scan_points, model_normals=None, scan_normals=None,
     best = max(candidates, key=lambda c: c["inlier_fraction"], default=None)
     if best is None or best["inlier_fraction"] < min_inlier_fraction:
         got = 0.0 if best is None else best["inlier_fraction"]
-        raise ShapespaceError(
-            f"automatic alignment found no consistent pose (best inlier fraction {got:.2f} "
-            f"< {min_inlier_fraction:g}); give landmarks instead"
-        )
+        raise ShapespaceError(no_pose_message(
+            f"best inlier fraction {got:.2f} < {min_inlier_fraction:g}"))
     final, finfo = icp(pm, ps, best["transform"], source_normals=nm, **icp_args)
     t4 = time.perf_counter()
     info = {
@@ -192,6 +190,12 @@ def auto_align(model_points, scan_points, model_normals=None, scan_normals=None,
         "icp": finfo,
     }
     return final, info
+
+
+def no_pose_message(detail: str) -> str:
+    """The one message for a failed automatic alignment, whichever stage failed."""
+    return (f"automatic alignment found no consistent pose ({detail}); give scan landmarks instead "
+            "(at least 3 named points; --landmarks FILE on the command line)")
 
 
 def _correspondences(pm, nm, ps, ns, tree_s, rng, n_model_basis, scan_basis_mm, max_scan_basis,

@@ -17,7 +17,7 @@ DEFAULT_LANDMARKS = ("right_eye_outer", "right_eye_inner", "left_eye_inner", "le
 
 
 def _as_scan(scan, units):
-    from ..io.scans import UNIT_SCALES, Scan, _infer_units, _unit_name, read_scan
+    from ..io.scans import UNIT_SCALES, Scan, read_scan, scan_units
     if isinstance(scan, Scan):
         return scan
     if isinstance(scan, (str, Path)):
@@ -25,16 +25,18 @@ def _as_scan(scan, units):
     pts = np.asarray(scan, dtype=np.float64)
     if pts.ndim != 2 or pts.shape[1] != 3:
         raise ShapespaceError(f"scan points must have shape (m, 3), got {pts.shape}")
-    pts = pts[np.all(np.isfinite(pts), axis=1)]
+    finite = np.all(np.isfinite(pts), axis=1)
+    pts = pts[finite]
     if len(pts) == 0:
         raise ShapespaceError("scan has no finite points")
-    name = Path("<array>")
-    unit = _unit_name(name, units) if units is not None else _infer_units(name, pts)
-    return Scan(pts * UNIT_SCALES[unit], None, unit, UNIT_SCALES[unit], str(name), units is None)
+    name = "<array>"
+    unit = scan_units(name, pts, units)
+    return Scan(pts * UNIT_SCALES[unit], None, unit, UNIT_SCALES[unit], name, units is None,
+                dropped_points=int((~finite).sum()))
 
 
 def _scan_landmarks(landmarks, model, model_landmarks, scale_to_mm):
-    """Resolve scan landmarks to (model landmark names, (k, 3) positions in mm)."""
+    """Resolve scan landmarks (in the scan's units) to (model landmark names, (k, 3) positions in mm)."""
     names = None
     if isinstance(landmarks, (str, Path)):
         from ..io.landmarks import read_landmarks
@@ -43,10 +45,10 @@ def _scan_landmarks(landmarks, model, model_landmarks, scale_to_mm):
         source = str(landmarks)
     elif isinstance(landmarks, dict):
         names = list(landmarks)
-        pts = np.asarray([landmarks[n] for n in names], dtype=np.float64).reshape(-1, 3)
+        pts = np.asarray([landmarks[n] for n in names], dtype=np.float64).reshape(-1, 3) * scale_to_mm
         source = "landmarks"
     else:
-        pts = np.asarray(landmarks, dtype=np.float64)
+        pts = np.asarray(landmarks, dtype=np.float64) * scale_to_mm
         source = "landmarks"
     if pts.ndim != 2 or pts.shape[1] != 3:
         raise ShapespaceError(f"{source}: landmarks must be (k, 3) points, got {pts.shape}")
@@ -92,7 +94,8 @@ def fit(model, scan, landmarks=None, align: str = "landmarks", tau: float = 10.0
     scan : path, Scan or ndarray (m, 3)
         Point cloud or mesh (PLY, OBJ, OFF, STL, XYZ/TXT, VTK legacy).
     landmarks : path or ndarray (k, 3) or dict, optional
-        Scan landmarks (k >= 3), for ``align="landmarks"``.
+        Scan landmarks (k >= 3), for ``align="landmarks"``, in the scan's
+        units (a file's landmarks in the scan file's units).
     align : {"landmarks", "auto", "none"}
         Initial alignment: from landmarks (then refined by robust ICP when
         ``refine``), automatic (spin images + RANSAC + ICP), or none (the
@@ -128,10 +131,14 @@ def fit(model, scan, landmarks=None, align: str = "landmarks", tau: float = 10.0
     seed : int
         Seed of the surface sampling and RANSAC.
     progress : callable(stage, done, total), optional
+        Called with the stage's name ("alignment", "global fit",
+        "level k of 0..L") and how much of it is done.
 
     Returns
     -------
     FitResult
+        Fitted mesh, landmarks and transform in the scan's own frame and
+        units (``result.units``); distances and energies in millimetres.
     """
     if align not in ("landmarks", "auto", "none"):
         raise ShapespaceError(f"align must be 'landmarks', 'auto' or 'none', got {align!r}")
@@ -156,6 +163,8 @@ def fit(model, scan, landmarks=None, align: str = "landmarks", tau: float = 10.0
     timings["read"] = time.perf_counter() - t0
 
     # ---- initial alignment (model -> scan) -------------------------------
+    if progress is not None:
+        progress("alignment", 0, 1)
     t1 = time.perf_counter()
     mean = model.mean_
     weights = fit_weights(model)
@@ -192,22 +201,29 @@ def fit(model, scan, landmarks=None, align: str = "landmarks", tau: float = 10.0
         # in the scan frame: shape and pose by bounded Gauss-Newton on re-linearised
         # correspondences, then L-BFGS-B on Eq. 12 at that pose
         from .global_fit import fit_global, fit_global_gauss_newton
+        if progress is not None:
+            progress("global fit", 0, 2)
         target = ScanTarget(points, normals)
         energy["initial"] = target.energy(transform.apply(mean), tau, weights)
         params, transform, gn = fit_global_gauss_newton(
             model, target, transform, tau=tau, box=box, weights=weights,
             iterations=gauss_newton, fit_pose=align != "none")
+        if progress is not None:
+            progress("global fit", 1, 2)
         params, info = fit_global(model, target, tau=tau, box=box, gaussian=gaussian,
                                   max_evals=max_evals, weights=weights, init=params, pose=transform)
         stats.update(gauss_newton_iterations=gn["iterations"], evaluations=info["evaluations"])
         energy["lbfgsb"] = energy["final"] = info["energy"]
+        if progress is not None:
+            progress("global fit", 2, 2)
     else:
         # in the model frame, where distances are scan distances divided by the scale
         from .local_fit import fit_local
         scale = transform.scale
         target = _target_in_model_frame(transform, points, normals)
         energy["initial"] = target.energy(mean, tau / scale, weights) * scale ** 2
-        cb = None if progress is None else (lambda done, total: progress("fit", done, total))
+        cb = None if progress is None else (
+            lambda done, total, lv, top: progress(f"level {lv} of 0..{top}", done, total))
         params, info = fit_local(model, target, tau=tau / scale, box=box, samples=int(samples),
                                  max_level=max_level, weights=weights, progress=cb)
         stats.update(batches=info["batches"], sampled_values=info["sampled_values"],
@@ -218,27 +234,33 @@ def fit(model, scan, landmarks=None, align: str = "landmarks", tau: float = 10.0
     stats["nn_queries"] = int(target.n_queries)
     timings["fit"] = time.perf_counter() - t3
 
-    # ---- outputs ----------------------------------------------------------
+    # ---- outputs: in the scan's own frame and units (distances stay in mm) ----
     t4 = time.perf_counter()
     fitted_model = model.reconstruct(params)
-    fitted = transform.apply(fitted_model)
-    template = (transform.apply(model.to_template(fitted_model))
-                if hasattr(model, "to_template") else np.empty((0, 3)))
+    fitted_mm = transform.apply(fitted_model)
+    template_mm = (transform.apply(model.to_template(fitted_model))
+                   if hasattr(model, "to_template") else np.empty((0, 3)))
     # one distance query (one index of the scan) for both topologies
     from ..evaluate.errors import surface_distance
-    all_distances = surface_distance(np.vstack([fitted, template]), scan_obj.points, scan_obj.faces)
-    distances = all_distances[:len(fitted)]
+    all_distances = surface_distance(np.vstack([fitted_mm, template_mm]), scan_obj.points, scan_obj.faces)
+    distances = all_distances[:len(fitted_mm)]
+    to_units = 1.0 / scan_obj.scale_to_mm
+    to_scan = Similarity(to_units, np.eye(3), np.zeros(3)).compose(transform)
+    fitted = fitted_mm * to_units
+    settings = {"align": align, "tau_mm": tau, "box": box, "max_level": max_level,
+                "samples": int(samples), "gaussian": gaussian, "refine": refine, "alignment": align_info}
     result = FitResult(
         kind=model.kind, vertices=fitted, vertices_model=fitted_model, faces=model.faces_,
-        params=np.asarray(params), transform=transform, distances=distances,
+        params=np.asarray(params), transform=to_scan, distances=distances,
         landmarks={n: fitted[i] for n, i in model.landmarks_.items()},
-        energy=energy, timings=timings, stats=stats,
-        settings={"align": align, "tau_mm": tau, "box": box, "max_level": max_level,
-                  "samples": int(samples), "gaussian": gaussian, "refine": refine, "alignment": align_info},
+        energy=energy, timings=timings, stats=stats, settings=settings,
         scan={"path": scan_obj.path, "units": scan_obj.units, "units_inferred": scan_obj.units_inferred,
               "scale_to_mm": scan_obj.scale_to_mm, "points": int(len(scan_obj.points)),
-              "triangles": 0 if scan_obj.faces is None else int(len(scan_obj.faces))})
+              "dropped_points": int(scan_obj.dropped_points),
+              "triangles": 0 if scan_obj.faces is None else int(len(scan_obj.faces))},
+        units=scan_obj.units, scale_to_mm=scan_obj.scale_to_mm, coverage_tau_mm=tau)
     if hasattr(model, "to_template"):
+        template = template_mm * to_units
         result.template_vertices = template
         result.template_faces = model.template_faces_
         result.template_distances = all_distances[len(fitted):]

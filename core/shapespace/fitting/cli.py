@@ -7,64 +7,111 @@ from ..errors import ShapespaceError
 
 
 class ProgressBar:
-    """A one-line progress bar on stderr, only when stderr is a terminal."""
+    """A tqdm progress bar on stderr for ``fit(progress=...)``, only when stderr is a terminal.
+
+    Shows the stage (alignment, global fit, wavelet level k of 0..L), the
+    share done, the elapsed time and an ETA.
+    """
 
     def __init__(self, stream=None):
         self.stream = stream or sys.stderr
         self.enabled = hasattr(self.stream, "isatty") and self.stream.isatty()
-        self._last = -1
+        self._bar = None
+        self._total = None
 
     def __call__(self, stage, done, total):
         if not self.enabled or total <= 0:
             return
-        pct = int(100 * done / total)
-        if pct == self._last:
-            return
-        self._last = pct
-        bar = "#" * (pct // 4)
-        self.stream.write(f"\r{stage:<6} [{bar:<25}] {pct:3d}%")
-        if done >= total:
-            self.stream.write("\n")
-        self.stream.flush()
+        if self._bar is None or total != self._total:
+            self.close()
+            from tqdm import tqdm
+            self._bar = tqdm(total=total, file=self.stream, leave=False, dynamic_ncols=True,
+                             bar_format="{desc:<18} {percentage:3.0f}%|{bar}| {elapsed}<{remaining}")
+            self._total = total
+        self._bar.set_description_str(stage, refresh=False)
+        self._bar.n = done
+        self._bar.refresh()
+
+    def close(self):
+        if self._bar is not None:
+            self._bar.close()
+            self._bar = None
+
+
+def fit_outputs(args, model_kind=None):
+    """Check the fit command's output paths before any work.
+
+    Returns
+    -------
+    OutputSet
+        The mesh (``-o``), and, when given, the report, the parameters and
+        the template-topology mesh: written together or not at all.
+    """
+    from ..io.atomic import OutputSet
+    from ..io.meshes import check_mesh_output
+    check_mesh_output(args.output)
+    if args.template_output:
+        check_mesh_output(args.template_output)
+    for opt, path, suffix in (("--report", args.report, ".json"), ("--params", args.params, ".npz")):
+        if path and not str(path).lower().endswith(suffix):
+            raise ShapespaceError(f"{path}: {opt} writes {suffix.upper()[1:]}; name the file *{suffix}")
+    return OutputSet([args.output, args.report, args.params, args.template_output])
 
 
 def cmd_fit(args) -> int:
-    from ..cli import _out_path
     from ..io.modelfile import load_model
     from .api import fit
-    out = _out_path(args.output)
-    report = _out_path(args.report) if args.report else None
-    template_out = _out_path(args.template_output) if args.template_output else None
-    params_out = _out_path(args.params) if args.params else None
+    outputs = fit_outputs(args)
     model = load_model(args.model)
     names = args.model_landmarks.split(",") if args.model_landmarks else None
-    # every input and output is checked before the fit; each write is atomic
+    # every input and output is checked before the fit; the outputs are written together
+    args.align = resolve_align(args)
     if args.align == "landmarks" and not args.landmarks:
         raise ShapespaceError("--align landmarks needs --landmarks FILE (or use --align auto)")
-    if template_out is not None and model.kind != "wavelet":
+    if args.template_output and model.kind != "wavelet":
         raise ShapespaceError("--template-output applies to wavelet models only")
     evaluation = _evaluation_landmarks(args) if args.eval_landmarks else None
-    result = fit(model, args.scan, landmarks=args.landmarks, align=args.align, tau=args.tau,
-                 box=args.box, max_level=args.max_level, samples=args.samples,
-                 model_landmarks=names, units=args.units, gaussian=args.gaussian,
-                 refine=args.refine, gauss_newton=args.gauss_newton, seed=args.seed, progress=ProgressBar())
+    bar = ProgressBar()
+    try:
+        result = fit(model, args.scan, landmarks=args.landmarks, align=args.align, tau=args.tau,
+                     box=args.box, max_level=args.max_level, samples=args.samples,
+                     model_landmarks=names, units=args.units, gaussian=args.gaussian,
+                     refine=args.refine, gauss_newton=args.gauss_newton, seed=args.seed, progress=bar)
+    finally:
+        bar.close()
+    dropped = result.scan.get("dropped_points", 0)
+    if dropped:
+        print(f"shapespace: warning: {args.scan}: dropped {dropped} of {dropped + result.scan['points']} "
+              "points with NaN or infinite coordinates", file=sys.stderr)
     if evaluation is not None:
         enames, epts = evaluation
-        errs = result.landmark_errors(epts * result.scan["scale_to_mm"], enames)
+        errs = result.landmark_errors(epts, enames)
         print(f"landmark distance: mean {errs['stats']['mean']:.2f} mm over {errs['stats']['n']} landmarks")
-    result.save_ply(out, coords=args.coords)
-    if template_out is not None:
-        result.save_ply(template_out, coords=args.coords, topology="template")
-    if report is not None:
-        result.save_report(report)
-    if params_out is not None:
-        result.save_params(params_out)
+    with outputs:
+        result.save_mesh(outputs.staging(args.output), coords=args.coords, fmt=_fmt(args.output))
+        if args.template_output:
+            result.save_mesh(outputs.staging(args.template_output), coords=args.coords,
+                             topology="template", fmt=_fmt(args.template_output))
+        if args.report:
+            result.save_report(outputs.staging(args.report))
+        if args.params:
+            result.save_params(outputs.staging(args.params))
+        outputs.commit()
     st = result.distance_stats()
+    cov = result.distance_stats(covered=True)
     inferred = " (inferred)" if result.scan["units_inferred"] else ""
-    print(f"fitted {model.kind} model to {args.scan} (units {result.scan['units']}{inferred}) "
-          f"in {result.timings['total']:.2f} s: surface distance median {st['median']:.3f} mm, "
-          f"mean {st['mean']:.3f} mm -> {out}")
+    units = result.scan["units"]
+    print(f"fitted {model.kind} model to {args.scan} (units {units}{inferred}) in "
+          f"{result.timings['total']:.2f} s: surface distance median {st['median']:.3f} mm, "
+          f"mean {st['mean']:.3f} mm; {100 * result.coverage():.0f} % of the model within tau of the "
+          f"scan (median there {cov['median']:.3f} mm) -> {args.output} (in {units}"
+          f"{', scan frame' if args.coords == 'scan' else ', model frame mm'})")
     return 0
+
+
+def _fmt(path) -> str:
+    from pathlib import Path
+    return Path(path).suffix.lower().lstrip(".")
 
 
 def _evaluation_landmarks(args):
@@ -79,71 +126,93 @@ def _evaluation_landmarks(args):
     return enames, epts
 
 
-def add_commands(sub) -> None:
-    f = sub.add_parser("fit", help="fit a model to a scan")
-    f.add_argument("model", help="model file (.npz)")
-    f.add_argument("scan", help="scan: PLY, OBJ, OFF, STL, XYZ/TXT or VTK")
-    f.add_argument("-o", "--output", required=True, help="fitted mesh (.ply, with per-vertex distance)")
-    f.add_argument("--landmarks", help="scan landmarks: .txt (x y z per line), .csv, .json or MeshLab .pp")
-    f.add_argument("--model-landmarks", help="model landmark names matching the scan landmarks, e.g. "
-                   "right_eye_inner,left_eye_inner,nose_tip,mouth_right,mouth_left")
-    f.add_argument("--align", choices=("landmarks", "auto", "none"), default="landmarks")
-    f.add_argument("--tau", type=float, default=10.0, help="truncation distance, mm (default 10)")
-    f.add_argument("--box", type=float, default=1.0, help="hyper-box prior, multiples of sigma (default 1)")
-    f.add_argument("--max-level", type=int, help="wavelet: finest level fitted")
-    f.add_argument("--samples", type=int, default=50, help="wavelet: samples per coefficient (default 50)")
-    f.add_argument("--units", choices=("mm", "cm", "m"), help="scan units (default: inferred)")
-    f.add_argument("--gaussian", type=float, default=0.0, help="PCA: Gaussian prior weight (default 0)")
+def add_fit_options(f) -> None:
+    """The options a fit takes (shared by ``fit`` and ``batch``)."""
+    f.add_argument("--model-landmarks", help="model landmark names matching the scan landmarks, in "
+                   "order, e.g. right_eye_inner,left_eye_inner,nose_tip,mouth_right,mouth_left "
+                   "(default: the names in the landmark file, or the default eight)")
+    f.add_argument("--align", choices=("landmarks", "auto", "none"), default=None,
+                   help="initial alignment: from landmarks, automatic (spin images + RANSAC + ICP), "
+                        "or none (scan already in model coordinates); default: landmarks when "
+                        "landmarks are given, else auto")
+    f.add_argument("--tau", type=float, default=10.0, help="truncation distance of the energy, mm")
+    f.add_argument("--box", type=float, default=1.0, help="hyper-box prior, multiples of sigma")
+    f.add_argument("--max-level", type=int, help="wavelet: finest level fitted (default: all)")
+    f.add_argument("--samples", type=int, default=50, help="wavelet: values sampled per coefficient")
+    f.add_argument("--units", choices=("mm", "cm", "m"),
+                   help="scan units (default: inferred from the scan's size, and reported)")
+    f.add_argument("--gaussian", type=float, default=0.0, help="PCA: Gaussian prior weight, 0 = off")
     f.add_argument("--refine", action="store_true", help="ICP of the mean after landmark alignment")
     f.add_argument("--gauss-newton", type=int, default=30,
-                   help="PCA: Gauss-Newton iterations before L-BFGS-B (default 30, 0 = off)")
-    f.add_argument("--coords", choices=("scan", "model"), default="scan", help="output coordinates")
-    f.add_argument("--report", help="JSON report")
-    f.add_argument("--params", help="parameters, transform and vertices as .npz (any model size)")
+                   help="PCA: Gauss-Newton iterations before L-BFGS-B, 0 = off")
+    f.add_argument("--coords", choices=("scan", "model"), default="scan",
+                   help="output coordinates: the scan's own frame and units, or the model frame (mm)")
+    f.add_argument("--seed", type=int, default=0, help="seed of the surface sampling and RANSAC")
+
+
+def resolve_align(args) -> str:
+    """``--align`` with its default: landmarks when a landmark file is given, else auto."""
+    return args.align or ("landmarks" if getattr(args, "landmarks", None) else "auto")
+
+
+def add_commands(sub) -> None:
+    from ..cli import add_parser
+    f = add_parser(sub, "fit", "fit a model to a scan",
+                   "shapespace fit ict_pca.npz ../shared/data/scans/fran/fran_cut.vtk -o fran_fit.ply "
+                   "--report fran_fit.json")
+    f.add_argument("model", help="model file (.npz)")
+    f.add_argument("scan", help="scan: PLY, OBJ, OFF, STL, XYZ/TXT/PTS/CSV or VTK legacy")
+    f.add_argument("-o", "--output", required=True,
+                   help="fitted mesh: .ply (with per-vertex distance as quality and error colours), "
+                        ".obj or .off (colours), .stl")
+    f.add_argument("--landmarks", help="scan landmarks: .txt (x y z per line), .csv, .json or MeshLab .pp")
+    add_fit_options(f)
+    f.add_argument("--report", help="JSON report (.json)")
+    f.add_argument("--params", help="parameters, transform and vertices (.npz; any model size)")
     f.add_argument("--eval-landmarks", help="scan landmarks for evaluation (not alignment): their "
                    "distances to the fitted model landmarks go into the report")
     f.add_argument("--eval-model-landmarks", help="model landmark names of --eval-landmarks")
-    f.add_argument("--template-output", help="wavelet: the fit on the original template mesh (.ply)")
-    f.add_argument("--seed", type=int, default=0)
+    f.add_argument("--template-output", help="wavelet: the fit on the original template mesh")
     f.set_defaults(func=cmd_fit)
 
     from ..bench import OCCLUSIONS, cmd_bench_accuracy, cmd_bench_fit, cmd_bench_occlusion
-    b = sub.add_parser("bench", help="benchmarks")
-    bsub = b.add_subparsers(dest="bench", required=True)
-    bf = bsub.add_parser("fit", help="time fits; ratios to one nearest-neighbour pass")
+    b = add_parser(sub, "bench", "benchmarks (timings and accuracy as commands)",
+                   "shapespace bench fit ict_pca.npz ict_wavelet.npz --repeat 3")
+    bsub = b.add_subparsers(dest="bench", required=True, metavar="BENCHMARK", parser_class=type(b))
+    bf = add_parser(bsub, "fit", "time fits; ratios to one nearest-neighbour pass", "shapespace bench fit ict_pca.npz ict_wavelet.npz --json bench.json")
     bf.add_argument("models", nargs="+", help="model files")
     bf.add_argument("--scan", help="scan file, aligned automatically (default: a noisy sample of each model)")
-    bf.add_argument("--points", type=int, default=35000, help="scan points (default 35000)")
-    bf.add_argument("--samples", type=int, default=50)
-    bf.add_argument("--max-level", type=int, default=5)
-    bf.add_argument("--repeat", type=int, default=3)
-    bf.add_argument("--seed", type=int, default=0)
+    bf.add_argument("--points", type=int, default=35000, help="scan points")
+    bf.add_argument("--samples", type=int, default=50, help="wavelet: values sampled per coefficient")
+    bf.add_argument("--max-level", type=int, default=5, help="wavelet: finest level fitted")
+    bf.add_argument("--repeat", type=int, default=3, help="fits per model (the median is reported)")
+    bf.add_argument("--seed", type=int, default=0, help="seed of the synthetic scan and sampling")
     bf.add_argument("--json", help="write the rows as JSON")
     bf.set_defaults(func=cmd_bench_fit)
-    ba = bsub.add_parser("accuracy", help="held-out ICT face (v2v) and a real scan (surface distance)")
+    ba = add_parser(bsub, "accuracy", "held-out ICT face (v2v) and a real scan (surface distance)", "shapespace bench accuracy ict_pca.npz --ict ../shared/data/ict-facekit/ict_narrow_face_mm.npz")
     ba.add_argument("models", nargs="+", help="model files")
     ba.add_argument("--ict", help="ICT npz: fit a face sampled from it (seed --seed)")
     ba.add_argument("--scan", help="a real scan (surface distance; landmarks error after auto alignment)")
     ba.add_argument("--landmarks", help="the scan's landmarks")
     ba.add_argument("--model-landmarks", help="model landmark names of the scan landmarks")
-    ba.add_argument("--points", type=int, default=35000)
+    ba.add_argument("--points", type=int, default=35000, help="points of the ICT scan")
     ba.add_argument("--noise", type=float, default=0.3, help="noise added to the ICT face, mm")
-    ba.add_argument("--samples", type=int, default=50)
-    ba.add_argument("--max-level", type=int, default=5)
-    ba.add_argument("--seed", type=int, default=12345)
-    ba.add_argument("--json")
+    ba.add_argument("--samples", type=int, default=50, help="wavelet: values sampled per coefficient")
+    ba.add_argument("--max-level", type=int, default=5, help="wavelet: finest level fitted")
+    ba.add_argument("--seed", type=int, default=12345, help="seed of the held-out identity")
+    ba.add_argument("--json", help="write the rows as JSON")
     ba.set_defaults(func=cmd_bench_accuracy)
-    bo = bsub.add_parser("occlusion", help="held-out ICT faces under synthesised occlusions (Sec. 5.4)")
+    bo = add_parser(bsub, "occlusion", "held-out ICT faces under synthesised occlusions (Sec. 5.4)", "shapespace bench occlusion ict_pca.npz --ict ../shared/data/ict-facekit/ict_narrow_face_mm.npz --faces 3")
     bo.add_argument("models", nargs="+", help="model files (trained on other ICT identities)")
     bo.add_argument("--ict", required=True, help="ICT npz to draw held-out faces from")
-    bo.add_argument("--faces", type=int, default=3)
+    bo.add_argument("--faces", type=int, default=3, help="held-out faces")
     bo.add_argument("--conditions", default=",".join(OCCLUSIONS),
                     help=f"comma-separated, of {', '.join(OCCLUSIONS)}")
-    bo.add_argument("--points", type=int, default=35000)
-    bo.add_argument("--noise", type=float, default=0.3)
-    bo.add_argument("--samples", type=int, default=50)
-    bo.add_argument("--max-level", type=int, default=5)
-    bo.add_argument("--seed", type=int, default=2024)
+    bo.add_argument("--points", type=int, default=35000, help="points per scan")
+    bo.add_argument("--noise", type=float, default=0.3, help="noise, mm")
+    bo.add_argument("--samples", type=int, default=50, help="wavelet: values sampled per coefficient")
+    bo.add_argument("--max-level", type=int, default=5, help="wavelet: finest level fitted")
+    bo.add_argument("--seed", type=int, default=2024, help="seed of the faces and occlusions")
     bo.add_argument("--figure", help="PNG of cumulative error curves")
-    bo.add_argument("--json")
+    bo.add_argument("--json", help="write the rows as JSON")
     bo.set_defaults(func=cmd_bench_occlusion)

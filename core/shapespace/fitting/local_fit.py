@@ -159,7 +159,9 @@ def fit_local(model, target, tau: float = 10.0, box: float = 1.0, samples: int =
         Per-vertex weights of the energy (0 excludes a vertex).
     init : ndarray (3n,), optional
         Starting parameters (default the mean, r = 0).
-    progress : callable(done, total), optional
+    progress : callable(done, total, level, top_level), optional
+        Called after every batch: batches done of all levels' total, the
+        level being fitted and the finest level fitted.
     sweeps : int
         Sweeps over each of the ``coarse_levels`` coarsest levels (their
         large moves change the nearest neighbours most; further sweeps with
@@ -201,7 +203,7 @@ def fit_local(model, target, tau: float = 10.0, box: float = 1.0, samples: int =
             info["sampled_values"] += 3 * len(cols) * samples
             done += 1
             if progress is not None:
-                progress(done, total)
+                progress(done, total, lv, top)
         info["seconds_per_level"].append(time.perf_counter() - t0)
         info["energy_per_level"].append(st.exact_energy())
     info["energy"] = info["energy_per_level"][-1] if info["energy_per_level"] else st.exact_energy()

@@ -438,6 +438,82 @@ def write_ply(path, vertices, faces=None, colors=None, quality=None) -> None:
     _atomic_write(p, ("\n".join(header) + "\n").encode("ascii") + b"".join(body))
 
 
+#: Mesh formats :func:`write_mesh` writes, by file suffix.
+MESH_OUTPUT_SUFFIXES = (".ply", ".obj", ".off", ".stl")
+
+
+def check_mesh_output(path) -> Path:
+    """Refuse an output file name whose suffix is not a mesh format :func:`write_mesh` writes.
+
+    Returns
+    -------
+    Path
+    """
+    p = Path(path)
+    if p.is_dir():
+        raise ShapespaceError(f"{p}: is a folder, expected a file name")
+    if p.suffix.lower() not in MESH_OUTPUT_SUFFIXES:
+        raise ShapespaceError(
+            f"{p}: cannot write a mesh as {p.suffix or '(no suffix)'!r}; use one of "
+            f"{', '.join(MESH_OUTPUT_SUFFIXES)} (PLY keeps per-vertex distance and colours)")
+    return p
+
+
+def write_mesh(path, vertices, faces=None, colors=None, quality=None, fmt=None) -> None:
+    """Write a mesh in the format its suffix names (atomically).
+
+    PLY is written by :func:`write_ply` (with per-vertex colours and
+    quality); OBJ (with per-vertex colours) and STL by trimesh, which keeps
+    the vertex order (STL stores triangles only, and needs faces); OFF here,
+    as COFF when there are colours (trimesh's OFF writer drops them).
+
+    Parameters
+    ----------
+    path : str or Path
+        Destination; its suffix (or ``fmt``) picks the format.
+    vertices : array_like, shape (n, 3)
+    faces : array_like, shape (F, 3), int, optional
+    colors : array_like, shape (n, 3) or (n, 4), uint8, optional
+    quality : array_like, shape (n,), optional
+        Stored by PLY only.
+    fmt : {"ply", "obj", "off", "stl"}, optional
+        Overrides the suffix (used when writing to a staging file).
+    """
+    p = Path(path)
+    kind = (fmt or check_mesh_output(p).suffix.lower().lstrip(".")).lower()
+    if kind == "ply":
+        write_ply(p, vertices, faces, colors=colors, quality=quality)
+        return
+    import trimesh
+    v = _as_array(p, vertices, "vertices", "an (n, 3) array", np.float64)
+    if v.ndim != 2 or v.shape[1] != 3:
+        raise ShapespaceError(f"{p}: vertices must have shape (n, 3), got {v.shape}")
+    f = np.empty((0, 3), np.int64) if faces is None else _as_array(p, faces, "faces", "an (F, 3) integer array", np.int64)
+    if kind == "stl" and len(f) == 0:
+        raise ShapespaceError(f"{p}: STL stores triangles only; a point cloud needs .ply, .obj or .off")
+    if kind == "off":
+        _atomic_write(p, _off_bytes(v, f, None if colors is None else _ply_colors(p, colors, len(v))))
+        return
+    mesh = trimesh.Trimesh(vertices=v, faces=f, process=False, validate=False)
+    if colors is not None and kind != "stl":
+        mesh.visual = trimesh.visual.ColorVisuals(mesh, vertex_colors=_ply_colors(p, colors, len(v)))
+    kwargs = {"include_normals": False, "include_texture": False} if kind == "obj" else {}
+    data = mesh.export(file_type=kind, **kwargs)
+    _atomic_write(p, data.encode("utf-8") if isinstance(data, str) else data)
+
+
+def _off_bytes(v: np.ndarray, f: np.ndarray, colors) -> bytes:
+    """ASCII OFF (COFF with RGBA per vertex when ``colors`` is given)."""
+    lines = [("COFF" if colors is not None else "OFF"), f"{len(v)} {len(f)} 0"]
+    if colors is not None:
+        rgba = colors if colors.shape[1] == 4 else np.column_stack([colors, np.full(len(v), 255, np.uint8)])
+        lines += [f"{x:.9g} {y:.9g} {z:.9g} {r} {g} {b} {a}" for (x, y, z), (r, g, b, a) in zip(v, rgba)]
+    else:
+        lines += [f"{x:.9g} {y:.9g} {z:.9g}" for x, y, z in v]
+    lines += [f"3 {a} {b} {c}" for a, b, c in f]
+    return ("\n".join(lines) + "\n").encode("ascii")
+
+
 # ----------------------------------------------------------------------------
 # colour map for per-vertex errors
 # ----------------------------------------------------------------------------

@@ -17,7 +17,7 @@ from .meshes import (_checked, _existing_file, _fan_triangles, _number_rows,
                      _read_bytes, _read_text, _read_obj, _read_with_trimesh,
                      _strip_triangles)
 
-__all__ = ["Scan", "read_scan", "read_vtk", "UNIT_SCALES", "PLAUSIBLE_DIAGONAL_MM"]
+__all__ = ["Scan", "read_scan", "read_vtk", "scan_units", "UNIT_SCALES", "PLAUSIBLE_DIAGONAL_MM"]
 
 #: Millimetres per unit.
 UNIT_SCALES = {"mm": 1.0, "cm": 10.0, "m": 1000.0}
@@ -50,6 +50,9 @@ class Scan:
         The file read.
     units_inferred : bool
         True when ``units`` was guessed from the scan size.
+    dropped_points : int
+        Points removed while reading because a coordinate was NaN or
+        infinite (their faces are removed with them).
     """
 
     points: np.ndarray
@@ -58,6 +61,7 @@ class Scan:
     scale_to_mm: float
     path: str
     units_inferred: bool
+    dropped_points: int = 0
 
     def __post_init__(self):
         self.points = np.asarray(self.points, dtype=np.float64).reshape(-1, 3)
@@ -395,6 +399,26 @@ def _infer_units(path: Path, points: np.ndarray) -> str:
     return min(fits, key=lambda u: abs(np.log(diag * UNIT_SCALES[u] / TYPICAL_DIAGONAL_MM)))
 
 
+def _check_explicit_units(path, points: np.ndarray, unit: str) -> None:
+    """Refuse a given unit that makes the scan implausibly sized, naming the unit it looks like."""
+    diag = float(np.linalg.norm(points.max(axis=0) - points.min(axis=0)))
+    lo, hi = PLAUSIBLE_DIAGONAL_MM
+    if lo <= diag * UNIT_SCALES[unit] <= hi:
+        return
+    fits = [u for u, s in UNIT_SCALES.items() if lo <= diag * s <= hi]
+    hint = ""
+    if fits:
+        best = min(fits, key=lambda u: abs(np.log(diag * UNIT_SCALES[u] / TYPICAL_DIAGONAL_MM)))
+        hint = (f"; it looks like {_UNIT_WORDS[best]} ({diag * UNIT_SCALES[best]:.0f} mm across): "
+                f"use units '{best}' (or leave them to be inferred)")
+    raise ShapespaceError(
+        f"{path}: in units '{unit}' the scan is {diag * UNIT_SCALES[unit]:.4g} mm across (bounding-box "
+        f"diagonal), not the {lo:g}-{hi:g} mm of a face or head scan{hint}")
+
+
+_UNIT_WORDS = {"mm": "millimetres", "cm": "centimetres", "m": "metres"}
+
+
 def _drop_nonfinite(path: Path, points: np.ndarray, faces: np.ndarray | None):
     """Remove NaN/inf points and the faces that use them."""
     ok = np.isfinite(points).all(axis=1)
@@ -471,8 +495,39 @@ def read_scan(path, units=None) -> Scan:
         raise ShapespaceError(f"{p}: no points")
     if ext == ".stl" and len(faces):
         pts, faces = _merge_identical(pts, faces)
+    n_read = len(pts)
     pts, faces = _drop_nonfinite(p, pts, faces)
-    unit = _unit_name(p, units) if units is not None else _infer_units(p, pts)
+    unit = scan_units(p, pts, units)
     scale = UNIT_SCALES[unit]
     return Scan(points=pts * scale, faces=faces if len(faces) else None, units=unit,
-                scale_to_mm=scale, path=str(p), units_inferred=units is None)
+                scale_to_mm=scale, path=str(p), units_inferred=units is None,
+                dropped_points=n_read - len(pts))
+
+
+def scan_units(path, points: np.ndarray, units=None) -> str:
+    """The unit of a scan's coordinates: checked when given, inferred from its size when None.
+
+    Parameters
+    ----------
+    path : str or Path
+        Named in error messages.
+    points : ndarray, shape (m, 3)
+        Finite points in the file's units.
+    units : {'mm', 'cm', 'm'} or None
+
+    Returns
+    -------
+    str
+        ``'mm'``, ``'cm'`` or ``'m'``.
+
+    Raises
+    ------
+    ShapespaceError
+        Unknown unit name; a size that fits no unit; a given unit that makes
+        the scan implausibly sized (the message names the unit it looks like).
+    """
+    if units is None:
+        return _infer_units(path, points)
+    unit = _unit_name(path, units)
+    _check_explicit_units(path, points, unit)
+    return unit

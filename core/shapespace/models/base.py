@@ -89,10 +89,14 @@ class ShapeModel:
         """Vertex indices (k,) of the landmarks called ``names``."""
         missing = [n for n in names if n not in self.landmarks_]
         if missing:
-            known = ", ".join(sorted(self.landmarks_, key=landmark_sort_key)[:20])
-            raise ShapespaceError(
-                f"model has no landmark {missing[0]!r} (known: {known}{', ...' if len(self.landmarks_) > 20 else ''})")
+            raise ShapespaceError(unknown_landmark_message(missing[0], self.landmarks_))
         return np.array([self.landmarks_[n] for n in names], dtype=np.int64)
+
+    def __repr__(self) -> str:
+        if not hasattr(self, "mean_"):
+            return f"{type(self).__name__}() (not fitted)"
+        return (f"<{type(self).__name__} kind={self.kind!r}: {self.n_vertices} vertices, "
+                f"{self.n_params} parameters, {len(self.landmarks_)} landmarks, units {self.units_}>")
 
     # -- model files ---------------------------------------------------
     def _common_arrays(self) -> dict:
@@ -134,5 +138,17 @@ class ShapeModel:
 
 
 def landmark_sort_key(name: str):
-    """Sort key putting numbered landmarks ("0".."67") first, in numeric order, then named ones."""
-    return (0, int(name)) if name.isdigit() else (1, name)
+    """Sort key putting named landmarks ("nose_tip") first, alphabetically, then numbered ones ("0".."67") in order."""
+    return (1, int(name), "") if name.isdigit() else (0, 0, name)
+
+
+def unknown_landmark_message(name: str, known) -> str:
+    """One line for a landmark name a model lacks: the closest names, the named ones first."""
+    import difflib
+    ordered = sorted(known, key=landmark_sort_key)
+    named = [n for n in ordered if not n.isdigit()]
+    close = difflib.get_close_matches(str(name), named, n=3, cutoff=0.5)
+    hint = f"; did you mean {' or '.join(repr(c) for c in close)}?" if close else ""
+    shown = ", ".join(ordered[:12]) + (f", ... ({len(ordered)} in all; shapespace info MODEL --landmarks)"
+                                       if len(ordered) > 12 else "")
+    return f"model has no landmark {name!r}{hint} (known: {shown})"
