@@ -12,6 +12,8 @@ cd "$(dirname "$0")/.."
 PY="$VENV/bin/python"
 
 "$PY" -m pip install --quiet "numpy>=1.26,<2" "scipy>=1.11,<1.14" bpy==4.5.4
+# lets blender_addon/build.py build the core's wheel without an isolated build environment
+"$PY" -m pip install --quiet "setuptools>=77" wheel
 "$PY" -m pip install --quiet -e ".[test]"
 
 check() { timeout 120 "$PY" -c "import bpy, numpy; assert numpy.__version__.startswith('1.'), numpy.__version__; print('bpy', bpy.app.version_string, '/ numpy', numpy.__version__)"; }

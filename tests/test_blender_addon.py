@@ -63,11 +63,13 @@ def models(tmp_path_factory):
     """A synthetic global PCA and a small wavelet model, trained by the CLI."""
     tmp = tmp_path_factory.mktemp("blender_models")
     out = {"pca": tmp / "pca.npz", "wavelet": tmp / "wavelet.npz"}
-    for args in (["synthetic:40", "-o", out["pca"]],
-                 ["synthetic:40", "--kind", "wavelet", "--levels", "4", "-o", out["wavelet"]]):
-        proc = subprocess.run([sys.executable, "-m", "shapespace", "train", *map(str, args)],
-                              capture_output=True, text=True, timeout=300)
-        assert proc.returncode == 0, proc.stderr
+    procs = [subprocess.Popen([sys.executable, "-m", "shapespace", "train", *map(str, args)],
+                              stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+             for args in (["synthetic:40", "-o", out["pca"]],
+                          ["synthetic:40", "--kind", "wavelet", "--levels", "4", "-o", out["wavelet"]])]
+    for proc in procs:
+        _, err = proc.communicate(timeout=300)
+        assert proc.returncode == 0, err
     return out
 
 
