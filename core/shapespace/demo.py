@@ -17,6 +17,7 @@ from .fitting import DEFAULT_LANDMARKS, fit
 from .io.meshes import write_ply
 from .io.landmarks import write_landmarks
 from .models.pca import PCAModel
+from .progress import ProgressBar
 
 
 def make_demo_scan(seed: int = 7):
@@ -47,6 +48,7 @@ def run_demo(out: Path, verbose: bool = True, n_train: int = 60, wavelet: bool =
         f"C(20) = {100 * models['pca'].compactness()[19]:.1f} %")
     if wavelet:
         from .models.wavelet import WaveletModel
+        say("training a wavelet model (5 x 7 base, 5 levels) ...")
         models["wavelet"] = WaveletModel(base=(5, 7), levels=5).fit(ts)
         say(f"trained a wavelet model: {models['wavelet'].n_vertices} grid points")
     for kind, model in models.items():
@@ -59,8 +61,10 @@ def run_demo(out: Path, verbose: bool = True, n_train: int = 60, wavelet: bool =
     write_landmarks(lm_path, names, lm)
     say(f"synthetic scan: {len(scan['points'])} points, noise 0.3 mm, right eye occluded, 5 % outliers")
     summary = {}
+    bar = ProgressBar(enabled=verbose)
     for kind, model in models.items():
-        result = fit(model, scan["points"], landmarks=lm_path)
+        result = fit(model, scan["points"], landmarks=lm_path, progress=bar)
+        bar.close()
         result.save_ply(out / f"fit_{kind}.ply")
         result.save_report(out / f"fit_{kind}.json")
         truth_err = None
@@ -75,8 +79,9 @@ def run_demo(out: Path, verbose: bool = True, n_train: int = 60, wavelet: bool =
         say(f"{kind:8s} fit in {result.timings['total']:.2f} s: surface distance median "
             f"{st['median']:.3f} mm, error to the true face {truth_err:.3f} mm")
         try:
-            synth.render_png(result.vertices, result.faces, out / f"fit_{kind}.png",
-                             values=result.distances, title=f"{kind} fit, distance to scan (mm)")
+            synth.render_png(result.vertices_model, result.faces, out / f"fit_{kind}.png",   # model frame: true views
+                             values=result.distances, title=f"{kind} fit, distance to scan",
+                             value_range=(0.0, 5.0), value_label="distance to the scan, mm (0 to 5, as the PLY colours)")
         except ShapespaceError as exc:
             say(f"(no picture: {exc})")
     (out / "summary.json").write_text(json.dumps(summary, indent=2))

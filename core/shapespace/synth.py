@@ -946,7 +946,7 @@ def scan(identity=None, seed=0, n_points=20000, noise_mm=0.3, occlusion=None,
 # ----------------------------------------------------------------------------
 # rendering
 # ----------------------------------------------------------------------------
-_VIEWS = {"front": 0.0, "three_quarter": -35.0, "profile": -90.0}
+_VIEWS = {"front": 0.0, "three_quarter": -45.0, "profile": -90.0}
 
 
 def _view_rotation(yaw_deg):
@@ -983,7 +983,7 @@ def _shade(vertices, faces, values=None, cmap=None, norm=None):
 
 
 def render_png(vertices, faces, path, views=("front", "three_quarter"), values=None,
-               title=None):
+               title=None, value_range=None, value_label=None):
     """Render a mesh to a PNG with simple Lambert shading (needs matplotlib).
 
     Parameters
@@ -1000,6 +1000,12 @@ def render_png(vertices, faces, path, views=("front", "three_quarter"), values=N
         Per-vertex scalars (e.g. errors in mm) drawn with a colour map.
     title : str, optional
         Figure title.
+    value_range : (float, float), optional
+        Values mapped to the colour map's ends (values outside are clipped);
+        default: the values' own minimum and maximum. Give a fixed range
+        (e.g. ``(0, 5)`` mm) to compare pictures.
+    value_label : str, optional
+        Label of the colour bar.
 
     Returns
     -------
@@ -1033,7 +1039,8 @@ def render_png(vertices, faces, path, views=("front", "three_quarter"), values=N
             raise ShapespaceError(f"render_png: values must have shape ({len(vertices)},), "
                                   f"got {values.shape}")
         cmap = mpl.colormaps["viridis"]
-        norm = mcolors.Normalize(np.nanmin(values), np.nanmax(values))
+        lo, hi = (np.nanmin(values), np.nanmax(values)) if value_range is None else value_range
+        norm = mcolors.Normalize(float(lo), float(hi), clip=True)
     used = vertices[np.unique(faces)]
     centre = 0.5 * (used.min(0) + used.max(0))
     rotated = [(vertices - centre) @ _view_rotation(_VIEWS[view]).T for view in views]
@@ -1056,8 +1063,10 @@ def render_png(vertices, faces, path, views=("front", "three_quarter"), values=N
         ax.set_title(view.replace("_", " "), fontsize=9)
     if values is not None:
         cax = fig.add_axes([0.3, 0.06, 0.4, 0.025])
-        fig.colorbar(mpl.cm.ScalarMappable(norm=norm, cmap=cmap), cax=cax,
-                     orientation="horizontal")
+        bar = fig.colorbar(mpl.cm.ScalarMappable(norm=norm, cmap=cmap), cax=cax,
+                           orientation="horizontal", extend="max" if value_range is not None else "neither")
+        if value_label:
+            bar.set_label(value_label, fontsize=8)
     if title:
         fig.suptitle(title, fontsize=10)
     path = os.fspath(path)
