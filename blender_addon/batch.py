@@ -36,10 +36,11 @@ def parse_args(argv):
     ap.add_argument("--model", required=True, type=Path, help="model file (.npz)")
     ap.add_argument("--out", required=True, type=Path, help="output folder")
     ap.add_argument("--blend", type=Path, help="also save the scans and fits as this .blend")
-    ap.add_argument("--alignment", default="LANDMARKS_OR_AUTO",
-                    choices=["LANDMARKS_OR_AUTO", "LANDMARKS", "AUTO", "NONE"], help="initial alignment")
-    ap.add_argument("--units", default="AUTO", choices=["AUTO", "SCENE", "MM", "CM", "M"],
-                    help="scan units (AUTO: inferred from the scan's size)")
+    ap.add_argument("--alignment", default="LANDMARKS_OR_AUTO", type=str.upper,
+                    choices=["LANDMARKS_OR_AUTO", "LANDMARKS", "AUTO", "NONE"],
+                    help="initial alignment (default: landmarks from vertex groups if any, else automatic)")
+    ap.add_argument("--units", default="AUTO", type=str.upper, choices=["AUTO", "SCENE", "MM", "CM", "M"],
+                    help="scan units (default AUTO: inferred from the scan's size)")
     ap.add_argument("--tau", type=float, default=10.0, help="truncation distance, mm (default 10)")
     ap.add_argument("--box", type=float, default=1.0, help="hyper-box prior in standard deviations (default 1)")
     ap.add_argument("--max-level", type=int, default=-1, help="wavelet model: finest level (-1: all)")
@@ -179,6 +180,9 @@ def run(args) -> int:
 
 def main(argv=None) -> int:
     args = parse_args(sys.argv[1:] if argv is None else argv)
+    if not args.model.is_file():
+        print(f"batch.py: error: model file not found: {args.model}", file=sys.stderr)
+        return 2
     unregister = ensure_addon()
     try:
         return run(args)

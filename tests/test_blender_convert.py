@@ -148,6 +148,22 @@ def test_fit_job_thread_and_cancel(pca, scan):
     assert not any(t.name == "shapespace-fit" and t.is_alive() for t in threading.enumerate())
 
 
+def test_cancel_during_a_local_fit(scan):
+    """The wavelet fit reports progress while it runs, so Esc (the cancel event) stops it mid-fit."""
+    wavelet = shapespace.WaveletModel(base=(5, 7), levels=3).fit(shapespace.load_training_set("synthetic:12"))
+    pts, lms = scan
+    cancel, stages = threading.Event(), []
+
+    def progress(stage, done, total):
+        stages.append(stage)
+        if stage not in ("start", "alignment"):      # the first report from inside the optimizer
+            cancel.set()
+    with pytest.raises(convert.FitCancelled):
+        convert.fit_points(wavelet, pts, alignment="LANDMARKS", landmarks=lms, progress=progress, cancel=cancel)
+    print(stages)
+    assert stages[0] == "start" and len(stages) >= 2 and "outputs" not in stages
+
+
 def test_train_from_arrays_in_metres():
     ts = shapespace.load_training_set("synthetic:6")
     world = ts.shapes / 1000.0                                               # metre scene
