@@ -71,6 +71,20 @@ def cli_fit(model, scan, out_dir, *args):
     return ms.current_mesh().vertex_matrix(), ms.current_mesh().vertex_scalar_array(), json.loads(rep.read_text())
 
 
+def meshlab_style_pp(path):
+    """The sample's landmarks written the way MeshLab 2025.07's PickPoints editor writes a .pp."""
+    import xml.etree.ElementTree as ET
+    pts = [(p.get("name"), p.get("x"), p.get("y"), p.get("z")) for p in ET.parse(PP).getroot().iter("point")]
+    rows = ["<!DOCTYPE PickedPoints>", "<PickedPoints>", " <DocumentData>",
+            '  <DateTime date="2026-12-16" time="10:30:00"/>', '  <User name="meshlab"/>',
+            f'  <DataFileName name="{SCAN.name}"/>', '  <templateName name=""/>', " </DocumentData>"]
+    rows += [f' <point z="{z}" active="1" y="{y}" name="{n}" x="{x}"/>' for n, x, y, z in pts]
+    rows.append(' <point z="999" active="0" y="999" name="forehead" x="999"/>')  # unchecked: ignored
+    rows.append("</PickedPoints>")
+    path.write_text("\n".join(rows) + "\n")
+    return path
+
+
 def state(ms):
     return ms.mesh_number(), ms.current_mesh_id(), ms.current_mesh().vertex_number()
 
@@ -117,10 +131,12 @@ def test_fit_by_method_and_by_apply_filter(pymeshlab, model, tmp_path):
     assert out["median_distance_mm"] < 2.0
     assert float(np.median(q)) == pytest.approx(out["median_distance_mm"], rel=1e-4)
 
-    # the same filter by name, on the scan layer again
+    # the same filter by name, on the scan layer again, with the points as MeshLab's
+    # PickPoints editor saves them (its attribute order, date and user, an inactive point)
     ms.set_current_mesh(0)
+    pp = meshlab_style_pp(tmp_path / "picked.pp")
     out2 = ms.apply_filter("fit_statistical_shape_model", model=str(model), alignment="landmarks",
-                           landmarks=str(PP))
+                           landmarks=str(pp))
     assert ms.mesh_number() == 3 and ms.current_mesh_id() == 2
     np.testing.assert_allclose(ms.current_mesh().vertex_scalar_array(), q, rtol=1e-6, atol=1e-6)
     assert out2["median_distance_mm"] == pytest.approx(out["median_distance_mm"], rel=1e-6)
