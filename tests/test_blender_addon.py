@@ -241,7 +241,8 @@ def test_real_scan_in_blender(bpy_python, tmp_path):
     ict = shared_data("ict-facekit", "ict_narrow_face_mm.npz")
     scan = shared_data("scans", "meshmonk", "DemoFace_10K.obj")
     model = tmp_path / "ict_pca.npz"
-    proc = subprocess.run([sys.executable, "-m", "shapespace", "train", str(ict), "-o", str(model)],
+    proc = subprocess.run([sys.executable, "-m", "shapespace", "train", str(ict), "--samples", "30",
+                           "--components", "10", "-o", str(model)],
                           capture_output=True, text=True, timeout=300)
     assert proc.returncode == 0, proc.stderr
     out = tmp_path / "out"

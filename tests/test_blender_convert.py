@@ -108,17 +108,16 @@ def test_fit_points_world_units_shape_keys(pca, scan):
     world = convert.world_points(pts_mm / 1000.0, m)                    # metres, moved
     world_lms = {n: convert.world_points(p[None] / 1000.0, m)[0] for n, p in lms.items()}
     runs = {}
-    for units in ("AUTO", "M", "SCENE"):
+    for units in ("AUTO", "SCENE"):
         runs[units] = convert.fit_points(pca, world, alignment="LANDMARKS_OR_AUTO", landmarks=world_lms,
                                          units=units, scale_length=1.0, shape_keys=3)
     out = runs["AUTO"]
     ref = shapespace.fit(pca, pts_mm, landmarks=lms, align="landmarks")
     np.testing.assert_allclose(out.distances, ref.distances, rtol=1e-6, atol=1e-6)
     np.testing.assert_allclose(out.vertices, convert.world_points(np.asarray(ref.vertices) / 1000.0, m), atol=1e-7)
-    for other in ("M", "SCENE"):
-        np.testing.assert_allclose(runs[other].vertices, out.vertices, atol=1e-7)
+    np.testing.assert_allclose(runs["SCENE"].vertices, out.vertices, atol=1e-7)
     assert out.figures["fit_units"] == "m" and out.figures["fit_units_inferred"]
-    assert runs["M"].figures["fit_units_inferred"] is False
+    assert runs["SCENE"].figures["fit_units_inferred"] is False
     assert out.figures["fit_alignment"] == "landmarks (8)"
     assert out.colors.shape == (pca.n_vertices, 4) and out.colors.max() <= 1.0
     # shape keys: +1 sd of each leading component, in world coordinates

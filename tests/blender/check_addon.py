@@ -227,7 +227,7 @@ def main():
         i = int(np.argmin(((pts - p) ** 2).sum(1)))
         scan.vertex_groups.new(name=n).add([i], 1.0, "REPLACE")
     select_only(scan)
-    bpy.ops.shapespace.fit_model(alignment="LANDMARKS")
+    bpy.ops.shapespace.fit_model("INVOKE_DEFAULT", alignment="LANDMARKS")   # headless invoke: synchronous
     f = C.active_object
     facts["landmark_groups_fit"] = {"alignment": f["fit_alignment"], "median": f["fit_median_mm"]}
 
