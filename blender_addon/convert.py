@@ -139,25 +139,6 @@ def unit_scale_to_mm(units: str) -> float:
     return float(UNIT_SCALES[units])
 
 
-def _diagonal(points) -> float:
-    p = np.asarray(points, dtype=np.float64)
-    return float(np.linalg.norm(p.max(axis=0) - p.min(axis=0)))
-
-
-def result_to_input_factor(result, points) -> float:
-    """Factor from ``result.vertices`` coordinates to the units of the points given to the fit.
-
-    The core returns the fit in the scan's own units and frame (1.0 here). Older
-    cores returned scan coordinates in millimetres (1 / scale_to_mm); the fit's
-    bounding box, compared with the scan's, tells which, so both work.
-    """
-    k = float(result.scan.get("scale_to_mm", 1.0))
-    if k == 1.0:
-        return 1.0
-    ratio = _diagonal(result.vertices) / max(_diagonal(points), 1e-300)
-    return 1.0 if abs(np.log(ratio)) <= abs(np.log(ratio / k)) else 1.0 / k
-
-
 # ----------------------------------------------------------------------------
 # landmarks
 # ----------------------------------------------------------------------------
@@ -301,8 +282,8 @@ def fit_points(model, points_world, *, alignment="LANDMARKS_OR_AUTO", landmarks=
     seconds = time.perf_counter() - t0
     report("outputs", 1, 1)
 
-    # result coordinates -> world: r brings them to the units given, 1/factor to BU
-    r = result_to_input_factor(result, pts * factor) / factor
+    # the fit comes back in the scan's own frame and units (those given): 1/factor brings it to BU
+    r = 1.0 / factor
     vertices = np.asarray(result.vertices, dtype=np.float64) * r
     sim = np.asarray(result.transform.matrix(), dtype=np.float64)
     to_world = np.diag([r, r, r, 1.0]) @ sim
@@ -315,6 +296,7 @@ def fit_points(model, points_world, *, alignment="LANDMARKS_OR_AUTO", landmarks=
             keys.append((f"PC{i + 1:02d}", vertices + delta @ lin.T))
 
     stats = result.distance_stats()
+    covered = result.distance_stats(covered=True)
     info = result.settings.get("alignment", {})
     used = info.get("method", align)
     if used == "landmarks":
@@ -322,6 +304,7 @@ def fit_points(model, points_world, *, alignment="LANDMARKS_OR_AUTO", landmarks=
     figures = {
         "fit_kind": model.kind,
         "fit_mean_mm": stats["mean"], "fit_median_mm": stats["median"], "fit_max_mm": stats["max"],
+        "fit_coverage": result.coverage(), "fit_covered_median_mm": covered["median"],
         "fit_time_s": float(result.timings.get("total", seconds)),
         "fit_alignment": used,
         "fit_units": str(result.scan.get("units")),

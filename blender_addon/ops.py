@@ -217,6 +217,7 @@ def remember_fit(settings, obj, out: convert.FitOutput) -> None:
     settings.last_object = obj.name
     settings.last_median = f["fit_median_mm"]
     settings.last_max = f["fit_max_mm"]
+    settings.last_coverage = f["fit_coverage"]
     settings.last_time = f["fit_time_s"]
     settings.last_alignment = f["fit_alignment"]
     settings.last_units = f["fit_units"]

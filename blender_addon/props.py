@@ -86,6 +86,8 @@ class ShapespaceSettings(bpy.types.PropertyGroup):
         last_object=StringProperty(name="Last fit", default=""),
         last_median=FloatProperty(name="Median (mm)", default=0.0),
         last_max=FloatProperty(name="Max (mm)", default=0.0),
+        last_coverage=FloatProperty(name="Coverage", description="Share of model vertices within tau of the scan",
+                                    default=0.0, subtype="FACTOR"),
         last_time=FloatProperty(name="Time (s)", default=0.0),
         last_alignment=StringProperty(name="Alignment used", default=""),
         last_units=StringProperty(name="Detected units", default=""),

@@ -45,6 +45,7 @@ class VIEW3D_PT_shapespace(bpy.types.Panel):
             box.label(text=f"Last fit: {s.last_object}", icon="CHECKMARK")
             grid = box.grid_flow(columns=2, even_columns=False)
             for label, value in (("Median", f"{s.last_median:.2f} mm"), ("Max", f"{s.last_max:.2f} mm"),
+                                 ("Coverage", f"{100 * s.last_coverage:.0f} % within tau"),
                                  ("Time", f"{s.last_time:.1f} s"), ("Alignment", s.last_alignment),
                                  ("Units", s.last_units + (" (detected)" if s.last_units_inferred else ""))):
                 grid.label(text=label)

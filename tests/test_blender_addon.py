@@ -145,6 +145,7 @@ def test_addon_in_blender(bpy_python, extension_zip, models, tmp_path):
     assert "label: No model: choose a .npz model file" in f["panel_before"]
     assert "label: Last fit: synthetic_scan_fit" in f["panel_after"]
     assert "label: mm (detected)" in f["panel_after"] and "label: auto" in f["panel_after"]
+    assert any(e.startswith("label: ") and e.endswith(" % within tau") for e in f["panel_after"])
 
     # undo removes the fit (and only it), redo restores it
     assert f["after_undo"] == {"fit": False, "scan": True} and f["after_redo_fit"]

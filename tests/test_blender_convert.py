@@ -10,7 +10,6 @@ import threading
 import time
 import tomllib
 from pathlib import Path
-from types import SimpleNamespace
 
 import numpy as np
 import pytest
@@ -78,14 +77,6 @@ def test_units_and_coordinates():
     assert convert.model_to_world_factor("mm", "CM", 1.0, "") == 0.1
 
 
-def test_result_units_either_convention():
-    pts = np.random.default_rng(1).uniform(0, 0.2, size=(50, 3))        # metres
-    in_units = SimpleNamespace(scan={"scale_to_mm": 1000.0}, vertices=pts[:20] * 0.9)
-    in_mm = SimpleNamespace(scan={"scale_to_mm": 1000.0}, vertices=pts[:20] * 900.0)
-    assert convert.result_to_input_factor(in_units, pts) == 1.0
-    assert convert.result_to_input_factor(in_mm, pts) == pytest.approx(0.001)
-
-
 def test_landmarks_and_alignment():
     pts = np.arange(30, dtype=float).reshape(10, 3)
     groups = {"nose_tip": ([2, 3], [1.0, 3.0]), "not_a_landmark": ([0], [1.0]), "chin": ([], [])}
@@ -119,6 +110,7 @@ def test_fit_points_world_units_shape_keys(pca, scan):
     assert out.figures["fit_units"] == "m" and out.figures["fit_units_inferred"]
     assert runs["SCENE"].figures["fit_units_inferred"] is False
     assert out.figures["fit_alignment"] == "landmarks (8)"
+    assert out.figures["fit_coverage"] == pytest.approx(ref.coverage())
     assert out.colors.shape == (pca.n_vertices, 4) and out.colors.max() <= 1.0
     # shape keys: +1 sd of each leading component, in world coordinates
     assert [k for k, _ in out.shape_keys] == ["PC01", "PC02", "PC03"]
