@@ -201,6 +201,13 @@ def test_train_wavelet(pymeshlab, model, tmp_path):
     assert res["shapes"] == 4 and (res["grid_rows"], res["grid_cols"]) in ((17, 25), (25, 17))
     assert res["levels"] == 3
 
+    # the one wavelet fit: automatic alignment (the default), coarse levels only
+    scan = pymeshlab.MeshSet()
+    scan.load_new_mesh(str(SCAN))
+    out = scan.fit_statistical_shape_model(model=str(tmp_path / "w.npz"), max_level=1, samples=10)
+    assert out["vertices"] == 17 * 25 == scan.current_mesh().vertex_number()
+    assert scan.mesh_number() == 2 and out["median_distance_mm"] < 3.0
+
 
 @pytest.mark.parametrize("case", ["bad_model", "missing_model", "too_few_landmarks", "no_landmarks_file",
                                   "bad_python"])
