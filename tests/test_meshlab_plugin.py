@@ -89,7 +89,14 @@ def state(ms):
     return ms.mesh_number(), ms.current_mesh_id(), ms.current_mesh().vertex_number()
 
 
-def test_filters_are_listed_and_bound(pymeshlab):
+def test_filters_are_listed_and_bound(pymeshlab, capfd):
+    import shapespace_meshlab
+    for name, params in shapespace_meshlab.FILTERS.items():  # the Python signatures match the plugin
+        capfd.readouterr()
+        pymeshlab.print_filter_parameter_list(name)
+        listed = [ln.strip().split(" : ")[0] for ln in capfd.readouterr().out.splitlines()
+                  if ln.startswith("\t") and " : " in ln]
+        assert listed == list(params), name
     names = set(pymeshlab.filter_list())
     for name in ("fit_statistical_shape_model", "generate_statistical_shape_model_sample",
                  "train_statistical_shape_model"):
