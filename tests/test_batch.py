@@ -113,8 +113,7 @@ def check_outputs(out, expected, model_path) -> dict:
         assert row["status"] in ("ok", "skipped"), (name, row)
         assert (row["alignment"], row["units"]) == (align, units), (name, row)
         report = json.loads((out / f"{stem}.json").read_text())
-        assert report["batch"]["scan"]["path"] == str((out.parent / "scans" / name).resolve()) \
-            or report["batch"]["scan"]["path"].endswith(name)
+        assert Path(report["batch"]["scan"]["path"]).name == name       # resolved: links followed
         ply = read_ply_vertex_data(out / f"{stem}.ply")
         assert len(ply["x"]) == n_vertices
         # the PLY's per-vertex quality is the distance that the report and the summary summarise

@@ -12,13 +12,14 @@ recorded as failed.
 """
 from __future__ import annotations
 
+import os
 import secrets
 import tempfile
 from pathlib import Path
 
 from ..errors import ShapespaceError, one_line
 from .plan import sha256_bytes
-from .run import BatchItem, cap_process_threads, fit_job
+from .run import BatchItem, Job, cap_process_threads, fit_job
 
 try:
     from distributed import WorkerPlugin
@@ -80,13 +81,16 @@ def _dask_fit(plugin_name: str, job, options: dict) -> BatchItem:
 def run_dask(client, model_bytes: bytes, jobs: list, options: dict, threads: int = 1):
     """Fit ``jobs`` on the cluster of ``client``; yield items as they complete."""
     distributed = import_distributed()
-    sha = sha256_bytes(model_bytes)
-    name = f"shapespace-model-{sha[:16]}"
     token = secrets.token_hex(4)
+    # one plugin per batch: two batches on one cluster never remove each other's model
+    name = f"shapespace-model-{sha256_bytes(model_bytes)[:12]}-{token}"
     client.register_plugin(ModelPlugin(model_bytes, threads), name=name)
     futures = {}
     try:
         for job in jobs:
+            # the workers read the files: absolute paths, not relative to their working folder
+            job = Job(job.index, os.path.abspath(job.scan),
+                      None if job.landmarks is None else os.path.abspath(job.landmarks))
             fut = client.submit(_dask_fit, name, job, options, key=f"shapespace-fit-{token}-{job.index}",
                                 pure=False)
             futures[fut] = job

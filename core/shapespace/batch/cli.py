@@ -195,6 +195,8 @@ def cmd_batch(args) -> int:
     workers = min(workers, len(todo)) if todo else 0
     client = cluster = None
     where = "this process" if workers == 0 else f"{workers} worker process{'es' if workers != 1 else ''}"
+    if not todo:
+        where = "nothing left to fit"
     if args.scheduler is not None and todo:
         from ._dask import make_client
         client, cluster = make_client(args.scheduler, max(1, workers), args.threads_per_worker)
@@ -248,5 +250,5 @@ def cmd_batch(args) -> int:
     rate = f", {meta['scans_per_minute']:.1f} scans/min" if meta["scans_per_minute"] else ""
     earlier = f", {counts['skipped']} from an earlier run" if counts["skipped"] else ""
     print(f"batch: {done} of {len(scans)} scans succeeded ({counts['failed']} failed{earlier}) "
-          f"in {seconds:.1f} s on {where}{rate} -> {csv_path}")
+          f"in {seconds:.1f} s{' on ' if todo else ', '}{where}{rate} -> {csv_path}")
     return 0 if done == len(scans) else 1

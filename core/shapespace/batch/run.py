@@ -321,6 +321,11 @@ def fit_many(model, scans, *, landmarks=None, landmarks_dir=None, workers: int |
     ------
     BatchItem
         In completion order (``item.index`` is the position in ``scans``).
+
+    Notes
+    -----
+    Local workers are spawned, not forked: a script that calls this with
+    ``workers >= 1`` needs the ``if __name__ == "__main__":`` guard.
     """
     options = _check_options(options)
     jobs = _jobs(scans, landmarks, landmarks_dir)
