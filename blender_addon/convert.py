@@ -81,8 +81,9 @@ def model_info(path: str) -> dict:
 
 def model_info_line(info: dict) -> str:
     """One line: kind, vertices, parameters, units."""
-    kind = "global PCA" if info["kind"] == "pca" else "wavelet PCA"
-    line = f"{kind}: {info['vertices']} vertices, {info['parameters']} parameters, {info['units']}"
+    if info["kind"] == "pca":
+        return f"global PCA: {info['vertices']} vertices, {info['parameters']} components, {info['units']}"
+    line = f"wavelet PCA: {info['vertices']} vertices, {info['parameters']} parameters, {info['units']}"
     if info.get("levels") is not None:
         line += f", {info['levels']} levels"
     return line

@@ -124,7 +124,7 @@ def test_addon_in_blender(bpy_python, extension_zip, models, tmp_path):
     assert f["operators"] == ["fit_model", "train_from_selected", "add_sample"]
     assert len(f["panels"]) == 2
     assert f["scene_settings"] == ["alignment", "box", "max_level", "model_path", "samples", "tau"]
-    assert f["model_info"].startswith("global PCA: 7651 vertices, 30 parameters")
+    assert f["model_info"].startswith("global PCA: 7651 vertices, 30 components")
 
     # the fit: a new selected, active object beside the scan, equal to the core's fit of the world points
     assert f["fit_name"] == "synthetic_scan_fit" and f["fit_selected_active"] and f["fit_collection_is_scan's"]
@@ -175,8 +175,12 @@ def test_addon_in_blender(bpy_python, extension_zip, models, tmp_path):
     t = f["trained"]
     assert t["exists"] and t["kind"] == "pca" and t["vertices"] == 7651 and t["params"] == 3
     assert "nose_tip" in t["landmarks"] and t["scene_model"].endswith("trained_pca.npz")
-    assert t["info"].startswith("global PCA: 7651 vertices, 3 parameters")
+    assert t["info"].startswith("global PCA: 7651 vertices, 3 components")
     assert "identical topology" in f["train_mismatch"]["message"] and not f["train_mismatch"]["written"]
+
+    # the settings and the fits' figures are saved with the .blend
+    assert f["reloaded"] == {"tau": 7.5, "alignment": "AUTO", "model_path": t["scene_model"],
+                             "fit_median_mm": pytest.approx(props["fit_median_mm"]), "fit_distance": 7651}
 
 
 def _metre_obj(path):

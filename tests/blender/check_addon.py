@@ -270,6 +270,17 @@ def main():
     except RuntimeError as exc:
         facts["train_mismatch"] = {"message": str(exc).strip(), "written": (out / "bad.npz").exists()}
 
+    # ---- saved with the .blend ----------------------------------------------------------
+    s.tau, s.alignment = 7.5, "AUTO"
+    blend = out / "saved.blend"
+    bpy.ops.wm.save_as_mainfile(filepath=str(blend))
+    bpy.ops.wm.read_homefile(use_empty=True)
+    bpy.ops.wm.open_mainfile(filepath=str(blend))
+    s = bpy.context.scene.shapespace
+    fit = bpy.data.objects["synthetic_scan_fit"]
+    facts["reloaded"] = {"tau": round(s.tau, 6), "alignment": s.alignment, "model_path": s.model_path,
+                         "fit_median_mm": fit["fit_median_mm"], "fit_distance": len(fit.data.attributes["fit_distance"].data)}
+
 
 try:
     main()
