@@ -352,7 +352,11 @@ class SHAPESPACE_OT_fit_model(bpy.types.Operator):
 
     def invoke(self, context, event):
         if bpy.app.background or context.window is None:
-            return self.execute(context)
+            return self.execute(context)     # no event loop: timers and modal handlers never run
+        return self.start_modal(context)
+
+    def start_modal(self, context):
+        """Start the fit in a worker thread; ``modal`` polls it on a timer, Esc cancels it."""
         name = getattr(context.active_object, "name", "")
         try:
             model, points, kwargs = self._prepare(context)

@@ -164,6 +164,14 @@ def test_addon_in_blender(bpy_python, extension_zip, models, tmp_path):
     assert f["pointcloud_type"] == "POINTCLOUD" and f["pointcloud_fit"]["vertices"] == 7651
     assert f["pointcloud_fit"]["alignment"] == "landmarks (8)"
     assert f["pointcloud_fit"]["distance_max_abs_diff"] <= 1e-5 * max(1.0, f["distance_scale"])
+    m = f["modal_fit"]          # the interface's path, driven by hand: thread, timer events, progress, status
+    assert m["first"] == "RUNNING_MODAL" and m["last"] == "FINISHED" and m["polls"] > 2, m
+    assert m["new_objects"] == ["scan_points_fit.001"] and m["thread_done"] and m["reports"][0][0] == "INFO", m
+    assert {"progress_begin", "progress_update", "progress_end", "event_timer_add", "event_timer_remove",
+            "modal_handler_add"} <= set(m["wm"]), m
+    e = f["modal_esc"]
+    assert e["last"] == "CANCELLED" and e["new_objects"] == [] and e["cancel_set"] and e["thread_done"], e
+    assert e["reports"] == [["WARNING", "Fit cancelled"]], e
     w = f["wavelet_fit"]
     assert w["kind"] == "wavelet" and w["vertices"] == w["model_vertices"] and not w["shape_keys"]
     assert f["scene_model_after_override"] == str(models["pca"])

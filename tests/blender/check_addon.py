@@ -103,6 +103,44 @@ def draw_panels():
     return log
 
 
+class FakeWindowManager:
+    """The window manager calls of the modal fit (headless Blender has no event loop)."""
+
+    def __init__(self):
+        self.calls = []
+
+    def __getattr__(self, name):        # progress_begin/update/end, event_timer_add/remove, modal_handler_add
+        return lambda *a, **k: self.calls.append(name) or name
+
+
+def modal_fit(esc=False, **overrides):
+    """Drive the operator's modal path by hand: start_modal, then TIMER (or ESC) events until it ends."""
+    cls = bpy.types.SHAPESPACE_OT_fit_model
+    reports = []
+    attrs = {name: cls.__dict__[name] for name in ("start_modal", "modal", "cancel", "_cleanup", "_status",
+                                                   "_finish", "_rename", "_prepare", "settings")}
+    attrs.update(report=lambda self, kind, msg: reports.append((sorted(kind)[0], msg)),
+                 properties=type("P", (), {"is_property_set": staticmethod(lambda n: n in overrides)})(),
+                 **overrides)
+    op = type("ModalFit", (), attrs)()
+    wm = FakeWindowManager()
+    ctx = type("Ctx", (), dict(window_manager=wm, workspace=None, screen=None, window=object(), scene=C.scene,
+                               view_layer=C.view_layer, active_object=C.active_object,
+                               evaluated_depsgraph_get=staticmethod(C.evaluated_depsgraph_get)))()
+    before = set(bpy.data.objects)
+    states = [sorted(op.start_modal(ctx))[0]]
+    t0 = time.perf_counter()
+    while states[-1] == "RUNNING_MODAL" and time.perf_counter() - t0 < 120:
+        time.sleep(0.05)
+        event = type("E", (), {"type": "ESC" if esc else "TIMER", "value": "PRESS"})()
+        states.append(sorted(op.modal(ctx, event))[0])
+    op._job.join(60)
+    new = [o.name for o in bpy.data.objects if o not in before]
+    return {"first": states[0], "last": states[-1], "polls": len(states), "new_objects": new,
+            "reports": reports, "thread_done": not op._job._thread.is_alive(),
+            "cancel_set": op._job.cancel_event.is_set(), "wm": sorted(set(wm.calls))}
+
+
 def main():
     # ---- install the built zip, enabled -----------------------------------------
     t = time.perf_counter()
@@ -230,6 +268,12 @@ def main():
     bpy.ops.shapespace.fit_model("INVOKE_DEFAULT", alignment="LANDMARKS")   # headless invoke: synchronous
     f = C.active_object
     facts["landmark_groups_fit"] = {"alignment": f["fit_alignment"], "median": f["fit_median_mm"]}
+
+    # ---- the interface's path: worker thread, timer polling, Esc -----------------------
+    select_only(pc)
+    facts["modal_fit"] = modal_fit(alignment="AUTO")
+    select_only(pc)
+    facts["modal_esc"] = modal_fit(esc=True, model_path=cfg["wavelet"], alignment="AUTO")
 
     # ---- operator settings override the scene's ---------------------------------------
     select_only(pc)
