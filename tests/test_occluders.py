@@ -1,0 +1,152 @@
+"""Occluders and outliers farther than tau from the face change nothing (Eq. 12's promise).
+
+Every stage of a fit (alignment refinement, Gauss-Newton correspondences,
+L-BFGS-B, the wavelet sampler, the distance bounds) must honour the
+truncation: scan points more than tau from every model vertex cost a
+constant and pull nothing. Each test fits a scan with a hole (an eye disc,
+or the regions behind glasses) with and without an occluder placed 15 to 20
+mm in front of the face, and checks that the fit does not move. (Points
+within tau of the face do count in Eq. 12 by design; the occluders here are
+built to stay outside it, measured on the true surface.)
+"""
+import numpy as np
+import pytest
+
+import shapespace
+from conftest import shared_data
+from shapespace import synth
+from shapespace.data import load_training_set
+from shapespace.evaluate.errors import surface_distance
+from shapespace.fitting import DEFAULT_LANDMARKS
+from shapespace.surface import sample_triangles
+
+TAU = 10.0
+#: radius of the eye hole (mm): its centre is farther from the hole's rim than the
+#: occluder is from the face, so the occluder is the nearest scan point there
+HOLE = 25.0
+
+
+@pytest.fixture(scope="module")
+def synth_models():
+    ts = load_training_set("synthetic:40", seed=0)
+    return {"pca": shapespace.PCAModel(15).fit(ts),
+            "wavelet": shapespace.WaveletModel(base=(5, 7), levels=4).fit(ts)}
+
+
+@pytest.fixture(scope="module")
+def face():
+    verts, faces = synth.face(synth.random_identity(np.random.default_rng(77)))
+    pts = sample_triangles(verts, faces, 15000, np.random.default_rng(1))[0]
+    pts = pts + np.random.default_rng(2).normal(scale=0.2, size=pts.shape)
+    lm = {n: verts[synth.landmark_indices()[n]] for n in DEFAULT_LANDMARKS}
+    return verts, faces, pts, lm
+
+
+def _front_patch(centre_xy, radius, surface_pts, gap, rng, n=2500):
+    """A disc of points (a hand) ``gap`` mm in front (+z) of the surface beneath each of them."""
+    from scipy.spatial import cKDTree
+    uv = rng.uniform(-1.0, 1.0, size=(n, 2)) * radius
+    xy = uv[np.linalg.norm(uv, axis=1) < radius] + centre_xy
+    near = cKDTree(surface_pts[:, :2]).query_ball_point(xy, 6.0)
+    z = np.array([surface_pts[i, 2].max() if i else np.nan for i in near])
+    keep = np.isfinite(z)
+    return np.column_stack([xy[keep], z[keep] + gap])
+
+
+def _ring(centre_xy, half_w, half_h, surface_pts, gap, rng, n=900):
+    """A glasses-frame ellipse (a band 15 % of its size wide) ``gap`` mm in front of the surface beneath it."""
+    from scipy.spatial import cKDTree
+    a = rng.uniform(0, 2 * np.pi, n)
+    w = 1.0 + 0.15 * rng.random(n)
+    xy = np.column_stack([centre_xy[0] + half_w * w * np.cos(a), centre_xy[1] + half_h * w * np.sin(a)])
+    near = cKDTree(surface_pts[:, :2]).query_ball_point(xy, 6.0)
+    z = np.array([surface_pts[i, 2].max() if i else np.nan for i in near])
+    keep = np.isfinite(z)
+    return np.column_stack([xy[keep], z[keep] + gap])
+
+
+def _fits(model, clean, dirty, **kw):
+    out = []
+    for pts in (clean, dirty):
+        res = shapespace.fit(model, pts, units="mm", tau=TAU, **kw)
+        out.append(res.template_vertices if res.template_vertices is not None else res.vertices)
+    return out
+
+
+def _far(points, verts, faces, at_least):
+    d = surface_distance(points, verts, faces)
+    assert d.min() >= at_least, d.min()           # the occluder really is outside tau
+    return points
+
+
+@pytest.mark.parametrize("kind", ["pca", "wavelet"])
+def test_hand_in_front_of_an_eye_hole(synth_models, face, kind):
+    verts, faces, pts, lm = face
+    eye = 0.5 * (lm["right_eye_outer"] + lm["right_eye_inner"])
+    hole = np.linalg.norm(pts[:, :2] - eye[:2], axis=1) < HOLE
+    clean = pts[~hole]
+    patch = _far(_front_patch(eye[:2], HOLE + 5.0, verts, 20.0, np.random.default_rng(3)), verts, faces,
+                 1.1 * TAU)
+    a, b = _fits(synth_models[kind], clean, np.vstack([clean, patch]), landmarks=lm)
+    inside = np.linalg.norm(verts[:, :2] - eye[:2], axis=1) < HOLE
+    diff = np.linalg.norm(a - b, axis=1)
+    print(f"{kind}: hand 20 mm in front of the eye hole moves the fit in the hole by max {diff[inside].max():.4f} mm")
+    assert diff[inside].max() < 0.1 and diff.max() < 0.1
+
+
+@pytest.mark.parametrize("kind", ["pca", "wavelet"])
+def test_glasses_frames_in_front_of_both_eyes(synth_models, face, kind):
+    verts, faces, pts, lm = face
+    rng = np.random.default_rng(4)
+    eyes = [0.5 * (lm["right_eye_outer"] + lm["right_eye_inner"]),
+            0.5 * (lm["left_eye_outer"] + lm["left_eye_inner"])]
+    behind = np.zeros(len(pts), bool)
+    for e in eyes:
+        behind |= ((pts[:, 0] - e[0]) / 22.0) ** 2 + ((pts[:, 1] - e[1]) / 17.0) ** 2 < 1.0
+    clean = pts[~behind]
+    frames = np.vstack([_ring(e[:2], 22.0, 17.0, verts, 15.0, rng) for e in eyes])
+    frames = _far(frames, verts, faces, 1.1 * TAU)
+    a, b = _fits(synth_models[kind], clean, np.vstack([clean, frames]), landmarks=lm)
+    diff = np.linalg.norm(a - b, axis=1)
+    print(f"{kind}: glasses 15 mm in front of the eyes move the fit by max {diff.max():.4f} mm")
+    assert diff.max() < 0.1
+
+
+@pytest.mark.parametrize("kind", ["pca", "wavelet"])
+def test_uniform_outliers_outside_tau(synth_models, face, kind):
+    verts, faces, pts, lm = face
+    eye = 0.5 * (lm["right_eye_outer"] + lm["right_eye_inner"])
+    pts = pts[np.linalg.norm(pts[:, :2] - eye[:2], axis=1) >= HOLE]      # outliers are nearest in the hole
+    rng = np.random.default_rng(5)
+    lo, hi = verts.min(0) - 20.0, verts.max(0) + 20.0
+    cand = lo + (hi - lo) * rng.random((6 * len(pts) // 10, 3))
+    far = cand[surface_distance(cand, verts, faces) > 1.5 * TAU][: len(pts) // 10]   # 10 % outliers
+    a, b = _fits(synth_models[kind], pts, np.vstack([pts, far]), landmarks=lm)
+    diff = np.linalg.norm(a - b, axis=1)
+    print(f"{kind}: {len(far)} outliers (10 %) farther than 1.5 tau move the fit by max {diff.max():.4f} mm")
+    assert diff.max() < 0.1
+
+
+def test_hand_in_front_of_an_eye_hole_on_a_sparse_real_scan(tmp_path):
+    """The issue's setting: a real scan as a sparse point cloud (4 mm), right eye removed, a hand 20 mm in front."""
+    from shapespace.align.spin import voxel_downsample
+    from shapespace.fitting.energy import scan_points_for_fit
+    from shapespace.io.landmarks import read_landmarks
+    scan = shapespace.read_scan(shared_data("scans", "meshmonk", "DemoFace_10K.obj"))
+    _, lm = read_landmarks(shared_data("scans", "meshmonk", "DemoFaceLandmarks.csv"))
+    names = ["right_eye_inner", "left_eye_inner", "nose_tip", "mouth_right", "mouth_left"]
+    ts = load_training_set(shared_data("ict-facekit", "ict_narrow_face_mm.npz"), samples=60, seed=0)
+    model = shapespace.PCAModel(30).fit(ts)
+    dense, _ = scan_points_for_fit(scan, 60000, rng=0)
+    pts = dense[voxel_downsample(dense, 4.0)]
+    eye = lm[0] + np.array([-16.0, 0.0, 0.0])          # right eye centre, beside its inner corner
+    hole = (np.linalg.norm(pts[:, :2] - eye[:2], axis=1) < HOLE) & (pts[:, 2] > eye[2] - 40.0)
+    clean = pts[~hole]
+    face_pts = dense[(np.linalg.norm(dense[:, :2] - eye[:2], axis=1) < HOLE + 5) & (dense[:, 2] > eye[2] - 40.0)]
+    patch = _front_patch(eye[:2], HOLE + 5.0, face_pts, 20.0, np.random.default_rng(3), n=900)
+    a, b = _fits(model, clean, np.vstack([clean, patch]), landmarks=lm, model_landmarks=names)
+    inside = np.linalg.norm(a[:, :2] - eye[:2], axis=1) < HOLE
+    diff = np.linalg.norm(a - b, axis=1)
+    print(f"DemoFace, {len(clean)} points at 4 mm: the hand moves the fit in the hole by max "
+          f"{diff[inside].max():.4f} mm ({inside.sum()} vertices)")
+    assert inside.sum() > 50 and diff.max() < 0.1
