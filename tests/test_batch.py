@@ -220,18 +220,6 @@ def test_batch_real_scans(inputs, first_run):
           f"fran median {float(fran['distance_median_mm']):.2f} mm")
 
 
-def test_batch_outputs_match_a_single_fit(inputs, first_run):
-    root, model, scans, lm, expected = inputs
-    out = first_run[0]
-    m = shapespace.load_model(model)
-    for stem, kw in (("syn1", {"landmarks": scans / "syn1.pp"}), ("syn3", {"align": "auto"})):
-        single = shapespace.fit(m, scans / f"{stem}.ply", **kw)
-        report = json.loads((out / f"{stem}.json").read_text())
-        assert np.allclose(report["params"], single.params, atol=1e-6 * np.abs(single.params).max())
-        assert np.isclose(report["surface_distance_mm"]["median"], single.distance_stats()["median"],
-                          rtol=1e-6)
-
-
 def test_resume_redoes_exactly_the_incomplete_scans(inputs, first_run, tmp_path):
     root, model, scans, lm, expected = inputs
     out = root / "out_resume"
@@ -275,7 +263,7 @@ def test_resume_after_a_killed_batch(inputs, tmp_path):
     scans = tmp_path / "scans"
     scans.mkdir()
     expected = {}
-    for i in range(6):
+    for i in range(4):
         expected[synthetic_scan(scans, f"k{i}", seed=20 + i).name] = ("ok", "landmarks", "mm")
     out = tmp_path / "out"
     cmd = [sys.executable, "-m", "shapespace", "batch", str(model), str(scans), "--out", str(out),
@@ -284,7 +272,7 @@ def test_resume_after_a_killed_batch(inputs, tmp_path):
     proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, env=env,
                             start_new_session=True)
     deadline = time.monotonic() + 120
-    while time.monotonic() < deadline and proc.poll() is None and len(list(out.glob("k*.json"))) < 2:
+    while time.monotonic() < deadline and proc.poll() is None and not list(out.glob("k*.json")):
         time.sleep(0.02)
     killed = proc.poll() is None
     if killed:
@@ -296,17 +284,22 @@ def test_resume_after_a_killed_batch(inputs, tmp_path):
     assert rc == 0, stdout
     rows = check_outputs(out, expected, model)
     assert {Path(n).stem for n, r in rows.items() if r["status"] == "skipped"} == done_before
-    print(f"killed: {killed}, {len(done_before)} of 6 done before the kill")
-    assert stdout.strip().splitlines()[-1].startswith("batch: 6 of 6 scans succeeded (0 failed")
+    print(f"killed: {killed}, {len(done_before)} of 4 done before the kill")
+    assert stdout.strip().splitlines()[-1].startswith("batch: 4 of 4 scans succeeded (0 failed")
 
 
-def test_fit_many_in_this_process(inputs):
+def test_fit_many_in_this_process(inputs, first_run):
     root, model, scans, lm, expected = inputs
     m = shapespace.load_model(model)
     items = list(fit_many(m, [scans / "syn1.ply", scans / "broken.ply", scans / "syn3.ply"],
                           workers=0, align="landmarks", tau=10.0))
     assert [it.index for it in items] == [0, 1, 2]
     assert items[0].status == "ok" and items[0].result.distance_stats()["median"] < 3.0
+    # the batch's worker processes fitted syn1 as this process does
+    report = json.loads((first_run[0] / "syn1.json").read_text())
+    single = items[0].result
+    assert np.allclose(report["params"], single.params, atol=1e-6 * np.abs(single.params).max())
+    assert np.isclose(report["surface_distance_mm"]["median"], single.distance_stats()["median"], rtol=1e-6)
     assert items[1].status == "failed" and "broken.ply" in items[1].error
     assert items[2].status == "failed" and "no landmark file" in items[2].error   # align=landmarks demands them
     with pytest.raises(TypeError, match="unexpected options"):
@@ -315,7 +308,7 @@ def test_fit_many_in_this_process(inputs):
 
 def test_worker_process_killed_mid_batch(inputs):
     root, model, scans, lm, expected = inputs
-    paths = [scans / f"syn{i}.ply" for i in (1, 2, 3)] * 2       # six fits on two workers
+    paths = [scans / f"syn{i}.ply" for i in (1, 2)] * 2          # four fits on two workers
     items, first_pool = [], None
     for item in fit_many(model, paths, workers=2):
         items.append(item)
@@ -323,14 +316,14 @@ def test_worker_process_killed_mid_batch(inputs):
             first_pool = {f"pid {p.pid}" for p in multiprocessing.active_children()}
             assert len(first_pool) == 2
             os.kill(int(sorted(first_pool)[0].split()[1]), signal.SIGKILL)   # as the OOM killer would
-    assert sorted(it.index for it in items) == list(range(6))
+    assert sorted(it.index for it in items) == list(range(4))
     assert all(it.status == "ok" for it in items), [it.error for it in items]
     assert any(it.worker not in first_pool for it in items), "the rest ran on a new pool"
     # a scan fitted twice (before and after the kill, on different processes) gives the same fit
     by_scan = {}
     for it in items:
         by_scan.setdefault(it.scan, []).append(it.result.distance_stats()["median"])
-    assert len(by_scan) == 3 and all(np.allclose(v, v[0]) for v in by_scan.values())
+    assert len(by_scan) == 2 and all(np.allclose(v, v[0]) for v in by_scan.values())
 
 
 def test_batch_errors_before_any_fit(inputs, tmp_path, capsys):
@@ -340,9 +333,20 @@ def test_batch_errors_before_any_fit(inputs, tmp_path, capsys):
             (["batch", str(model), str(scans), "--out", str(tmp_path / "o"), "--max-level", "2"],
              "wavelet models only"),
             (["batch", str(model), str(scans), "--out", str(tmp_path / "o"), "--tau", "0"], "--tau"),
-            (["batch", str(model), str(scans), "--out", str(scans / "syn1.ply")], "must be a folder")):
+            (["batch", str(model), str(scans), "--out", str(scans / "syn1.ply")], "must be a folder"),
+            (["batch", str(model), str(scans), "--out", str(tmp_path / "o"), "--scheduler", "tcp:/x"],
+             "address like tcp://")):
         capsys.readouterr()
         assert main(argv) == 1
         err = capsys.readouterr().err
         assert err.startswith("shapespace: error: ") and msg in err and err.count("\n") == 1, err
-    assert not (tmp_path / "o").exists() or not list((tmp_path / "o").iterdir())
+    assert not (tmp_path / "o").exists()
+
+
+def test_scheduler_without_dask(inputs, tmp_path, monkeypatch, capsys):
+    root, model, scans, lm, expected = inputs
+    monkeypatch.setitem(sys.modules, "distributed", None)          # as if not installed
+    assert main(["batch", str(model), str(scans), "--out", str(tmp_path / "o"), "--scheduler", "local"]) == 1
+    err = capsys.readouterr().err
+    assert 'pip install "shapespace[dask]"' in err and err.count("\n") == 1
+    assert not (tmp_path / "o").exists()

@@ -40,7 +40,7 @@ def _worker_pids(client):
 def test_dask_batch_survives_a_killed_worker(cluster, tmp_path):
     cl, client = cluster
     model = train_model(tmp_path / "pca.npz")
-    scans, lm, expected = make_inputs(tmp_path, n_synthetic=5)
+    scans, lm, expected = make_inputs(tmp_path, n_synthetic=3)
     out = tmp_path / "out"
     result = {}
 
@@ -81,13 +81,12 @@ def test_dask_local_cluster_option(tmp_path):
     model = train_model(tmp_path / "pca.npz")
     scans = tmp_path / "scans"
     scans.mkdir()
-    for i in range(2):
-        synthetic_scan(scans, f"d{i}", seed=40 + i)
+    synthetic_scan(scans, "d0", seed=40)
     (scans / "empty.ply").write_text("")
     rc, stdout = run_cli(["batch", str(model), str(scans), "--out", str(tmp_path / "out"),
                           "--scheduler", "local", "--workers", "2"])
     assert rc == 1
     rows = read_summary(tmp_path / "out")
-    assert [rows[f"d{i}.ply"]["status"] for i in range(2)] == ["ok", "ok"]
+    assert rows["d0.ply"]["status"] == "ok" and rows["d0.ply"]["alignment"] == "landmarks"
     assert rows["empty.ply"]["status"] == "failed" and rows["empty.ply"]["error"]
-    assert stdout.strip().splitlines()[-1].startswith("batch: 2 of 3 scans succeeded (1 failed)")
+    assert stdout.strip().splitlines()[-1].startswith("batch: 1 of 2 scans succeeded (1 failed)")

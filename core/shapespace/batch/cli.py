@@ -91,8 +91,14 @@ def _check_options(args, model) -> None:
         raise ShapespaceError(f"--workers must be >= 0, got {args.workers}")
     if args.threads_per_worker < 1:
         raise ShapespaceError(f"--threads-per-worker must be >= 1, got {args.threads_per_worker}")
-    if args.scheduler is not None and args.workers == 0:
-        raise ShapespaceError("--workers 0 (this process) and --scheduler exclude each other")
+    if args.scheduler is not None:
+        if args.workers == 0:
+            raise ShapespaceError("--workers 0 (this process) and --scheduler exclude each other")
+        if args.scheduler != "local" and "://" not in args.scheduler:
+            raise ShapespaceError(f"--scheduler must be 'local' or an address like tcp://HOST:8786, "
+                                  f"got {args.scheduler!r}")
+        from ._dask import import_distributed
+        import_distributed()
     if model.kind != "wavelet" and (args.max_level is not None or args.template):
         raise ShapespaceError(f"{'--max-level' if args.max_level is not None else '--template'} "
                               "applies to wavelet models only")
