@@ -11,7 +11,7 @@ import traceback
 import bpy
 import numpy as np
 from mathutils import Matrix
-from bpy.props import BoolProperty, EnumProperty, FloatProperty, IntProperty, StringProperty
+from bpy.props import EnumProperty, FloatProperty, IntProperty, StringProperty
 
 from . import convert
 from .props import FIT_SETTINGS, fit_annotations
