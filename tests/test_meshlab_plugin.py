@@ -217,7 +217,7 @@ def test_train_wavelet(pymeshlab, model, tmp_path):
 
 
 @pytest.mark.parametrize("case", ["bad_model", "missing_model", "too_few_landmarks", "no_landmarks_file",
-                                  "bad_python"])
+                                  "bad_python", "scan_of_no_size"])
 def test_failing_filter_leaves_the_meshset(pymeshlab, model, tmp_path, case):
     ms = pymeshlab.MeshSet()
     ms.load_new_mesh(str(SCAN))
@@ -240,8 +240,11 @@ def test_failing_filter_leaves_the_meshset(pymeshlab, model, tmp_path, case):
         kw["landmarks"], expect = str(pp), "landmark"
     elif case == "no_landmarks_file":
         kw["landmarks"], expect = "", "parameter 'landmarks' is empty"
-    else:
+    elif case == "bad_python":
         kw["python"], expect = str(tmp_path / "no-python"), "cannot start"
+    else:  # the core's message names the layer, not the temporary file
+        ms.compute_matrix_from_scaling_or_normalization(axisx=1e-6, axisy=1e-6, axisz=1e-6, freeze=True)
+        kw["alignment"], expect = "automatic", f"layer '{SCAN.name}': cannot infer units"
     with pytest.raises(pymeshlab.PyMeshLabException) as err:
         ms.fit_statistical_shape_model(**kw)
     msg = str(err.value)

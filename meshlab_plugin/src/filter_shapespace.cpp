@@ -293,7 +293,8 @@ std::map<std::string, QVariant> FilterShapespacePlugin::applyFilter(
 	return {};
 }
 
-QByteArray FilterShapespacePlugin::runCore(const QString& pythonParam, const QStringList& args)
+QByteArray FilterShapespacePlugin::runCore(const QString& pythonParam, const QStringList& args,
+                                           const QList<QPair<QString, QString>>& rename)
 {
 	QString program = pythonParam.trimmed();
 	if (program.isEmpty())
@@ -329,7 +330,9 @@ QByteArray FilterShapespacePlugin::runCore(const QString& pythonParam, const QSt
 	const QString err = QString::fromUtf8(proc.readAllStandardError()).trimmed();
 	if (proc.exitStatus() != QProcess::NormalExit || proc.exitCode() != 0) {
 		// the core prints one line "shapespace: error: <what>" and exits 1
-		const QStringList lines = err.split('\n', Qt::SkipEmptyParts);
+		QString msg = err;
+		for (const auto& r : rename) msg.replace(r.first, r.second);
+		const QStringList lines = msg.split('\n', Qt::SkipEmptyParts);
 		for (auto it = lines.crbegin(); it != lines.crend(); ++it)
 			if (it->startsWith("shapespace: error:"))
 				throw MLException(it->trimmed());
@@ -385,7 +388,7 @@ std::map<std::string, QVariant> FilterShapespacePlugin::fit(
 	if (units > 0) args << "--units" << UNITS[units];
 
 	if (cb) cb(10, "shapespace: fitting");
-	runCore(par.getString(P_PYTHON), args);
+	runCore(par.getString(P_PYTHON), args, {{scanPly, QString("layer '%1'").arg(src->label())}});
 
 	if (cb) cb(90, "shapespace: reading the fit");
 	CMeshO fitted;

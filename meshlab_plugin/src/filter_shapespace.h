@@ -11,6 +11,8 @@
 
 #include <common/plugins/interfaces/filter_plugin.h>
 
+#include <QList>
+#include <QPair>
 #include <QStringList>
 
 class FilterShapespacePlugin : public QObject, public FilterPlugin
@@ -47,7 +49,9 @@ private:
 
 	// Runs `<python> -m shapespace <args>` (or `shapespace <args>`) and
 	// returns its stdout; throws MLException with the core's one-line error.
-	QByteArray runCore(const QString& pythonParam, const QStringList& args);
+	// In its messages, the temporary files in `rename` are given their users' names.
+	QByteArray runCore(const QString& pythonParam, const QStringList& args,
+	                   const QList<QPair<QString, QString>>& rename = {});
 };
 
 #endif
