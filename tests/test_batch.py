@@ -350,3 +350,26 @@ def test_scheduler_without_dask(inputs, tmp_path, monkeypatch, capsys):
     err = capsys.readouterr().err
     assert 'pip install "shapespace[dask]"' in err and err.count("\n") == 1
     assert not (tmp_path / "o").exists()
+
+
+def test_wavelet_batch_with_params_and_template(inputs, tmp_path):
+    root, model, scans, lm, expected = inputs
+    wav = tmp_path / "wavelet.npz"
+    assert main(["train", "--kind", "wavelet", "synthetic:12", "-o", str(wav), "--levels", "4"]) == 0
+    out = tmp_path / "out"
+    argv = ["batch", str(wav), str(scans / "syn1.ply"), "--out", str(out), "--workers", "0",
+            "--params", "--template", "--max-level", "2"]
+    rc, stdout = run_cli(argv)
+    assert rc == 0, stdout
+    assert {p.name for p in out.iterdir()} == {"syn1.ply", "syn1_template.ply", "syn1.npz", "syn1.json",
+                                               "summary.csv", "summary.json"}
+    m = shapespace.load_model(wav)
+    assert len(read_ply_vertex_data(out / "syn1_template.ply")["x"]) == len(m.template_mean_)
+    with np.load(out / "syn1.npz", allow_pickle=False) as data:
+        assert data["params"].size == m.n_params
+    rc, stdout = run_cli(argv + ["--resume"])
+    assert rc == 0 and read_summary(out)["syn1.ply"]["status"] == "skipped"
+    (out / "syn1_template.ply").unlink()                          # one output of the set missing
+    rc, stdout = run_cli(argv + ["--resume"])
+    assert rc == 0 and read_summary(out)["syn1.ply"]["status"] == "ok"
+    assert (out / "syn1_template.ply").is_file()

@@ -1,7 +1,6 @@
 """``shapespace batch``: fit a model to many scans (a thin layer over :func:`shapespace.batch.fit_many`)."""
 from __future__ import annotations
 
-import argparse
 import sys
 import tempfile
 import time
@@ -13,55 +12,27 @@ EXAMPLE = ("shapespace batch ict_pca.npz scans/ '../more/*.obj' --out fits --wor
            "  shapespace batch ict_pca.npz /shared/scans --out /shared/fits --scheduler tcp://HOST:8786")
 
 
-def _add_fit_options(p) -> None:
-    """The fit options, shared with ``shapespace fit`` where the fit command offers them."""
-    try:
-        from ..fitting.cli import add_fit_options
-    except ImportError:
-        add_fit_options = None
-    if add_fit_options is not None:
-        add_fit_options(p)
-        return
-    # the same options as ``shapespace fit`` (fallback for a fit command without add_fit_options)
-    p.add_argument("--model-landmarks", help="model landmark names of unnamed scan landmarks, in order")
-    p.add_argument("--align", choices=("landmarks", "auto", "none"), default=None)
-    p.add_argument("--tau", type=float, default=10.0, help="truncation distance, mm")
-    p.add_argument("--box", type=float, default=1.0, help="hyper-box prior, multiples of sigma")
-    p.add_argument("--max-level", type=int, help="wavelet: finest level fitted")
-    p.add_argument("--samples", type=int, default=50, help="wavelet: values sampled per coefficient")
-    p.add_argument("--units", choices=("mm", "cm", "m"), help="scan units (default: inferred)")
-    p.add_argument("--gaussian", type=float, default=0.0, help="PCA: Gaussian prior weight")
-    p.add_argument("--refine", action="store_true", help="ICP of the mean after landmark alignment")
-    p.add_argument("--gauss-newton", type=int, default=30, help="PCA: Gauss-Newton iterations")
-    p.add_argument("--coords", choices=("scan", "model"), default="scan", help="output coordinates")
-    p.add_argument("--seed", type=int, default=0, help="seed of the surface sampling and RANSAC")
-
-
 def add_commands(sub) -> None:
     """Register ``shapespace batch``."""
-    try:
-        from ..cli import add_parser
-        b = add_parser(sub, "batch", "fit a model to many scans (all cores, or a Dask cluster), resumable",
-                       EXAMPLE)
-    except ImportError:
-        b = sub.add_parser("batch", help="fit a model to many scans (all cores, or a Dask cluster), resumable",
-                           epilog=f"example:\n  {EXAMPLE}", formatter_class=argparse.RawDescriptionHelpFormatter)
+    from ..cli import add_parser
+    from ..fitting.cli import add_fit_options
+    b = add_parser(sub, "batch", "fit a model to many scans (all cores, or a Dask cluster), resumable", EXAMPLE)
     b.add_argument("model", help="model file (.npz)")
     b.add_argument("scans", nargs="+", metavar="SCAN",
                    help="scan files, folders (their scan files) and quoted glob patterns")
     b.add_argument("--out", required=True, help="output folder: <stem>.ply, <stem>.json, summary.csv/.json")
     b.add_argument("--landmarks-dir", help="folder of landmark files <stem>.pp/.json/.csv/.txt, looked in "
                    "before the scan's own folder")
-    _add_fit_options(b)
+    add_fit_options(b)               # the options of shapespace fit
     b.add_argument("--params", action="store_true", help="also write <stem>.npz (parameters, transform)")
     b.add_argument("--template", action="store_true",
                    help="wavelet: also write <stem>_template.ply (the fit on the original template)")
     b.add_argument("--workers", type=int, default=None,
-                   help="worker processes (default: one per core; 0 = fit in this process)")
+                   help="worker processes; 0 = fit in this process (default: one per core)")
     b.add_argument("--threads-per-worker", type=int, default=1,
                    help="BLAS / OpenMP / KD-tree threads per worker process")
     b.add_argument("--scheduler", help="run on Dask: 'local' (a LocalCluster of --workers processes) or "
-                   "a scheduler address tcp://HOST:PORT (scans and --out on paths the workers share)")
+                   "a scheduler address tcp://HOST:PORT (the workers read the scans: give paths they share)")
     b.add_argument("--resume", action="store_true",
                    help="skip scans whose outputs are complete and made from the same scan, landmarks, "
                         "model and settings")
