@@ -22,6 +22,9 @@ if ! dpkg -s $PKGS >/dev/null 2>&1; then
   DEBIAN_FRONTEND=noninteractive $SUDO apt-get install -y -q $PKGS
 fi
 
+# .ci/run installed the project already; a bare VENV gets it here
+"$PY" -c "import importlib.util, sys; sys.exit(importlib.util.find_spec('shapespace_meshlab') is None)" \
+  || "$PY" -m pip install --quiet -e ".[test]"
 "$PY" -m pip install --quiet "pymeshlab==2025.7.post1"
 start=$(date +%s)
 "$PY" -m shapespace_meshlab build --jobs 2
