@@ -320,6 +320,8 @@ class SHAPESPACE_OT_fit_model(bpy.types.Operator):
                                 model_path)
         settings = context.scene.shapespace
         remember_fit(settings, obj, out)
+        if settings.model_path and _abspath(settings.model_path) == model_path:
+            refresh_model_info(settings, settings.model_path)      # cached: the model was just used
         f = out.figures
         self.report({"INFO"}, f"{obj.name}: median {f['fit_median_mm']:.2f} mm, max {f['fit_max_mm']:.2f} mm, "
                               f"{f['fit_time_s']:.1f} s, alignment {f['fit_alignment']}, units {f['fit_units']}")
@@ -411,6 +413,30 @@ class SHAPESPACE_OT_fit_model(bpy.types.Operator):
     def cancel(self, context):
         self._job.cancel()
         self._cleanup(context)
+
+
+class SHAPESPACE_OT_read_model(bpy.types.Operator):
+    """Read the model file and show what it is (kind, vertices, components, units)"""
+
+    bl_idname = "shapespace.read_model"
+    bl_label = "Read Model"
+    bl_options = {"REGISTER"}
+
+    @classmethod
+    def poll(cls, context):
+        if not context.scene.shapespace.model_path:
+            cls.poll_message_set("Choose a model file first")
+            return False
+        return True
+
+    def execute(self, context):
+        s = context.scene.shapespace
+        refresh_model_info(s, s.model_path)
+        if s.model_info.startswith("cannot read"):
+            self.report({"ERROR"}, s.model_info)
+            return {"CANCELLED"}
+        self.report({"INFO"}, s.model_info)
+        return {"FINISHED"}
 
 
 class SHAPESPACE_OT_train_from_selected(bpy.types.Operator):
@@ -530,4 +556,5 @@ def cancel_running_jobs() -> None:
     _RUNNING_JOBS.clear()
 
 
-CLASSES = (SHAPESPACE_OT_fit_model, SHAPESPACE_OT_train_from_selected, SHAPESPACE_OT_add_sample)
+CLASSES = (SHAPESPACE_OT_fit_model, SHAPESPACE_OT_read_model, SHAPESPACE_OT_train_from_selected,
+           SHAPESPACE_OT_add_sample)

@@ -14,19 +14,13 @@ FIT_SETTINGS = ("model_path", "alignment", "units", "tau", "box", "max_level", "
                 "shape_keys", "error_range")
 
 
-def _model_path_changed(settings, context):
-    from .ops import refresh_model_info
-    refresh_model_info(settings, settings.model_path)
-
-
 def fit_annotations(operator: bool) -> dict:
     """bpy property definitions of :data:`FIT_SETTINGS` (operator ones are not remembered)."""
     opts = {"options": {"SKIP_SAVE"}} if operator else {}
     return {
         "model_path": StringProperty(
             name="Model", description="Shape model file (.npz) from 'shapespace train' or 'Train from selected'",
-            subtype="FILE_PATH", default="", **opts,
-            **({} if operator else {"update": _model_path_changed})),
+            subtype="FILE_PATH", default="", **opts),
         "alignment": EnumProperty(
             name="Alignment", description="Initial alignment of the model onto the scan",
             items=ALIGNMENT_ITEMS, default="LANDMARKS_OR_AUTO", **opts),

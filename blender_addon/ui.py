@@ -14,12 +14,14 @@ class VIEW3D_PT_shapespace(bpy.types.Panel):
         layout = self.layout
         layout.use_property_split = True
         layout.use_property_decorate = False
-        layout.prop(s, "model_path")
+        row = layout.row(align=True)
+        row.prop(s, "model_path")
+        row.operator("shapespace.read_model", text="", icon="FILE_REFRESH")
         box = layout.box()
         if not s.model_path:
             box.label(text="No model: choose a .npz model file", icon="INFO")
         elif s.model_info_path != s.model_path or not s.model_info:
-            box.label(text="Model not read yet", icon="INFO")
+            box.label(text="Model not read yet: press the refresh button", icon="INFO")
         else:
             icon = "ERROR" if s.model_info.startswith("cannot read") else "MESH_DATA"
             box.label(text=s.model_info, icon=icon)

@@ -121,7 +121,7 @@ def test_addon_in_blender(bpy_python, extension_zip, models, tmp_path):
 
     # installed and enabled as an extension
     assert f["enabled"] == ["bl_ext.user_default.shapespace"]
-    assert f["operators"] == ["fit_model", "train_from_selected", "add_sample"]
+    assert f["operators"] == ["fit_model", "read_model", "train_from_selected", "add_sample"]
     assert len(f["panels"]) == 2
     assert f["scene_settings"] == ["alignment", "box", "max_level", "model_path", "samples", "tau"]
     assert f["model_info"].startswith("global PCA: 7651 vertices, 30 components")
@@ -161,7 +161,9 @@ def test_addon_in_blender(bpy_python, extension_zip, models, tmp_path):
         assert f[key]["alignment"] == "landmarks (8)" and f[key]["median"] < 2.0
 
     # a Point Cloud object; operator settings override the scene's without changing them
-    assert f["pointcloud_type"] == "POINTCLOUD" and f["pointcloud_fit"]["vertices"] == 7651
+    if f["bpy_version"] >= [4, 3]:       # a Point Cloud object (made by object.convert since 4.3)
+        assert f["pointcloud_type"] == "POINTCLOUD"
+    assert f["pointcloud_fit"]["vertices"] == 7651
     assert f["pointcloud_fit"]["alignment"] == "landmarks (8)"
     assert f["pointcloud_fit"]["distance_max_abs_diff"] <= 1e-5 * max(1.0, f["distance_scale"])
     m = f["modal_fit"]          # the interface's path, driven by hand: thread, timer events, progress, status

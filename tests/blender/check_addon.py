@@ -149,7 +149,8 @@ def main():
     import addon_utils
     facts["enabled"] = [m.__name__ for m in addon_utils.modules()
                         if m.__name__.endswith(".shapespace") and addon_utils.check(m.__name__)[1]]
-    facts["operators"] = [name for name in ("fit_model", "train_from_selected", "add_sample")
+    facts["bpy_version"] = list(bpy.app.version)
+    facts["operators"] = [name for name in ("fit_model", "read_model", "train_from_selected", "add_sample")
                           if hasattr(bpy.types, f"SHAPESPACE_OT_{name}")]
     facts["panels"] = [n for n in ("VIEW3D_PT_shapespace", "VIEW3D_PT_shapespace_train") if hasattr(bpy.types, n)]
     s = C.scene.shapespace
@@ -168,6 +169,7 @@ def main():
     C.view_layer.update()
     pts = world_vertices(scan)
     s.model_path = cfg["pca"]
+    bpy.ops.shapespace.read_model()
     facts["model_info"] = s.model_info
     select_only(scan)
     bpy.ops.ed.undo_push(message="scan imported")
@@ -250,7 +252,9 @@ def main():
     # ---- a Point Cloud object (the same points, landmarks from the same empties) ------
     select_only(scan)
     bpy.ops.object.duplicate()
-    bpy.ops.object.convert(target="POINTCLOUD")
+    targets = bpy.ops.object.convert.get_rna_type().properties["target"].enum_items.keys()
+    if "POINTCLOUD" in targets:             # Blender 4.3 and later
+        bpy.ops.object.convert(target="POINTCLOUD")
     pc = C.active_object
     pc.name = "scan_points"
     facts["pointcloud_type"] = pc.type
