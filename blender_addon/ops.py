@@ -276,6 +276,8 @@ class SHAPESPACE_OT_fit_model(bpy.types.Operator):
     @classmethod
     def poll(cls, context):
         problem = fit_problem(context.active_object)
+        if not problem and context.mode != "OBJECT":
+            problem = "Switch to Object Mode"
         if problem:
             cls.poll_message_set(problem)
             return False
@@ -451,6 +453,9 @@ class SHAPESPACE_OT_train_from_selected(bpy.types.Operator):
 
     @classmethod
     def poll(cls, context):
+        if context.mode != "OBJECT":
+            cls.poll_message_set("Switch to Object Mode")
+            return False
         meshes = [o for o in context.selected_objects if o.type == "MESH"]
         if len(meshes) < 2:
             cls.poll_message_set("Select at least 2 meshes with identical topology")

@@ -155,6 +155,7 @@ def test_addon_in_blender(bpy_python, extension_zip, models, tmp_path):
     assert "Plane" in f["refused_plane"]["message"] and f["refused_plane"]["objects_unchanged"]
     assert "model file not found" in f["refused_bad_model"]["message"]
     assert f["refused_bad_model"]["objects_unchanged"]
+    assert "Switch to Object Mode" in f["refused_edit_mode"]["message"]
 
     # landmarks from lmk.<name> empties and from vertex groups
     for key in ("landmark_empties_fit", "landmark_groups_fit"):

@@ -231,6 +231,9 @@ def main():
     facts["refused_plane"] = refused(units="MM", alignment="AUTO")
     select_only(scan)
     facts["refused_bad_model"] = refused(model_path=str(out / "missing.npz"))
+    bpy.ops.object.mode_set(mode="EDIT")
+    facts["refused_edit_mode"] = refused()
+    bpy.ops.object.mode_set(mode="OBJECT")
     for o in [o for o in bpy.data.objects if o.type == "EMPTY" or o.name.startswith("Plane")]:
         bpy.data.objects.remove(o)
 
