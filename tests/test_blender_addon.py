@@ -116,6 +116,7 @@ def test_addon_in_blender(bpy_python, extension_zip, models, tmp_path):
     f = json.loads(facts_file.read_text())
     assert "crash" not in f, f["crash"]
     assert proc.returncode == 0, proc.stderr[-3000:]
+    print(f"core imported from {f['core_from']}")
     print(f"install {f['install_seconds']:.1f} s; fit in Blender {f['fit_seconds_in_blender']:.2f} s, "
           f"the same core fit in that process {f['fit_seconds_core_in_process']:.2f} s")
 

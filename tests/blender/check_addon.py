@@ -157,6 +157,7 @@ def main():
     facts["scene_settings"] = sorted(k for k in ("model_path", "alignment", "tau", "box", "max_level", "samples")
                                      if hasattr(s, k))
     import shapespace       # the core (the extension's wheel, or the interpreter's own)
+    facts["core_from"] = shapespace.__file__
     facts["panel_before"] = draw_panels()
 
     # ---- an imported scan, moved and rotated --------------------------------------
