@@ -18,10 +18,13 @@ Two samplers:
   vertices never truncated over the sampled range add three numbers to their
   coefficient's quadratic, vertices truncated for every sample are constant
   and skipped, and only the rest are evaluated sample by sample. The
-  nearest neighbours (and scan normals) of the moved vertices are recomputed
-  exactly (KD-tree) after every batch, and the coarsest levels are swept
-  three times with refreshed neighbours. Energies reported per level and at the
-  end are exact.
+  nearest neighbours (and scan normals) of the vertices that moved more than
+  ``refresh_mm`` since their last query are recomputed exactly (KD-tree)
+  after every batch, the coarsest levels are swept four times with
+  refreshed neighbours, and coefficients whose supports span thousands of
+  grid points are scored on a regular sub-grid of a few hundred of them
+  (every vertex still moves). Energies reported per level and at the end
+  are exact.
 * :func:`fit_local_reference` (straightforward): coefficients one at a time,
   every sampled value scored with exact KD-tree nearest neighbours of its
   support. Slow; kept as the reference the fast sampler must match.
@@ -49,18 +52,17 @@ def disjoint_batches(synthesis_csc: sp.csc_matrix, columns: np.ndarray) -> list:
     pattern.data[:] = 1.0
     overlap = (pattern.T @ pattern).tocsr()
     n = len(columns)
-    colour = np.full(n, -1, dtype=np.int64)
-    indptr, indices = overlap.indptr, overlap.indices
+    colour = [-1] * n
+    indptr, indices = overlap.indptr.tolist(), overlap.indices.tolist()
     for i in range(n):
-        nb = colour[indices[indptr[i]:indptr[i + 1]]]
-        used = np.unique(nb[nb >= 0])
-        c = 0
-        # smallest colour not used by a neighbour
-        if len(used):
-            gaps = np.flatnonzero(used != np.arange(len(used)))
-            c = int(gaps[0]) if len(gaps) else len(used)
-        colour[i] = c
-    return [columns[colour == c] for c in range(colour.max() + 1)]
+        used = 0                                   # bit c set: colour c taken by a neighbour
+        for j in indices[indptr[i]:indptr[i + 1]]:
+            cj = colour[j]
+            if cj >= 0:
+                used |= 1 << cj
+        colour[i] = (~used & (used + 1)).bit_length() - 1     # lowest free colour
+    colour = np.asarray(colour, dtype=np.int64)
+    return [columns[colour == c] for c in range(int(colour.max()) + 1)] if n else []
 
 
 def synthesis_csc(model) -> sp.csc_matrix:
@@ -112,6 +114,7 @@ class _State:
         self.w = np.ones(n) if weights is None else np.asarray(weights, float)
         self.offset = np.empty((n, 3))
         self.normal = np.empty((n, 3))
+        self.anchor = np.empty((n, 3))          # where each vertex was at its last refresh
         self.refresh(np.arange(n))
 
     def refresh(self, rows):
@@ -122,6 +125,7 @@ class _State:
         refresh finds them closer.
         """
         far = 2.0 * np.sqrt(self.tau2)
+        self.anchor[rows] = self.shape[rows]
         _, idx = self.target.nearest(self.shape[rows], bound=far)
         found = idx < len(self.target.points)
         hit = rows[found]
@@ -131,14 +135,32 @@ class _State:
         self.offset[miss] = (0.0, 0.0, far)
         self.normal[miss] = (0.0, 0.0, 1.0)
 
+    def refresh_moved(self, rows, min_move: float):
+        """Refresh the vertices among ``rows`` that moved more than ``min_move`` (mm) since their last refresh.
+
+        A vertex that moved by ``delta`` is at most ``delta`` from where its
+        neighbour was found; its offset to that scan point stays exact (the
+        local energy model measures to it), only a closer point may have
+        appeared. Refreshing after small moves buys little: fine levels move
+        vertices by hundredths of a millimetre.
+        """
+        if min_move <= 0:
+            self.refresh(rows)
+            return
+        d = self.shape[rows] - self.anchor[rows]
+        moved = rows[np.einsum("ij,ij->i", d, d) > min_move * min_move]
+        if len(moved):
+            self.refresh(moved)
+
     def exact_energy(self) -> float:
         return self.target.energy(self.shape, np.sqrt(self.tau2), self.w)
 
 
 # ------------------------------------------------------------ fast sampler
 def fit_local(model, target, tau: float = 10.0, box: float = 1.0, samples: int = 50,
-              max_level=None, weights=None, init=None, progress=None, sweeps: int = 3,
-              coarse_levels: int = 3, tangential: float = 1.0):
+              max_level=None, weights=None, init=None, progress=None, sweeps: int = 4,
+              coarse_levels: int = 3, tangential: float = 1.0, refresh_mm: float = 0.05,
+              support_points: int = 200):
     """Coarse-to-fine sampling of the wavelet model's parameters (fast sampler).
 
     Parameters
@@ -173,6 +195,19 @@ def fit_local(model, target, tau: float = 10.0, box: float = 1.0, samples: int =
         Weight of the tangential part of a move in the local energy model:
         1 = point-to-point to the current nearest neighbour (default; it also
         sees vertices sliding off the scan's border), 0 = point-to-plane.
+    refresh_mm : float
+        After a batch, nearest neighbours are recomputed only for vertices
+        that moved more than this (mm, model frame) since their last
+        refresh; 0 refreshes every moved vertex (slower, same result to
+        within the sampling).
+    support_points : int
+        Coarse coefficients are scored on a regular sub-grid of their
+        support (every 2nd or 4th grid point in both directions) with at
+        least this many points on average: the energy of a basis function
+        spanning thousands of grid points is estimated as well from a few
+        hundred, at a fraction of the cost. Every vertex still moves; all
+        are refreshed and scored from the first level whose supports are
+        small. 0 scores every point.
 
     Returns
     -------
@@ -195,10 +230,18 @@ def fit_local(model, target, tau: float = 10.0, box: float = 1.0, samples: int =
             for lv in range(top + 1)]
     total = sum(len(b) for _, b in plan)
     done = 0
+    fresh = np.ones(model.n_vertices, bool)        # vertices whose neighbours are up to date
     for lv, batches in plan:
         t0 = time.perf_counter()
+        active = _scored_vertices(model, csc, lv, support_points)
+        need = ~fresh if active is None else active & ~fresh
+        if need.any():
+            st.refresh(np.flatnonzero(need))
+            fresh |= need
+        if active is not None:
+            fresh &= active                        # the others move unscored: stale after this level
         for cols in batches:
-            _sample_batch(st, csc, cols, rot, std, box, samples)
+            _sample_batch(st, csc, cols, rot, std, box, samples, active, refresh_mm)
             info["batches"] += 1
             info["sampled_values"] += 3 * len(cols) * samples
             done += 1
@@ -211,17 +254,38 @@ def fit_local(model, target, tau: float = 10.0, box: float = 1.0, samples: int =
     return st.r.ravel().copy(), info
 
 
-def _sample_batch(st, csc, cols, rot, std, box, samples):
-    """Sample the three components of the coefficients ``cols`` (disjoint supports).
+def _scored_vertices(model, csc, level, support_points):
+    """Regular sub-grid (bool mask over the grid's vertices) on which level ``level`` is scored, or None for all.
 
-    Each support vertex's squared distance is a quadratic in the sampled
-    step ``delta``: ``q(delta) = e2 + 2 delta lin + delta^2 quad``. Where
-    ``q`` stays below tau^2 over the whole sampled range (most vertices; a
-    convex quadratic peaks at an end of the range) the truncation is inactive
-    and the vertex adds its three coefficients to the coefficient's own
-    quadratic; only the others are evaluated sample by sample.
+    The stride (1, 2, 4, ...) is the largest that keeps ``support_points``
+    grid points per coefficient support on average.
     """
-    rows, wts, owner, counts = _gather(csc, cols)
+    if not support_points:
+        return None
+    cache = model.__dict__.setdefault("_batch_cache", {})
+    key = ("scored", level, int(support_points))
+    if key not in cache:
+        cols = np.flatnonzero(model.levels_of_coef_ == level)
+        mean_support = float(np.mean(np.diff(csc.indptr)[cols])) if len(cols) else 0.0
+        stride = 1
+        while mean_support / (2 * stride) ** 2 >= support_points:
+            stride *= 2
+        mask = None
+        if stride > 1:
+            rows, cols_ = model.grid_shape
+            i, j = np.divmod(np.arange(rows * cols_), cols_)
+            mask = (i % stride == 0) & (j % stride == 0)
+        cache[key] = mask
+    return cache[key]
+
+
+def _sample_batch(st, csc, cols, rot, std, box, samples, active=None, refresh_mm=0.0):
+    all_rows, all_wts, all_owner, _ = _gather(csc, cols)
+    if active is not None:                       # score on the sub-grid, move every vertex
+        keep = active[all_rows]
+        rows, wts, owner = all_rows[keep], all_wts[keep], all_owner[keep]
+    else:
+        rows, wts, owner = all_rows, all_wts, all_owner
     nb = len(cols)
     ar = np.arange(nb)
     vw = st.w[rows]
@@ -259,11 +323,12 @@ def _sample_batch(st, csc, cols, rot, std, box, samples):
             q = e2[clipped, None] + dp * (2.0 * lin[clipped])[:, None] + dp * dp * quad[clipped, None]
             np.add.at(per_coef, o, np.minimum(q, st.tau2) * vw[clipped, None])
         choice = np.argmin(per_coef, axis=1)
-        move = a * delta[ar, choice][owner][:, None]
+        step = delta[ar, choice]
         st.r[cols, c] = cand[ar, choice]
-        offset += move
-        st.shape[rows] += move
-    st.refresh(np.unique(rows))
+        offset += a * step[owner][:, None]
+        st.shape[all_rows] += (all_wts * step[all_owner])[:, None] * rot[cols, :, c][all_owner]
+    st.offset[rows] = offset
+    st.refresh_moved(rows, refresh_mm)
 
 
 # ------------------------------------------------------- reference sampler
