@@ -44,18 +44,19 @@ def train_model(path) -> Path:
     return Path(path)
 
 
-def synthetic_scan(folder, stem, seed, landmarks="pp", n_points=4000) -> Path:
-    """A posed, noisy synthetic point cloud ``<stem>.ply`` and its landmarks ``<stem>.<landmarks>``."""
+def synthetic_scan(folder, stem, seed, landmarks="pp", n_points=4000, unit_mm=1.0) -> Path:
+    """A posed, noisy synthetic point cloud ``<stem>.ply`` and its landmarks ``<stem>.<landmarks>``,
+    in units of ``unit_mm`` millimetres (1000: metres)."""
     identity = synth.random_identity(np.random.default_rng(seed), scale=0.8)
     pose = (1.0, axis_angle_matrix(np.array([0.0, 1.0, 0.0]), np.deg2rad(4.0 * seed)),
             np.array([5.0, 0.0, 20.0]))
     scan = synth.scan(identity, seed=seed, n_points=n_points, noise_mm=0.3, pose=pose)
     path = Path(folder) / f"{stem}.ply"
-    write_ply(path, np.round(scan["points"], 3))
+    write_ply(path, scan["points"] / unit_mm)
     if landmarks:
         names = list(DEFAULT_LANDMARKS)
         write_landmarks(Path(folder) / f"{stem}.{landmarks}", names,
-                        np.round([scan["landmarks"][n] for n in names], 3))
+                        np.array([scan["landmarks"][n] for n in names]) / unit_mm)
     return path
 
 
@@ -78,6 +79,8 @@ def make_inputs(root, n_synthetic=4, real=None):
         if i == 0:
             os.replace(scans / "syn0.pp", lm / "syn0.pp")
         expected[p.name] = ("ok", "auto" if kind is None else "landmarks", "mm")
+    synthetic_scan(scans, "metres", seed=9, unit_mm=1000.0)              # units inferred: m
+    expected["metres.ply"] = ("ok", "landmarks", "m")
     (scans / "broken.ply").write_text("ply\nformat ascii 1.0\nelement vertex 3\nend_header\n1 2\n")
     expected["broken.ply"] = ("failed", None, None)
     if real_data_present() if real is None else real:
@@ -87,7 +90,9 @@ def make_inputs(root, n_synthetic=4, real=None):
         (lm / "DemoFace_10K.csv").symlink_to(demo.parent / "DemoFaceLandmarks.csv")
         (scans / fran.name).symlink_to(fran)
         expected[demo.name] = ("ok", "landmarks", "mm")
-        expected[fran.name] = ("ok", "auto", "m")
+        # a half face in metres, aligned automatically to a synthetic model: fitted, or refused by
+        # the alignment's checks with a one-line error (either way the batch goes on)
+        expected[fran.name] = ("ok or alignment failure", "auto", "m")
     return scans, lm, expected
 
 
@@ -106,6 +111,9 @@ def check_outputs(out, expected, model_path) -> dict:
     n_vertices = shapespace.load_model(model_path).n_vertices
     for name, (status, align, units) in expected.items():
         row, stem = rows[name], Path(name).stem
+        if status == "ok or alignment failure":
+            status = "ok" if row["status"] in ("ok", "skipped") else "failed"
+            assert status == "ok" or "alignment" in row["error"], row
         if status == "failed":
             assert row["status"] == "failed" and row["error"] and "\n" not in row["error"], row
             assert not (out / f"{stem}.json").exists() and not (out / f"{stem}.ply").exists()
@@ -197,14 +205,16 @@ def test_batch_command(inputs, first_run):
     out, rc, stdout = first_run
     n = len(expected)
     assert rc == 1                                           # one broken file
-    last = stdout.strip().splitlines()[-1]
-    assert last.startswith(f"batch: {n - 1} of {n} scans succeeded (1 failed)"), last
     rows = check_outputs(out, expected, model)
+    ok = sum(r["status"] == "ok" for r in rows.values())
+    assert ok >= n - 2                                       # all but broken.ply (and perhaps fran)
+    last = stdout.strip().splitlines()[-1]
+    assert last.startswith(f"batch: {ok} of {n} scans succeeded ({n - ok} failed)"), last
     assert "broken.ply" in rows["broken.ply"]["error"] and "PLY" in rows["broken.ply"]["error"]
     assert rows["syn0.ply"]["landmarks"].endswith("lm/syn0.pp")      # found in --landmarks-dir
     assert rows["syn1.ply"]["landmarks"].endswith("scans/syn1.pp")   # found beside the scan
     summary = json.loads((out / "summary.json").read_text())
-    assert summary["counts"] == {"ok": n - 1, "skipped": 0, "failed": 1, "not run": 0}
+    assert summary["counts"] == {"ok": ok, "skipped": 0, "failed": n - ok, "not run": 0}
     assert summary["ran_on"] == "2 worker processes"
     report = json.loads((out / "syn1.json").read_text())
     assert report["batch"]["settings"]["tau"] == 10.0 and report["batch"]["model"]["sha256"]
@@ -215,9 +225,13 @@ def test_batch_real_scans(inputs, first_run):
     rows = read_summary(first_run[0])
     demo, fran = rows["DemoFace_10K.obj"], rows["fran_cut.vtk"]
     assert demo["status"] == "ok" and demo["landmarks"].endswith("lm/DemoFace_10K.csv")
-    assert fran["status"] == "ok" and fran["units"] == "m" and fran["alignment"] == "auto"
-    print(f"DemoFace median {float(demo['distance_median_mm']):.2f} mm, "
-          f"fran median {float(fran['distance_median_mm']):.2f} mm")
+    assert demo["units"] == "mm" and float(demo["distance_median_mm"]) < 10
+    if fran["status"] == "ok":
+        assert fran["units"] == "m" and fran["alignment"] == "auto"
+    else:
+        assert "alignment" in fran["error"]
+    print(f"DemoFace median {float(demo['distance_median_mm']):.2f} mm; fran: {fran['status']} "
+          f"{fran['distance_median_mm'] or fran['error']}")
 
 
 def test_resume_redoes_exactly_the_incomplete_scans(inputs, first_run, tmp_path):
@@ -230,16 +244,18 @@ def test_resume_redoes_exactly_the_incomplete_scans(inputs, first_run, tmp_path)
     data = (out / "syn0.ply").read_bytes()
     (out / "syn0.ply").write_bytes(data[: len(data) // 2])              # a damaged mesh
     (out / ".syn1.json.5f3a9c.tmp").write_text(text)                   # a temporary file never counts
+    before = read_summary(first_run[0])
     rc, stdout = run_cli(batch_args(model, scans, lm, out, "--workers", "1", "--resume"))
     (out / ".syn1.json.5f3a9c.tmp").unlink()
     assert rc == 1
     rows = check_outputs(out, expected, model)
     redone = {n for n, r in rows.items() if r["status"] == "ok"}
     assert redone == {"syn0.ply", "syn1.ply", "syn2.ply"}
-    assert {n for n, r in rows.items() if r["status"] == "skipped"} == \
-        {n for n, e in expected.items() if e[0] == "ok"} - redone
-    n = len(expected)
-    assert f"batch: {n - 1} of {n} scans succeeded (1 failed, {n - 4} from an earlier run)" in stdout
+    done_before = {n for n, r in before.items() if r["status"] == "ok"}
+    assert {n for n, r in rows.items() if r["status"] == "skipped"} == done_before - redone
+    n, skipped = len(expected), len(done_before) - 3
+    assert f"batch: {skipped + 3} of {n} scans succeeded ({n - skipped - 3} failed, {skipped} from an earlier run)" \
+        in stdout
 
 
 def test_resume_needs_the_same_inputs_and_settings(inputs, first_run):

@@ -1,7 +1,7 @@
 """Batch fitting on a Dask distributed cluster (``pip install "shapespace[dask]"``).
 
 The model file's bytes travel once per worker, in a worker plugin
-(:class:`ModelPlugin`): the scheduler keeps it and sets it up on every
+(:class:`~shapespace.batch._dask_plugin.ModelPlugin`): the scheduler keeps it and sets it up on every
 worker, including workers that join or are restarted by their nanny after
 a crash, and each worker loads the model once. A task fits one scan, which
 the worker reads from its path (a path all workers share), and returns the
@@ -14,17 +14,10 @@ from __future__ import annotations
 
 import os
 import secrets
-import tempfile
-from pathlib import Path
 
 from ..errors import ShapespaceError, one_line
 from .plan import sha256_bytes
-from .run import BatchItem, Job, cap_process_threads, fit_job
-
-try:
-    from distributed import WorkerPlugin
-except ImportError:                       # pragma: no cover - checked by import_distributed
-    WorkerPlugin = object
+from .run import BatchItem, Job, fit_job
 
 
 def import_distributed():
@@ -34,37 +27,6 @@ def import_distributed():
     except ImportError:
         raise ShapespaceError('--scheduler needs dask.distributed: pip install "shapespace[dask]"') from None
     return distributed
-
-
-class ModelPlugin(WorkerPlugin):
-    """Carries a model file's bytes to each worker and loads the model there once."""
-
-    def __init__(self, data: bytes, threads: int = 1):
-        self.data = data
-        self.threads = threads
-        self.model = None
-        self.error = None
-
-    def setup(self, worker=None):
-        from ..io.modelfile import load_model
-        cap_process_threads(self.threads)
-        folder = getattr(worker, "local_directory", None) or tempfile.gettempdir()
-        path = Path(folder) / f"shapespace-model-{secrets.token_hex(6)}.npz"
-        try:
-            path.write_bytes(self.data)
-            self.model = load_model(path)
-        except Exception as exc:
-            self.error = f"worker could not load the model: {one_line(exc)}"
-        finally:
-            try:
-                path.unlink()
-            except OSError:
-                pass
-        self.data = None             # the scheduler keeps its own copy for new workers
-
-    def teardown(self, worker=None):
-        cap_process_threads(None)
-        self.model = None
 
 
 def _dask_fit(plugin_name: str, job, options: dict) -> BatchItem:
@@ -84,6 +46,7 @@ def run_dask(client, model_bytes: bytes, jobs: list, options: dict, threads: int
     token = secrets.token_hex(4)
     # one plugin per batch: two batches on one cluster never remove each other's model
     name = f"shapespace-model-{sha256_bytes(model_bytes)[:12]}-{token}"
+    from ._dask_plugin import ModelPlugin
     client.register_plugin(ModelPlugin(model_bytes, threads), name=name)
     futures = {}
     try:
