@@ -1073,3 +1073,112 @@ def render_png(vertices, faces, path, views=("front", "three_quarter"), values=N
     with atomic_file(path) as fh:
         fig.savefig(fh, format="png", facecolor="white")
     return path
+
+
+def render_grid_png(panels, path, ncols=None, value_range=(0.0, 5.0), value_label="error (mm)",
+                    title=None, view="front", panel_size=2.6, colorbar=True):
+    """Several meshes (or point clouds) colour-coded by per-vertex values, one shared colour bar.
+
+    Parameters
+    ----------
+    panels : sequence of dict
+        Each with ``vertices`` (n, 3) mm, ``faces`` (F, 3) or None (then the
+        vertices are drawn as dots, e.g. a scan), optional ``values`` (n,)
+        (None: skin colour for meshes, depth-shaded grey for points) and
+        ``title``.
+    path : output PNG, written atomically.
+    ncols : int, optional
+        Panels per row (default: all in one row, at most 6).
+    value_range : (float, float)
+        Values mapped to the ends of the colour map (clipped beyond).
+    value_label : str
+        Label of the colour bar.
+    view : {'front', 'three_quarter', 'profile'}
+    panel_size : float
+        Inches per panel.
+    colorbar : bool
+        Draw the colour bar of ``value_range``.
+
+    Returns
+    -------
+    str
+        The path written.
+    """
+    try:
+        from matplotlib.backends.backend_agg import FigureCanvasAgg
+        from matplotlib.collections import PolyCollection
+        from matplotlib.figure import Figure
+        import matplotlib.colors as mcolors
+        import matplotlib as mpl
+    except ImportError:
+        raise ShapespaceError(
+            "render_grid_png needs matplotlib: pip install 'shapespace[figures]'") from None
+    panels = list(panels)
+    if not panels:
+        raise ShapespaceError("render_grid_png: no panels")
+    if view not in _VIEWS:
+        raise ShapespaceError(f"render_grid_png: unknown view {view!r} (known: {', '.join(_VIEWS)})")
+    ncols = int(ncols or min(len(panels), 6))
+    nrows = (len(panels) + ncols - 1) // ncols
+    cmap = mpl.colormaps["viridis"]
+    norm = mcolors.Normalize(float(value_range[0]), float(value_range[1]), clip=True)
+    rot = _view_rotation(_VIEWS[view])
+    fig = Figure(figsize=(panel_size * ncols, panel_size * nrows + 0.7), dpi=110)
+    FigureCanvasAgg(fig)
+    fig.subplots_adjust(left=0.01, right=0.99, bottom=0.6 / (panel_size * nrows + 0.7) + 0.02,
+                        top=1.0 - (0.55 if title else 0.25) / (panel_size * nrows + 0.7),
+                        wspace=0.02, hspace=0.12)
+    for k, panel in enumerate(panels):
+        verts = np.asarray(panel["vertices"], dtype=np.float64)
+        faces = panel.get("faces")
+        values = panel.get("values")
+        ax = fig.add_subplot(nrows, ncols, k + 1)
+        ax.set_axis_off()
+        ax.set_title(str(panel.get("title", "")), fontsize=7)
+        if len(verts) == 0:
+            continue
+        if faces is not None:
+            faces = np.asarray(faces, dtype=np.int64)
+            used = verts[np.unique(faces)]
+        else:
+            used = verts
+        centre = 0.5 * (used.min(0) + used.max(0))
+        v = (verts - centre) @ rot.T
+        u = (used - centre) @ rot.T
+        half = 0.52 * np.ptp(u[:, :2], axis=0).max()
+        if faces is not None:
+            vals = None if values is None else np.asarray(values, dtype=np.float64).ravel()
+            rgb, depth, visible = _shade(v, faces, vals, cmap if vals is not None else None, norm)
+            order = np.argsort(depth, kind="stable")
+            order = order[visible[order]]
+            ax.add_collection(PolyCollection(v[faces[order]][:, :, :2], facecolors=rgb[order],
+                                             edgecolors=rgb[order], linewidths=0.3))
+        else:
+            order = np.argsort(v[:, 2], kind="stable")
+            if panel.get("colors") is not None:
+                colours = np.asarray(panel["colors"], dtype=np.float64)[order]
+            elif values is None:
+                z = v[order, 2]
+                g = 0.65 - 0.5 * (z - z.min()) / max(float(np.ptp(z)), 1e-9)   # nearer: darker
+                colours = np.column_stack([g, g, g])
+            else:
+                colours = cmap(norm(np.asarray(values, dtype=np.float64).ravel()[order]))
+            ax.scatter(v[order, 0], v[order, 1], s=0.5, c=colours, linewidths=0)
+        ax.set_xlim(-half, half)
+        ax.set_ylim(-half, half)
+        ax.set_aspect("equal")
+    if colorbar:
+        cax = fig.add_axes([0.3, 0.25 / (panel_size * nrows + 0.7), 0.4, 0.18 / (panel_size * nrows + 0.7)])
+        bar = fig.colorbar(mpl.cm.ScalarMappable(norm=norm, cmap=cmap), cax=cax, orientation="horizontal",
+                           extend="max")
+        bar.set_label(value_label, fontsize=8)
+        bar.ax.tick_params(labelsize=7)
+    if title:
+        fig.suptitle(title, fontsize=9)
+    path = os.fspath(path)
+    with atomic_file(path) as fh:
+        fig.savefig(fh, format="png", facecolor="white")
+    return path
+
+
+__all__.append("render_grid_png")

@@ -185,3 +185,5 @@ def add_commands(sub) -> None:
     bo.add_argument("--figure", help="PNG of cumulative error curves")
     bo.add_argument("--json", help="write the rows as JSON")
     bo.set_defaults(func=cmd_bench_occlusion)
+    from ..evaluate.report import add_report_command
+    add_report_command(bsub)
