@@ -292,7 +292,10 @@ def test_resume_after_a_killed_batch(inputs, tmp_path):
         time.sleep(0.02)
     killed = proc.poll() is None
     if killed:
-        os.killpg(proc.pid, signal.SIGKILL)                  # the batch and its worker process
+        workers = _children(proc.pid)
+        os.kill(proc.pid, signal.SIGKILL)                    # the batch process only
+        proc.wait(30)
+        _assert_gone(workers)                                # its worker exits instead of fitting on
     proc.wait(30)
     done_before = {p.stem for p in out.glob("k*.json")}
     assert done_before, proc.stderr.read().decode()
@@ -302,6 +305,52 @@ def test_resume_after_a_killed_batch(inputs, tmp_path):
     assert {Path(n).stem for n, r in rows.items() if r["status"] == "skipped"} == done_before
     print(f"killed: {killed}, {len(done_before)} of 4 done before the kill")
     assert stdout.strip().splitlines()[-1].startswith("batch: 4 of 4 scans succeeded (0 failed")
+
+
+def _children(pid):
+    """The process's descendants (empty without psutil, which comes with dask.distributed)."""
+    try:
+        import psutil
+    except ImportError:
+        return []
+    return psutil.Process(pid).children(recursive=True)
+
+
+def _assert_gone(processes, timeout=10.0):
+    if not processes:
+        return
+    import psutil
+    gone, alive = psutil.wait_procs(processes, timeout=timeout)
+    for p in alive:
+        p.kill()
+    assert not alive, f"{len(alive)} worker processes outlived the batch"
+
+
+def test_sigterm_stops_the_batch_cleanly(inputs, tmp_path):
+    root, model, _, _, _ = inputs
+    scans = tmp_path / "scans"
+    scans.mkdir()
+    for i in range(3):
+        synthetic_scan(scans, f"t{i}", seed=30 + i)
+    out = tmp_path / "out"
+    env = dict(os.environ, PYTHONPATH=str(ROOT / "core"))
+    proc = subprocess.Popen([sys.executable, "-m", "shapespace", "batch", str(model), str(scans), "--out",
+                             str(out), "--workers", "1"], stdout=subprocess.DEVNULL, stderr=subprocess.PIPE,
+                            env=env)
+    deadline = time.monotonic() + 120
+    while time.monotonic() < deadline and proc.poll() is None and not list(out.glob("t*.json")):
+        time.sleep(0.02)
+    if proc.poll() is not None:
+        pytest.skip("the batch ended before it could be stopped")
+    workers = _children(proc.pid)
+    proc.terminate()                                         # what a job scheduler sends
+    assert proc.wait(60) == 130
+    assert proc.stderr.read().decode().strip().endswith("shapespace: interrupted")
+    _assert_gone(workers)
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["interrupted"] and summary["counts"]["ok"] >= 1
+    assert summary["counts"]["ok"] + summary["counts"]["not run"] == 3
+    assert not [p.name for p in out.iterdir() if p.name.startswith(".")]
 
 
 def test_fit_many_in_this_process(inputs, first_run):

@@ -1,8 +1,10 @@
 """``shapespace batch``: fit a model to many scans (a thin layer over :func:`shapespace.batch.fit_many`)."""
 from __future__ import annotations
 
+import signal
 import sys
 import tempfile
+import threading
 import time
 from pathlib import Path
 
@@ -139,6 +141,21 @@ class _Progress:
             self.bar.close()
 
 
+def _term_as_interrupt():
+    """SIGTERM (a job scheduler's stop) ends the batch as Ctrl-C does: workers stopped, summary written.
+
+    Returns the previous handler, or None when not in the main thread (where
+    signal handlers cannot be set).
+    """
+    if threading.current_thread() is not threading.main_thread():
+        return None
+
+    def handler(signum, frame):
+        raise KeyboardInterrupt
+
+    return signal.signal(signal.SIGTERM, handler)
+
+
 # ------------------------------------------------------------------ command
 def cmd_batch(args) -> int:
     from ..io.modelfile import load_model
@@ -184,6 +201,7 @@ def cmd_batch(args) -> int:
                                                                          for i in todo},
                      workers=workers, client=client, threads=args.threads_per_worker, **options)
     interrupted = False
+    old_term = _term_as_interrupt()
     try:
         for item in items:
             i = todo[item.index]
@@ -206,6 +224,8 @@ def cmd_batch(args) -> int:
         interrupted = True
         raise
     finally:
+        if old_term is not None:
+            signal.signal(signal.SIGTERM, old_term)
         items.close()
         progress.close()
         if client is not None:

@@ -167,8 +167,21 @@ def cap_process_threads(threads: int | None) -> None:
 _WORKER = {}
 
 
-def _pool_init(model_path: str, threads: int, started) -> None:
+def _exit_with_parent(parent: int) -> None:
+    """A worker whose batch process is gone (killed) exits instead of fitting on as an orphan."""
+    import threading
+
+    def watch():
+        while os.getppid() == parent:
+            time.sleep(1.0)
+        os._exit(1)
+
+    threading.Thread(target=watch, name="shapespace-parent-watch", daemon=True).start()
+
+
+def _pool_init(model_path: str, threads: int, started, parent: int) -> None:
     signal.signal(signal.SIGINT, signal.SIG_IGN)     # the main process handles Ctrl-C
+    _exit_with_parent(parent)
     cap_process_threads(threads)
     _WORKER["started"] = started
     try:
@@ -210,7 +223,7 @@ def _run_pool(model_path: str, jobs: list, options: dict, workers: int, threads:
             # the spawned processes inherit the capped thread variables before they import numpy
             executor = ProcessPoolExecutor(max_workers=min(workers, len(pending)), mp_context=ctx,
                                            initializer=_pool_init,
-                                           initargs=(str(model_path), threads, started_q))
+                                           initargs=(str(model_path), threads, started_q, os.getpid()))
             futures = {executor.submit(_pool_fit, job, options): job for job in pending.values()}
         broken, clean = False, False
         try:
