@@ -74,9 +74,8 @@ def load_model(path: str):
 
 
 def model_info(path: str) -> dict:
-    """What the panel shows about a model: ``shapespace.cli.model_summary`` of it."""
-    from shapespace.cli import model_summary
-    return model_summary(load_model(path))
+    """What the panel shows about a model: its :meth:`~shapespace.models.base.ShapeModel.summary`."""
+    return load_model(path).summary()
 
 
 def model_info_line(info: dict) -> str:

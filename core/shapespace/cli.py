@@ -62,20 +62,8 @@ def cmd_train(args) -> int:
 
 
 def model_summary(model) -> dict:
-    """Facts shown by ``shapespace info`` (JSON-serialisable)."""
-    from .models.base import landmark_sort_key
-    info = {
-        "kind": model.kind, "vertices": model.n_vertices, "triangles": int(model.faces_.shape[0]),
-        "parameters": model.n_params, "units": model.units_,
-        "landmarks": sorted(model.landmarks_, key=landmark_sort_key),
-        "training": model.training_,
-    }
-    if model.kind == "pca":
-        info["components"] = model.n_params
-        info["compactness"] = float(model.compactness()[model.n_params - 1])
-    else:
-        info.update(model.describe())
-    return info
+    """Facts shown by ``shapespace info`` (JSON-serialisable): :meth:`ShapeModel.summary`."""
+    return model.summary()
 
 
 def cmd_info(args) -> int:

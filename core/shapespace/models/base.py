@@ -92,6 +92,22 @@ class ShapeModel:
             raise ShapespaceError(unknown_landmark_message(missing[0], self.landmarks_))
         return np.array([self.landmarks_[n] for n in names], dtype=np.int64)
 
+    def summary(self) -> dict:
+        """Facts about the model (JSON-serialisable): kind, vertices, triangles, parameters, units,
+        landmarks (named first), training provenance, and compactness (PCA) or grid (wavelet)."""
+        self._check_fitted()
+        info = {
+            "kind": self.kind, "vertices": self.n_vertices, "triangles": int(self.faces_.shape[0]),
+            "parameters": self.n_params, "units": self.units_,
+            "landmarks": sorted(self.landmarks_, key=landmark_sort_key),
+            "training": self.training_,
+        }
+        info.update(self._summary_extra())
+        return info
+
+    def _summary_extra(self) -> dict:
+        return {}
+
     def __repr__(self) -> str:
         if not hasattr(self, "mean_"):
             return f"{type(self).__name__}() (not fitted)"

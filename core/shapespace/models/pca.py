@@ -91,6 +91,9 @@ class PCAModel(ShapeModel):
     def variance_(self) -> np.ndarray:
         return self.std_ ** 2
 
+    def _summary_extra(self) -> dict:
+        return {"components": self.n_params, "compactness": float(self.compactness()[self.n_params - 1])}
+
     def compactness(self) -> np.ndarray:
         """Compactness C(d) for d = 1..T-1 (paper Eq. 5); shape (T-1,)."""
         return np.cumsum(self.all_variance_) / self.all_variance_.sum()

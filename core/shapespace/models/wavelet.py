@@ -337,6 +337,9 @@ class WaveletModel(ShapeModel):
         self._check_fitted()
         return self.geometry_image_.to_template(grid_shape)
 
+    def _summary_extra(self) -> dict:
+        return self.describe()
+
     def describe(self) -> dict:
         """Facts for ``shapespace info`` (JSON-serialisable)."""
         self._check_fitted()
