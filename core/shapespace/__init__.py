@@ -11,8 +11,8 @@ from .models.pca import PCAModel
 
 __version__ = "0.1.0"
 
-__all__ = ["PCAModel", "WaveletModel", "TrainingSet", "ShapespaceError", "fit",
-           "load_model", "save_model", "load_training_set", "read_scan", "__version__"]
+__all__ = ["PCAModel", "WaveletModel", "TrainingSet", "ShapespaceError", "fit", "fit_many",
+           "FitResult", "load_model", "save_model", "load_training_set", "read_scan", "__version__"]
 
 
 def __getattr__(name):
@@ -23,6 +23,12 @@ def __getattr__(name):
     if name == "fit":
         from .fitting import fit
         return fit
+    if name == "fit_many":
+        from .batch import fit_many
+        return fit_many
+    if name == "FitResult":
+        from .fitting.result import FitResult
+        return FitResult
     if name == "read_scan":
         from .io.scans import read_scan
         return read_scan
