@@ -294,3 +294,17 @@ def test_model_repr():
     model = shapespace.PCAModel(5).fit(load_training_set("synthetic:10"))
     text = repr(model)
     assert "pca" in text and f"{model.n_vertices} vertices" in text and "5 parameters" in text
+
+
+def test_kdtree_workers_setting(monkeypatch):
+    from shapespace.threads import kdtree_workers, set_kdtree_workers
+    monkeypatch.setenv("SHAPESPACE_KDTREE_WORKERS", "1")
+    assert kdtree_workers() == 1
+    set_kdtree_workers(2)
+    try:
+        assert kdtree_workers() == 2
+    finally:
+        set_kdtree_workers(None)
+    monkeypatch.setenv("SHAPESPACE_KDTREE_WORKERS", "many")
+    with pytest.raises(ShapespaceError, match="SHAPESPACE_KDTREE_WORKERS"):
+        kdtree_workers()

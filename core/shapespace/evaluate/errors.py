@@ -27,6 +27,7 @@ import numpy as np
 from scipy.spatial import cKDTree
 
 from ..errors import ShapespaceError
+from ..threads import kdtree_workers
 
 __all__ = [
     "ErrorStats", "error_stats", "surface_distance", "TriangleDistance",
@@ -455,7 +456,7 @@ class TriangleDistance:
     def _second_round(self, p: np.ndarray, best: np.ndarray) -> np.ndarray:
         """Check every triangle with a sample within ``best + cover``."""
         r = best + self.cover + self._slack
-        counts = self.tree.query_ball_point(p, r, return_length=True, workers=-1)
+        counts = self.tree.query_ball_point(p, r, return_length=True, workers=kdtree_workers())
         ends = np.cumsum(counts)
         out = best.copy()
         s = 0
@@ -463,7 +464,7 @@ class TriangleDistance:
             # a run of points whose balls together hold about one pair block
             base = ends[s - 1] if s else 0
             e = max(s + 1, int(np.searchsorted(ends, base + _PAIR_BLOCK, side="right")))
-            lists = self.tree.query_ball_point(p[s:e], r[s:e], workers=-1)
+            lists = self.tree.query_ball_point(p[s:e], r[s:e], workers=kdtree_workers())
             n = counts[s:e]
             samp = np.fromiter(itertools.chain.from_iterable(lists), np.int64, int(n.sum()))
             rows = np.repeat(np.arange(s, e), n)
@@ -498,7 +499,7 @@ class TriangleDistance:
         block = max(1, _PAIR_BLOCK // k)
         for s in range(0, len(p), block):
             q = p[s:s + block]
-            dk, ik = self.tree.query(q, k=k, workers=-1)
+            dk, ik = self.tree.query(q, k=k, workers=kdtree_workers())
             dk, ik = dk.reshape(len(q), k), ik.reshape(len(q), k)
             known = None if best is None else best[s:s + block]
             out[s:s + block] = self._candidates(q, dk, ik, known)
@@ -565,7 +566,7 @@ def surface_distance(points, scan_points, scan_faces=None) -> np.ndarray:
     out = np.full(len(p), np.nan)
     ok = np.isfinite(p).all(axis=1)
     if ok.any():
-        out[ok] = cKDTree(scan).query(p[ok], workers=-1)[0]
+        out[ok] = cKDTree(scan).query(p[ok], workers=kdtree_workers())[0]
     return out
 
 

@@ -11,6 +11,7 @@ from scipy.spatial import cKDTree
 
 from ..align.spin import unoriented_normals
 from ..errors import ShapespaceError
+from ..threads import kdtree_workers
 from ..surface import face_cross, sample_triangles
 
 
@@ -71,7 +72,7 @@ class ScanTarget:
         index : ndarray (n,)
             Index of the nearest scan point.
         """
-        d, i = self.tree.query(x, k=1, workers=-1, distance_upper_bound=bound)
+        d, i = self.tree.query(x, k=1, workers=kdtree_workers(), distance_upper_bound=bound)
         self.n_queries += len(x)
         return d * d, i
 
