@@ -67,12 +67,15 @@ add_library(filter_shapespace MODULE
   src/filter_shapespace.cpp src/filter_shapespace.h
   src/ply_io.cpp src/ply_io.h)
 shapespace_meshlab_target(filter_shapespace)
+# DT_NEEDED on libmeshlab-common.so and Qt by soname: the host (pymeshlab or
+# the GUI) has them loaded already, so no RPATH. The float variant's MeshLab
+# symbols are the single-precision GUI's, not in MESHLAB_LIB_DIR: no --no-undefined.
+target_link_libraries(filter_shapespace PRIVATE ${HOST_LIBS})
 if(SHAPESPACE_NO_UNDEFINED)
-  target_link_libraries(filter_shapespace PRIVATE ${HOST_LIBS})
   target_link_options(filter_shapespace PRIVATE "-Wl,--no-undefined")
 endif()
 # MeshLab's loader looks for lib<name>.so
-set_target_properties(filter_shapespace PROPERTIES PREFIX "lib" SUFFIX ".so")
+set_target_properties(filter_shapespace PROPERTIES PREFIX "lib" SUFFIX ".so" SKIP_BUILD_RPATH ON)
 
 if(SHAPESPACE_BUILD_LOADER_TEST)
   # Loads a plugin folder with MeshLab's PluginManager, as the GUI does, and
