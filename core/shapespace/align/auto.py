@@ -7,6 +7,7 @@ coordinates onto scan coordinates.
 """
 from __future__ import annotations
 
+import hashlib
 import time
 
 import numpy as np
@@ -68,31 +69,69 @@ def _prepare(points, normals, spacing_mm, name, k_normals):
 
 def auto_align(model_points, scan_points, model_normals=None, scan_normals=None, rng=None, *,
                spacing_mm: float = 4.0, support_mm: float = 40.0, bin_mm: float = 5.0,
-               n_model_basis: int = 300, scan_basis_mm: float = 6.0, max_scan_basis: int = 4000,
-               matches_per_point: int = 3, scale_range=(0.7, 1.4), n_trials: int = 20000,
-               n_candidates: int = 4, icp_tau_mm: float = 10.0, icp_trim: float = 0.9,
+               n_model_basis: int = 200, scan_basis_mm: float = 8.0, max_scan_basis: int = 2000,
+               matches_per_point: int = 3, scale_range=(0.7, 1.4), n_trials: int = 10000,
+               n_candidates: int = 6, icp_tau_mm: float = 10.0, icp_trim: float = 0.9,
                icp_points: int = 1500, icp_iter: int = 40, final_mm: float = 3.0,
-               min_inlier_fraction: float = 0.3, max_offset: float = 0.2):
+               min_inlier_fraction: float = 0.3, max_offset: float = 0.2,
+               tau_mm: float = 10.0, min_overlap: float = 0.1, min_relative_inliers: float = 0.5,
+               scale_bands=(1.0, 2.0, 0.5), candidate_points: int = 300, candidate_iter: int = 10,
+               guided: float = 0.75, confident_relative: float = 0.65):
     """Automatic similarity alignment of a model onto a scan.
 
     Pipeline: both clouds are voxel-downsampled to ``spacing_mm`` (uniform
     density for comparable spin images) and given normals (PCA, consistently
-    oriented, unless given); spin images at ``n_model_basis`` farthest-point
-    model samples are matched to spin images at scan points about
-    ``scan_basis_mm`` apart; RANSAC over 3-point samples gives a few distinct
-    pose hypotheses; each is refined by trimmed ICP (point-to-plane) on a
-    model subsample; the refined pose bringing most model points within
-    ``final_mm`` of the scan (with agreeing normals) wins.
+    oriented along the surface, unless given). Spin images at
+    ``n_model_basis`` farthest-point model samples, and their mirror images
+    (the same points with reversed normals: whether a scan's normals point
+    out of the face or into it is a guess, and a wrong guess mirrors every
+    spin image), are matched to spin images at scan points about
+    ``scan_basis_mm`` apart. RANSAC over 3-point samples of one orientation
+    gives ``n_candidates`` distinct pose hypotheses; each is refined by a
+    short trimmed point-to-plane ICP on ``candidate_points`` model points and
+    scored by the truncated energy of the paper's Eq. 12, the mean over the
+    model points of ``min(d, tau)^2`` (``d``: distance to the scan, ``tau``
+    where the normals disagree). The candidate of least energy among those
+    that pass the acceptance test is refined by ICP on all working model
+    points.
+
+    Acceptance is relative to what the scan covers, so that a half face or a
+    cropped scan can pass: a candidate passes when at least
+    ``min_inlier_fraction`` of the model points lie within ``final_mm`` of
+    the scan (with agreeing normals), or when at least ``min_overlap`` do
+    and they are at least ``min_relative_inliers`` of the model points
+    within ``tau_mm`` of the scan (the part of the model the scan covers).
+
+    Distances of the energy and the tests are in model units (divided by
+    the candidate's scale), so candidates at different scales compare fairly.
+
+    RANSAC samples are mostly guided (``guided``): a first correspondence,
+    then two that agree with it and with each other in their point pair
+    features (:func:`~shapespace.align.ransac.pair_consistency`), which
+    makes all-correct triples common even when 2 % of the matches are right
+    (a half face).
+
+    The scale search: spin images are not scale invariant, so the scan is
+    tried at the scale factors ``scale_bands`` in turn (the scan divided by
+    the factor, each factor covering ``scale_range`` around it), stopping
+    at the first factor whose best accepted candidate is confident (at
+    least ``confident_relative`` of the covered model points are inliers and
+    its scale is not within 8 % of the ends of ``scale_range``); otherwise
+    the accepted candidate of least energy over all factors wins. The
+    default (1, 2, 0.5) finds faces 0.35 to 2.8 times the model's size; the
+    usual case costs one factor.
 
     Parameters
     ----------
     model_points : array_like, shape (n, 3)
         Model surface points (e.g. mean-face vertices), mm.
     scan_points : array_like, shape (m, 3)
-        Scan points, mm; may contain hair, neck, shoulders, holes, noise.
+        Scan points, mm; may contain hair, neck, shoulders, holes, noise,
+        or only part of the face.
         Should be at least as dense as ``spacing_mm`` (sample a coarse mesh).
     model_normals, scan_normals : array_like, shape (n, 3) and (m, 3), optional
-        Outward unit normals; estimated from the points when None.
+        Unit normals (model: outward); estimated from the points when None.
+        The scan's may point either way (both are tried).
     rng : numpy.random.Generator or int, optional
         Randomness for RANSAC (seed for reproducibility).
     spacing_mm : float
@@ -106,27 +145,41 @@ def auto_align(model_points, scan_points, model_normals=None, scan_normals=None,
     max_scan_basis : int
         Cap on the number of scan spin images (random subset beyond).
     matches_per_point : int
-        Scan matches per model spin image.
+        Scan matches per model spin image (and per mirrored one).
     scale_range : (float, float)
-        Admissible scale of the model onto the scan.
+        Admissible scale of the model onto the scan (per scale factor).
     n_trials : int
         RANSAC samples.
     n_candidates : int
-        Distinct RANSAC hypotheses refined by ICP.
+        Distinct RANSAC hypotheses refined by ICP and scored.
     icp_tau_mm, icp_trim, icp_iter : float, float, int
         ICP truncation distance, trimmed fraction and iteration cap.
     icp_points : int
-        Model points used by ICP (random subset of the downsampled model).
+        Model points used by the final ICP (random subset of the downsampled model).
     final_mm : float
-        Inlier distance for choosing among the refined candidates, mm.
+        Inlier distance of the acceptance test, mm.
     min_inlier_fraction : float
-        Raise if the best candidate brings fewer model points than this
-        fraction within ``final_mm`` of the scan.
-
+        Accept a candidate bringing at least this fraction of the model
+        points within ``final_mm`` of the scan.
     max_offset : float
         Model spin-image basis points are drawn from where
         :func:`~shapespace.align.spin.support_offset` is below this (away
         from the model's border, where the support would be truncated).
+    tau_mm : float
+        Truncation distance of the candidates' energy and the coverage
+        radius, mm (the fit's tau).
+    min_overlap, min_relative_inliers : float
+        Or accept a candidate with at least ``min_overlap`` of the model
+        points as inliers that are at least ``min_relative_inliers`` of the
+        covered ones.
+    scale_bands : sequence of float
+        Scale factors tried in turn (see above); ``(1.0,)`` disables the search.
+    candidate_points, candidate_iter : int
+        Model points and iterations of each candidate's short ICP.
+    guided : float in [0, 1]
+        Share of the RANSAC samples drawn by guided sampling.
+    confident_relative : float
+        Relative inlier fraction that ends the scale search early.
 
     Returns
     -------
@@ -134,59 +187,95 @@ def auto_align(model_points, scan_points, model_normals=None, scan_normals=None,
         Transform model -> scan.
     dict
         ``time_s``, ``timings_s`` (per stage), ``n_model``/``n_scan``
-        (working points), ``n_scan_basis``,
-        ``n_correspondences``, ``ransac`` counts, ``candidates`` (per
-        candidate: ransac inliers, surface score, ICP info, final
-        inlier fraction), ``chosen``, ``inlier_fraction``, ``icp``.
+        (working points), ``n_scan_basis``, ``n_correspondences``,
+        ``ransac`` counts, ``candidates`` (per candidate: scale factor,
+        normal sign, ransac inliers, surface score, ICP info, energy,
+        inlier fraction, coverage, relative inliers, accepted), ``chosen``,
+        ``scale_band``, ``inlier_fraction``, ``coverage``,
+        ``relative_inlier_fraction``, ``energy``, ``icp``.
 
     Raises
     ------
     ShapespaceError
-        Bad input, or no candidate reaches ``min_inlier_fraction``.
+        Bad input, or no candidate passes the acceptance test (the message
+        is :func:`no_pose_message`'s).
     """
     t0 = time.perf_counter()
     rng = np.random.default_rng(rng)
-    pm, nm = _prepare(model_points, model_normals, spacing_mm, "model", 16)
-    ps, ns = _prepare(scan_points, scan_normals, spacing_mm, "scan", 16)
-    tree_s = cKDTree(ps)
+    side = _model_side(model_points, model_normals, spacing_mm, support_mm, bin_mm, n_model_basis,
+                       max_offset)
+    pm, nm = side["points"], side["normals"]
+    scan = _as_points(scan_points, "scan points")
     t1 = time.perf_counter()
-    src_i, dst_i, distinct, n_scan_basis = _correspondences(
-        pm, nm, ps, ns, tree_s, rng, n_model_basis, scan_basis_mm, max_scan_basis,
-        support_mm, bin_mm, max_offset, matches_per_point)
-    t2 = time.perf_counter()
-    verify = rng.choice(len(pm), size=min(300, len(pm)), replace=False)
-    try:
-        hyps, rinfo = ransac_similarity(
-            pm[src_i], ps[dst_i], rng, src_normals=nm[src_i], dst_normals=ns[dst_i],
-            weights=distinct**2, n_trials=n_trials, scale_range=scale_range,
-            inlier_mm=2.0 * bin_mm, verify_points=pm[verify], verify_normals=nm[verify],
-            verify_tree=tree_s, verify_target_normals=ns, verify_mm=final_mm, top_k=n_candidates,
-        )
-    except ShapespaceError as exc:
-        raise ShapespaceError(no_pose_message(f"RANSAC: {exc}")) from None
-    t3 = time.perf_counter()
-    icp_args = dict(method="plane", target_normals=ns, tau_mm=icp_tau_mm, trim=icp_trim,
-                    max_iter=icp_iter, target_tree=tree_s, tol_deg=1e-3, tol_mm=1e-2)
-    sub = rng.choice(len(pm), size=min(icp_points, len(pm)), replace=False)
-    candidates = _refine(hyps, pm, nm, ps, ns, tree_s, sub, icp_args, scale_range, final_mm)
-    best = max(candidates, key=lambda c: c["inlier_fraction"], default=None)
-    if best is None or best["inlier_fraction"] < min_inlier_fraction:
-        got = 0.0 if best is None else best["inlier_fraction"]
+    timings = {"model": t1 - t0, "prepare": 0.0, "spin_images": 0.0, "ransac": 0.0, "candidates": 0.0}
+    icp_args = dict(method="plane", tau_mm=icp_tau_mm, trim=icp_trim, tol_deg=1e-3, tol_mm=1e-2,
+                    workers=1)
+    opts = dict(spacing_mm=spacing_mm, support_mm=support_mm, bin_mm=bin_mm,
+                scan_basis_mm=scan_basis_mm, max_scan_basis=max_scan_basis, k=matches_per_point,
+                scale_range=scale_range, n_trials=n_trials, n_candidates=n_candidates,
+                final_mm=final_mm, tau_mm=tau_mm, min_inlier_fraction=min_inlier_fraction,
+                min_overlap=min_overlap, min_relative_inliers=min_relative_inliers,
+                candidate_points=candidate_points, candidate_iter=candidate_iter, guided=guided)
+    candidates, bands, failures = [], [], []
+    best = None
+    for band in scale_bands:  # one to three scale factors
+        band = float(band)
+        try:
+            work, found = _band_candidates(side, scan / band, scan_normals, rng, icp_args, timings, **opts)
+        except ShapespaceError as exc:
+            failures.append(f"x{band:g}: {exc}")
+            continue
+        for c in found:
+            c["scale_band"] = band
+        candidates.extend(found)
+        bands.append((band, work))
+        accepted = [c for c in candidates if c["accepted"]]
+        if accepted:
+            best = min(accepted, key=lambda c: c["energy"])
+            # done when confident: most of the covered model on the scan, and the pose not at
+            # the edge of its factor's scale range (a smooth patch of neck or chest can take a
+            # small model; a face twice the model's size half-matches a model 1.3 times it)
+            lo, hi = scale_range[0] * 1.08, scale_range[1] / 1.08
+            if (best["relative_inlier_fraction"] >= confident_relative
+                    and lo <= best["transform"].scale <= hi):
+                break
+    if best is None:
+        if not candidates:
+            detail = "; ".join(failures) if failures else "no candidate pose"
+            raise ShapespaceError(no_pose_message(f"RANSAC: {detail}" if failures else detail))
+        top = max(candidates, key=lambda c: (c["inlier_fraction"], c["relative_inlier_fraction"]))
         raise ShapespaceError(no_pose_message(
-            f"best inlier fraction {got:.2f} < {min_inlier_fraction:g}"))
-    final, finfo = icp(pm, ps, best["transform"], source_normals=nm, **icp_args)
-    t4 = time.perf_counter()
+            f"best inlier fraction {top['inlier_fraction']:.2f} < {min_inlier_fraction:g}, "
+            f"{top['relative_inlier_fraction']:.2f} of the covered part < {min_relative_inliers:g}"))
+    t2 = time.perf_counter()
+    band = best["scale_band"]
+    work = dict(bands)[band]
+    ps, ns_h, tree_s = work["points"], work["normals"] * best["sign"], work["tree"]
+    sub = rng.choice(len(pm), size=min(icp_points, len(pm)), replace=False)
+    keep = {k: best[k] for k in ("energy", "inlier_fraction", "coverage", "relative_inlier_fraction")}
+    try:
+        final, finfo = icp(pm[sub], ps, best["transform"], source_normals=nm[sub], target_normals=ns_h,
+                           target_tree=tree_s, max_iter=icp_iter, **icp_args)
+        metrics = _metrics(final, pm, nm, tree_s, ns_h, final_mm, tau_mm)
+    except ShapespaceError as exc:
+        final, finfo, metrics = best["transform"], {"error": str(exc)}, keep
+    if metrics["energy"] > keep["energy"]:
+        final, metrics = best["transform"], keep  # the longer ICP made it worse
+    final = Similarity(band, np.eye(3), np.zeros(3)).compose(final)
+    t3 = time.perf_counter()
+    timings["icp"] = t3 - t2
     info = {
-        "time_s": t4 - t0,
-        "timings_s": {"prepare": t1 - t0, "spin_images": t2 - t1, "ransac": t3 - t2, "icp": t4 - t3},
+        "time_s": t3 - t0,
+        "timings_s": timings,
         "n_model": int(len(pm)),
         "n_scan": int(len(ps)),
-        "n_scan_basis": n_scan_basis,
-        "n_correspondences": int(len(src_i)),
-        "ransac": rinfo,
+        "n_scan_basis": work["n_scan_basis"],
+        "n_correspondences": work["n_correspondences"],
+        "ransac": work["ransac"],
         "candidates": [{k: v for k, v in c.items() if k != "transform"} for c in candidates],
-        "chosen": candidates.index(best),
-        "inlier_fraction": _inlier_fraction(final, pm, nm, tree_s, ns, final_mm),
+        "chosen": next(i for i, c in enumerate(candidates) if c is best),
+        "scale_band": band,
+        **metrics,
         "icp": finfo,
     }
     return final, info
@@ -198,34 +287,109 @@ def no_pose_message(detail: str) -> str:
             "(at least 3 named points; --landmarks FILE on the command line)")
 
 
-def _correspondences(pm, nm, ps, ns, tree_s, rng, n_model_basis, scan_basis_mm, max_scan_basis,
-                     support_mm, bin_mm, max_offset, k):
-    """Spin-image matches as point indices: model (c,), scan (c,), distinctiveness (c,)."""
+_MODEL_CACHE: dict = {}
+
+
+def _model_side(points, normals, spacing_mm, support_mm, bin_mm, n_basis, max_offset):
+    """Downsampled model, normals, spin-image basis and descriptors (cached: fits reuse a model)."""
+    pts = _as_points(points, "model points")
+    h = hashlib.blake2b(np.ascontiguousarray(pts).tobytes(), digest_size=16)
+    if normals is not None:
+        h.update(np.ascontiguousarray(np.asarray(normals, dtype=np.float64)).tobytes())
+    key = (h.hexdigest(), float(spacing_mm), float(support_mm), float(bin_mm), int(n_basis),
+           float(max_offset))
+    if key in _MODEL_CACHE:
+        return _MODEL_CACHE[key]
+    pm, nm = _prepare(pts, normals, spacing_mm, "model", 16)
     tree_m = cKDTree(pm)
-    basis_m = _interior_basis(pm, nm, n_model_basis, support_mm, max_offset, tree_m, rng)
+    basis = _interior_basis(pm, nm, n_basis, support_mm, max_offset, tree_m, None)
+    desc = spin_images(pm, nm, basis, support_mm, bin_mm, tree=tree_m)
+    # the mirror image along beta is the spin image of the same point with its normal reversed
+    both = np.concatenate([desc, desc[:, :, ::-1]])
+    side = {"points": pm, "normals": nm, "basis": basis, "descriptors": both}
+    if len(_MODEL_CACHE) >= 8:
+        _MODEL_CACHE.pop(next(iter(_MODEL_CACHE)))
+    _MODEL_CACHE[key] = side
+    return side
+
+
+def _band_candidates(side, scan, scan_normals, rng, icp_args, timings, *, spacing_mm, support_mm,
+                     bin_mm, scan_basis_mm, max_scan_basis, k, scale_range, n_trials, n_candidates,
+                     final_mm, tau_mm, min_inlier_fraction, min_overlap, min_relative_inliers,
+                     candidate_points, candidate_iter, guided, min_score_ratio=0.3):
+    """Scan working set and scored, ICP-refined RANSAC candidates for one scale factor."""
+    t0 = time.perf_counter()
+    pm, nm, basis_m = side["points"], side["normals"], side["basis"]
+    ps, ns = _prepare(scan, scan_normals, spacing_mm, "scan", 16)
+    tree_s = cKDTree(ps)
+    t1 = time.perf_counter()
     basis_s = voxel_downsample(ps, scan_basis_mm)
     if len(basis_s) > max_scan_basis:
         basis_s = np.sort(rng.choice(basis_s, size=max_scan_basis, replace=False))
-    desc_m = spin_images(pm, nm, basis_m, support_mm, bin_mm, tree=tree_m)
     desc_s = spin_images(ps, ns, basis_s, support_mm, bin_mm, tree=tree_s)
-    mi, sj, distinct = match_descriptors(desc_m, desc_s, k=k)
-    return basis_m[mi], basis_s[sj], distinct, int(len(basis_s))
-
-
-def _refine(hyps, pm, nm, ps, ns, tree_s, sub, icp_args, scale_range, final_mm):
-    """ICP-refine each RANSAC hypothesis on the model subset ``sub``; list of result dicts."""
+    mi, sj, distinct = match_descriptors(side["descriptors"], desc_s, k=k)
+    mirrored = mi >= len(basis_m)
+    src_i, dst_i = basis_m[mi % len(basis_m)], basis_s[sj]
+    signs = np.where(mirrored, -1, 1)
+    t2 = time.perf_counter()
+    verify = rng.choice(len(pm), size=min(300, len(pm)), replace=False)
+    try:
+        hyps, rinfo = ransac_similarity(
+            pm[src_i], ps[dst_i], rng, src_normals=nm[src_i], dst_normals=ns[dst_i],
+            weights=distinct**2, n_trials=n_trials, scale_range=scale_range,
+            inlier_mm=2.0 * bin_mm, verify_points=pm[verify], verify_normals=nm[verify],
+            verify_tree=tree_s, verify_target_normals=ns, verify_mm=final_mm, top_k=n_candidates,
+            signs=signs, guided=guided,
+        )
+    finally:
+        timings["prepare"] += t1 - t0
+        timings["spin_images"] += t2 - t1
+        timings["ransac"] += time.perf_counter() - t2
+    t3 = time.perf_counter()
+    sub = rng.choice(len(pm), size=min(candidate_points, len(pm)), replace=False)
     out = []
+    best_score = max((h.score for h in hyps), default=0.0)
     for h in hyps:  # a handful of candidates
+        if h.score < min_score_ratio * best_score:
+            continue  # far fewer model points on the scan than the best: not worth an ICP
+        ns_h = ns * h.sign
         try:
-            tr, iinfo = icp(pm[sub], ps, h.transform, source_normals=nm[sub], **icp_args)
+            tr, iinfo = icp(pm[sub], ps, h.transform, source_normals=nm[sub], target_normals=ns_h,
+                            target_tree=tree_s, max_iter=candidate_iter, **icp_args)
         except ShapespaceError:
             continue
         if not scale_range[0] * 0.9 <= tr.scale <= scale_range[1] * 1.1:
             continue
-        out.append({"ransac_inliers": h.n_inliers, "surface_score": h.score, "icp": iinfo,
-                    "inlier_fraction": _inlier_fraction(tr, pm, nm, tree_s, ns, final_mm),
-                    "transform": tr})
-    return out
+        m = _metrics(tr, pm, nm, tree_s, ns_h, final_mm, tau_mm)
+        m["accepted"] = bool(m["inlier_fraction"] >= min_inlier_fraction
+                             or (m["inlier_fraction"] >= min_overlap
+                                 and m["relative_inlier_fraction"] >= min_relative_inliers))
+        out.append({"sign": int(h.sign), "ransac_inliers": h.n_inliers, "surface_score": h.score,
+                    "icp": iinfo, **m, "transform": tr})
+    timings["candidates"] += time.perf_counter() - t3
+    work = {"points": ps, "normals": ns, "tree": tree_s, "n_scan_basis": int(len(basis_s)),
+            "n_correspondences": int(len(src_i)), "ransac": rinfo}
+    return work, out
+
+
+def _metrics(transform, points, normals, tree, target_normals, tol_mm, tau_mm, max_deg=45.0):
+    """Energy, inlier fraction, coverage and relative inlier fraction of a pose (see auto_align).
+
+    Distances are measured in model units (divided by the pose's scale), so that poses at
+    different scales compare fairly.
+    """
+    moved = transform.apply(points)
+    s = transform.scale
+    dist, j = tree.query(moved, distance_upper_bound=tau_mm * s, workers=1)
+    dist = dist / s
+    near = np.isfinite(dist)
+    rn = transform.apply_vectors(normals)
+    agree = np.einsum("ij,ij->i", rn, target_normals[np.where(near, j, 0)]) >= np.cos(np.radians(max_deg))
+    d = np.where(near & agree, dist, tau_mm)
+    inl = float(np.mean(near & agree & (dist <= tol_mm)))
+    cov = float(np.mean(near))
+    return {"energy": float(np.mean(d**2)), "inlier_fraction": inl, "coverage": cov,
+            "relative_inlier_fraction": inl / cov if cov > 0 else 0.0}
 
 
 def _inlier_fraction(transform, points, normals, tree, target_normals, tol_mm, max_deg=45.0):
@@ -239,8 +403,12 @@ def _inlier_fraction(transform, points, normals, tree, target_normals, tol_mm, m
 
 
 def _interior_basis(points, normals, k, support_mm, max_offset, tree, rng):
-    """Farthest-point sample of ``k`` indices among points with complete spin-image support."""
-    cand = farthest_point_sampling(points, 3 * k, start=int(rng.integers(len(points))))
+    """Farthest-point sample of ``k`` indices among points with complete spin-image support.
+
+    ``rng`` None starts the sampling at point 0 (deterministic, so it can be cached).
+    """
+    start = 0 if rng is None else int(rng.integers(len(points)))
+    cand = farthest_point_sampling(points, 3 * k, start=start)
     off = support_offset(points, normals, cand, support_mm, tree)
     inner = cand[off < max_offset]
     if len(inner) < k // 2:

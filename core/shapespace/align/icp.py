@@ -82,7 +82,7 @@ def icp(source, target, init: Similarity | None = None, *, scale: bool = True, m
         trim: float = 0.9, tau_mm: float = 10.0, method: str = "plane", source_normals=None,
         target_normals=None, max_normal_deg: float = 60.0, reciprocal: bool = False,
         tol_deg: float = 1e-2, tol_mm: float = 1e-2, target_tree: cKDTree | None = None,
-        min_pairs: int = 10):
+        min_pairs: int = 10, workers: int = -1):
     """Refine a similarity mapping ``source`` onto ``target`` by robust ICP.
 
     Parameters
@@ -122,6 +122,9 @@ def icp(source, target, init: Similarity | None = None, *, scale: bool = True, m
         Prebuilt tree of ``target``.
     min_pairs : int
         Fewer kept pairs than this raises.
+    workers : int
+        Threads of the nearest-neighbour queries (``-1``: all cores; ``1``
+        is faster for a few hundred source points).
 
     Returns
     -------
@@ -161,7 +164,7 @@ def icp(source, target, init: Similarity | None = None, *, scale: bool = True, m
     it = 0
     for it in range(1, max_iter + 1):
         moved = cur.apply(src)
-        dist, j = tree.query(moved, distance_upper_bound=tau_mm, workers=-1)
+        dist, j = tree.query(moved, distance_upper_bound=tau_mm, workers=workers)
         back = cKDTree(moved) if reciprocal else None
         mn = None if sn is None else cur.apply_vectors(sn)
         keep = _select_pairs(moved, dist, j, tau_mm, trim, mn, tn, max_normal_deg, back, dst)
@@ -186,7 +189,7 @@ def icp(source, target, init: Similarity | None = None, *, scale: bool = True, m
             stop = "stalled"
             break
     moved = cur.apply(src)
-    dist, j = tree.query(moved, distance_upper_bound=tau_mm, workers=-1)
+    dist, j = tree.query(moved, distance_upper_bound=tau_mm, workers=workers)
     mn = None if sn is None else cur.apply_vectors(sn)
     keep = _select_pairs(moved, dist, j, tau_mm, trim, mn, tn, max_normal_deg, None, dst)
     d = dist[keep]

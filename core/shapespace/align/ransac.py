@@ -71,9 +71,15 @@ def match_descriptors(model_desc, scan_desc, k: int = 3, ratio_rank: int = 10,
         raise ShapespaceError(f"too few descriptors to match ({len(a)} model, {len(b)} scan)")
     rank = int(min(max(ratio_rank, k + 1), len(b)))
     k = int(min(k, rank - 1))
-    dist, j = cKDTree(b).query(a, k=rank, workers=-1)
-    ref = dist[:, -1:] ** 2
-    distinct = 1.0 - np.divide(dist[:, :k] ** 2, ref, out=np.ones((len(a), k)), where=ref > 0)
+    # unit rows: squared distance = 2 - 2 a.b; a dense product beats a KD-tree in d ~ 100 dims
+    sq = np.maximum(2.0 - 2.0 * (a @ b.T), 0.0)
+    j = np.argpartition(sq, rank - 1, axis=1)[:, :rank] if rank < len(b) else np.tile(np.arange(len(b)), (len(a), 1))
+    d2 = np.take_along_axis(sq, j, axis=1)
+    o = np.argsort(d2, axis=1, kind="stable")
+    j = np.take_along_axis(j, o, axis=1)
+    d2 = np.take_along_axis(d2, o, axis=1)
+    ref = d2[:, -1:]
+    distinct = 1.0 - np.divide(d2[:, :k], ref, out=np.ones((len(a), k)), where=ref > 0)
     i = np.repeat(np.arange(len(a)), k)
     j = j[:, :k].reshape(-1)
     distinct = distinct.reshape(-1)
@@ -90,13 +96,76 @@ class Hypothesis:
     transform: Similarity
     n_inliers: int
     score: float
+    #: +1, or -1 when the hypothesis came from correspondences whose scan normals point the
+    #: other way (see ``signs`` of :func:`ransac_similarity`)
+    sign: int = 1
 
 
-def _sample_triples(rng, n_corr: int, n_trials: int, weights) -> np.ndarray:
-    """Random index triples (t, 3) with three distinct entries."""
+def _sample_triples(rng, n_corr: int, n_trials: int, weights, groups=None) -> np.ndarray:
+    """Random index triples (t, 3) with three distinct entries (from one group each, if given)."""
+    if groups is not None:
+        weights = np.full(n_corr, 1.0 / n_corr) if weights is None else weights
+        parts = []
+        for g in np.unique(groups):  # two groups (normal signs)
+            idx = np.flatnonzero(groups == g)
+            share = float(weights[idx].sum())
+            n_g = int(round(n_trials * share))
+            if len(idx) >= 3 and n_g > 0:
+                parts.append(idx[_sample_triples(rng, len(idx), n_g, weights[idx] / share)])
+        return np.concatenate(parts) if parts else np.zeros((0, 3), dtype=np.int64)
     tri = rng.choice(n_corr, size=(n_trials, 3), replace=True, p=weights)
     ok = (tri[:, 0] != tri[:, 1]) & (tri[:, 0] != tri[:, 2]) & (tri[:, 1] != tri[:, 2])
     return tri[ok]
+
+
+def pair_consistency(src, dst, src_normals, dst_normals, scale_range, min_side_mm: float = 15.0,
+                     max_deg: float = 15.0) -> np.ndarray:
+    """Boolean matrix (c, c): which pairs of correspondences agree as a rigid motion up to scale.
+
+    Two correspondences ``(p_i, q_i)``, ``(p_j, q_j)`` with normals agree
+    when the three angles of their point pair feature (between the normals,
+    and between each normal and ``p_j - p_i``) match within ``max_deg`` in
+    the model and in the scan, and ``|q_j - q_i| / |p_j - p_i|`` lies in
+    ``scale_range``, with ``|p_j - p_i| >= min_side_mm``. All three are
+    invariant to rotation, translation and scale, so correct correspondences
+    agree with one another while a wrong one agrees with few (the geometric
+    consistency of Johnson & Hebert's spin-image matching).
+    """
+    def features(p, n):
+        p = p - p.mean(axis=0)
+        sq = np.einsum("ij,ij->i", p, p)
+        length = np.sqrt(np.maximum(sq[:, None] + sq[None, :] - 2.0 * (p @ p.T), 0.0))
+        inv = np.divide(1.0, length, out=np.zeros_like(length), where=length > 0)
+        npt = n @ p.T                     # n_i . p_j
+        own = np.diag(npt)                # n_i . p_i
+        ci = (npt - own[:, None]) * inv   # cos(n_i, p_j - p_i)
+        cj = (own[None, :] - npt.T) * inv  # cos(n_j, p_j - p_i)
+        return length, np.clip(n @ n.T, -1.0, 1.0), np.clip(ci, -1.0, 1.0), np.clip(cj, -1.0, 1.0)
+
+    f32 = np.float32  # plenty for 15-degree tolerances, and half the memory traffic
+    ls, nn_s, ci_s, cj_s = features(np.asarray(src, dtype=f32), np.asarray(src_normals, dtype=f32))
+    ld, nn_d, ci_d, cj_d = features(np.asarray(dst, dtype=f32), np.asarray(dst_normals, dtype=f32))
+    ok = ls >= min_side_mm
+    ok &= (ld >= scale_range[0] * ls) & (ld <= scale_range[1] * ls)
+    cos_tol = np.cos(np.radians(max_deg))
+    for a, b in ((nn_s, nn_d), (ci_s, ci_d), (cj_s, cj_d)):  # the three angles
+        # |acos a - acos b| <= tol  <=>  cos(acos a - acos b) = ab + sin sin >= cos tol
+        ok &= a * b + np.sqrt(np.maximum((1.0 - a * a) * (1.0 - b * b), 0.0)) >= cos_tol
+    return ok
+
+def _guided_triples(rng, consistent, n_trials: int, weights) -> np.ndarray:
+    """Triples (t, 3): a first pair by weight times its number of consistent partners, two partners."""
+    deg = consistent.sum(axis=1)
+    w = deg * (np.ones(len(deg)) if weights is None else weights)
+    if not np.any(w > 0):
+        return np.zeros((0, 3), dtype=np.int64)
+    i = rng.choice(len(deg), size=n_trials, p=w / w.sum())
+    rows, cols = np.nonzero(consistent)
+    start = np.concatenate([[0], np.cumsum(deg)])
+    j = cols[start[i] + (rng.random(n_trials) * deg[i]).astype(np.int64)]
+    k = cols[start[i] + (rng.random(n_trials) * deg[i]).astype(np.int64)]
+    tri = np.stack([i, j, k], axis=1)
+    return tri[(j != k) & consistent[j, k]]
 
 
 def _plausible(src, dst, scale_range, min_side_mm, ratio_tol, min_sine):
@@ -131,7 +200,7 @@ def _count_within(s, rot, t, src, dst, tol_mm, chunk=1_000_000):
 
 
 def surface_score(transforms, points, tree: cKDTree, tol_mm: float, normals=None,
-                  target_normals=None, max_normal_deg: float = 45.0):
+                  target_normals=None, max_normal_deg: float = 45.0, signs=None):
     """Count of points within ``tol_mm`` of the target after each transform.
 
     Parameters
@@ -147,6 +216,8 @@ def surface_score(transforms, points, tree: cKDTree, tol_mm: float, normals=None
     normals, target_normals : ndarray, shape (m, 3) and (q, 3), optional
         When both given, an inlier must also have its rotated normal within
         ``max_normal_deg`` of the target normal.
+    signs : ndarray, shape (h,), optional
+        Per hypothesis +1 or -1: the target normals are taken times this sign.
 
     Returns
     -------
@@ -157,7 +228,10 @@ def surface_score(transforms, points, tree: cKDTree, tol_mm: float, normals=None
     dist, j = tree.query(moved.reshape(-1, 3), distance_upper_bound=tol_mm, workers=-1)
     hit = np.isfinite(dist)
     if normals is not None and target_normals is not None:
-        rn = np.einsum("hij,mj->hmi", rot, normals).reshape(-1, 3)
+        rn = np.einsum("hij,mj->hmi", rot, normals)
+        if signs is not None:
+            rn = rn * np.asarray(signs, dtype=np.float64)[:, None, None]
+        rn = rn.reshape(-1, 3)
         jj = np.where(hit, j, 0)
         hit &= np.einsum("ij,ij->i", rn, target_normals[jj]) >= np.cos(np.radians(max_normal_deg))
     return hit.reshape(len(s), -1).sum(axis=1)
@@ -169,7 +243,7 @@ def ransac_similarity(src, dst, rng, *, src_normals=None, dst_normals=None, weig
                       inlier_mm: float = 6.0, verify_points=None, verify_normals=None,
                       verify_tree=None, verify_target_normals=None, verify_mm: float = 3.0,
                       n_verify: int = 200, top_k: int = 5, distinct_deg: float = 10.0,
-                      distinct_mm: float = 10.0):
+                      distinct_mm: float = 10.0, signs=None, guided: float = 0.0):
     """RANSAC over 3-point samples of correspondences; best distinct similarities.
 
     Parameters
@@ -212,6 +286,17 @@ def ransac_similarity(src, dst, rng, *, src_normals=None, dst_normals=None, weig
     distinct_deg, distinct_mm : float
         Hypotheses closer than this in rotation and in the moved model
         centroid count as duplicates.
+    signs : ndarray of +1/-1, shape (c,), optional
+        Orientation of each pair: -1 when the scan normal is taken reversed
+        (a match of a mirrored descriptor; scans' normal orientation is a
+        guess). Samples are drawn within one sign, ``dst_normals`` are used
+        times the sign, the surface score flips ``verify_target_normals``
+        for hypotheses of sign -1, and each hypothesis records its sign.
+    guided : float in [0, 1]
+        Share of the samples drawn by guided sampling (needs normals): a
+        first pair, then two pairs that agree with it and with each other
+        by :func:`pair_consistency` (within one sign). Wrong spin-image
+        matches rarely agree, so far more of these triples are all correct.
 
     Returns
     -------
@@ -235,7 +320,21 @@ def ransac_similarity(src, dst, rng, *, src_normals=None, dst_normals=None, weig
     if weights is not None:
         w = np.clip(np.asarray(weights, dtype=np.float64), 0.0, None) + 1e-12
         p = w / w.sum()
-    tri = _sample_triples(rng, len(src), n_trials, p)
+    sg = None if signs is None else np.where(np.asarray(signs) < 0, -1, 1)
+    n_guided = int(round(n_trials * guided)) if src_normals is not None and dst_normals is not None else 0
+    tri = _sample_triples(rng, len(src), n_trials - n_guided, p, sg)
+    if n_guided:
+        groups = np.zeros(len(src), dtype=np.int64) if sg is None else sg
+        dn_all = np.asarray(dst_normals, dtype=np.float64) * (1 if sg is None else sg[:, None])
+        for g in np.unique(groups):  # one or two orientations
+            idx = np.flatnonzero(groups == g)
+            if len(idx) < 3:
+                continue
+            cons = pair_consistency(src[idx], dst[idx], np.asarray(src_normals)[idx], dn_all[idx],
+                                    scale_range, min_side_mm)
+            share = len(idx) / len(src) if p is None else float(p[idx].sum())
+            wg = None if p is None else p[idx] / max(share, 1e-300)
+            tri = np.concatenate([tri, idx[_guided_triples(rng, cons, int(round(n_guided * share)), wg)]])
     info = {"samples": int(n_trials)}
     ok = _plausible(src[tri], dst[tri], scale_range, min_side_mm, ratio_tol, min_sine)
     tri = tri[ok]
@@ -246,30 +345,36 @@ def ransac_similarity(src, dst, rng, *, src_normals=None, dst_normals=None, weig
     good = np.isfinite(s) & (s >= scale_range[0]) & (s <= scale_range[1])
     if src_normals is not None and dst_normals is not None:
         rn = np.einsum("hij,hkj->hki", rot, src_normals[tri])
-        cosang = np.einsum("hki,hki->hk", rn, dst_normals[tri])
+        dn = dst_normals[tri] if sg is None else dst_normals[tri] * sg[tri][:, :, None]
+        cosang = np.einsum("hki,hki->hk", rn, dn)
         good &= np.all(cosang >= np.cos(np.radians(max_normal_deg)), axis=1)
     s, rot, t = s[good], rot[good], t[good]
+    hsign = np.ones(len(s), dtype=np.int64) if sg is None else sg[tri[good, 0]]
     info["fitted"] = int(len(s))
     if len(s) == 0:
         raise ShapespaceError("RANSAC found no correspondence triple with a consistent pose")
     n_in = _count_within(s, rot, t, src, dst, inlier_mm)
     order = np.argsort(-n_in, kind="stable")[: max(n_verify, top_k)]
-    s, rot, t, n_in = s[order], rot[order], t[order], n_in[order]
+    s, rot, t, n_in, hsign = s[order], rot[order], t[order], n_in[order], hsign[order]
     if verify_points is not None and verify_tree is not None:
         score = surface_score((s, rot, t), verify_points, verify_tree, verify_mm,
-                              verify_normals, verify_target_normals).astype(np.float64)
+                              verify_normals, verify_target_normals,
+                              signs=None if sg is None else hsign).astype(np.float64)
     else:
         score = n_in.astype(np.float64)
     order = np.lexsort((-n_in, -score))
     centre = src.mean(axis=0)
     chosen: list[Hypothesis] = []
+    raw: list[Similarity] = []
     for h in order:  # loop over a few hundred hypotheses, stops after top_k
-        cand = _refit_on_inliers(Similarity(s[h], rot[h], t[h]), src, dst, inlier_mm, scale_range)
+        cand = Similarity(s[h], rot[h], t[h])
         c = cand.apply(centre)
-        if any(rotation_angle_deg(cand.rotation, o.transform.rotation) < distinct_deg
-               and np.linalg.norm(c - o.transform.apply(centre)) < distinct_mm for o in chosen):
+        if any(rotation_angle_deg(cand.rotation, o.rotation) < distinct_deg
+               and np.linalg.norm(c - o.apply(centre)) < distinct_mm for o in raw):
             continue
-        chosen.append(Hypothesis(cand, int(n_in[h]), float(score[h])))
+        raw.append(cand)
+        chosen.append(Hypothesis(_refit_on_inliers(cand, src, dst, inlier_mm, scale_range),
+                                 int(n_in[h]), float(score[h]), int(hsign[h])))
         if len(chosen) >= top_k:
             break
     return chosen, info
