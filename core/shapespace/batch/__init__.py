@@ -5,7 +5,7 @@
   process, ``workers=N`` on N local processes, ``client=`` on Dask).
 * :mod:`shapespace.batch.plan`: scan discovery, landmark files by name,
   output files, the provenance that ``--resume`` checks, the summary.
-* ``shapespace batch`` (:mod:`shapespace.batch.cli`) is a thin layer over both.
+* ``shapespace batch`` (:mod:`shapespace.cli.batch`) is a thin layer over both.
 """
 from .plan import find_landmarks, find_scans
 from .run import BatchItem, default_workers, fit_many

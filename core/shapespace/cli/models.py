@@ -1,22 +1,16 @@
-"""The ``shapespace`` command line.
-
-Every error exits with status 1 and one line on stderr (``--debug`` shows
-the traceback).
-"""
+"""``shapespace train``, ``info``, ``sample``, ``export``, ``stats`` and ``demo``."""
 from __future__ import annotations
 
-import argparse
 import json
-import sys
 import time
 from pathlib import Path
 
 import numpy as np
 
-from .errors import ShapespaceError
+from ..errors import ShapespaceError
+from .common import add_parser, out_path
 
 
-# --------------------------------------------------------------- helpers
 def _parse_base(text: str):
     try:
         w, h = (int(x) for x in text.lower().split("x"))
@@ -27,31 +21,25 @@ def _parse_base(text: str):
     return w, h
 
 
-def _out_path(path) -> Path:
-    """The output path, checked before any work: its folder exists and accepts a new file."""
-    from .io.atomic import check_writable
-    return check_writable(path)
-
-
 def _train_model(args):
-    from .data import load_training_set
+    from ..data import load_training_set
     ts = load_training_set(args.source, samples=args.samples, seed=args.seed)
     if args.kind == "pca":
-        from .models.pca import PCAModel
+        from ..models.pca import PCAModel
         if args.components is not None and args.variance is not None:
             raise ShapespaceError("give --components or --variance, not both")
         nc = args.variance if args.variance is not None else (args.components or 30)
         if args.variance is None:
             nc = min(int(nc), ts.n_shapes - 1)
         return PCAModel(n_components=nc, scale=not args.no_scale).fit(ts), ts
-    from .models.wavelet import WaveletModel
+    from ..models.wavelet import WaveletModel
     return WaveletModel(base=_parse_base(args.base), levels=args.levels,
                         scale=not args.no_scale).fit(ts), ts
 
 
 # -------------------------------------------------------------- commands
 def cmd_train(args) -> int:
-    out = _out_path(args.output)
+    out = out_path(args.output)
     t0 = time.perf_counter()
     model, ts = _train_model(args)
     seconds = time.perf_counter() - t0
@@ -61,15 +49,10 @@ def cmd_train(args) -> int:
     return 0
 
 
-def model_summary(model) -> dict:
-    """Facts shown by ``shapespace info`` (JSON-serialisable): :meth:`ShapeModel.summary`."""
-    return model.summary()
-
-
 def cmd_info(args) -> int:
-    from .io.modelfile import load_model
+    from ..io.modelfile import load_model
     model = load_model(args.model)
-    info = model_summary(model)
+    info = model.summary()
     if args.json:
         print(json.dumps(info, indent=2))
         return 0
@@ -95,10 +78,10 @@ def cmd_info(args) -> int:
 
 
 def cmd_sample(args) -> int:
-    from .io.meshes import write_ply
-    from .io.modelfile import load_model
+    from ..io.meshes import write_ply
+    from ..io.modelfile import load_model
     model = load_model(args.model)
-    out = _out_path(args.output)
+    out = out_path(args.output)
     if args.sigma < 0:
         raise ShapespaceError(f"--sigma must be >= 0, got {args.sigma}")
     shape = model.sample(np.random.default_rng(args.seed), sigma=args.sigma)
@@ -108,8 +91,8 @@ def cmd_sample(args) -> int:
 
 
 def cmd_export(args) -> int:
-    from .io.meshes import write_ply
-    from .io.modelfile import load_model
+    from ..io.meshes import write_ply
+    from ..io.modelfile import load_model
     model = load_model(args.model)
     folder = Path(args.out)
     folder.mkdir(parents=True, exist_ok=True)
@@ -132,9 +115,9 @@ def cmd_export(args) -> int:
 def cmd_stats(args) -> int:
     if args.kind == "wavelet":
         return cmd_stats_wavelet(args)
-    from .data import load_training_set
-    from .evaluate import measures
-    from .models.pca import PCAModel
+    from ..data import load_training_set
+    from ..evaluate import measures
+    from ..models.pca import PCAModel
     ts = load_training_set(args.source, samples=args.samples, seed=args.seed)
     model = PCAModel(n_components=None, scale=not args.no_scale).fit(ts)
     comp = measures.compactness(model)
@@ -160,9 +143,9 @@ def cmd_stats(args) -> int:
 
 
 def cmd_stats_wavelet(args) -> int:
-    from .data import load_training_set
-    from .evaluate import wavelet_stats as ws
-    from .models.wavelet import WaveletModel
+    from ..data import load_training_set
+    from ..evaluate import wavelet_stats as ws
+    from ..models.wavelet import WaveletModel
     ts = load_training_set(args.source, samples=args.samples, seed=args.seed)
     model = WaveletModel(base=_parse_base(args.base), levels=args.levels, scale=not args.no_scale).fit(ts)
     comp = ws.compactness_by_level(model, ts)
@@ -184,43 +167,13 @@ def cmd_stats_wavelet(args) -> int:
 
 
 def cmd_demo(args) -> int:
-    from .demo import run_demo
+    from ..demo import run_demo
     run_demo(Path(args.out), verbose=True)
     return 0
 
 
-# ---------------------------------------------------------------- parser
-class _Parser(argparse.ArgumentParser):
-    """argparse with one-line errors: ``shapespace fit: error: argument --units: invalid choice ...``."""
-
-    def error(self, message):
-        self.exit(2, f"{self.prog}: error: {' '.join(message.split())} (see {self.prog} --help)\n")
-
-
-class _Help(argparse.RawDescriptionHelpFormatter, argparse.ArgumentDefaultsHelpFormatter):
-    """Keeps the examples' line breaks and shows every option's default."""
-
-
-def add_parser(sub, name, help, example, **kw):
-    """A subcommand whose help ends with an example."""
-    return sub.add_parser(name, help=help, description=help[0].upper() + help[1:] + ".",
-                          epilog=f"example:\n  {example}", formatter_class=_Help, **kw)
-
-
-def build_parser() -> argparse.ArgumentParser:
-    from . import __version__
-    p = _Parser(prog="shapespace", formatter_class=_Help,
-                description="Statistical 3D shape spaces of human faces: train a global PCA or a local "
-                            "wavelet-PCA model from registered meshes and fit it to noisy, incomplete "
-                            "or occluded scans.",
-                epilog="example:\n  shapespace demo --out demo\n"
-                       "  shapespace fit model.npz scan.ply --align auto -o fit.ply\n"
-                       "Run 'shapespace COMMAND --help' for a command's options. Outputs: -o/--output "
-                       "names a file, --out a folder.")
-    p.add_argument("--debug", action="store_true", help="show tracebacks")
-    p.add_argument("--version", action="version", version=f"shapespace {__version__}")
-    sub = p.add_subparsers(dest="command", metavar="COMMAND", parser_class=_Parser)
-
+def add_commands(sub) -> None:
+    """Register the model commands."""
     t = add_parser(sub, "train", "train a model from registered meshes",
                    "shapespace train ../shared/data/ict-facekit/ict_narrow_face_mm.npz -o ict_pca.npz")
     t.add_argument("source", help="mesh folder, ICT-FaceKit folder or npz, or synthetic:N")
@@ -278,36 +231,3 @@ def build_parser() -> argparse.ArgumentParser:
                    "shapespace demo --out demo")
     d.add_argument("--out", default="shapespace-demo", help="output folder")
     d.set_defaults(func=cmd_demo)
-
-    _add_fit_commands(sub)
-    return p
-
-
-def _add_fit_commands(sub) -> None:
-    from .fitting.cli import add_commands
-    add_commands(sub)
-    from .batch.cli import add_commands as add_batch_commands
-    add_batch_commands(sub)
-
-
-def main(argv=None) -> int:
-    parser = build_parser()
-    argv = sys.argv[1:] if argv is None else list(argv)
-    if not [a for a in argv if a != "--debug"]:
-        parser.print_help()
-        return 0
-    args = parser.parse_args(argv)
-    try:
-        return args.func(args)
-    except ShapespaceError as exc:
-        if args.debug:
-            raise
-        print(f"shapespace: error: {exc}", file=sys.stderr)
-        return 1
-    except KeyboardInterrupt:
-        print("shapespace: interrupted", file=sys.stderr)
-        return 130
-
-
-if __name__ == "__main__":  # pragma: no cover
-    sys.exit(main())

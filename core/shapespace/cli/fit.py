@@ -1,10 +1,11 @@
-"""``shapespace fit`` (and the registration of ``shapespace bench``, see :mod:`shapespace.bench`)."""
+"""``shapespace fit``: one scan, one model, the outputs written together."""
 from __future__ import annotations
 
 import sys
 
 from ..errors import ShapespaceError
 from ..progress import ProgressBar
+from .common import add_parser
 
 
 def fit_outputs(args, model_kind=None):
@@ -29,7 +30,7 @@ def fit_outputs(args, model_kind=None):
 
 def cmd_fit(args) -> int:
     from ..io.modelfile import load_model
-    from .api import fit
+    from ..fitting.api import fit
     outputs = fit_outputs(args)
     model = load_model(args.model)
     names = args.model_landmarks.split(",") if args.model_landmarks else None
@@ -125,7 +126,6 @@ def resolve_align(args) -> str:
 
 
 def add_commands(sub) -> None:
-    from ..cli import add_parser
     f = add_parser(sub, "fit", "fit a model to a scan",
                    "shapespace fit ict_pca.npz ../shared/data/scans/fran/fran_cut.vtk -o fran_fit.ply "
                    "--report fran_fit.json")
@@ -143,47 +143,3 @@ def add_commands(sub) -> None:
     f.add_argument("--eval-model-landmarks", help="model landmark names of --eval-landmarks")
     f.add_argument("--template-output", help="wavelet: the fit on the original template mesh")
     f.set_defaults(func=cmd_fit)
-
-    from ..bench import OCCLUSIONS, cmd_bench_accuracy, cmd_bench_fit, cmd_bench_occlusion
-    b = add_parser(sub, "bench", "benchmarks (timings and accuracy as commands)",
-                   "shapespace bench fit ict_pca.npz ict_wavelet.npz --repeat 3")
-    bsub = b.add_subparsers(dest="bench", required=True, metavar="BENCHMARK", parser_class=type(b))
-    bf = add_parser(bsub, "fit", "time fits; ratios to one nearest-neighbour pass", "shapespace bench fit ict_pca.npz ict_wavelet.npz --json bench.json")
-    bf.add_argument("models", nargs="+", help="model files")
-    bf.add_argument("--scan", help="scan file, aligned automatically (default: a noisy sample of each model)")
-    bf.add_argument("--points", type=int, default=35000, help="scan points")
-    bf.add_argument("--samples", type=int, default=50, help="wavelet: values sampled per coefficient")
-    bf.add_argument("--max-level", type=int, default=5, help="wavelet: finest level fitted")
-    bf.add_argument("--repeat", type=int, default=3, help="fits per model (the median is reported)")
-    bf.add_argument("--seed", type=int, default=0, help="seed of the synthetic scan and sampling")
-    bf.add_argument("--json", help="write the rows as JSON")
-    bf.set_defaults(func=cmd_bench_fit)
-    ba = add_parser(bsub, "accuracy", "held-out ICT face (v2v) and a real scan (surface distance)", "shapespace bench accuracy ict_pca.npz --ict ../shared/data/ict-facekit/ict_narrow_face_mm.npz")
-    ba.add_argument("models", nargs="+", help="model files")
-    ba.add_argument("--ict", help="ICT npz: fit a face sampled from it (seed --seed)")
-    ba.add_argument("--scan", help="a real scan (surface distance; landmarks error after auto alignment)")
-    ba.add_argument("--landmarks", help="the scan's landmarks")
-    ba.add_argument("--model-landmarks", help="model landmark names of the scan landmarks")
-    ba.add_argument("--points", type=int, default=35000, help="points of the ICT scan")
-    ba.add_argument("--noise", type=float, default=0.3, help="noise added to the ICT face, mm")
-    ba.add_argument("--samples", type=int, default=50, help="wavelet: values sampled per coefficient")
-    ba.add_argument("--max-level", type=int, default=5, help="wavelet: finest level fitted")
-    ba.add_argument("--seed", type=int, default=12345, help="seed of the held-out identity")
-    ba.add_argument("--json", help="write the rows as JSON")
-    ba.set_defaults(func=cmd_bench_accuracy)
-    bo = add_parser(bsub, "occlusion", "held-out ICT faces under synthesised occlusions (Sec. 5.4)", "shapespace bench occlusion ict_pca.npz --ict ../shared/data/ict-facekit/ict_narrow_face_mm.npz --faces 3")
-    bo.add_argument("models", nargs="+", help="model files (trained on other ICT identities)")
-    bo.add_argument("--ict", required=True, help="ICT npz to draw held-out faces from")
-    bo.add_argument("--faces", type=int, default=3, help="held-out faces")
-    bo.add_argument("--conditions", default=",".join(OCCLUSIONS),
-                    help=f"comma-separated, of {', '.join(OCCLUSIONS)}")
-    bo.add_argument("--points", type=int, default=35000, help="points per scan")
-    bo.add_argument("--noise", type=float, default=0.3, help="noise, mm")
-    bo.add_argument("--samples", type=int, default=50, help="wavelet: values sampled per coefficient")
-    bo.add_argument("--max-level", type=int, default=5, help="wavelet: finest level fitted")
-    bo.add_argument("--seed", type=int, default=2024, help="seed of the faces and occlusions")
-    bo.add_argument("--figure", help="PNG of cumulative error curves")
-    bo.add_argument("--json", help="write the rows as JSON")
-    bo.set_defaults(func=cmd_bench_occlusion)
-    from ..evaluate.report import add_report_command
-    add_report_command(bsub)

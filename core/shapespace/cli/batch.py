@@ -9,6 +9,8 @@ import time
 from pathlib import Path
 
 from ..errors import ShapespaceError, one_line
+from .common import add_parser
+from .fit import add_fit_options
 
 EXAMPLE = ("shapespace batch ict_pca.npz scans/ '../more/*.obj' --out fits --workers 2 --resume\n"
            "  shapespace batch ict_pca.npz /shared/scans --out /shared/fits --scheduler tcp://HOST:8786")
@@ -16,8 +18,6 @@ EXAMPLE = ("shapespace batch ict_pca.npz scans/ '../more/*.obj' --out fits --wor
 
 def add_commands(sub) -> None:
     """Register ``shapespace batch``."""
-    from ..cli import add_parser
-    from ..fitting.cli import add_fit_options
     b = add_parser(sub, "batch", "fit a model to many scans (all cores, or a Dask cluster), resumable", EXAMPLE)
     b.add_argument("model", help="model file (.npz)")
     b.add_argument("scans", nargs="+", metavar="SCAN",
@@ -70,7 +70,7 @@ def _check_options(args, model) -> None:
         if args.scheduler != "local" and "://" not in args.scheduler:
             raise ShapespaceError(f"--scheduler must be 'local' or an address like tcp://HOST:8786, "
                                   f"got {args.scheduler!r}")
-        from ._dask import import_distributed
+        from ..batch._dask import import_distributed
         import_distributed()
     if model.kind != "wavelet" and (args.max_level is not None or args.template):
         raise ShapespaceError(f"{'--max-level' if args.max_level is not None else '--template'} "
@@ -159,8 +159,8 @@ def _term_as_interrupt():
 # ------------------------------------------------------------------ command
 def cmd_batch(args) -> int:
     from ..io.modelfile import load_model
-    from . import plan
-    from .run import default_workers, fit_many
+    from ..batch import plan
+    from ..batch.run import default_workers, fit_many
     t0 = time.perf_counter()
     model = load_model(args.model)
     _check_options(args, model)
@@ -192,7 +192,7 @@ def cmd_batch(args) -> int:
     if not todo:
         where = "nothing left to fit"
     if args.scheduler is not None and todo:
-        from ._dask import make_client
+        from ..batch._dask import make_client
         client, cluster = make_client(args.scheduler, max(1, workers), args.threads_per_worker)
         where = f"Dask scheduler {client.scheduler.address}"
     progress = _Progress(len(scans), len(rows))

@@ -1,0 +1,64 @@
+"""The ``shapespace`` command line: one front end over the core, beside the MeshLab and Blender wrappers.
+
+One module per command family: :mod:`~shapespace.cli.models` (train, info,
+sample, export, stats, demo), :mod:`~shapespace.cli.fit`,
+:mod:`~shapespace.cli.batch` and :mod:`~shapespace.cli.bench`. No module of
+the core imports this package.
+
+Every error exits with status 1 and one line on stderr (``--debug`` shows
+the traceback); argument errors exit with status 2 and one line.
+"""
+from __future__ import annotations
+
+import sys
+
+from ..errors import ShapespaceError
+from .common import _Help, _Parser, add_parser, out_path
+
+__all__ = ["main", "build_parser", "add_parser", "out_path", "model_summary"]
+
+
+def model_summary(model) -> dict:
+    """Facts shown by ``shapespace info`` (JSON-serialisable): :meth:`ShapeModel.summary`."""
+    return model.summary()
+
+
+def build_parser() -> _Parser:
+    from .. import __version__
+    p = _Parser(prog="shapespace", formatter_class=_Help,
+                description="Statistical 3D shape spaces of human faces: train a global PCA or a local "
+                            "wavelet-PCA model from registered meshes and fit it to noisy, incomplete "
+                            "or occluded scans.",
+                epilog="example:\n  shapespace demo --out demo\n"
+                       "  shapespace fit model.npz scan.ply --align auto -o fit.ply\n"
+                       "Run 'shapespace COMMAND --help' for a command's options. Outputs: -o/--output "
+                       "names a file, --out a folder.")
+    p.add_argument("--debug", action="store_true", help="show tracebacks")
+    p.add_argument("--version", action="version", version=f"shapespace {__version__}")
+    sub = p.add_subparsers(dest="command", metavar="COMMAND", parser_class=_Parser)
+
+    from . import batch, bench, fit, models
+    models.add_commands(sub)
+    fit.add_commands(sub)
+    batch.add_commands(sub)
+    bench.add_commands(sub)
+    return p
+
+
+def main(argv=None) -> int:
+    parser = build_parser()
+    argv = sys.argv[1:] if argv is None else list(argv)
+    if not [a for a in argv if a != "--debug"]:
+        parser.print_help()
+        return 0
+    args = parser.parse_args(argv)
+    try:
+        return args.func(args)
+    except ShapespaceError as exc:
+        if args.debug:
+            raise
+        print(f"shapespace: error: {exc}", file=sys.stderr)
+        return 1
+    except KeyboardInterrupt:
+        print("shapespace: interrupted", file=sys.stderr)
+        return 130
