@@ -32,7 +32,7 @@ def _numbers(x, path="report"):
         yield path, x
 
 
-def _check_report(out, real_scans=False):
+def _check_report(out, real_scans=False, conditions=("hand_eye", "glasses")):
     for name in ("report.md", "report.json", "cv_cumulative.png", "measures_global.png",
                  "measures_local.png", "occlusion_median_maps.png", "occlusion_scans.png"):
         assert (out / name).is_file(), name
@@ -57,7 +57,7 @@ def _check_report(out, real_scans=False):
     assert rep["timing"]["nricp"]["ratio_to_nn_pass"] > 1
     assert rep["timing"]["wavelet"]["levels"]
     occ = {r["condition"] for r in rep["occlusion"]["rows"]}
-    assert {"hand_eye", "glasses"} <= occ
+    assert set(conditions) <= occ
     md = (out / "report.md").read_text()
     assert md.count("_Produced by `shapespace bench report") >= 6
     assert "nricp (no prior)" in md and "![" in md
@@ -83,11 +83,10 @@ def test_report_tiny_ict_and_real_scans(tmp_path):
     shared_data("scans", "meshmonk", "DemoFace_10K.obj")
     from shapespace.evaluate.report import PRESETS, run_report
     from dataclasses import replace
-    cfg = replace(PRESETS["tiny"], real_scans=True, occlusions=("none", "hand_eye", "glasses"),
-                  baseline_occlusions=("hand_eye",))
+    cfg = replace(PRESETS["tiny"], real_scans=True, occlusions=("hand_eye",), baseline_occlusions=("hand_eye",))
     rep = run_report(cfg, tmp_path / "rep", source=str(npz), data_dir=npz.parents[1], quiet=True,
                      command="shapespace bench report --tiny")
-    _check_report(tmp_path / "rep", real_scans=True)
+    _check_report(tmp_path / "rep", real_scans=True, conditions=("hand_eye",))
     assert "rows 12..14" in rep["meta"]["disjointness"]
 
 

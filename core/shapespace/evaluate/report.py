@@ -84,15 +84,15 @@ class Config:
 
 PRESETS = {
     "tiny": Config("tiny", train=12, folds=2, cv_per_fold=1, heldout=1, occlusion_faces=1,
-                   noisy_faces=1, points=4000, samples=6, levels=4, max_level=1, components=8,
-                   spec_samples=40, nricp_iter=1, occlusions=("none", "eye", "hand_eye", "glasses"),
-                   real_scans=False, baseline_cv_per_fold=1, baseline_occlusions=("none", "hand_eye")),
+                   noisy_faces=1, points=3000, samples=6, levels=4, max_level=1, components=8,
+                   spec_samples=30, nricp_iter=1, occlusions=("none", "hand_eye", "glasses"),
+                   real_scans=False, baseline_cv_per_fold=1, baseline_occlusions=("hand_eye",)),
     "quick": Config("quick", train=40, folds=3, cv_per_fold=2, heldout=1, occlusion_faces=1,
                     noisy_faces=1, points=12000, samples=16, levels=5, max_level=3, components=30,
                     spec_samples=200, nricp_iter=2, baseline_cv_per_fold=1,
                     baseline_occlusions=("none", "eye", "hand_eye", "glasses")),
     "full": Config("full", train=100, folds=10, cv_per_fold=2, heldout=3, occlusion_faces=3,
-                   noisy_faces=2, points=25000, samples=30, levels=6, max_level=4, components=30,
+                   noisy_faces=2, points=20000, samples=30, levels=6, max_level=4, components=30,
                    spec_samples=1000, nricp_iter=5, baseline_cv_per_fold=1, baseline_heldout=2,
                    baseline_auto=True, baseline_occlusion_faces=1),
 }
@@ -208,11 +208,13 @@ def _truth_landmarks(pool, shape) -> dict:
 
 
 def _eval_names(model_landmarks: dict, truth: dict) -> list:
-    """Evaluation landmarks: the Multi-PIE 68 when present, else every named one."""
+    """Evaluation landmarks: the Multi-PIE 68 when present, else every named one, less those
+    at the alignment landmarks (the 8 default ones are not evaluated)."""
+    from ..fitting.api import DEFAULT_LANDMARKS
     digits = [str(i) for i in range(68) if str(i) in model_landmarks and str(i) in truth]
-    if digits:
-        return digits
-    return [n for n in model_landmarks if n in truth]
+    names = digits or [n for n in model_landmarks if n in truth]
+    used = np.array([truth[n] for n in DEFAULT_LANDMARKS if n in truth]).reshape(-1, 3)
+    return [n for n in names if not np.any(np.all(np.abs(used - truth[n]) < 1e-9, axis=1))]
 
 
 # ----------------------------------------------------------------------------
@@ -523,8 +525,9 @@ def section_initialization(pool, models, cfg, out, log, data_dir=None, scans_dir
                 v2v = np.linalg.norm(_fitted_mm(res) - truth, axis=1)
                 rows.append({"scan": name, "method": kind, "align": align,
                              "landmarks_mm": _stats(lmd), "landmark_names": len(names),
-                             "surface_mm": res.distance_stats(), "v2v_mm": _stats(v2v),
-                             "coverage": res.coverage(), "seconds": res.timings["total"]})
+                             "surface_mm": res.distance_stats(), "covered_surface_mm": res.distance_stats(True),
+                             "v2v_mm": _stats(v2v), "coverage": res.coverage(),
+                             "seconds": res.timings["total"]})
                 if align == "landmarks":
                     panels.append({"vertices": _fitted_mm(res), "faces": pool.faces, "values": v2v,
                                    "title": f"{LABEL[kind]}: v2v"})
@@ -538,6 +541,8 @@ def section_initialization(pool, models, cfg, out, log, data_dir=None, scans_dir
             v2v = np.linalg.norm(b.vertices - truth, axis=1)
             rows.append({"scan": name, "method": "nricp", "align": align, "landmarks_mm": _stats(lmd),
                          "landmark_names": len(names), "surface_mm": b.distance_stats(),
+                         "covered_surface_mm": b.distance_stats(True),
+                         "coverage": float(np.mean(b.distances <= 10.0)),
                          "v2v_mm": _stats(v2v), "seconds": b.seconds})
             if align == "landmarks":
                 panels.append({"vertices": b.vertices, "faces": pool.faces, "values": v2v,
@@ -979,9 +984,11 @@ def render_markdown(r) -> str:
     ini = r.get("initialization", {})
     lines += ["## 3. Initialization: landmarks against automatic alignment (paper Tables 2 and 3)", "",
               f"_Produced by `{cmd}`, section `initialization`: held-out faces of {src} as noisy point "
-              f"clouds (landmark errors over the model's evaluation landmarks, v2v to the truth), the "
-              f"shared real scans (landmark errors over the scan's landmarks) and the user's scans; "
-              f"surface distance over all fitted vertices._", ""]
+              f"clouds (landmark errors over the Multi-PIE / named landmarks other than the 8 used for "
+              f"the alignment, v2v to the truth), the shared real scans (landmark errors over the scan's "
+              f"landmarks, the same ones that align them in the landmark rows) and the user's scans; "
+              f"surface distance over all fitted vertices, and over the covered ones (within tau = 10 mm "
+              f"of the scan: a partial scan leaves the rest far away)._", ""]
     rows = []
     for x in ini.get("rows", []):
         if "error" in x:
@@ -989,11 +996,13 @@ def render_markdown(r) -> str:
             continue
         lm = x.get("landmarks_mm")
         sf = x.get("surface_mm")
+        cov = x.get("coverage")
         rows.append([x["scan"], LABEL[x["method"]], x["align"], _st(lm, "mean"), _st(lm, "median"),
                      _st(lm, "std"), _st(lm, "max"), _st(sf, "mean"), _st(sf, "median"), _st(sf, "max"),
+                     _f(None if cov is None else 100 * cov, 0), _st(x.get("covered_surface_mm"), "median"),
                      _st(x.get("v2v_mm"), "mean")])
     lines += [_table(["scan", "method", "alignment", "landmark mean", "median", "std", "max",
-                      "surface mean", "median", "max", "v2v mean"], rows), ""]
+                      "surface mean", "median", "max", "coverage %", "covered median", "v2v mean"], rows), ""]
     for fig in ini.get("figures", []):
         lines += [f"![{fig}]({fig})", ""]
     # 4 occlusion
