@@ -235,11 +235,17 @@ def _train_models(ts, cfg, like=None):
             "wavelet": WaveletModel(base=base, levels=levels).fit(ts)}
 
 
-def _model_stream(model):
-    """(samples, seed) of an ICT/synthetic training record, or None."""
+def _model_stream(model, source=None):
+    """(samples, seed) of an ICT training record (``... (samples=T, seed=S)``), or None.
+
+    With ``source``, None unless the record names the same file.
+    """
     tr = getattr(model, "training_", None) or {}
-    m = re.search(r"samples=(\d+), seed=(\d+)", str(tr.get("source", "")))
-    return (int(m.group(1)), int(m.group(2))) if m else None
+    text = str(tr.get("source", ""))
+    m = re.search(r"samples=(\d+), seed=(\d+)", text)
+    if not m or (source is not None and Path(str(source)).name not in text):
+        return None
+    return int(m.group(1)), int(m.group(2))
 
 
 # ----------------------------------------------------------------------------
@@ -303,6 +309,7 @@ def section_measures(models, ts, cfg, out, log):
         ref = (pca.procrustes_.aligned if getattr(pca, "procrustes_", None) is not None
                else generalized_procrustes(ts.shapes, scale=bool(pca.scale)).aligned)
         spec = measures.specificity(pca, ref, ds=ds, n_samples=cfg.spec_samples, seed=cfg.seed)
+        res["training_faces"] = int(t)
         res["pca"] = {"compactness": comp.to_dict(), "generalization": gen.to_dict(),
                       "specificity": spec.to_dict(), "d": ds, "n_components": int(pca.n_params)}
         try:
@@ -314,6 +321,7 @@ def section_measures(models, ts, cfg, out, log):
         log("model measures: global model done")
     if "wavelet" in models:
         wav = models["wavelet"]
+        res["training_faces"] = int(ts.n_shapes)
         comp = ws.compactness_by_level(wav, ts)
         gen = ws.generalization_by_level(wav, ts)
         spec = ws.wavelet_specificity(wav, ts, n_samples=cfg.spec_samples, seed=cfg.seed)
@@ -828,7 +836,7 @@ def run_report(cfg: Config, out, models=None, scans_dir=None, source=None, data_
     n_train = cfg.train
     disjoint_note = None
     if loaded:
-        streams = {_model_stream(m) for m in loaded.values()}
+        streams = {_model_stream(m, source) for m in loaded.values()}
         if len(streams) == 1 and None not in streams:
             (n_model, seed), = streams
             n_train = n_model
@@ -935,7 +943,8 @@ def render_markdown(r) -> str:
              "surface: distance of each fitted vertex to the scan; q80: 80 % quantile.", ""]
     # 1 measures
     lines += ["## 1. Model measures (paper Fig. 8 and Fig. 3)", "",
-              f"_Produced by `{cmd}`, section `measures`, on the {cfg['train']}-or-so training identities of "
+              f"_Produced by `{cmd}`, section `measures`, on the "
+              f"{r.get('measures', {}).get('training_faces', '')} training identities of "
               f"{src}; specificity from {cfg['spec_samples']} random samples._", ""]
     ms = r.get("measures", {})
     if "pca" in ms:

@@ -233,7 +233,6 @@ def _glasses(pts, reye, leye, nose, density, rng):
 
 def _hair(v, f, pts, fi, reye, leye, mouth, density, rng):
     brow_y = 0.5 * (reye[1] + leye[1]) + 16.0
-    cx = v[:, 0]
     centroid = v[f].mean(axis=1)
     side_x = reye[0] - 12.0                                   # subject's right side (x < 0)
     tri_in = (centroid[:, 1] > brow_y + 10.0) | ((centroid[:, 0] < side_x) & (centroid[:, 1] > mouth[1]))
@@ -250,7 +249,6 @@ def _hair(v, f, pts, fi, reye, leye, mouth, density, rng):
     phase = rng.uniform(0.0, 2.0 * np.pi, 2)
     lumps = 0.5 + 0.5 * np.sin(fringe[:, 0] / 9.0 + phase[0]) * np.cos(fringe[:, 1] / 7.0 + phase[1])
     offset = 4.0 + 8.0 * lumps + 4.0 * rng.random(len(fringe))
-    del cx
     return fringe + offset[:, None] * normal, hide
 
 
