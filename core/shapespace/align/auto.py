@@ -8,6 +8,7 @@ coordinates onto scan coordinates.
 from __future__ import annotations
 
 import hashlib
+import threading
 import time
 
 import numpy as np
@@ -19,6 +20,7 @@ from shapespace.align.similarity import Similarity, _as_points, fit_similarity
 from shapespace.align.spin import (estimate_normals, farthest_point_sampling, spin_images,
                                    support_offset, voxel_downsample)
 from shapespace.errors import ShapespaceError
+from shapespace.threads import kdtree_workers
 
 
 def landmark_align(model_landmarks, scan_landmarks, scale: bool = True) -> Similarity:
@@ -76,7 +78,7 @@ def auto_align(model_points, scan_points, model_normals=None, scan_normals=None,
                min_inlier_fraction: float = 0.3, max_offset: float = 0.2,
                tau_mm: float = 10.0, min_overlap: float = 0.1, min_relative_inliers: float = 0.5,
                scale_bands=(1.0, 2.0, 0.5), candidate_points: int = 300, candidate_iter: int = 10,
-               guided: float = 0.75, confident_relative: float = 0.65):
+               guided: float = 0.75, confident_relative: float = 0.5, edge: float = 1.15):
     """Automatic similarity alignment of a model onto a scan.
 
     Pipeline: both clouds are voxel-downsampled to ``spacing_mm`` (uniform
@@ -116,7 +118,8 @@ def auto_align(model_points, scan_points, model_normals=None, scan_normals=None,
     the factor, each factor covering ``scale_range`` around it), stopping
     at the first factor whose best accepted candidate is confident (at
     least ``confident_relative`` of the covered model points are inliers and
-    its scale is not within 8 % of the ends of ``scale_range``); otherwise
+    its scale is inside ``scale_range`` shrunk by the factor ``edge`` at
+    both ends); otherwise
     the accepted candidate of least energy over all factors wins. The
     default (1, 2, 0.5) finds faces 0.35 to 2.8 times the model's size; the
     usual case costs one factor.
@@ -178,8 +181,9 @@ def auto_align(model_points, scan_points, model_normals=None, scan_normals=None,
         Model points and iterations of each candidate's short ICP.
     guided : float in [0, 1]
         Share of the RANSAC samples drawn by guided sampling.
-    confident_relative : float
-        Relative inlier fraction that ends the scale search early.
+    confident_relative, edge : float
+        Relative inlier fraction and margin from the ends of ``scale_range``
+        (a factor) that end the scale search early.
 
     Returns
     -------
@@ -235,7 +239,7 @@ def auto_align(model_points, scan_points, model_normals=None, scan_normals=None,
             # done when confident: most of the covered model on the scan, and the pose not at
             # the edge of its factor's scale range (a smooth patch of neck or chest can take a
             # small model; a face twice the model's size half-matches a model 1.3 times it)
-            lo, hi = scale_range[0] * 1.08, scale_range[1] / 1.08
+            lo, hi = scale_range[0] * edge, scale_range[1] / edge
             if (best["relative_inlier_fraction"] >= confident_relative
                     and lo <= best["transform"].scale <= hi):
                 break
@@ -288,6 +292,7 @@ def no_pose_message(detail: str) -> str:
 
 
 _MODEL_CACHE: dict = {}
+_CACHE_LOCK = threading.Lock()   # batch fits may align in threads
 
 
 def _model_side(points, normals, spacing_mm, support_mm, bin_mm, n_basis, max_offset):
@@ -298,8 +303,9 @@ def _model_side(points, normals, spacing_mm, support_mm, bin_mm, n_basis, max_of
         h.update(np.ascontiguousarray(np.asarray(normals, dtype=np.float64)).tobytes())
     key = (h.hexdigest(), float(spacing_mm), float(support_mm), float(bin_mm), int(n_basis),
            float(max_offset))
-    if key in _MODEL_CACHE:
-        return _MODEL_CACHE[key]
+    with _CACHE_LOCK:
+        if key in _MODEL_CACHE:
+            return _MODEL_CACHE[key]
     pm, nm = _prepare(pts, normals, spacing_mm, "model", 16)
     tree_m = cKDTree(pm)
     basis = _interior_basis(pm, nm, n_basis, support_mm, max_offset, tree_m, None)
@@ -307,9 +313,10 @@ def _model_side(points, normals, spacing_mm, support_mm, bin_mm, n_basis, max_of
     # the mirror image along beta is the spin image of the same point with its normal reversed
     both = np.concatenate([desc, desc[:, :, ::-1]])
     side = {"points": pm, "normals": nm, "basis": basis, "descriptors": both}
-    if len(_MODEL_CACHE) >= 8:
-        _MODEL_CACHE.pop(next(iter(_MODEL_CACHE)))
-    _MODEL_CACHE[key] = side
+    with _CACHE_LOCK:
+        if len(_MODEL_CACHE) >= 8:
+            _MODEL_CACHE.pop(next(iter(_MODEL_CACHE)))
+        _MODEL_CACHE[key] = side
     return side
 
 
@@ -395,7 +402,7 @@ def _metrics(transform, points, normals, tree, target_normals, tol_mm, tau_mm, m
 def _inlier_fraction(transform, points, normals, tree, target_normals, tol_mm, max_deg=45.0):
     """Fraction of transformed points within ``tol_mm`` of the tree with agreeing normals."""
     moved = transform.apply(points)
-    dist, j = tree.query(moved, distance_upper_bound=tol_mm, workers=-1)
+    dist, j = tree.query(moved, distance_upper_bound=tol_mm, workers=kdtree_workers())
     hit = np.isfinite(dist)
     rn = transform.apply_vectors(normals)
     hit &= np.einsum("ij,ij->i", rn, target_normals[np.where(hit, j, 0)]) >= np.cos(np.radians(max_deg))

@@ -20,6 +20,7 @@ from shapespace.align.similarity import (Similarity, _as_points, axis_angle_matr
                                          rotation_angle_deg)
 from shapespace.align.spin import unoriented_normals
 from shapespace.errors import ShapespaceError
+from shapespace.threads import kdtree_workers
 
 
 def _select_pairs(moved, dist, j, tau_mm, trim, moved_normals, target_normals, max_normal_deg,
@@ -32,7 +33,7 @@ def _select_pairs(moved, dist, j, tau_mm, trim, moved_normals, target_normals, m
         keep &= cosang >= np.cos(np.radians(max_normal_deg))
     if reciprocal_tree is not None:
         idx = np.flatnonzero(keep)
-        _, back = reciprocal_tree.query(target[j[idx]], workers=-1)
+        _, back = reciprocal_tree.query(target[j[idx]], workers=kdtree_workers())
         keep[idx[back != idx]] = False
     if trim < 1.0 and np.count_nonzero(keep) > 3:
         idx = np.flatnonzero(keep)
@@ -82,7 +83,7 @@ def icp(source, target, init: Similarity | None = None, *, scale: bool = True, m
         trim: float = 0.9, tau_mm: float = 10.0, method: str = "plane", source_normals=None,
         target_normals=None, max_normal_deg: float = 60.0, reciprocal: bool = False,
         tol_deg: float = 1e-2, tol_mm: float = 1e-2, target_tree: cKDTree | None = None,
-        min_pairs: int = 10, workers: int = -1):
+        min_pairs: int = 10, workers: int | None = None):
     """Refine a similarity mapping ``source`` onto ``target`` by robust ICP.
 
     Parameters
@@ -122,9 +123,10 @@ def icp(source, target, init: Similarity | None = None, *, scale: bool = True, m
         Prebuilt tree of ``target``.
     min_pairs : int
         Fewer kept pairs than this raises.
-    workers : int
+    workers : int, optional
         Threads of the nearest-neighbour queries (``-1``: all cores; ``1``
-        is faster for a few hundred source points).
+        is faster for a few hundred source points); default
+        :func:`shapespace.threads.kdtree_workers`.
 
     Returns
     -------
@@ -156,6 +158,7 @@ def icp(source, target, init: Similarity | None = None, *, scale: bool = True, m
     if tn is not None and tn.shape != dst.shape:
         raise ShapespaceError(f"target_normals shape {tn.shape} does not match target shape {dst.shape}")
     tree = cKDTree(dst) if target_tree is None else target_tree
+    workers = kdtree_workers() if workers is None else int(workers)
     plane_normals = tn if tn is not None else _LazyNormals(dst, tree)
     cur = Similarity.identity() if init is None else init
     radius = float(np.linalg.norm(src - src.mean(axis=0), axis=1).max())

@@ -18,6 +18,7 @@ from scipy.spatial import cKDTree
 from shapespace.align.similarity import (Similarity, fit_similarity, fit_similarity_batch,
                                          rotation_angle_deg)
 from shapespace.errors import ShapespaceError
+from shapespace.threads import kdtree_workers
 
 
 def normalize_descriptors(desc) -> np.ndarray:
@@ -225,7 +226,7 @@ def surface_score(transforms, points, tree: cKDTree, tol_mm: float, normals=None
     """
     s, rot, t = transforms
     moved = s[:, None, None] * np.einsum("hij,mj->hmi", rot, points) + t[:, None, :]
-    dist, j = tree.query(moved.reshape(-1, 3), distance_upper_bound=tol_mm, workers=-1)
+    dist, j = tree.query(moved.reshape(-1, 3), distance_upper_bound=tol_mm, workers=kdtree_workers())
     hit = np.isfinite(dist)
     if normals is not None and target_normals is not None:
         rn = np.einsum("hij,mj->hmi", rot, normals)

@@ -18,6 +18,7 @@ from scipy.sparse.csgraph import breadth_first_order, connected_components, mini
 from scipy.spatial import cKDTree
 
 from shapespace.errors import ShapespaceError
+from shapespace.threads import kdtree_workers
 
 
 def voxel_downsample(points, voxel_mm: float) -> np.ndarray:
@@ -108,7 +109,7 @@ def estimate_normals(points, k: int = 16, orient: str = "propagate", viewpoint=N
     if len(pts) <= k:
         raise ShapespaceError(f"need more than k={k} points to estimate normals, got {len(pts)}")
     tree = cKDTree(pts)
-    _, nbr = tree.query(pts, k=k, workers=-1)
+    _, nbr = tree.query(pts, k=k, workers=kdtree_workers())
     normals = _pca_normals(pts, nbr)
     outward = pts - pts.mean(axis=0)
     if orient == "centroid":
@@ -154,7 +155,7 @@ def unoriented_normals(points, idx, k: int = 12, tree=None) -> np.ndarray:
     idx = np.asarray(idx, dtype=np.int64).reshape(-1)
     tree = cKDTree(pts) if tree is None else tree
     k = int(min(k, len(pts)))
-    _, nbr = tree.query(pts[idx], k=k, workers=-1)
+    _, nbr = tree.query(pts[idx], k=k, workers=kdtree_workers())
     return _pca_normals(pts, nbr.reshape(len(idx), k))
 
 
@@ -191,7 +192,7 @@ def _propagated_flips(normals, nbr, outward) -> np.ndarray:
 
 def _ball_pairs(tree: cKDTree, centres, radius: float):
     """Flattened ball query: owner (e,) index into centres, nbr (e,) index into the tree."""
-    lists = tree.query_ball_point(centres, r=radius, workers=-1, return_sorted=False)
+    lists = tree.query_ball_point(centres, r=radius, workers=kdtree_workers(), return_sorted=False)
     lengths = np.fromiter((len(x) for x in lists), dtype=np.int64, count=len(centres))
     if lengths.sum() == 0:
         return np.zeros(0, dtype=np.int64), np.zeros(0, dtype=np.int64)
