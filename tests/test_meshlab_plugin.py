@@ -300,3 +300,29 @@ def test_fit_real_scan_with_csv_landmarks(pymeshlab, ict_npz, tmp_path):
     print(out)
     assert ms.mesh_number() == 2 and ms.mesh(0).vertex_number() == n_scan
     assert out["scale_to_mm"] == 1.0 and out["median_distance_mm"] < 3.0
+
+
+_FAILING_FILTER_LOOP = r"""
+import sys, pymeshlab, shapespace_meshlab
+scan = sys.argv[1]
+for i in range(12):
+    ms = pymeshlab.MeshSet()
+    ms.load_new_mesh(scan)
+    try:
+        ms.fit_statistical_shape_model(model=scan + ".missing.npz")
+    except pymeshlab.PyMeshLabException:
+        pass
+    try:
+        ms.apply_filter("fit_statistical_shape_model", model="")
+    except pymeshlab.PyMeshLabException:
+        pass
+print("survived", i + 1)
+"""
+
+
+def test_failed_filters_do_not_crash_later_loads(pymeshlab):
+    """pymeshlab 2025.7 can segfault loading a mesh after a filter raised (PyMeshLab#384, #399):
+    shapespace_meshlab clears that state whenever one of our filters fails."""
+    proc = subprocess.run([sys.executable, "-c", _FAILING_FILTER_LOOP, str(SCAN)], capture_output=True,
+                          text=True, timeout=300)
+    assert proc.returncode == 0 and "survived 12" in proc.stdout, proc.stderr[-2000:]

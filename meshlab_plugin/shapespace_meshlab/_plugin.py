@@ -261,12 +261,48 @@ def load(build: bool | None = None, precision: str = "double") -> Path:
             pymeshlab.load_plugin(str(so))
         except pymeshlab.PyMeshLabException as exc:
             raise PluginError(f"pymeshlab cannot load {so}: {exc}") from None
+    _guard_failed_filters(pymeshlab)
     for name in FILTERS:
         fn = pymeshlab.bind_function(name)
         fn.__doc__ = _DOCS[name]
         fn.__signature__ = _signature(name)
         setattr(pymeshlab.MeshSet, name, fn)
     return so
+
+
+def _guard_failed_filters(pymeshlab) -> None:
+    """Work around a pymeshlab bug: after a filter fails, the next mesh loaded into a new MeshSet may crash.
+
+    pymeshlab 2025.7 (upstream issues PyMeshLab#384 and #399) keeps state
+    pointing at the MeshSet whose filter raised; once that MeshSet is gone,
+    the next ``load_new_mesh`` in any MeshSet can segfault. Any filter that
+    then succeeds clears it. So when one of our filters raises, a measuring
+    filter runs on a private one-triangle MeshSet (the user's MeshSet is not
+    touched) before the exception goes on to the caller.
+    """
+    cls = pymeshlab.MeshSet
+    if getattr(cls.apply_filter, "_shapespace_guard", False):
+        return
+    original = cls.apply_filter
+
+    def apply_filter(self, filter_name, **kwargs):
+        try:
+            return original(self, filter_name, **kwargs)
+        except pymeshlab.PyMeshLabException:
+            if filter_name in FILTERS:
+                _clear_failed_filter_state(pymeshlab)
+            raise
+
+    apply_filter._shapespace_guard = True
+    apply_filter.__doc__ = original.__doc__
+    cls.apply_filter = apply_filter
+
+
+def _clear_failed_filter_state(pymeshlab) -> None:
+    import numpy as np
+    scratch = pymeshlab.MeshSet()
+    scratch.add_mesh(pymeshlab.Mesh(vertex_matrix=np.eye(3), face_matrix=np.array([[0, 1, 2]], np.int32)))
+    scratch.apply_filter("get_topological_measures")
 
 
 # ---------------------------------------------------------------------------
