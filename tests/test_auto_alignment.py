@@ -23,8 +23,8 @@ bound. Tau is scaled with the pose (``tau = 10 mm * scale``) so that every
 posed experiment is the unposed one up to a similarity.
 
 The default run uses 20 poses in all (7 DemoFace, 7 synthetic, 6 fran) with
-a small global PCA model and 20,000 scan samples; ``SHAPESPACE_SLOW_TESTS=1``
-runs 20 poses per scan.
+a small global PCA model and 20,000 scan samples (plus the mesh vertices);
+``SHAPESPACE_SLOW_TESTS=1`` runs 20 poses per scan (measured: 60 of 60 pass).
 """
 import os
 import time
@@ -169,8 +169,10 @@ def test_demoface_cut_at_the_nose_aligns(cut_mm, ict_model, demoface):
     for p, u in ((Similarity.identity(), "mm"), (pose, unit)):
         res = shapespace.fit(ict_model, p.apply(half) / UNIT_SCALES[u], align="auto", units=u,
                              tau=10.0 * p.scale)
+        # the covered third of the face leaves the fit some freedom (measured shifts 2.8-3.9 mm
+        # against the landmark-aligned fit of the same cut); a wrong pose shifts by 100+ mm
         _check_posed(f"DemoFace x > nose + {cut_mm:g}", 0, res, p, u, ref, covered_error(ref),
-                     covered_error(res) / p.scale, res.timings["align"])
+                     covered_error(res) / p.scale, res.timings["align"], max_shift_mm=8.0)
 
 
 def test_no_face_still_fails_with_the_one_message(synthetic):
