@@ -47,5 +47,28 @@ def add_commands(sub) -> None:
     bo.add_argument("--figure", help="PNG of cumulative error curves")
     bo.add_argument("--json", help="write the rows as JSON")
     bo.set_defaults(func=cmd_bench_occlusion)
-    from ..evaluate.report import add_report_command
-    add_report_command(bsub)
+    _add_report(bsub)
+
+
+def _add_report(bsub) -> None:
+    """Register ``shapespace bench report`` under the ``bench`` subparsers."""
+    from ..evaluate.report import cmd_bench_report
+    r = add_parser(bsub, "report", "the paper's Section 5 as one report (measures, cross-validation, "
+                   "initialization, occlusion, noisy scans, timing) beside a non-rigid ICP baseline",
+                   "shapespace bench report --quick --out report_quick")
+    r.add_argument("--out", required=True, help="output folder (report.md, report.json, PNG figures)")
+    size = r.add_mutually_exclusive_group()
+    size.add_argument("--quick", action="store_true", help="quick protocol (3 folds, fewer faces; minutes)")
+    size.add_argument("--tiny", action="store_true", help="test-size protocol (2 folds, a few faces, "
+                      "4 occlusions, coarse fits; for CI)")
+    r.add_argument("--models", help="comma-separated model files (one global, one wavelet) instead of "
+                   "training them on the training identities")
+    r.add_argument("--scans", help="folder of your scans, with landmark files by stem "
+                   "(<stem>.pp/.json/.csv/.txt or <stem>_landmarks.*)")
+    r.add_argument("--model-landmarks", help="model landmark names of unnamed landmark files in --scans")
+    r.add_argument("--train", help="training source: ICT npz or FaceXModel folder, or 'synthetic' "
+                   "(default: ../shared ICT data when present, else synthetic)")
+    r.add_argument("--data-dir", help="shared data folder with the real scans (default ../shared/data when present)")
+    r.add_argument("--no-real-scans", action="store_true", help="skip the shared real scans")
+    r.add_argument("--seed", type=int, default=0, help="seed of identities, folds and simulated scans")
+    r.set_defaults(func=cmd_bench_report)

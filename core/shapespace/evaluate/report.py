@@ -43,7 +43,7 @@ import numpy as np
 
 from ..errors import ShapespaceError
 
-__all__ = ["Config", "PRESETS", "run_report", "add_report_command", "cmd_bench_report"]
+__all__ = ["Config", "PRESETS", "run_report", "cmd_bench_report"]
 
 #: the paper's 80 % quantiles of the cross-validation v2v error (BU-3DFE), mm
 PAPER_Q80 = {"pca": 3.23, "wavelet": 3.88}
@@ -1071,30 +1071,6 @@ def render_markdown(r) -> str:
 # ----------------------------------------------------------------------------
 # command line
 # ----------------------------------------------------------------------------
-def add_report_command(bsub) -> None:
-    """Register ``shapespace bench report`` under the ``bench`` subparsers."""
-    from ..cli import add_parser
-    r = add_parser(bsub, "report", "the paper's Section 5 as one report (measures, cross-validation, "
-                   "initialization, occlusion, noisy scans, timing) beside a non-rigid ICP baseline",
-                   "shapespace bench report --quick --out report_quick")
-    r.add_argument("--out", required=True, help="output folder (report.md, report.json, PNG figures)")
-    size = r.add_mutually_exclusive_group()
-    size.add_argument("--quick", action="store_true", help="quick protocol (3 folds, fewer faces; minutes)")
-    size.add_argument("--tiny", action="store_true", help="test-size protocol (2 folds, a few faces, "
-                      "4 occlusions, coarse fits; for CI)")
-    r.add_argument("--models", help="comma-separated model files (one global, one wavelet) instead of "
-                   "training them on the training identities")
-    r.add_argument("--scans", help="folder of your scans, with landmark files by stem "
-                   "(<stem>.pp/.json/.csv/.txt or <stem>_landmarks.*)")
-    r.add_argument("--model-landmarks", help="model landmark names of unnamed landmark files in --scans")
-    r.add_argument("--train", help="training source: ICT npz or FaceXModel folder, or 'synthetic' "
-                   "(default: ../shared ICT data when present, else synthetic)")
-    r.add_argument("--data-dir", help="shared data folder with the real scans (default ../shared/data when present)")
-    r.add_argument("--no-real-scans", action="store_true", help="skip the shared real scans")
-    r.add_argument("--seed", type=int, default=0, help="seed of identities, folds and simulated scans")
-    r.set_defaults(func=cmd_bench_report)
-
-
 def _command_line(args) -> str:
     """The command as typed (options in a fixed order)."""
     parts = ["shapespace bench report"]

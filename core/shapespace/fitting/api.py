@@ -16,7 +16,7 @@ DEFAULT_LANDMARKS = ("right_eye_outer", "right_eye_inner", "left_eye_inner", "le
                      "nose_tip", "mouth_right", "mouth_left", "chin")
 
 
-def _as_scan(scan, units):
+def _as_scan(scan, units, name=None):
     from ..io.scans import UNIT_SCALES, Scan, read_scan, scan_units
     if isinstance(scan, Scan):
         return scan
@@ -29,7 +29,7 @@ def _as_scan(scan, units):
     pts = pts[finite]
     if len(pts) == 0:
         raise ShapespaceError("scan has no finite points")
-    name = "<array>"
+    name = "<array>" if name is None else str(name)
     unit = scan_units(name, pts, units)
     return Scan(pts * UNIT_SCALES[unit], None, unit, UNIT_SCALES[unit], name, units is None,
                 dropped_points=int((~finite).sum()))
@@ -63,13 +63,13 @@ def _scan_landmarks(landmarks, model, model_landmarks, scale_to_mm):
         unknown = [n for n in names if n not in model.landmarks_]
         raise ShapespaceError(
             f"{source}: landmark {unknown[0]!r} is not a landmark of the model; rename it or give "
-            f"model_landmarks (e.g. {','.join(DEFAULT_LANDMARKS[:3])},...)")
+            f"model_landmarks (--model-landmarks on the command line; e.g. {','.join(DEFAULT_LANDMARKS[:3])},...)")
     elif len(pts) == len(DEFAULT_LANDMARKS) and all(n in model.landmarks_ for n in DEFAULT_LANDMARKS):
         model_names = list(DEFAULT_LANDMARKS)
     else:
         raise ShapespaceError(
             f"{source}: cannot tell which model landmarks the {len(pts)} scan landmarks are: "
-            f"name them in the file or give model_landmarks (default order: {','.join(DEFAULT_LANDMARKS)})")
+            f"name them in the file or give model_landmarks (--model-landmarks on the command line; default order: {','.join(DEFAULT_LANDMARKS)})")
     model.landmark_index(model_names)   # clear error for unknown names
     if len(pts) < 3:
         raise ShapespaceError(f"{source}: need at least 3 landmarks for an alignment, got {len(pts)}")
@@ -85,7 +85,7 @@ def fit(model, scan, landmarks=None, align: str = "landmarks", tau: float = 10.0
         max_level=None, samples: int = 50, model_landmarks=None, units=None, gaussian: float = 0.0,
         refine: bool = False, gauss_newton: int = 30, max_evals: int = 1000,
         n_scan_samples: int = 80000, seed: int = 0,
-        progress=None) -> FitResult:
+        progress=None, name=None) -> FitResult:
     """Fit a shape model to a scan (paper Sec. 4).
 
     Parameters
@@ -130,6 +130,9 @@ def fit(model, scan, landmarks=None, align: str = "landmarks", tau: float = 10.0
         A mesh scan is represented by this many surface samples plus its vertices.
     seed : int
         Seed of the surface sampling and RANSAC.
+    name : str, optional
+        What error messages and the report call an array scan (default
+        ``"<array>"``; a file is named by its path).
     progress : callable(stage, done, total), optional
         Called with the stage's name ("alignment", "global fit",
         "level k of 0..L") and how much of it is done.
@@ -156,7 +159,7 @@ def fit(model, scan, landmarks=None, align: str = "landmarks", tau: float = 10.0
             raise ShapespaceError(f"max_level must be within 0..{top} for this model, got {max_level}")
     timings = {}
     t0 = time.perf_counter()
-    scan_obj = _as_scan(scan, units)
+    scan_obj = _as_scan(scan, units, name)
     points, normals = scan_points_for_fit(scan_obj, n_scan_samples, rng=seed)
     if len(points) < 10:
         raise ShapespaceError(f"{scan_obj.path}: only {len(points)} points, too few to fit")
@@ -180,8 +183,14 @@ def fit(model, scan, landmarks=None, align: str = "landmarks", tau: float = 10.0
             model.landmark_positions(mean, names)) - scan_lm) ** 2).sum(1).mean()))
     elif align == "auto":
         from ..align.auto import auto_align
-        transform, info = auto_align(_fit_vertices(model), points, rng=seed)
+        # candidates are scored by the truncated energy at the fit's tau; the acceptance test is
+        # relative to the part of the model the scan covers (half faces, cropped scans)
+        transform, info = auto_align(_fit_vertices(model), points, rng=seed, tau_mm=tau)
         align_info["inlier_fraction"] = float(info.get("inlier_fraction", np.nan))
+        align_info["relative_inlier_fraction"] = float(info.get("relative_inlier_fraction", np.nan))
+        if model.kind == "pca" and gauss_newton > 0:
+            transform, align_info["start_scale"] = _auto_start_by_energy(
+                model, points, normals, transform, tau, box, weights)
     else:
         transform = Similarity.identity()
     timings["align"] = time.perf_counter() - t1
@@ -295,3 +304,29 @@ def _fit_vertices(model):
     weights = fit_weights(model)
     mean = model.mean_
     return mean if weights is None else mean[weights > 0]
+
+
+def _auto_start_by_energy(model, points, normals, transform, tau, box, weights,
+                          factors=(1.0, 1.03, 0.97), iterations=3):
+    """The automatic alignment's pose, or it rescaled by 3 %, whichever a short fit likes best.
+
+    The alignment fits the model's mean, whose best scale differs from the
+    face's by a few per cent; from a slightly wrong scale the bounded
+    Gauss-Newton fit can settle in a local minimum (seed 2 of the end-to-end
+    test: 1.15 mm from 2.3 % too small, 0.02 mm from 3 % larger). Each start
+    gets ``iterations`` Gauss-Newton steps and is scored by the truncated
+    energy (Eq. 12) there; returns the best start and its factor.
+    """
+    from ..align.similarity import Similarity
+    from .global_fit import fit_global_gauss_newton
+    target = ScanTarget(points, normals)
+    centre = transform.apply(model.mean_.mean(axis=0))
+    best = None
+    for f in factors:  # three short fits
+        start = Similarity(f, np.eye(3), (1.0 - f) * centre).compose(transform)
+        params, pose, _ = fit_global_gauss_newton(model, target, start, tau=tau, box=box,
+                                                  weights=weights, iterations=iterations)
+        e = target.energy(pose.apply(model.reconstruct(params)), tau, weights)
+        if best is None or e < best[0]:
+            best = (e, start, f)
+    return best[1], float(best[2])
