@@ -30,3 +30,21 @@ def shared_data(*parts) -> Path:
 def ict_npz():
     """Path of the packed ICT-FaceKit npz."""
     return shared_data("ict-facekit", "ict_narrow_face_mm.npz")
+
+
+def err_line(capsys, prefix: str = "shapespace: error: ") -> str:
+    """The one line a failed command wrote on stderr (checked to be one line starting with ``prefix``)."""
+    err = capsys.readouterr().err
+    assert err.startswith(prefix) and err.count("\n") == 1, err
+    return err
+
+
+@pytest.fixture(scope="session")
+def cli_models(tmp_path_factory):
+    """A small PCA (10 components) and wavelet (4 levels) model trained by ``shapespace train``."""
+    from shapespace.cli import main
+    folder = tmp_path_factory.mktemp("models")
+    pca, wav = folder / "pca.npz", folder / "wavelet.npz"
+    assert main(["train", "synthetic:25", "-o", str(pca), "--components", "10"]) == 0
+    assert main(["train", "--kind", "wavelet", "synthetic:12", "-o", str(wav), "--levels", "4"]) == 0
+    return pca, wav

@@ -6,22 +6,17 @@ import sys
 import numpy as np
 import pytest
 
+from conftest import err_line
 from shapespace.cli import main
 
 
 def _err_line(capsys):
-    err = capsys.readouterr().err
-    assert err.startswith("shapespace: error: ") and err.count("\n") == 1, err
-    return err
+    return err_line(capsys)
 
 
-@pytest.fixture(scope="module")
-def models(tmp_path_factory):
-    folder = tmp_path_factory.mktemp("models")
-    pca, wav = folder / "pca.npz", folder / "wavelet.npz"
-    assert main(["train", "synthetic:25", "-o", str(pca), "--components", "10"]) == 0
-    assert main(["train", "--kind", "wavelet", "synthetic:12", "-o", str(wav), "--levels", "4"]) == 0
-    return pca, wav
+@pytest.fixture
+def models(cli_models):
+    return cli_models
 
 
 def test_train_info_sample_export(models, tmp_path, capsys):

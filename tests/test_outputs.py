@@ -10,7 +10,7 @@ import pytest
 import trimesh
 
 import shapespace
-from conftest import ROOT, shared_data
+from conftest import ROOT, err_line, shared_data
 from shapespace.cli import main
 from shapespace.data import load_training_set
 from shapespace.errors import ShapespaceError
@@ -21,18 +21,12 @@ SCAN_LM = ROOT / "samples" / "data" / "synthetic_scan_landmarks.pp"
 
 
 def _err_line(capsys):
-    err = capsys.readouterr().err
-    assert err.startswith("shapespace") and err.count("\n") == 1, err
-    return err
+    return err_line(capsys, "shapespace")
 
 
-@pytest.fixture(scope="module")
-def models(tmp_path_factory):
-    folder = tmp_path_factory.mktemp("outmodels")
-    pca, wav = folder / "pca.npz", folder / "wavelet.npz"
-    assert main(["train", "synthetic:25", "-o", str(pca), "--components", "10"]) == 0
-    assert main(["train", "--kind", "wavelet", "synthetic:12", "-o", str(wav), "--levels", "4"]) == 0
-    return pca, wav
+@pytest.fixture
+def models(cli_models):
+    return cli_models
 
 
 @pytest.fixture(scope="module")

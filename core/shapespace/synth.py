@@ -982,6 +982,19 @@ def _shade(vertices, faces, values=None, cmap=None, norm=None):
     return np.clip(rgb, 0, 1), tri[:, :, 2].mean(1), face_n[:, 2] > -1e-9
 
 
+def _matplotlib(what: str):
+    """The matplotlib pieces the offscreen renders use, or a one-line error naming ``what``."""
+    try:
+        from matplotlib.backends.backend_agg import FigureCanvasAgg
+        from matplotlib.collections import PolyCollection
+        from matplotlib.figure import Figure
+        import matplotlib.colors as mcolors
+        import matplotlib as mpl
+    except ImportError:
+        raise ShapespaceError(f"{what} needs matplotlib: pip install 'shapespace[figures]'") from None
+    return FigureCanvasAgg, PolyCollection, Figure, mcolors, mpl
+
+
 def render_png(vertices, faces, path, views=("front", "three_quarter"), values=None,
                title=None, value_range=None, value_label=None):
     """Render a mesh to a PNG with simple Lambert shading (needs matplotlib).
@@ -1012,15 +1025,7 @@ def render_png(vertices, faces, path, views=("front", "three_quarter"), values=N
     str
         The path written.
     """
-    try:
-        from matplotlib.backends.backend_agg import FigureCanvasAgg
-        from matplotlib.collections import PolyCollection
-        from matplotlib.figure import Figure
-        import matplotlib.colors as mcolors
-        import matplotlib as mpl
-    except ImportError:
-        raise ShapespaceError(
-            "render_png needs matplotlib: pip install 'shapespace[figures]'") from None
+    FigureCanvasAgg, PolyCollection, Figure, mcolors, mpl = _matplotlib("render_png")
     vertices = np.asarray(vertices, dtype=np.float64)
     faces = np.asarray(faces, dtype=np.int64)
     if vertices.ndim != 2 or vertices.shape[1] != 3 or faces.ndim != 2 or faces.shape[1] != 3:
@@ -1104,15 +1109,7 @@ def render_grid_png(panels, path, ncols=None, value_range=(0.0, 5.0), value_labe
     str
         The path written.
     """
-    try:
-        from matplotlib.backends.backend_agg import FigureCanvasAgg
-        from matplotlib.collections import PolyCollection
-        from matplotlib.figure import Figure
-        import matplotlib.colors as mcolors
-        import matplotlib as mpl
-    except ImportError:
-        raise ShapespaceError(
-            "render_grid_png needs matplotlib: pip install 'shapespace[figures]'") from None
+    FigureCanvasAgg, PolyCollection, Figure, mcolors, mpl = _matplotlib("render_grid_png")
     panels = list(panels)
     if not panels:
         raise ShapespaceError("render_grid_png: no panels")

@@ -14,11 +14,9 @@ def add_commands(sub) -> None:
     bf.add_argument("models", nargs="+", help="model files")
     bf.add_argument("--scan", help="scan file, aligned automatically (default: a noisy sample of each model)")
     bf.add_argument("--points", type=int, default=35000, help="scan points")
-    bf.add_argument("--samples", type=int, default=50, help="wavelet: values sampled per coefficient")
-    bf.add_argument("--max-level", type=int, default=5, help="wavelet: finest level fitted")
     bf.add_argument("--repeat", type=int, default=3, help="fits per model (the median is reported)")
     bf.add_argument("--seed", type=int, default=0, help="seed of the synthetic scan and sampling")
-    bf.add_argument("--json", help="write the rows as JSON")
+    _add_fit_bench_options(bf)
     bf.set_defaults(func=cmd_bench_fit)
     ba = add_parser(bsub, "accuracy", "held-out ICT face (v2v) and a real scan (surface distance)", "shapespace bench accuracy ict_pca.npz --ict ../shared/data/ict-facekit/ict_narrow_face_mm.npz")
     ba.add_argument("models", nargs="+", help="model files")
@@ -28,10 +26,8 @@ def add_commands(sub) -> None:
     ba.add_argument("--model-landmarks", help="model landmark names of the scan landmarks")
     ba.add_argument("--points", type=int, default=35000, help="points of the ICT scan")
     ba.add_argument("--noise", type=float, default=0.3, help="noise added to the ICT face, mm")
-    ba.add_argument("--samples", type=int, default=50, help="wavelet: values sampled per coefficient")
-    ba.add_argument("--max-level", type=int, default=5, help="wavelet: finest level fitted")
     ba.add_argument("--seed", type=int, default=12345, help="seed of the held-out identity")
-    ba.add_argument("--json", help="write the rows as JSON")
+    _add_fit_bench_options(ba)
     ba.set_defaults(func=cmd_bench_accuracy)
     bo = add_parser(bsub, "occlusion", "held-out ICT faces under synthesised occlusions (Sec. 5.4)", "shapespace bench occlusion ict_pca.npz --ict ../shared/data/ict-facekit/ict_narrow_face_mm.npz --faces 3")
     bo.add_argument("models", nargs="+", help="model files (trained on other ICT identities)")
@@ -41,11 +37,9 @@ def add_commands(sub) -> None:
                     help=f"comma-separated, of {', '.join(OCCLUSIONS)}")
     bo.add_argument("--points", type=int, default=35000, help="points per scan")
     bo.add_argument("--noise", type=float, default=0.3, help="noise, mm")
-    bo.add_argument("--samples", type=int, default=50, help="wavelet: values sampled per coefficient")
-    bo.add_argument("--max-level", type=int, default=5, help="wavelet: finest level fitted")
     bo.add_argument("--seed", type=int, default=2024, help="seed of the faces and occlusions")
     bo.add_argument("--figure", help="PNG of cumulative error curves")
-    bo.add_argument("--json", help="write the rows as JSON")
+    _add_fit_bench_options(bo)
     bo.set_defaults(func=cmd_bench_occlusion)
     _add_report(bsub)
 
@@ -72,3 +66,10 @@ def _add_report(bsub) -> None:
     r.add_argument("--no-real-scans", action="store_true", help="skip the shared real scans")
     r.add_argument("--seed", type=int, default=0, help="seed of identities, folds and simulated scans")
     r.set_defaults(func=cmd_bench_report)
+
+
+def _add_fit_bench_options(parser) -> None:
+    """Options every fitting benchmark takes: the wavelet fit's settings and a JSON output."""
+    parser.add_argument("--samples", type=int, default=50, help="wavelet: values sampled per coefficient")
+    parser.add_argument("--max-level", type=int, default=5, help="wavelet: finest level fitted")
+    parser.add_argument("--json", help="write the rows as JSON")

@@ -387,28 +387,39 @@ def _read_point_text(path: Path) -> np.ndarray:
 # ----------------------------------------------------------------------------
 # units and cleaning
 # ----------------------------------------------------------------------------
-def _infer_units(path: Path, points: np.ndarray) -> str:
-    """Unit that makes the bounding-box diagonal look like a face scan."""
-    diag = float(np.linalg.norm(points.max(axis=0) - points.min(axis=0)))
+def _diagonal(points: np.ndarray) -> float:
+    return float(np.linalg.norm(points.max(axis=0) - points.min(axis=0)))
+
+
+def _plausible_units(diag: float) -> list:
+    """Units that make a bounding-box diagonal ``diag`` (file units) face-scan sized, most typical first."""
     lo, hi = PLAUSIBLE_DIAGONAL_MM
     fits = [u for u, s in UNIT_SCALES.items() if lo <= diag * s <= hi]
+    return sorted(fits, key=lambda u: abs(np.log(diag * UNIT_SCALES[u] / TYPICAL_DIAGONAL_MM)))
+
+
+def _infer_units(path: Path, points: np.ndarray) -> str:
+    """Unit that makes the bounding-box diagonal look like a face scan."""
+    diag = _diagonal(points)
+    fits = _plausible_units(diag)
     if not fits:
+        lo, hi = PLAUSIBLE_DIAGONAL_MM
         raise ShapespaceError(
             f"{path}: cannot infer units: bounding-box diagonal {diag:.4g} (file units) "
             f"is not {lo:g}-{hi:g} mm in any of mm, cm, m; pass units explicitly")
-    return min(fits, key=lambda u: abs(np.log(diag * UNIT_SCALES[u] / TYPICAL_DIAGONAL_MM)))
+    return fits[0]
 
 
 def _check_explicit_units(path, points: np.ndarray, unit: str) -> None:
     """Refuse a given unit that makes the scan implausibly sized, naming the unit it looks like."""
-    diag = float(np.linalg.norm(points.max(axis=0) - points.min(axis=0)))
+    diag = _diagonal(points)
     lo, hi = PLAUSIBLE_DIAGONAL_MM
     if lo <= diag * UNIT_SCALES[unit] <= hi:
         return
-    fits = [u for u, s in UNIT_SCALES.items() if lo <= diag * s <= hi]
+    fits = _plausible_units(diag)
     hint = ""
     if fits:
-        best = min(fits, key=lambda u: abs(np.log(diag * UNIT_SCALES[u] / TYPICAL_DIAGONAL_MM)))
+        best = fits[0]
         hint = (f"; it looks like {_UNIT_WORDS[best]} ({diag * UNIT_SCALES[best]:.0f} mm across): "
                 f"use units '{best}' (or leave them to be inferred)")
     raise ShapespaceError(
