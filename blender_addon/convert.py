@@ -292,8 +292,7 @@ def fit_points(model, points_world, *, alignment="LANDMARKS_OR_AUTO", landmarks=
     if model.kind == "pca" and shape_keys > 0:
         lin = to_world[:3, :3]
         for i in range(min(int(shape_keys), model.n_params)):
-            delta = model.std_[i] * model.components_[i]           # +1 sd, model frame
-            keys.append((f"PC{i + 1:02d}", vertices + delta @ lin.T))
+            keys.append((f"PC{i + 1:02d}", vertices + model.mode(i) @ lin.T))    # +1 sd
 
     stats = result.distance_stats()
     covered = result.distance_stats(covered=True)

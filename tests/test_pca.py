@@ -80,3 +80,13 @@ def test_ict_training_is_fast_and_accurate(ict_npz):
     assert model.n_vertices == 6706 and model.n_params == 30
     # ICT identities are a 100-dim Gaussian: 30 components explain most of it
     assert 0.9 < model.compactness()[29] < 1.0
+
+
+def test_mode_is_the_reconstruction_step_of_one_component():
+    import shapespace
+    model = shapespace.PCAModel(5).fit(shapespace.load_training_set("synthetic:10"))
+    params = np.zeros(5)
+    params[2] = -2.0 * model.std_[2]
+    np.testing.assert_allclose(model.reconstruct(params) - model.mean_, model.mode(2, -2.0), atol=1e-9)
+    with pytest.raises(shapespace.ShapespaceError, match="component must be in 0..4"):
+        model.mode(5)

@@ -102,6 +102,17 @@ class PCAModel(ShapeModel):
         """The basis Phi as an array (d, n, 3)."""
         return self.components_
 
+    def mode(self, i: int, sigmas: float = 1.0) -> np.ndarray:
+        """Displacement (n, 3), model frame (mm), of ``sigmas`` standard deviations along component ``i``.
+
+        Adding it to any shape of the model moves that shape's parameter ``i``
+        by ``sigmas * std_[i]`` (the model is linear).
+        """
+        self._check_fitted()
+        if not 0 <= int(i) < self.n_params:
+            raise ShapespaceError(f"component must be in 0..{self.n_params - 1}, got {i}")
+        return float(sigmas) * self.std_[int(i)] * self.components_[int(i)]
+
     def reconstruct(self, params=None, max_level=None) -> np.ndarray:
         """Shape (n, 3) for parameters (d,) (mm along each unit component)."""
         self._check_fitted()
