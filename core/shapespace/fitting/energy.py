@@ -15,6 +15,10 @@ from ..threads import kdtree_workers
 from ..surface import face_cross, sample_triangles
 
 
+#: queries of fewer points than this run on one thread
+_THREADED_QUERY = 2048
+
+
 class ScanTarget:
     """Scan points with a KD-tree and normals, counting nearest-neighbour queries.
 
@@ -72,7 +76,9 @@ class ScanTarget:
         index : ndarray (n,)
             Index of the nearest scan point.
         """
-        d, i = self.tree.query(x, k=1, workers=kdtree_workers(), distance_upper_bound=bound)
+        # starting threads costs more than it saves on small queries (the local fit's refreshes)
+        workers = 1 if len(x) < _THREADED_QUERY else kdtree_workers()
+        d, i = self.tree.query(x, k=1, workers=workers, distance_upper_bound=bound)
         self.n_queries += len(x)
         return d * d, i
 

@@ -14,17 +14,18 @@ Two samplers:
   the squared distance of a moved vertex to its current nearest scan point
   (point-to-point; ``tangential < 1`` down-weights sliding along the scan),
   truncated at tau^2 as in Eq. 12. No nearest-neighbour query is made per
-  sample: a vertex's squared distance is a quadratic in the sampled step, so
-  vertices never truncated over the sampled range add three numbers to their
-  coefficient's quadratic, vertices truncated for every sample are constant
-  and skipped, and only the rest are evaluated sample by sample. The
-  nearest neighbours (and scan normals) of the vertices that moved more than
+  sample: a vertex's squared distance is a quadratic in the sampled step.
+  The coefficients' rotations are orthonormal, so for a vertex that stays
+  within tau over the whole sampled range the three components decouple
+  and it enters only through two per-coefficient sums; the few vertices
+  near tau are scored one by one (truncated for every sample: a constant,
+  skipped). The nearest neighbours of the vertices that moved more than
   ``refresh_mm`` since their last query are recomputed exactly (KD-tree)
   after every batch, the coarsest levels are swept four times with
   refreshed neighbours, and coefficients whose supports span thousands of
   grid points are scored on a regular sub-grid of a few hundred of them
-  (every vertex still moves). Energies reported per level and at the end
-  are exact.
+  (the other vertices follow by one reconstruction at the end of the
+  level). Energies reported per level and at the end are exact.
 * :func:`fit_local_reference` (straightforward): coefficients one at a time,
   every sampled value scored with exact KD-tree nearest neighbours of its
   support. Slow; kept as the reference the fast sampler must match.
@@ -104,8 +105,9 @@ def sample_values(std_kc: np.ndarray, box: float, samples: int) -> np.ndarray:
 class _State:
     """Current parameters, shape, nearest neighbours of the fit."""
 
-    def __init__(self, model, target, tau, weights, init):
+    def __init__(self, model, target, tau, weights, init, normals=True):
         self.model = model
+        self.use_normals = bool(normals)
         self.target = target
         self.tau2 = tau * tau
         n = model.n_vertices
@@ -113,7 +115,7 @@ class _State:
         self.shape = model.reconstruct(self.r.ravel())
         self.w = np.ones(n) if weights is None else np.asarray(weights, float)
         self.offset = np.empty((n, 3))
-        self.normal = np.empty((n, 3))
+        self.normal = np.empty((n, 3)) if normals else None
         self.anchor = np.empty((n, 3))          # where each vertex was at its last refresh
         self.refresh(np.arange(n))
 
@@ -130,12 +132,13 @@ class _State:
         found = idx < len(self.target.points)
         hit = rows[found]
         self.offset[hit] = self.shape[hit] - self.target.points[idx[found]]
-        self.normal[hit] = self.target.normals[idx[found]]
         miss = rows[~found]
         self.offset[miss] = (0.0, 0.0, far)
-        self.normal[miss] = (0.0, 0.0, 1.0)
+        if self.use_normals:
+            self.normal[hit] = self.target.normals[idx[found]]
+            self.normal[miss] = (0.0, 0.0, 1.0)
 
-    def refresh_moved(self, rows, min_move: float):
+    def refresh_moved(self, rows, min_move: float, positions=None):
         """Refresh the vertices among ``rows`` that moved more than ``min_move`` (mm) since their last refresh.
 
         A vertex that moved by ``delta`` is at most ``delta`` from where its
@@ -147,7 +150,7 @@ class _State:
         if min_move <= 0:
             self.refresh(rows)
             return
-        d = self.shape[rows] - self.anchor[rows]
+        d = (self.shape[rows] if positions is None else positions) - self.anchor[rows]
         moved = rows[np.einsum("ij,ij->i", d, d) > min_move * min_move]
         if len(moved):
             self.refresh(moved)
@@ -217,7 +220,7 @@ def fit_local(model, target, tau: float = 10.0, box: float = 1.0, samples: int =
         ``sampled_values`` (coefficient components x samples),
         ``nn_queries``, ``seconds_per_level``.
     """
-    st = _State(model, target, tau, weights, init)
+    st = _State(model, target, tau, weights, init, normals=float(tangential) != 1.0)
     st.tangential = float(tangential)
     csc = synthesis_csc(model)
     levels = model.levels_of_coef_
@@ -240,13 +243,16 @@ def fit_local(model, target, tau: float = 10.0, box: float = 1.0, samples: int =
             fresh |= need
         if active is not None:
             fresh &= active                        # the others move unscored: stale after this level
-        for cols in batches:
-            _sample_batch(st, csc, cols, rot, std, box, samples, active, refresh_mm)
+        supports = _batch_supports(model, csc, lv, active, support_points)
+        for i, cols in enumerate(batches):
+            _sample_batch(st, cols, supports[i % len(supports)], rot, std, box, samples, refresh_mm)
             info["batches"] += 1
             info["sampled_values"] += 3 * len(cols) * samples
             done += 1
             if progress is not None:
                 progress(done, total, lv, top)
+        if active is not None:                     # the unscored vertices follow their coefficients
+            st.shape = model.reconstruct(st.r.ravel())
         info["seconds_per_level"].append(time.perf_counter() - t0)
         info["energy_per_level"].append(st.exact_energy())
     info["energy"] = info["energy_per_level"][-1] if info["energy_per_level"] else st.exact_energy()
@@ -279,56 +285,164 @@ def _scored_vertices(model, csc, level, support_points):
     return cache[key]
 
 
-def _sample_batch(st, csc, cols, rot, std, box, samples, active=None, refresh_mm=0.0):
-    all_rows, all_wts, all_owner, _ = _gather(csc, cols)
-    if active is not None:                       # score on the sub-grid, move every vertex
-        keep = active[all_rows]
-        rows, wts, owner = all_rows[keep], all_wts[keep], all_owner[keep]
-    else:
-        rows, wts, owner = all_rows, all_wts, all_owner
+def _batch_supports(model, csc, level, active, support_points):
+    """Per batch of ``level``: the scored rows, their weights and owners (cached on the model).
+
+    Returns a list of ``(rows, weights, owner)``; with a sub-grid ``active``
+    only its rows are kept (the others are moved by a reconstruction at the
+    end of the level).
+    """
+    cache = model.__dict__.setdefault("_batch_cache", {})
+    key = ("supports", level, int(support_points))
+    if key not in cache:
+        out = []
+        for cols in coefficient_batches(model, level, csc):
+            rows, wts, owner, _ = _gather(csc, cols)
+            if active is not None:
+                keep = active[rows]
+                rows, wts, owner = rows[keep], wts[keep], owner[keep]
+            out.append((rows, wts, owner))
+        cache[key] = out
+    return cache[key]
+
+
+def _sample_batch(st, cols, support, rot, std, box, samples, refresh_mm=0.0):
+    """Sample the three components of the coefficients ``cols`` (disjoint supports), in place.
+
+    The rotations ``rot[k]`` are orthonormal, so moving a vertex along one
+    component's direction leaves its offset's projections on the other two
+    unchanged. A vertex whose offset ``o`` to its nearest scan point stays
+    below tau over every sample of all three components (by the triangle
+    inequality: ``|o| + w sum_c max|delta_c| <= tau``, w its synthesis
+    weight) then adds to its coefficient's energy ``|o|^2 + 2 delta_c w R_c.o
+    + delta_c^2 w^2`` for each component independently, so such vertices
+    enter only through the per-coefficient sums ``sum w o`` and ``sum w^2``.
+    The other vertices (near tau, and all of them when ``tangential < 1``,
+    which needs the scan normals) are scored one by one with the quadratic
+    model of :class:`_RowScorer`. Only the scored rows ``support`` move here.
+    """
+    rows, wts, owner = support
     nb = len(cols)
-    ar = np.arange(nb)
     vw = st.w[rows]
-    normal = st.normal[rows]
-    offset = st.offset[rows].copy()
-    lam = st.tangential
+    offset = st.offset[rows]
+    current = st.r[cols].T                                      # (3, B)
+    cand = np.empty((3, nb, samples + 1))
+    np.multiply((box * std[cols].T)[:, :, None], _unit_samples(samples), out=cand[:, :, :samples])
+    cand[:, :, samples] = current
+    delta = cand - current[:, :, None]                          # (3, B, s+1)
+    e2 = np.einsum("pj,pj->p", offset, offset)
+    reach = np.sqrt(e2) + np.abs(delta).max(axis=2).sum(axis=0)[owner] * wts
+    scored = vw > 0
+    single = scored & (reach * reach > st.tau2) if st.tangential == 1.0 else scored
+    grouped = scored & ~single
+    wg = np.where(grouped, vw * wts, 0.0)
+    sum_wo = np.stack([np.bincount(owner, wg * offset[:, j], minlength=nb) for j in range(3)], axis=1)
+    sum_ww = np.bincount(owner, wg * wts, minlength=nb)
+    rot_b = rot[cols]                                           # (B, 3, 3): columns are the directions
+    lin_b = np.einsum("bjc,bj->cb", rot_b, sum_wo)              # (3, B)
+    one = _RowScorer(st, np.flatnonzero(single), rows, wts, owner, offset, e2, rot_b, nb)
+    ar = np.arange(nb)
+    steps = np.empty((nb, 3))
     for c in range(3):
-        a = wts[:, None] * rot[cols, :, c][owner]                # (P, 3) move per unit parameter
-        current = st.r[cols, c]
-        cand = np.concatenate([sample_values(std[cols, c], box, samples), current[:, None]], axis=1)
-        delta = cand - current[:, None]                          # (B, s+1)
-        # local quadratic model of each vertex's squared distance (see module doc)
-        an = (a * normal).sum(axis=1)
-        en = (offset * normal).sum(axis=1)
-        lin = an * en + lam * ((a * offset).sum(axis=1) - an * en)
-        quad = an * an + lam * ((a * a).sum(axis=1) - an * an)
-        e2 = (offset ** 2).sum(axis=1)
-        lo, hi = delta.min(axis=1)[owner], delta.max(axis=1)[owner]
+        d = delta[c]
+        per_coef = d * (2.0 * lin_b[c][:, None] + d * sum_ww[:, None])
+        one.add_cost(c, d, per_coef)
+        choice = np.argmin(per_coef, axis=1)
+        step = d[ar, choice]
+        st.r[cols, c] = cand[c, ar, choice]
+        steps[:, c] = step
+        one.move(c, step)
+    move = wts[:, None] * np.einsum("bjc,bc->bj", rot_b, steps)[owner]
+    st.offset[rows] = offset + move
+    moved_to = st.shape[rows] + move
+    st.shape[rows] = moved_to
+    st.refresh_moved(rows, refresh_mm, moved_to)
+
+
+class _RowScorer:
+    """The vertices of a batch scored one by one (near tau, or all with ``tangential < 1``).
+
+    For each such vertex the squared distance after a step ``delta`` of
+    component c is modelled as the quadratic ``q = e2 + 2 delta lin +
+    delta^2 quad`` (point-to-point to its current nearest scan point when
+    ``tangential`` is 1; the tangential part weighted by ``tangential``
+    otherwise), truncated at tau^2 (Eq. 12).
+    """
+
+    def __init__(self, st, idx, rows, wts, owner, offset, e2, rot_b, nb):
+        self.idx, self.nb, self.tau2, self.lam = idx, nb, st.tau2, st.tangential
+        if not len(idx):
+            return
+        self.owner = owner[idx]
+        self.vw = st.w[rows[idx]]
+        self.wts = wts[idx]
+        r_rows = rot_b[self.owner]                              # (p, 3, 3)
+        o = offset[idx]
+        self.ro = np.einsum("pjc,pj->pc", r_rows, o)
+        self.e2 = e2[idx].copy()
+        if self.lam != 1.0:
+            n = st.normal[rows[idx]]
+            self.rn = np.einsum("pjc,pj->pc", r_rows, n)
+            self.en = np.einsum("pj,pj->p", o, n)
+
+    def add_cost(self, c, delta, per_coef):
+        """Add the scored vertices' truncated costs of component ``c`` to ``per_coef`` (B, s+1)."""
+        if not len(self.idx):
+            return
+        w, aa = self.wts, self.wts * self.wts
+        ao = w * self.ro[:, c]
+        if self.lam == 1.0:
+            self.an = None
+            lin, quad = ao, aa
+        else:
+            an = self.an = w * self.rn[:, c]
+            lin = an * self.en + self.lam * (ao - an * self.en)
+            quad = an * an + self.lam * (aa - an * an)
+        self.ao = ao
+        o, e2 = self.owner, self.e2
+        lo, hi = delta.min(axis=1)[o], delta.max(axis=1)[o]
         q_lo = e2 + 2.0 * lo * lin + lo * lo * quad
         q_hi = e2 + 2.0 * hi * lin + hi * hi * quad
-        free = np.maximum(q_lo, q_hi) <= st.tau2                 # never truncated in the range
+        free = np.maximum(q_lo, q_hi) <= self.tau2                  # never truncated in the range
         # smallest q over the range (a convex quadratic: at its vertex or an end)
         t_star = np.clip(-lin / np.where(quad > 0, quad, 1.0), lo, hi)
         q_min = np.minimum(np.minimum(q_lo, q_hi), e2 + 2.0 * t_star * lin + t_star * t_star * quad)
-        wf = vw * free
-        s0 = np.bincount(owner, wf * e2, minlength=nb)
-        s1 = np.bincount(owner, wf * lin, minlength=nb)
-        s2 = np.bincount(owner, wf * quad, minlength=nb)
-        per_coef = s0[:, None] + 2.0 * delta * s1[:, None] + delta * delta * s2[:, None]
-        # vertices truncated for every sample add the same tau^2 to each: left out
-        clipped = np.flatnonzero(~free & (q_min < st.tau2) & (vw > 0))
+        wf = self.vw * free
+        s1 = np.bincount(o, wf * lin, minlength=self.nb)
+        s2 = np.bincount(o, wf * quad, minlength=self.nb)
+        per_coef += delta * (2.0 * s1[:, None] + delta * s2[:, None])
+        # truncated for some samples only: sample by sample (truncated for all: a constant, left out)
+        clipped = np.flatnonzero(~free & (q_min < self.tau2))
         if len(clipped):
-            o = owner[clipped]
-            dp = delta[o]
+            oc = o[clipped]
+            dp = delta[oc]
             q = e2[clipped, None] + dp * (2.0 * lin[clipped])[:, None] + dp * dp * quad[clipped, None]
-            np.add.at(per_coef, o, np.minimum(q, st.tau2) * vw[clipped, None])
-        choice = np.argmin(per_coef, axis=1)
-        step = delta[ar, choice]
-        st.r[cols, c] = cand[ar, choice]
-        offset += a * step[owner][:, None]
-        st.shape[all_rows] += (all_wts * step[all_owner])[:, None] * rot[cols, :, c][all_owner]
-    st.offset[rows] = offset
-    st.refresh_moved(rows, refresh_mm)
+            s = delta.shape[1]
+            flat = (oc[:, None] * s + np.arange(s)).ravel()
+            # the free vertices' constant e2 is left out of per_coef; leave these' out too
+            per_coef += np.bincount(flat, ((np.minimum(q, self.tau2) - e2[clipped, None])
+                                           * self.vw[clipped, None]).ravel(),
+                                    minlength=self.nb * s).reshape(self.nb, s)
+
+    def move(self, c, step):
+        """Update the scored vertices' offsets after component ``c`` moved by ``step`` (B,)."""
+        if not len(self.idx):
+            return
+        s = step[self.owner]
+        self.e2 += 2.0 * s * self.ao + s * s * self.wts * self.wts
+        if self.an is not None:
+            self.en += s * self.an
+
+
+def _unit_samples(samples: int) -> np.ndarray:
+    """``samples`` values evenly spaced in [-1, 1] (cached)."""
+    t = _UNIT_SAMPLES.get(samples)
+    if t is None:
+        t = _UNIT_SAMPLES[samples] = np.linspace(-1.0, 1.0, samples)
+    return t
+
+
+_UNIT_SAMPLES: dict = {}
 
 
 # ------------------------------------------------------- reference sampler
