@@ -36,11 +36,33 @@ def test_fast_sampler_matches_or_beats_reference(training, base, levels, seed):
     target = ScanTarget(_cloud(*_held_out(seed), seed=seed))
     w = fit_weights(model)
     _, ref = fit_local_reference(model, target, samples=11, weights=w)
-    _, fast = fit_local(model, target, samples=11, weights=w)
+    _, fast = fit_local(model, target, samples=11, weights=w, tangential=1.0)   # Eq. 12 itself
     print(f"grid {model.grid_shape} seed {seed}: fast {fast['energy']:.1f} ({fast['nn_queries']} NN queries)"
           f" vs reference {ref['energy']:.1f} ({ref['nn_queries']} queries)")
     assert fast["energy"] <= ref["energy"]
     assert fast["nn_queries"] < 0.25 * ref["nn_queries"]
+
+
+@pytest.mark.parametrize("seed", [1, 2])
+def test_point_to_plane_reaches_the_surface_of_a_sparse_cloud(training, seed):
+    """Between the points of a 4 mm cloud the default (mostly point-to-plane) model halves the error."""
+    from shapespace.align.spin import voxel_downsample
+    from shapespace.evaluate.errors import surface_distance
+    from shapespace.surface import sample_triangles
+    model = WaveletModel(base=(5, 7), levels=5).fit(training)
+    w = fit_weights(model)
+    verts, faces = _held_out(seed)
+    dense, _ = sample_triangles(verts, faces, 200000, seed)
+    cloud = dense[voxel_downsample(dense, 4.0)]
+    median = {}
+    for name, lam in (("point-to-point", 1.0), ("default", None)):
+        kw = {} if lam is None else {"tangential": lam}
+        params, _ = fit_local(model, ScanTarget(cloud), samples=20, weights=w, **kw)
+        d = surface_distance(model.reconstruct(params), verts, faces)
+        d = d if w is None else d[w > 0]
+        median[name] = float(np.median(d))
+    print(f"seed {seed}, {len(cloud)} points: median error {median}")
+    assert median["default"] < 0.7 * median["point-to-point"]
 
 
 def test_batches_have_disjoint_supports(training):

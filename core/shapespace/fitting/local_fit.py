@@ -101,6 +101,10 @@ def sample_values(std_kc: np.ndarray, box: float, samples: int) -> np.ndarray:
     return box * std_kc[:, None] * t[None, :]
 
 
+#: default weight of the tangential part of the local energy model (see :func:`fit_local`)
+TANGENTIAL = 0.1
+
+
 # ------------------------------------------------------------- the state
 class _State:
     """Current parameters, shape, nearest neighbours of the fit."""
@@ -162,7 +166,7 @@ class _State:
 # ------------------------------------------------------------ fast sampler
 def fit_local(model, target, tau: float = 10.0, box: float = 1.0, samples: int = 50,
               max_level=None, weights=None, init=None, progress=None, sweeps: int = 4,
-              coarse_levels: int = 3, tangential: float = 1.0, refresh_mm: float = 0.05,
+              coarse_levels: int = 3, tangential: float = TANGENTIAL, refresh_mm: float = 0.05,
               support_points: int = 200):
     """Coarse-to-fine sampling of the wavelet model's parameters (fast sampler).
 
@@ -195,9 +199,14 @@ def fit_local(model, target, tau: float = 10.0, box: float = 1.0, samples: int =
     coarse_levels : int
         How many of the coarsest levels get ``sweeps`` sweeps.
     tangential : float
-        Weight of the tangential part of a move in the local energy model:
-        1 = point-to-point to the current nearest neighbour (default; it also
-        sees vertices sliding off the scan's border), 0 = point-to-plane.
+        Weight of the tangential part of a move in the local energy model.
+        The default 0.1 measures mostly to the scan's local surface
+        (point-to-plane, with normals from the scan's triangles or estimated
+        from the cloud), so a vertex between two points of a sparse cloud
+        can reach the surface; the small tangential part keeps vertices from
+        sliding off the scan's border. 1 = point-to-point to the current
+        nearest neighbour, the model of Eq. 12 itself. Either way the
+        energies reported are Eq. 12's (point-to-point, truncated at tau).
     refresh_mm : float
         After a batch, nearest neighbours are recomputed only for vertices
         that moved more than this (mm, model frame) since their last
@@ -309,17 +318,13 @@ def _batch_supports(model, csc, level, active, support_points):
 def _sample_batch(st, cols, support, rot, std, box, samples, refresh_mm=0.0):
     """Sample the three components of the coefficients ``cols`` (disjoint supports), in place.
 
-    The rotations ``rot[k]`` are orthonormal, so moving a vertex along one
-    component's direction leaves its offset's projections on the other two
-    unchanged. A vertex whose offset ``o`` to its nearest scan point stays
-    below tau over every sample of all three components (by the triangle
-    inequality: ``|o| + w sum_c max|delta_c| <= tau``, w its synthesis
-    weight) then adds to its coefficient's energy ``|o|^2 + 2 delta_c w R_c.o
-    + delta_c^2 w^2`` for each component independently, so such vertices
-    enter only through the per-coefficient sums ``sum w o`` and ``sum w^2``.
-    The other vertices (near tau, and all of them when ``tangential < 1``,
-    which needs the scan normals) are scored one by one with the quadratic
-    model of :class:`_RowScorer`. Only the scored rows ``support`` move here.
+    A vertex whose offset ``o`` to its nearest scan point stays below tau
+    over every sample of all three components (by the triangle inequality:
+    ``|o| + w sum_c max|delta_c| <= tau``, w its synthesis weight) enters
+    only through its coefficient's quadratic (:func:`_grouped_quadratic`);
+    the other vertices are scored one by one, truncated
+    (:class:`_RowScorer`). The components are sampled in turn, each from
+    the previous ones' choice. Only the scored rows ``support`` move here.
     """
     rows, wts, owner = support
     nb = len(cols)
@@ -333,19 +338,17 @@ def _sample_batch(st, cols, support, rot, std, box, samples, refresh_mm=0.0):
     e2 = np.einsum("pj,pj->p", offset, offset)
     reach = np.sqrt(e2) + np.abs(delta).max(axis=2).sum(axis=0)[owner] * wts
     scored = vw > 0
-    single = scored & (reach * reach > st.tau2) if st.tangential == 1.0 else scored
-    grouped = scored & ~single
-    wg = np.where(grouped, vw * wts, 0.0)
-    sum_wo = np.stack([np.bincount(owner, wg * offset[:, j], minlength=nb) for j in range(3)], axis=1)
-    sum_ww = np.bincount(owner, wg * wts, minlength=nb)
+    single = scored & (reach * reach > st.tau2)
     rot_b = rot[cols]                                           # (B, 3, 3): columns are the directions
-    lin_b = np.einsum("bjc,bj->cb", rot_b, sum_wo)              # (3, B)
-    one = _RowScorer(st, np.flatnonzero(single), rows, wts, owner, offset, e2, rot_b, nb)
+    normal = st.normal[rows] if st.tangential != 1.0 else None
+    g, h = _grouped_quadratic(st, scored & ~single, vw, wts, owner, offset, normal, rot_b, nb)
+    one = _RowScorer(st, np.flatnonzero(single), rows, wts, owner, offset, e2, rot_b, nb, normal)
     ar = np.arange(nb)
-    steps = np.empty((nb, 3))
+    steps = np.zeros((nb, 3))
     for c in range(3):
         d = delta[c]
-        per_coef = d * (2.0 * lin_b[c][:, None] + d * sum_ww[:, None])
+        lin = g[:, c] + np.einsum("bk,bk->b", h[:, c, :], steps)   # earlier components' steps
+        per_coef = d * (2.0 * lin[:, None] + d * h[:, c, c][:, None])
         one.add_cost(c, d, per_coef)
         choice = np.argmin(per_coef, axis=1)
         step = d[ar, choice]
@@ -359,6 +362,46 @@ def _sample_batch(st, cols, support, rot, std, box, samples, refresh_mm=0.0):
     st.refresh_moved(rows, refresh_mm, moved_to)
 
 
+def _grouped_quadratic(st, grouped, vw, wts, owner, offset, normal, rot_b, nb):
+    """The energy of a batch's vertices within tau as a quadratic in each coefficient's step.
+
+    For the vertices ``grouped`` (never truncated over the sampled range),
+    the local energy model summed over a coefficient's support is
+    ``const + 2 g.t + t.H t`` in the coefficient's step ``t`` (3,), with
+    ``a_c = w R_c`` the move of a vertex per unit of component c:
+    ``g_c = sum vw [(1 - lam) (o.n)(a_c.n) + lam a_c.o]`` and
+    ``H_cd = sum vw [(1 - lam) (a_c.n)(a_d.n) + lam a_c.a_d]``
+    (``a_c.a_d = w^2 delta_cd``: orthonormal rotations). Only per-coefficient
+    sums of the vertices' offsets and normals are needed.
+
+    Returns
+    -------
+    g : ndarray (B, 3)
+    h : ndarray (B, 3, 3)
+    """
+    lam = st.tangential
+    wg = np.where(grouped, vw * wts, 0.0)
+    w2 = wg * wts
+
+    def sums(values):
+        return np.bincount(owner, values, minlength=nb)
+
+    sum_wo = np.stack([sums(wg * offset[:, j]) for j in range(3)], axis=1)          # (B, 3)
+    g = lam * np.einsum("bjc,bj->bc", rot_b, sum_wo)
+    h = np.zeros((nb, 3, 3))
+    h[:, [0, 1, 2], [0, 1, 2]] = (lam * sums(w2))[:, None]
+    if lam != 1.0:
+        en = np.einsum("pj,pj->p", offset, normal)
+        sum_en = np.stack([sums(wg * en * normal[:, j]) for j in range(3)], axis=1)  # (B, 3)
+        nn = np.empty((nb, 3, 3))
+        for j in range(3):
+            for k in range(j, 3):
+                nn[:, j, k] = nn[:, k, j] = sums(w2 * normal[:, j] * normal[:, k])
+        g += (1.0 - lam) * np.einsum("bjc,bj->bc", rot_b, sum_en)
+        h += (1.0 - lam) * np.einsum("bjc,bjk,bkd->bcd", rot_b, nn, rot_b)
+    return g, h
+
+
 class _RowScorer:
     """The vertices of a batch scored one by one (near tau, or all with ``tangential < 1``).
 
@@ -369,7 +412,7 @@ class _RowScorer:
     otherwise), truncated at tau^2 (Eq. 12).
     """
 
-    def __init__(self, st, idx, rows, wts, owner, offset, e2, rot_b, nb):
+    def __init__(self, st, idx, rows, wts, owner, offset, e2, rot_b, nb, normal=None):
         self.idx, self.nb, self.tau2, self.lam = idx, nb, st.tau2, st.tangential
         if not len(idx):
             return
@@ -381,7 +424,7 @@ class _RowScorer:
         self.ro = np.einsum("pjc,pj->pc", r_rows, o)
         self.e2 = e2[idx].copy()
         if self.lam != 1.0:
-            n = st.normal[rows[idx]]
+            n = normal[idx]
             self.rn = np.einsum("pjc,pj->pc", r_rows, n)
             self.en = np.einsum("pj,pj->p", o, n)
 
