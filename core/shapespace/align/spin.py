@@ -40,7 +40,12 @@ def voxel_downsample(points, voxel_mm: float) -> np.ndarray:
     if not voxel_mm > 0:
         raise ShapespaceError(f"voxel_mm must be > 0, got {voxel_mm}")
     keys = np.floor((pts - pts.min(axis=0)) / voxel_mm).astype(np.int64)
-    _, inv = np.unique(keys, axis=0, return_inverse=True)
+    dims = keys.max(axis=0) + 1
+    if float(np.prod(dims.astype(np.float64))) < 2.0 ** 62:
+        # one integer per voxel, in the rows' lexicographic order (np.unique on rows is slow)
+        _, inv = np.unique((keys[:, 0] * dims[1] + keys[:, 1]) * dims[2] + keys[:, 2], return_inverse=True)
+    else:
+        _, inv = np.unique(keys, axis=0, return_inverse=True)
     inv = inv.reshape(-1)
     k = int(inv.max()) + 1
     counts = np.bincount(inv, minlength=k).astype(np.float64)
