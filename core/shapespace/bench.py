@@ -212,3 +212,61 @@ def _bench_scan(model, n_points, seed):
     from .fitting.api import DEFAULT_LANDMARKS
     lm = {n: lm_src[n] for n in DEFAULT_LANDMARKS if n in lm_src}
     return pts, truth if not hasattr(model, "template_mean_") else None, (lm if len(lm) >= 3 else None)
+
+
+def cmd_bench_clean(args) -> int:
+    """Both models and nricp on the clean inputs (DemoFace mesh and cloud, a FaceXModel head)."""
+    import os
+    from .evaluate import clean_scans as cs
+    from .evaluate.report import _clean, _shared_data_dir
+    from .io.atomic import atomic_file, check_writable
+    from .io.modelfile import load_model
+    if args.data_dir:
+        data_dir = Path(args.data_dir)
+        if not data_dir.is_dir():
+            raise ShapespaceError(f"--data-dir: {data_dir}: not a folder")
+    else:
+        data_dir = _shared_data_dir()
+        if data_dir is None:
+            raise ShapespaceError("no shared data folder at ../shared/data: give --data-dir DIR "
+                                  "(the folder holding scans/meshmonk and ict-facekit)")
+    if not args.spacing > 0:
+        raise ShapespaceError(f"--spacing must be > 0 mm, got {args.spacing}")
+    if args.nricp_iter is not None and args.nricp_iter < 1:
+        raise ShapespaceError(f"--nricp-iter must be >= 1, got {args.nricp_iter}")
+    cs.check_data(data_dir)
+    if args.json:
+        check_writable(args.json)
+    loaded = [(str(p), load_model(p)) for p in args.models]
+    models = cs._as_models([m for _, m in loaded])
+    inputs = cs.clean_inputs(data_dir, spacing_mm=args.spacing)
+    t0 = time.perf_counter()
+    rows = cs.compare(models, inputs, samples=args.samples, max_level=args.max_level,
+                      nricp=not args.no_nricp, nricp_iter=args.nricp_iter)
+    wall = time.perf_counter() - t0
+    print(f"clean scans from {data_dir} (landmark alignment; errors in mm on the template vertices "
+          f"(ICT: 6706) within {cs.COVER_MM:g} mm of the truth mesh; passes = fit seconds / one "
+          f"nearest-neighbour pass)")
+    print(cs.format_table(rows))
+    verdicts = cs.verdicts(rows)
+    for v in verdicts:
+        print(f"{v['input']}: {v['method']} {'LOSES to' if v['loses'] else 'does not lose to'} nricp "
+              f"(median {v['median_mm']:.3f} vs {v['nricp_median_mm']:.3f}, "
+              f"p90 {v['p90_mm']:.3f} vs {v['nricp_p90_mm']:.3f} mm)")
+    print(f"wall time {wall:.0f} s")
+    if args.json:
+        doc = {"command": "shapespace bench clean " + " ".join(str(p) for p in args.models)
+               + f" --data-dir {data_dir} --spacing {args.spacing:g} --samples {args.samples} "
+               f"--max-level {args.max_level}" + (" --no-nricp" if args.no_nricp else "")
+               + (f" --nricp-iter {args.nricp_iter}" if args.nricp_iter else ""),
+               "data_dir": str(data_dir), "models": {m.kind: p for p, m in loaded},
+               "spacing_mm": args.spacing, "samples": args.samples, "max_level": args.max_level,
+               "nricp_iter": args.nricp_iter, "cover_mm": cs.COVER_MM,
+               "inputs": [{"name": i.name, "points": i.n_points, "description": i.description}
+                          for i in inputs],
+               "rows": rows, "verdicts": verdicts, "wall_s": wall,
+               "machine": {"cpus": os.cpu_count(),
+                           "load_average": list(os.getloadavg()) if hasattr(os, "getloadavg") else None}}
+        with atomic_file(args.json, "w") as fh:
+            fh.write(json.dumps(_clean(doc), indent=2, allow_nan=False))
+    return 0

@@ -1,4 +1,4 @@
-"""``shapespace bench``: benchmarks as commands (timings, accuracy, occlusion, the evaluation report)."""
+"""``shapespace bench``: benchmarks as commands (timings, accuracy, occlusion, clean scans, the evaluation report)."""
 from __future__ import annotations
 
 from .common import add_parser
@@ -6,7 +6,7 @@ from .common import add_parser
 
 def add_commands(sub) -> None:
     """Register ``shapespace bench`` and its benchmarks."""
-    from ..bench import OCCLUSIONS, cmd_bench_accuracy, cmd_bench_fit, cmd_bench_occlusion
+    from ..bench import OCCLUSIONS, cmd_bench_accuracy, cmd_bench_clean, cmd_bench_fit, cmd_bench_occlusion
     b = add_parser(sub, "bench", "benchmarks (timings and accuracy as commands)",
                    "shapespace bench fit ict_pca.npz ict_wavelet.npz --repeat 3")
     bsub = b.add_subparsers(dest="bench", required=True, metavar="BENCHMARK", parser_class=type(b))
@@ -41,6 +41,16 @@ def add_commands(sub) -> None:
     bo.add_argument("--figure", help="PNG of cumulative error curves")
     _add_fit_bench_options(bo)
     bo.set_defaults(func=cmd_bench_occlusion)
+    bc = add_parser(bsub, "clean", "both models and non-rigid ICP (no prior) on clean scans: DemoFace, "
+                    "DemoFace at 4 mm, a FaceXModel head; median and p90 on the template, time in NN passes",
+                    "shapespace bench clean ict_pca.npz ict_wavelet.npz --json clean.json")
+    bc.add_argument("models", nargs="+", help="model files (one global and/or one wavelet, ICT topology)")
+    bc.add_argument("--data-dir", help="shared data folder (default ../shared/data when present)")
+    bc.add_argument("--spacing", type=float, default=4.0, help="point spacing of the subsampled clouds, mm")
+    bc.add_argument("--no-nricp", action="store_true", help="skip trimesh's nricp_amberg")
+    bc.add_argument("--nricp-iter", type=int, help="cap on the iterations of each of nricp's 4 stages (None: trimesh's 10)")
+    _add_fit_bench_options(bc)
+    bc.set_defaults(func=cmd_bench_clean)
     _add_report(bsub)
 
 

@@ -16,7 +16,10 @@ figures into one folder:
    the occluded region, median-error maps on the mean face,
 5. depth-sensor-like and stereo-like scans,
 6. timings per model and per wavelet level, as ratios to one
-   nearest-neighbour pass measured in the same run.
+   nearest-neighbour pass measured in the same run,
+7. clean scans (DemoFace, DemoFace at 4 mm, a FaceXModel head): both models
+   against the baseline, :mod:`shapespace.evaluate.clean_scans` (shared data
+   only; not in the tiny preset).
 
 **Disjointness of training and test faces.** Identities are drawn from one
 seeded stream (ICT-FaceKit: ``neutral + w @ modes``, rows of
@@ -78,6 +81,7 @@ class Config:
     baseline_occlusions: tuple | None = None  # ... under these conditions (None: all)
     noise_mm: float = 0.3
     real_scans: bool = True
+    clean_scans: bool = True                 # section 7 (with real_scans and the shared data)
     seed: int = 0
     extra: dict = field(default_factory=dict)
 
@@ -86,7 +90,8 @@ PRESETS = {
     "tiny": Config("tiny", train=12, folds=2, cv_per_fold=1, heldout=1, occlusion_faces=1,
                    noisy_faces=1, points=3000, samples=6, levels=4, max_level=1, components=8,
                    spec_samples=30, nricp_iter=1, occlusions=("none", "hand_eye", "glasses"),
-                   real_scans=False, baseline_cv_per_fold=1, baseline_occlusions=("hand_eye",)),
+                   real_scans=False, clean_scans=False, baseline_cv_per_fold=1,
+                   baseline_occlusions=("hand_eye",)),
     "quick": Config("quick", train=40, folds=3, cv_per_fold=2, heldout=1, occlusion_faces=1,
                     noisy_faces=1, points=12000, samples=16, levels=5, max_level=3, components=30,
                     spec_samples=200, nricp_iter=2, baseline_cv_per_fold=1,
@@ -785,6 +790,35 @@ def section_noisy(pool, models, cfg, out, log):
             "figures": _render_all(renders, out, log)}
 
 
+def section_clean_scans(models, cfg, log, data_dir=None):
+    """Section 7: both models and nricp on the clean inputs of :mod:`.clean_scans`.
+
+    Runs :func:`~shapespace.evaluate.clean_scans.compare` with the preset's
+    ``samples``, ``max_level`` and ``nricp_iter`` on the three inputs of
+    ``data_dir``; returns ``{"skipped": reason}`` when the preset or the
+    missing data rule it out.
+    """
+    from . import clean_scans as cs
+    if not (cfg.clean_scans and cfg.real_scans):
+        return {"skipped": f"not part of the {cfg.name} protocol"}
+    if data_dir is None:
+        return {"skipped": "no shared data folder"}
+    from ..data.ict import NARROW_FACE_VERTICES
+    if len(_template(models)[0]) != NARROW_FACE_VERTICES:
+        return {"skipped": "the models are not on the ICT-FaceKit topology"}
+    try:
+        inputs = cs.clean_inputs(data_dir, spacing_mm=cs.SPACING_MM)
+    except ShapespaceError as exc:
+        log(f"clean scans: skipped ({exc})")
+        return {"skipped": str(exc)}
+    rows = cs.compare(models, inputs, samples=cfg.samples, max_level=cfg.max_level, nricp=True,
+                      nricp_iter=cfg.nricp_iter, log=lambda m: log(f"clean scans: {m}"), seed=cfg.seed)
+    return {"data_dir": str(data_dir), "spacing_mm": cs.SPACING_MM, "samples": cfg.samples,
+            "max_level": cfg.max_level, "nricp_iter": cfg.nricp_iter, "cover_mm": cs.COVER_MM,
+            "inputs": [{"name": i.name, "points": i.n_points, "description": i.description} for i in inputs],
+            "rows": rows, "verdicts": cs.verdicts(rows)}
+
+
 # ----------------------------------------------------------------------------
 # the report
 # ----------------------------------------------------------------------------
@@ -889,6 +923,8 @@ def run_report(cfg: Config, out, models=None, scans_dir=None, source=None, data_
         scans_dir=scans_dir, model_landmarks=model_landmarks)
     run("occlusion", section_occlusion, pool, models_, cfg, out, log)
     run("noisy", section_noisy, pool, models_, cfg, out, log)
+    if cfg.clean_scans and cfg.real_scans and data_dir is not None:
+        run("clean_scans", section_clean_scans, models_, cfg, log, data_dir=data_dir)
     report["timing"] = timing.summary()
     report["timing"]["note"] = ("medians over the cross-validation fits (same scans for all methods); "
                                 "nn_pass_s: one nearest-neighbour query of the fitted vertices into "
@@ -1065,7 +1101,41 @@ def render_markdown(r) -> str:
                          [[x["level"], _f(x["s"]), _f(x["ratio_to_nn_pass"], 0)] for x in w["levels"]]), ""]
     sec = m.get("section_seconds", {})
     lines += ["Section wall times: " + ", ".join(f"{k} {v:.0f} s" for k, v in sec.items()) + ".", ""]
+    lines += _markdown_clean(r, cmd, m)
     return "\n".join(lines)
+
+
+def _markdown_clean(r, cmd, m) -> list:
+    """Section 7's lines (empty when the section did not run)."""
+    cl = r.get("clean_scans")
+    if not cl:
+        return []
+    lines = ["## 7. Clean scans: shape models against free-form fitting", ""]
+    if "rows" not in cl:
+        return lines + [f"_Not run: {cl.get('skipped', '')}._", ""]
+    models = " ".join(f"{v}" for v in m.get("models", {}).values())
+    same = (f"shapespace bench clean {models} --data-dir {cl['data_dir']} --spacing {cl['spacing_mm']:g} "
+            f"--samples {cl['samples']} --max-level {cl['max_level']}"
+            + (f" --nricp-iter {cl['nricp_iter']}" if cl.get("nricp_iter") else ""))
+    lines += [f"_Produced by `{cmd}`, section `clean_scans` (the same fits as `{same}`): "
+              + "; ".join(f"{i['name']}: {i['description']}" for i in cl["inputs"])
+              + f". Landmark alignment (DemoFace: its 5 landmarks; the head: the 8 default ones). "
+              f"Errors: exact point-to-triangle distance from the fitted template vertices (the 6706 ICT "
+              f"vertices for all three methods) to the dense truth mesh, over those within "
+              f"{cl['cover_mm']:g} mm of it (coverage); passes: the fit's seconds over one "
+              f"nearest-neighbour pass of the fitted model vertices (the wavelet's grid) into the fit's "
+              f"points, measured right after each fit._", ""]
+    rows = [[x["input"], LABEL[x["method"]], x["points"], _f(x["median_mm"]), _f(x["p90_mm"]),
+             _f(x["mean_mm"]), _f(x["max_mm"]), _f(100 * x["coverage"], 1), _f(x["seconds"]),
+             _f(1000 * x["nn_pass_s"], 1), _f(x["passes"], 0)] for x in cl["rows"]]
+    lines += [_table(["input", "method", "points", "median", "p90", "mean", "max", "coverage %",
+                      "seconds", "NN pass (ms)", "passes"], rows), ""]
+    lost = [v for v in cl.get("verdicts", []) if v["loses"]]
+    if cl.get("verdicts"):
+        lines += [("A shape model loses to nricp (larger median or p90) on: "
+                   + "; ".join(f"{v['input']} ({LABEL[v['method']]})" for v in lost) + ".")
+                  if lost else "Neither shape model loses to nricp (median and p90) on any clean input.", ""]
+    return lines
 
 
 # ----------------------------------------------------------------------------
