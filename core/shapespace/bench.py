@@ -234,6 +234,12 @@ def cmd_bench_clean(args) -> int:
         raise ShapespaceError(f"--spacing must be > 0 mm, got {args.spacing}")
     if args.nricp_iter is not None and args.nricp_iter < 1:
         raise ShapespaceError(f"--nricp-iter must be >= 1, got {args.nricp_iter}")
+    try:
+        boxes = [float(b) for b in str(args.box).split(",") if b.strip()]
+    except ValueError:
+        raise ShapespaceError(f"--box: expected comma-separated numbers, got {args.box!r}") from None
+    if not boxes or not all(b > 0 for b in boxes):
+        raise ShapespaceError(f"--box: every value must be > 0, got {args.box!r}")
     cs.check_data(data_dir)
     if args.json:
         check_writable(args.json)
@@ -242,7 +248,7 @@ def cmd_bench_clean(args) -> int:
     inputs = cs.clean_inputs(data_dir, spacing_mm=args.spacing)
     t0 = time.perf_counter()
     rows = cs.compare(models, inputs, samples=args.samples, max_level=args.max_level,
-                      nricp=not args.no_nricp, nricp_iter=args.nricp_iter)
+                      nricp=not args.no_nricp, nricp_iter=args.nricp_iter, boxes=boxes)
     wall = time.perf_counter() - t0
     print(f"clean scans from {data_dir} (landmark alignment; errors in mm on the template vertices "
           f"(ICT: 6706) within {cs.COVER_MM:g} mm of the truth mesh; passes = fit seconds / one "
@@ -250,17 +256,20 @@ def cmd_bench_clean(args) -> int:
     print(cs.format_table(rows))
     verdicts = cs.verdicts(rows)
     for v in verdicts:
-        print(f"{v['input']}: {v['method']} {'LOSES to' if v['loses'] else 'does not lose to'} nricp "
+        print(f"{v['input']}: {v['method']} (box {v['box']:g}) "
+              f"{'LOSES to' if v['loses'] else 'does not lose to'} nricp "
               f"(median {v['median_mm']:.3f} vs {v['nricp_median_mm']:.3f}, "
               f"p90 {v['p90_mm']:.3f} vs {v['nricp_p90_mm']:.3f} mm)")
     print(f"wall time {wall:.0f} s")
     if args.json:
         doc = {"command": "shapespace bench clean " + " ".join(str(p) for p in args.models)
                + f" --data-dir {data_dir} --spacing {args.spacing:g} --samples {args.samples} "
-               f"--max-level {args.max_level}" + (" --no-nricp" if args.no_nricp else "")
+               f"--max-level {args.max_level} --box {','.join(f'{b:g}' for b in boxes)}"
+               + (" --no-nricp" if args.no_nricp else "")
                + (f" --nricp-iter {args.nricp_iter}" if args.nricp_iter else ""),
                "data_dir": str(data_dir), "models": {m.kind: p for p, m in loaded},
                "spacing_mm": args.spacing, "samples": args.samples, "max_level": args.max_level,
+               "boxes": boxes,
                "nricp_iter": args.nricp_iter, "cover_mm": cs.COVER_MM,
                "inputs": [{"name": i.name, "points": i.n_points, "description": i.description}
                           for i in inputs],

@@ -47,6 +47,8 @@ def add_commands(sub) -> None:
     bc.add_argument("models", nargs="+", help="model files (one global and/or one wavelet, ICT topology)")
     bc.add_argument("--data-dir", help="shared data folder (default ../shared/data when present)")
     bc.add_argument("--spacing", type=float, default=4.0, help="point spacing of the subsampled clouds, mm")
+    bc.add_argument("--box", default="1", help="comma-separated hyper-box sizes c (Eq. 14) to fit the "
+                    "models with, one row each (the paper's c = 1; e.g. 1,3)")
     bc.add_argument("--no-nricp", action="store_true", help="skip trimesh's nricp_amberg")
     bc.add_argument("--nricp-iter", type=int, help="cap on the iterations of each of nricp's 4 stages (None: trimesh's 10)")
     _add_fit_bench_options(bc)

@@ -279,7 +279,7 @@ def _as_models(models) -> dict:
 
 
 def compare(models, inputs, samples: int = 50, max_level: int = 5, nricp: bool = True,
-            nricp_iter=None, log=None, seed: int = 0) -> list:
+            nricp_iter=None, log=None, seed: int = 0, boxes=(1.0,)) -> list:
     """Fit every model (and nricp) to every input; errors on the template and speed.
 
     Parameters
@@ -300,6 +300,9 @@ def compare(models, inputs, samples: int = 50, max_level: int = 5, nricp: bool =
         Progress messages.
     seed : int
         Seed of the fits' surface sampling of a mesh scan.
+    boxes : sequence of float
+        Hyper-box sizes c (Eq. 14) to fit each model with (a row per value;
+        the paper's c = 1 first).
 
     Returns
     -------
@@ -311,9 +314,11 @@ def compare(models, inputs, samples: int = 50, max_level: int = 5, nricp: bool =
         vertices), ``seconds`` (the fit, alignment included),
         ``nn_vertices`` and ``nn_pass_s`` (one nearest-neighbour pass of the
         fitted model vertices, the wavelet's grid, into the fit's points,
-        median of 7) and ``passes`` = seconds / nn_pass_s.
+        median of 7) and ``passes`` = seconds / nn_pass_s. Shape-model rows
+        also give ``box`` and, as ``output_median_mm`` / ``output_p90_mm``,
+        the same errors on the model's own output mesh (the wavelet's grid
+        without its hole fill; the global model's is its template).
     """
-    from ..fitting.api import fit
     from .baseline import nricp_fit
     from .report import _nn_pass, _template
     models = _as_models(models)
@@ -327,23 +332,10 @@ def compare(models, inputs, samples: int = 50, max_level: int = 5, nricp: bool =
         for kind in ("pca", "wavelet"):
             if kind not in models:
                 continue
-            model = models[kind]
-            level = None
-            if kind == "wavelet":
-                level = min(int(max_level), int(np.max(model.levels_of_coef_)))
-            res = fit(model, inp.scan, landmarks=inp.landmarks, align="landmarks", units="mm",
-                      max_level=level, samples=samples, seed=seed)
-            nn = _nn_pass(pts, res.vertices_mm)
-            tv = res.template_vertices_mm if res.template_vertices is not None else res.vertices_mm
-            seconds = float(res.timings["total"])
-            row = {**base, "method": kind, **template_errors(tv, inp.truth_vertices, inp.truth_faces),
-                   "seconds": seconds, "nn_vertices": int(len(res.vertices_mm)), "nn_pass_s": nn,
-                   "passes": seconds / nn, "nn_queries": int(res.stats.get("nn_queries", 0))}
-            if level is not None:
-                row["max_level"] = level
-                row["samples"] = int(samples)
-            rows.append(row)
-            log(f"{inp.name}: {kind} median {row['median_mm']:.3f} mm ({seconds:.1f} s)")
+            for box in boxes:
+                rows.append(_model_row(models[kind], inp, pts, base, float(box), samples, max_level, seed))
+                log(f"{inp.name}: {kind} (box {box:g}) median {rows[-1]['median_mm']:.3f} mm "
+                    f"({rows[-1]['seconds']:.1f} s)")
         if nricp:
             tv, tf, tl = _template(models)
             b = nricp_fit(tv, tf, tl, pts, scan_landmarks=inp.landmarks, align="landmarks",
@@ -356,6 +348,35 @@ def compare(models, inputs, samples: int = 50, max_level: int = 5, nricp: bool =
             rows.append(row)
             log(f"{inp.name}: nricp median {row['median_mm']:.3f} mm ({b.seconds:.1f} s)")
     return rows
+
+
+def _model_row(model, inp, pts, base, box, samples, max_level, seed) -> dict:
+    """One shape model's fit of one input: errors on the template and on its own mesh, speed."""
+    from ..fitting.api import fit, fit_weights
+    from .report import _nn_pass
+    level = None
+    if model.kind == "wavelet":
+        level = min(int(max_level), int(np.max(model.levels_of_coef_)))
+    res = fit(model, inp.scan, landmarks=inp.landmarks, align="landmarks", units="mm",
+              max_level=level, samples=samples, seed=seed, box=box)
+    nn = _nn_pass(pts, res.vertices_mm)
+    tv = res.template_vertices_mm if res.template_vertices is not None else res.vertices_mm
+    own = res.vertices_mm
+    w = fit_weights(model)
+    if w is not None:
+        own = own[w > 0]
+    own_err = template_errors(own, inp.truth_vertices, inp.truth_faces)
+    seconds = float(res.timings["total"])
+    row = {**base, "method": model.kind, "box": box,
+           **template_errors(tv, inp.truth_vertices, inp.truth_faces),
+           "output_median_mm": own_err["median_mm"], "output_p90_mm": own_err["p90_mm"],
+           "output_vertices": int(len(own)),
+           "seconds": seconds, "nn_vertices": int(len(res.vertices_mm)), "nn_pass_s": nn,
+           "passes": seconds / nn, "nn_queries": int(res.stats.get("nn_queries", 0))}
+    if level is not None:
+        row["max_level"] = level
+        row["samples"] = int(samples)
+    return row
 
 
 def verdicts(rows) -> list:
@@ -376,7 +397,8 @@ def verdicts(rows) -> list:
         b = ref[0]
         for r in rows:
             if r["input"] == name and r["method"] != "nricp":
-                out.append({"input": name, "method": r["method"], "median_mm": r["median_mm"],
+                out.append({"input": name, "method": r["method"], "box": r.get("box"),
+                            "median_mm": r["median_mm"],
                             "p90_mm": r["p90_mm"], "nricp_median_mm": b["median_mm"],
                             "nricp_p90_mm": b["p90_mm"],
                             "loses": bool(r["median_mm"] > b["median_mm"] or r["p90_mm"] > b["p90_mm"])})
@@ -385,11 +407,15 @@ def verdicts(rows) -> list:
 
 def format_table(rows) -> str:
     """The rows as a fixed-width text table (one line per input and method)."""
-    head = f"{'input':32s} {'method':8s} {'points':>7s} {'median':>7s} {'p90':>7s} {'cover%':>7s} " \
-           f"{'seconds':>8s} {'passes':>7s}"
+    head = f"{'input':32s} {'method':8s} {'box':>4s} {'points':>7s} {'median':>7s} {'p90':>7s} " \
+           f"{'own med':>7s} {'own p90':>7s} {'cover%':>7s} {'seconds':>8s} {'passes':>7s}"
     lines = [head, "-" * len(head)]
     for r in rows:
-        lines.append(f"{r['input'][:32]:32s} {r['method']:8s} {r['points']:7d} {r['median_mm']:7.3f} "
-                     f"{r['p90_mm']:7.3f} {100 * r['coverage']:7.1f} {r['seconds']:8.2f} {r['passes']:7.0f}")
+        box = f"{r['box']:4g}" if r.get("box") is not None else f"{'':4s}"
+        own = (f"{r['output_median_mm']:7.3f} {r['output_p90_mm']:7.3f}" if "output_median_mm" in r
+               else f"{'':7s} {'':7s}")
+        lines.append(f"{r['input'][:32]:32s} {r['method']:8s} {box} {r['points']:7d} {r['median_mm']:7.3f} "
+                     f"{r['p90_mm']:7.3f} {own} {100 * r['coverage']:7.1f} {r['seconds']:8.2f} "
+                     f"{r['passes']:7.0f}")
     return "\n".join(lines)
 

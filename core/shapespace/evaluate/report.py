@@ -790,6 +790,11 @@ def section_noisy(pool, models, cfg, out, log):
             "figures": _render_all(renders, out, log)}
 
 
+#: hyper-box sizes of section 7: the paper's c = 1, and a wider box that lets a model trained on
+#: smooth ICT identities follow a real face's detail (at a cost under occlusion, section 4)
+CLEAN_BOXES = (1.0, 3.0)
+
+
 def section_clean_scans(models, cfg, log, data_dir=None):
     """Section 7: both models and nricp on the clean inputs of :mod:`.clean_scans`.
 
@@ -812,8 +817,10 @@ def section_clean_scans(models, cfg, log, data_dir=None):
         log(f"clean scans: skipped ({exc})")
         return {"skipped": str(exc)}
     rows = cs.compare(models, inputs, samples=cfg.samples, max_level=cfg.max_level, nricp=True,
-                      nricp_iter=cfg.nricp_iter, log=lambda m: log(f"clean scans: {m}"), seed=cfg.seed)
+                      nricp_iter=cfg.nricp_iter, log=lambda m: log(f"clean scans: {m}"), seed=cfg.seed,
+                      boxes=CLEAN_BOXES)
     return {"data_dir": str(data_dir), "spacing_mm": cs.SPACING_MM, "samples": cfg.samples,
+            "boxes": list(CLEAN_BOXES),
             "max_level": cfg.max_level, "nricp_iter": cfg.nricp_iter, "cover_mm": cs.COVER_MM,
             "inputs": [{"name": i.name, "points": i.n_points, "description": i.description} for i in inputs],
             "rows": rows, "verdicts": cs.verdicts(rows)}
@@ -1116,6 +1123,7 @@ def _markdown_clean(r, cmd, m) -> list:
     models = " ".join(f"{v}" for v in m.get("models", {}).values())
     same = (f"shapespace bench clean {models} --data-dir {cl['data_dir']} --spacing {cl['spacing_mm']:g} "
             f"--samples {cl['samples']} --max-level {cl['max_level']}"
+            + (f" --box {','.join(f'{b:g}' for b in cl['boxes'])}" if cl.get("boxes") else "")
             + (f" --nricp-iter {cl['nricp_iter']}" if cl.get("nricp_iter") else ""))
     lines += [f"_Produced by `{cmd}`, section `clean_scans` (the same fits as `{same}`): "
               + "; ".join(f"{i['name']}: {i['description']}" for i in cl["inputs"])
@@ -1124,16 +1132,22 @@ def _markdown_clean(r, cmd, m) -> list:
               f"vertices for all three methods) to the dense truth mesh, over those within "
               f"{cl['cover_mm']:g} mm of it (coverage); passes: the fit's seconds over one "
               f"nearest-neighbour pass of the fitted model vertices (the wavelet's grid) into the fit's "
-              f"points, measured right after each fit._", ""]
-    rows = [[x["input"], LABEL[x["method"]], x["points"], _f(x["median_mm"]), _f(x["p90_mm"]),
-             _f(x["mean_mm"]), _f(x["max_mm"]), _f(100 * x["coverage"], 1), _f(x["seconds"]),
+              f"points, measured right after each fit. Box: the hyper-box c of Eq. 14 (the paper's "
+              f"c = 1 and a wider one); own mesh: the same errors on the model's own output mesh (the "
+              f"wavelet's grid without its hole fill)._", ""]
+    rows = [[x["input"], LABEL[x["method"]], "" if x.get("box") is None else f"{x['box']:g}", x["points"],
+             _f(x["median_mm"]), _f(x["p90_mm"]), _f(x["mean_mm"]), _f(x["max_mm"]),
+             _f(x["output_median_mm"]) if "output_median_mm" in x else "",
+             _f(x["output_p90_mm"]) if "output_p90_mm" in x else "",
+             _f(100 * x["coverage"], 1), _f(x["seconds"]),
              _f(1000 * x["nn_pass_s"], 1), _f(x["passes"], 0)] for x in cl["rows"]]
-    lines += [_table(["input", "method", "points", "median", "p90", "mean", "max", "coverage %",
-                      "seconds", "NN pass (ms)", "passes"], rows), ""]
+    lines += [_table(["input", "method", "box", "points", "median", "p90", "mean", "max", "own mesh median",
+                      "own mesh p90", "coverage %", "seconds", "NN pass (ms)", "passes"], rows), ""]
     lost = [v for v in cl.get("verdicts", []) if v["loses"]]
     if cl.get("verdicts"):
         lines += [("A shape model loses to nricp (larger median or p90) on: "
-                   + "; ".join(f"{v['input']} ({LABEL[v['method']]})" for v in lost) + ".")
+                   + "; ".join(f"{v['input']} ({LABEL[v['method']]}, box {v.get('box') or 1:g})"
+                               for v in lost) + ".")
                   if lost else "Neither shape model loses to nricp (median and p90) on any clean input.", ""]
     return lines
 
