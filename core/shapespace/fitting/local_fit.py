@@ -166,7 +166,7 @@ class _State:
 # ------------------------------------------------------------ fast sampler
 def fit_local(model, target, tau: float = 10.0, box: float = 1.0, samples: int = 50,
               max_level=None, weights=None, init=None, progress=None, sweeps: int = 4,
-              coarse_levels: int = 3, tangential: float = TANGENTIAL, refresh_mm: float = 0.05,
+              coarse_levels: int = 3, tangential: float = TANGENTIAL, refresh_mm: float = 0.2,
               support_points: int = 200):
     """Coarse-to-fine sampling of the wavelet model's parameters (fast sampler).
 
@@ -310,7 +310,7 @@ def _batch_supports(model, csc, level, active, support_points):
             if active is not None:
                 keep = active[rows]
                 rows, wts, owner = rows[keep], wts[keep], owner[keep]
-            out.append((rows, wts, owner))
+            out.append(_Support(rows, wts, owner, len(cols)))
         cache[key] = out
     return cache[key]
 
@@ -326,7 +326,7 @@ def _sample_batch(st, cols, support, rot, std, box, samples, refresh_mm=0.0):
     (:class:`_RowScorer`). The components are sampled in turn, each from
     the previous ones' choice. Only the scored rows ``support`` move here.
     """
-    rows, wts, owner = support
+    rows, wts, owner = support.rows, support.wts, support.owner
     nb = len(cols)
     vw = st.w[rows]
     offset = st.offset[rows]
@@ -341,7 +341,7 @@ def _sample_batch(st, cols, support, rot, std, box, samples, refresh_mm=0.0):
     single = scored & (reach * reach > st.tau2)
     rot_b = rot[cols]                                           # (B, 3, 3): columns are the directions
     normal = st.normal[rows] if st.tangential != 1.0 else None
-    g, h = _grouped_quadratic(st, scored & ~single, vw, wts, owner, offset, normal, rot_b, nb)
+    g, h = _grouped_quadratic(st, scored & ~single, vw, wts, support, offset, normal, rot_b)
     one = _RowScorer(st, np.flatnonzero(single), rows, wts, owner, offset, e2, rot_b, nb, normal)
     ar = np.arange(nb)
     steps = np.zeros((nb, 3))
@@ -362,7 +362,25 @@ def _sample_batch(st, cols, support, rot, std, box, samples, refresh_mm=0.0):
     st.refresh_moved(rows, refresh_mm, moved_to)
 
 
-def _grouped_quadratic(st, grouped, vw, wts, owner, offset, normal, rot_b, nb):
+class _Support:
+    """The scored rows of one batch: grid rows, synthesis weights, owning coefficient (sorted)."""
+
+    def __init__(self, rows, wts, owner, nb):
+        self.rows, self.wts, self.owner = rows, wts, owner
+        counts = np.bincount(owner, minlength=nb)
+        self.starts = np.r_[0, np.cumsum(counts)[:-1]]
+        self.empty = counts == 0
+
+    def sums(self, values):
+        """Per-coefficient sums (B, k) of per-row values (P, k) (segments of the sorted owners)."""
+        if not len(values):
+            return np.zeros((len(self.starts), values.shape[1]))
+        out = np.add.reduceat(values, np.minimum(self.starts, len(values) - 1), axis=0)
+        out[self.empty] = 0.0
+        return out
+
+
+def _grouped_quadratic(st, grouped, vw, wts, support, offset, normal, rot_b):
     """The energy of a batch's vertices within tau as a quadratic in each coefficient's step.
 
     For the vertices ``grouped`` (never truncated over the sampled range),
@@ -372,7 +390,8 @@ def _grouped_quadratic(st, grouped, vw, wts, owner, offset, normal, rot_b, nb):
     ``g_c = sum vw [(1 - lam) (o.n)(a_c.n) + lam a_c.o]`` and
     ``H_cd = sum vw [(1 - lam) (a_c.n)(a_d.n) + lam a_c.a_d]``
     (``a_c.a_d = w^2 delta_cd``: orthonormal rotations). Only per-coefficient
-    sums of the vertices' offsets and normals are needed.
+    sums of the vertices' offsets and normals are needed, all taken in one
+    segmented reduction.
 
     Returns
     -------
@@ -380,26 +399,35 @@ def _grouped_quadratic(st, grouped, vw, wts, owner, offset, normal, rot_b, nb):
     h : ndarray (B, 3, 3)
     """
     lam = st.tangential
+    nb = len(rot_b)
     wg = np.where(grouped, vw * wts, 0.0)
     w2 = wg * wts
-
-    def sums(values):
-        return np.bincount(owner, values, minlength=nb)
-
-    sum_wo = np.stack([sums(wg * offset[:, j]) for j in range(3)], axis=1)          # (B, 3)
-    g = lam * np.einsum("bjc,bj->bc", rot_b, sum_wo)
-    h = np.zeros((nb, 3, 3))
-    h[:, [0, 1, 2], [0, 1, 2]] = (lam * sums(w2))[:, None]
-    if lam != 1.0:
+    if lam == 1.0:
+        cols = np.empty((len(wg), 4))
+        np.multiply(wg[:, None], offset, out=cols[:, :3])
+        cols[:, 3] = w2
+    else:
         en = np.einsum("pj,pj->p", offset, normal)
-        sum_en = np.stack([sums(wg * en * normal[:, j]) for j in range(3)], axis=1)  # (B, 3)
-        nn = np.empty((nb, 3, 3))
-        for j in range(3):
-            for k in range(j, 3):
-                nn[:, j, k] = nn[:, k, j] = sums(w2 * normal[:, j] * normal[:, k])
-        g += (1.0 - lam) * np.einsum("bjc,bj->bc", rot_b, sum_en)
+        cols = np.empty((len(wg), 13))
+        np.multiply(wg[:, None], offset, out=cols[:, :3])
+        cols[:, 3] = w2
+        np.multiply((wg * en)[:, None], normal, out=cols[:, 4:7])
+        np.multiply(normal[:, _UPPER[0]] * normal[:, _UPPER[1]], w2[:, None], out=cols[:, 7:])
+    sums = support.sums(cols)
+    g = lam * np.einsum("bjc,bj->bc", rot_b, sums[:, :3])
+    h = np.zeros((nb, 3, 3))
+    h[:, [0, 1, 2], [0, 1, 2]] = (lam * sums[:, 3])[:, None]
+    if lam != 1.0:
+        g += (1.0 - lam) * np.einsum("bjc,bj->bc", rot_b, sums[:, 4:7])
+        nn = sums[:, 7:][:, _SYMMETRIC]                             # (B, 3, 3): sum w^2 n n^T
         h += (1.0 - lam) * np.einsum("bjc,bjk,bkd->bcd", rot_b, nn, rot_b)
     return g, h
+
+
+#: the upper triangle of a 3 x 3 matrix (row, column indices), and where each entry of the full
+#: symmetric matrix is found in it
+_UPPER = np.triu_indices(3)
+_SYMMETRIC = np.array([[0, 1, 2], [1, 3, 4], [2, 4, 5]])
 
 
 class _RowScorer:
