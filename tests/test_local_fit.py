@@ -130,3 +130,37 @@ def test_real_scan_demoface_wavelet(ict_wavelet):
     print(f"DemoFace wavelet fit to level 5: surface median {st['median']:.3f} mm, "
           f"mean {st['mean']:.3f} mm, {res.timings['fit']:.1f} s, {res.stats['nn_queries']} NN queries")
     assert st["median"] <= 0.5
+
+
+@pytest.mark.parametrize("lam", [1.0, 0.1, 0.0])
+def test_grouped_quadratic_is_the_local_energy_model(lam):
+    """g and H reproduce sum vw [(o'.n)^2 + lam (|o'|^2 - (o'.n)^2)] for any step t of each coefficient."""
+    from types import SimpleNamespace
+    from shapespace.fitting.local_fit import _Support, _grouped_quadratic
+    rng = np.random.default_rng(7)
+    nb, per = 4, 9
+    owner = np.repeat(np.arange(nb), per)
+    owner = np.delete(owner, np.flatnonzero(owner == 2))          # one coefficient with no scored rows
+    p = len(owner)
+    wts, vw = rng.uniform(0.1, 1.0, p), rng.uniform(0.0, 1.0, p)
+    offset = rng.normal(size=(p, 3))
+    normal = rng.normal(size=(p, 3))
+    normal /= np.linalg.norm(normal, axis=1, keepdims=True)
+    rot_b = np.linalg.qr(rng.normal(size=(nb, 3, 3)))[0]         # orthonormal columns
+    grouped = rng.random(p) < 0.8
+    st = SimpleNamespace(tangential=lam)
+    g, h = _grouped_quadratic(st, grouped, vw, wts, _Support(np.arange(p), wts, owner, nb), offset,
+                              normal, rot_b)
+
+    def energy(t):                                                 # t: (nb, 3) steps
+        moved = offset + wts[:, None] * np.einsum("pjc,pc->pj", rot_b[owner], t[owner])
+        on = np.einsum("pj,pj->p", moved, normal)
+        q = on ** 2 + lam * (np.einsum("pj,pj->p", moved, moved) - on ** 2)
+        return np.bincount(owner, np.where(grouped, vw * q, 0.0), minlength=nb)
+
+    for _ in range(3):
+        t = rng.normal(size=(nb, 3))
+        expect = energy(t) - energy(np.zeros((nb, 3)))
+        got = 2.0 * np.einsum("bc,bc->b", g, t) + np.einsum("bc,bcd,bd->b", t, h, t)
+        np.testing.assert_allclose(got, expect, rtol=1e-10, atol=1e-10)
+    assert np.all(g[2] == 0) and np.all(h[2] == 0)
