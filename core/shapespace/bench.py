@@ -16,6 +16,7 @@ from pathlib import Path
 import numpy as np
 
 from .errors import ShapespaceError
+from .evaluate.scans_sim import OCCLUSIONS  # the synthesised conditions of the paper's Sec. 5.4
 
 
 def cmd_bench_fit(args) -> int:
@@ -41,7 +42,7 @@ def cmd_bench_fit(args) -> int:
             t = time.perf_counter()
             res = fit(model, scan, landmarks=lm, align=align, n_scan_samples=args.points,
                       max_level=args.max_level if model.kind == "wavelet" else None,
-                      samples=args.samples, seed=args.seed)
+                      samples=args.samples, seed=args.seed, box=args.box)
             times.append(time.perf_counter() - t)
         # one nearest-neighbour pass: all model vertices, placed where the fit put them
         target = ScanTarget(pts)
@@ -92,7 +93,7 @@ def cmd_bench_accuracy(args) -> int:
                                          rng=args.seed)
             pts = pts + rng.normal(scale=args.noise, size=pts.shape)
             lm = {n: truth[lms[n]] for n in DEFAULT_LANDMARKS}
-            res = fit(model, pts, landmarks=lm, max_level=level, samples=args.samples)
+            res = fit(model, pts, landmarks=lm, max_level=level, samples=args.samples, box=args.box)
             fitted = res.template_vertices_mm if res.template_vertices is not None else res.vertices_mm
             v2v = error_stats(np.linalg.norm(fitted - truth, axis=1)).to_dict()
             row["ict_heldout_v2v_mm"] = v2v
@@ -102,7 +103,8 @@ def cmd_bench_accuracy(args) -> int:
             names = args.model_landmarks.split(",") if args.model_landmarks else None
             for align in ("landmarks", "auto") if args.landmarks else ("auto",):
                 res = fit(model, args.scan, landmarks=args.landmarks if align == "landmarks" else None,
-                          align=align, model_landmarks=names, max_level=level, samples=args.samples)
+                          align=align, model_landmarks=names, max_level=level, samples=args.samples,
+                          box=args.box)
                 st = res.distance_stats()
                 row[f"scan_{align}_surface_mm"] = st
                 line = (f"{model.kind:8s} {args.scan} ({align} alignment): surface distance median "
@@ -120,36 +122,13 @@ def cmd_bench_accuracy(args) -> int:
     return 0
 
 
-#: synthesised test conditions of the paper's Sec. 5.4 (on held-out ICT faces)
-OCCLUSIONS = ("none", "eye", "mouth", "half")
-
-
-def _occluded_ict_scan(truth, faces, lms, condition, n_points, noise, rng):
-    """Points of a held-out face under one condition (hole over an eye, the mouth, half missing)."""
-    from .evaluate.errors import crop_half, occlusion_mask
-    from .io.scans import Scan
-    from .fitting.energy import scan_points_for_fit
-    pts, _ = scan_points_for_fit(Scan(truth, faces, "mm", 1.0, "<ict>", False), n_points,
-                                 rng=int(rng.integers(1 << 30)))
-    pts = pts + rng.normal(scale=noise, size=pts.shape)
-    if condition == "eye":
-        eye = truth[[lms["36"], lms["39"]]].mean(axis=0)
-        pts = pts[~occlusion_mask(pts, eye, 25.0)]
-    elif condition == "mouth":
-        mouth = truth[[lms["48"], lms["54"]]].mean(axis=0)
-        pts = pts[~occlusion_mask(pts, mouth, 28.0)]
-    elif condition == "half":
-        midline = truth[lms["30"], 0]
-        pts = pts[crop_half(pts, axis=0, keep="positive", at=midline - 5.0)]
-    return pts
-
-
 def cmd_bench_occlusion(args) -> int:
     """Both models on held-out ICT faces under synthesised occlusions: errors and cumulative curves."""
     from .data import ict
     from .evaluate.errors import error_stats, figure_cumulative, fraction_below
     from .io.modelfile import load_model
     from .fitting.api import DEFAULT_LANDMARKS, fit
+    from .evaluate.scans_sim import occluded_scan
     neutral, modes, faces, lms = ict.load_ict_npz(args.ict)
     models = [load_model(p) for p in args.models]
     conditions = args.conditions.split(",")
@@ -166,9 +145,10 @@ def cmd_bench_occlusion(args) -> int:
         truth = neutral + np.tensordot(rng.standard_normal(modes.shape[0]), modes, axes=1)
         lm = {n: truth[lms[n]] for n in DEFAULT_LANDMARKS}
         for cond in conditions:
-            pts = _occluded_ict_scan(truth, faces, lms, cond, args.points, args.noise, rng)
+            pts = occluded_scan(truth, faces, {n: truth[i] for n, i in lms.items()}, cond, rng,
+                                n_points=args.points, noise_mm=args.noise).points
             for model in models:
-                res = fit(model, pts, landmarks=lm, samples=args.samples,
+                res = fit(model, pts, landmarks=lm, samples=args.samples, box=args.box,
                           max_level=args.max_level if model.kind == "wavelet" else None)
                 fitted = res.template_vertices_mm if res.template_vertices is not None else res.vertices_mm
                 v2v[(model.kind, cond)].append(np.linalg.norm(fitted - truth, axis=1))

@@ -51,7 +51,7 @@ def add_commands(sub) -> None:
                     "models with, one row each (the paper's c = 1; e.g. 1,3)")
     bc.add_argument("--no-nricp", action="store_true", help="skip trimesh's nricp_amberg")
     bc.add_argument("--nricp-iter", type=int, help="cap on the iterations of each of nricp's 4 stages (None: trimesh's 10)")
-    _add_fit_bench_options(bc)
+    _add_fit_bench_options(bc, box=False)
     bc.set_defaults(func=cmd_bench_clean)
     _add_report(bsub)
 
@@ -80,8 +80,10 @@ def _add_report(bsub) -> None:
     r.set_defaults(func=cmd_bench_report)
 
 
-def _add_fit_bench_options(parser) -> None:
-    """Options every fitting benchmark takes: the wavelet fit's settings and a JSON output."""
+def _add_fit_bench_options(parser, box: bool = True) -> None:
+    """Options every fitting benchmark takes: the wavelet fit's settings, the box and a JSON output."""
+    if box:
+        parser.add_argument("--box", type=float, default=1.0, help="hyper-box size c of Eq. 14 (the paper's 1)")
     parser.add_argument("--samples", type=int, default=50, help="wavelet: values sampled per coefficient")
     parser.add_argument("--max-level", type=int, default=5, help="wavelet: finest level fitted")
     parser.add_argument("--json", help="write the rows as JSON")
