@@ -237,7 +237,7 @@ def legend(error_range_mm: float = DEFAULT_ERROR_RANGE_MM, steps: int = 5) -> li
 def fit_points(model, points_world, *, alignment="LANDMARKS_OR_AUTO", landmarks=None,
                tau=10.0, box=1.0, max_level=-1, samples=50, units="AUTO", scale_length=1.0,
                shape_keys=10, error_range_mm=DEFAULT_ERROR_RANGE_MM, progress=None,
-               cancel: threading.Event | None = None) -> FitOutput:
+               cancel: threading.Event | None = None, triangles=None, name: str = "scan") -> FitOutput:
     """Fit ``model`` to world-space points with ``shapespace.fit`` and map the result back.
 
     Parameters
@@ -258,6 +258,11 @@ def fit_points(model, points_world, *, alignment="LANDMARKS_OR_AUTO", landmarks=
     progress : callable(stage, done, total), optional
     cancel : threading.Event, optional
         When set, the fit stops at its next progress report with :class:`FitCancelled`.
+    triangles : ndarray (F, 3) of int, optional
+        A mesh scan's triangles: the fit then samples its surface (as for a
+        mesh file) and measures distances to it, instead of to the points.
+    name : str
+        What error messages call the scan (the object's name).
     """
     import shapespace
     pts = np.asarray(points_world, dtype=np.float64).reshape(-1, 3)
@@ -278,7 +283,8 @@ def fit_points(model, points_world, *, alignment="LANDMARKS_OR_AUTO", landmarks=
     if align == "landmarks":
         kwargs["landmarks"] = {n: np.asarray(p, dtype=np.float64) * factor for n, p in landmarks.items()}
     t0 = time.perf_counter()
-    result = shapespace.fit(model, pts * factor, **kwargs)
+    scan = shapespace.Scan.from_arrays(pts * factor, triangles, units=kwargs.pop("units"), name=name)
+    result = shapespace.fit(model, scan, **kwargs)
     seconds = time.perf_counter() - t0
     report("outputs", 1, 1)
 
@@ -310,6 +316,7 @@ def fit_points(model, points_world, *, alignment="LANDMARKS_OR_AUTO", landmarks=
         "fit_units_inferred": bool(result.scan.get("units_inferred")),
         "fit_energy": float(result.energy.get("final", np.nan)),
         "fit_points": int(len(pts)),
+        "fit_triangles": 0 if triangles is None else int(len(triangles)),
         "fit_tau_mm": float(tau), "fit_box": float(box),
     }
     if unit_arg is not None and factor != 1.0:

@@ -301,14 +301,19 @@ class SHAPESPACE_OT_fit_model(bpy.types.Operator):
                                      "(or pass model_path)")
         model_path = _abspath(s["model_path"])
         model = convert.load_model(model_path)
-        points = object_points(obj, context.evaluated_depsgraph_get())
+        depsgraph = context.evaluated_depsgraph_get()
+        points, triangles = object_points(obj, depsgraph), None
+        if obj.type == "MESH" and len(obj.data.polygons):
+            # a mesh is fitted as a surface (its triangles sampled), like a mesh file on the command line
+            points, triangles = mesh_arrays(obj, depsgraph)
         landmarks = {}
         if s["alignment"] in ("LANDMARKS_OR_AUTO", "LANDMARKS"):
             landmarks = scan_landmarks(context, obj, points, model.landmarks_)
         kwargs = dict(alignment=s["alignment"], landmarks=landmarks, tau=s["tau"], box=s["box"],
                       max_level=s["max_level"], samples=s["samples"], units=s["units"],
                       scale_length=context.scene.unit_settings.scale_length,
-                      shape_keys=s["shape_keys"], error_range_mm=s["error_range"])
+                      shape_keys=s["shape_keys"], error_range_mm=s["error_range"],
+                      triangles=triangles, name=f"'{obj.name}'")
         collection = obj.users_collection[0] if obj.users_collection else context.scene.collection
         coll_name = None if collection == context.scene.collection else collection.name
         self._scan = (obj.name, _matrix(obj), coll_name, model_path)

@@ -254,7 +254,7 @@ def test_sample_blender_batch(bpy_python, models, tmp_path):
 
 @pytest.mark.data
 def test_real_scan_in_blender(bpy_python, tmp_path):
-    """The MeshMonk scan (mm, OBJ) fitted in Blender by an ICT model, as the CLI fits its points."""
+    """The MeshMonk scan (mm, OBJ) fitted in Blender by an ICT model, as the CLI fits the file."""
     ict = shared_data("ict-facekit", "ict_narrow_face_mm.npz")
     scan = shared_data("scans", "meshmonk", "DemoFace_10K.obj")
     model = tmp_path / "ict_pca.npz"
@@ -269,17 +269,13 @@ def test_real_scan_in_blender(bpy_python, tmp_path):
     entry = json.loads((out / "summary.json").read_text())[0]
     assert entry["units"] == "mm" and entry["alignment"] == "auto"
 
-    # the add-on fits the scan's vertices as a point cloud: the CLI on the same points
-    from shapespace.io.meshes import read_mesh
-    verts, _ = read_mesh(scan)
-    xyz = tmp_path / "demoface_points.xyz"
-    np.savetxt(xyz, verts, fmt="%.6f")
-    proc = subprocess.run([sys.executable, "-m", "shapespace", "fit", str(model), str(xyz), "--align", "auto",
+    # the add-on fits the imported mesh as a surface (its triangles), as the CLI fits the OBJ
+    proc = subprocess.run([sys.executable, "-m", "shapespace", "fit", str(model), str(scan), "--align", "auto",
                            "-o", str(tmp_path / "cli_fit.ply"), "--report", str(tmp_path / "cli.json")],
                           capture_output=True, text=True, timeout=300)
     assert proc.returncode == 0, proc.stderr
     cli = json.loads((tmp_path / "cli.json").read_text())
-    print(f"DemoFace_10K points: in Blender median {entry['median_mm']:.3f} mm, fit {entry['fit_seconds']:.2f} s; "
+    print(f"DemoFace_10K mesh: in Blender median {entry['median_mm']:.3f} mm, fit {entry['fit_seconds']:.2f} s; "
           f"CLI median {cli['surface_distance_mm']['median']:.3f} mm, fit {cli['timings_s']['total']:.2f} s")
     assert entry["median_mm"] == pytest.approx(cli["surface_distance_mm"]["median"], abs=0.02)
-    assert entry["median_mm"] < 3.0
+    assert entry["median_mm"] < 1.5

@@ -123,6 +123,24 @@ def test_fit_points_world_units_shape_keys(pca, scan):
         convert.fit_points(pca, world, alignment="AUTO", units="MM")       # metres called mm: refused
 
 
+def test_fit_points_of_a_mesh_samples_its_surface(pca):
+    """With the mesh's triangles the fit is the command line's fit of the mesh file (metre scene)."""
+    from shapespace import synth
+    verts, faces = synth.face(synth.random_identity(np.random.default_rng(3), scale=0.8))
+    m = _rotation_matrix((0.1, 0.2, -0.3), 0.7)
+    world = convert.world_points(verts / 1000.0, m)
+    out = convert.fit_points(pca, world, alignment="AUTO", triangles=faces, name="'face'")
+    ref = shapespace.fit(pca, shapespace.Scan.from_arrays(world, faces), align="auto")
+    np.testing.assert_allclose(out.distances, ref.distances, atol=1e-9)
+    assert out.figures["fit_triangles"] == len(faces) and out.figures["fit_units"] == "m"
+    points_only = convert.fit_points(pca, world, alignment="AUTO")
+    assert points_only.figures["fit_triangles"] == 0
+    # distances to the triangles, not to the vertices: smaller
+    assert np.median(out.distances) < np.median(points_only.distances)
+    with pytest.raises(shapespace.ShapespaceError, match="'face': triangle index out of range"):
+        convert.fit_points(pca, world, alignment="AUTO", triangles=faces + len(world), name="'face'")
+
+
 def test_fit_job_thread_and_cancel(pca, scan):
     pts, lms = scan
     job = convert.FitJob(pca, pts, alignment="LANDMARKS", landmarks=lms).start()

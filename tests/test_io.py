@@ -649,3 +649,26 @@ def test_write_landmarks_bad_input(tmp_path, fname, names, points, fragment):
     path = tmp_path / fname
     expect_error(lambda: write_landmarks(path, names, points), path, fragment)
     assert not path.exists()
+
+
+def test_scan_from_arrays_mesh_in_metres():
+    """A host's mesh: units inferred, a NaN point dropped with its triangles, bad triangles refused."""
+    from shapespace.io.scans import Scan
+    from shapespace import synth
+    verts, faces = synth.face(synth.random_identity(np.random.default_rng(0)))
+    pts = verts / 1000.0
+    pts[5] = np.nan
+    scan = Scan.from_arrays(pts, faces, name="'Head'")
+    assert scan.units == "m" and scan.units_inferred and scan.scale_to_mm == 1000.0
+    assert scan.dropped_points == 1 and len(scan.points) == len(verts) - 1
+    assert len(scan.faces) == int((~np.any(faces == 5, axis=1)).sum())
+    np.testing.assert_allclose(scan.points[:5], verts[:5])
+    assert Scan.from_arrays(verts, None, units="mm").faces is None
+    with pytest.raises(ShapespaceError, match="'Head': triangle index out of range"):
+        Scan.from_arrays(verts, faces + len(verts), name="'Head'")
+    with pytest.raises(ShapespaceError, match="triangles must be"):
+        Scan.from_arrays(verts, faces.astype(float))
+    with pytest.raises(ShapespaceError, match="shape \\(m, 3\\)"):
+        Scan.from_arrays(verts[:, :2])
+    with pytest.raises(ShapespaceError, match="no finite points"):
+        Scan.from_arrays(np.full((4, 3), np.nan))

@@ -12,7 +12,7 @@ from .models.pca import PCAModel
 __version__ = "0.1.0"
 
 __all__ = ["PCAModel", "WaveletModel", "TrainingSet", "ShapespaceError", "fit", "fit_many",
-           "FitResult", "load_model", "save_model", "load_training_set", "read_scan", "__version__"]
+           "FitResult", "load_model", "save_model", "load_training_set", "read_scan", "Scan", "__version__"]
 
 
 def __getattr__(name):
@@ -32,4 +32,7 @@ def __getattr__(name):
     if name == "read_scan":
         from .io.scans import read_scan
         return read_scan
+    if name == "Scan":
+        from .io.scans import Scan
+        return Scan
     raise AttributeError(f"module 'shapespace' has no attribute {name!r}")

@@ -17,22 +17,12 @@ DEFAULT_LANDMARKS = ("right_eye_outer", "right_eye_inner", "left_eye_inner", "le
 
 
 def _as_scan(scan, units, name=None):
-    from ..io.scans import UNIT_SCALES, Scan, read_scan, scan_units
+    from ..io.scans import Scan, read_scan
     if isinstance(scan, Scan):
         return scan
     if isinstance(scan, (str, Path)):
         return read_scan(scan, units=units)
-    pts = np.asarray(scan, dtype=np.float64)
-    if pts.ndim != 2 or pts.shape[1] != 3:
-        raise ShapespaceError(f"scan points must have shape (m, 3), got {pts.shape}")
-    finite = np.all(np.isfinite(pts), axis=1)
-    pts = pts[finite]
-    if len(pts) == 0:
-        raise ShapespaceError("scan has no finite points")
-    name = "<array>" if name is None else str(name)
-    unit = scan_units(name, pts, units)
-    return Scan(pts * UNIT_SCALES[unit], None, unit, UNIT_SCALES[unit], name, units is None,
-                dropped_points=int((~finite).sum()))
+    return Scan.from_arrays(scan, None, units, "<array>" if name is None else str(name))
 
 
 def _scan_landmarks(landmarks, model, model_landmarks, scale_to_mm):

@@ -70,6 +70,49 @@ class Scan:
             if len(self.faces) == 0:
                 self.faces = None
 
+    @classmethod
+    def from_arrays(cls, points, faces=None, units=None, name: str = "<array>") -> "Scan":
+        """A scan from arrays in memory (a host application's mesh or point cloud).
+
+        Parameters
+        ----------
+        points : array_like, shape (m, 3)
+            Points in the scan's own units.
+        faces : array_like of int, shape (F, 3), optional
+            Triangles into ``points`` (a mesh is fitted as a surface: its
+            triangles are sampled, as for a mesh file).
+        units : {'mm', 'cm', 'm'} or None
+            Unit of ``points``; None infers it from the size, as for files.
+        name : str
+            What error messages and the fit report call the scan.
+
+        Returns
+        -------
+        Scan
+            In millimetres; points with NaN or infinite coordinates dropped
+            with their triangles (counted in ``dropped_points``).
+        """
+        pts = np.asarray(points, dtype=np.float64)
+        if pts.ndim != 2 or pts.shape[1] != 3:
+            raise ShapespaceError(f"{name}: scan points must have shape (m, 3), got {pts.shape}")
+        tris = None
+        if faces is not None:
+            tris = np.asarray(faces)
+            if tris.size == 0:
+                tris = None
+            elif tris.ndim != 2 or tris.shape[1] != 3 or not np.issubdtype(tris.dtype, np.integer):
+                raise ShapespaceError(f"{name}: triangles must be (F, 3) integers, got {tris.shape} {tris.dtype}")
+            elif tris.min() < 0 or tris.max() >= len(pts):
+                raise ShapespaceError(f"{name}: triangle index out of range 0..{len(pts) - 1} "
+                                      f"(min {tris.min()}, max {tris.max()})")
+        if not np.isfinite(pts).all(axis=1).any():
+            raise ShapespaceError(f"{name}: scan has no finite points")
+        kept, tris = _drop_nonfinite(Path(str(name)), pts, None if tris is None else tris.astype(np.int64))
+        unit = scan_units(name, kept, units)
+        scale = UNIT_SCALES[unit]
+        return cls(kept * scale, tris, unit, scale, str(name), units is None,
+                   dropped_points=len(pts) - len(kept))
+
     def surface_samples(self, n: int, rng=None) -> np.ndarray:
         """Points spread uniformly (by area) over the scanned surface.
 
