@@ -302,10 +302,11 @@ class SHAPESPACE_OT_fit_model(bpy.types.Operator):
         model_path = _abspath(s["model_path"])
         model = convert.load_model(model_path)
         depsgraph = context.evaluated_depsgraph_get()
-        points, triangles = object_points(obj, depsgraph), None
         if obj.type == "MESH" and len(obj.data.polygons):
             # a mesh is fitted as a surface (its triangles sampled), like a mesh file on the command line
             points, triangles = mesh_arrays(obj, depsgraph)
+        else:
+            points, triangles = object_points(obj, depsgraph), None
         landmarks = {}
         if s["alignment"] in ("LANDMARKS_OR_AUTO", "LANDMARKS"):
             landmarks = scan_landmarks(context, obj, points, model.landmarks_)

@@ -109,9 +109,10 @@ TANGENTIAL = 0.1
 class _State:
     """Current parameters, shape, nearest neighbours of the fit."""
 
-    def __init__(self, model, target, tau, weights, init, normals=True):
+    def __init__(self, model, target, tau, weights, init, tangential=1.0):
         self.model = model
-        self.use_normals = bool(normals)
+        self.tangential = float(tangential)
+        self.use_normals = self.tangential != 1.0      # point-to-point needs no scan normals
         self.target = target
         self.tau2 = tau * tau
         n = model.n_vertices
@@ -119,7 +120,7 @@ class _State:
         self.shape = model.reconstruct(self.r.ravel())
         self.w = np.ones(n) if weights is None else np.asarray(weights, float)
         self.offset = np.empty((n, 3))
-        self.normal = np.empty((n, 3)) if normals else None
+        self.normal = np.empty((n, 3)) if self.use_normals else None
         self.anchor = np.empty((n, 3))          # where each vertex was at its last refresh
         self.refresh(np.arange(n))
 
@@ -229,8 +230,7 @@ def fit_local(model, target, tau: float = 10.0, box: float = 1.0, samples: int =
         ``sampled_values`` (coefficient components x samples),
         ``nn_queries``, ``seconds_per_level``.
     """
-    st = _State(model, target, tau, weights, init, normals=float(tangential) != 1.0)
-    st.tangential = float(tangential)
+    st = _State(model, target, tau, weights, init, tangential)
     csc = synthesis_csc(model)
     levels = model.levels_of_coef_
     top = int(levels.max()) if max_level is None else min(int(max_level), int(levels.max()))
@@ -332,7 +332,7 @@ def _sample_batch(st, cols, support, rot, std, box, samples, refresh_mm=0.0):
     offset = st.offset[rows]
     current = st.r[cols].T                                      # (3, B)
     cand = np.empty((3, nb, samples + 1))
-    np.multiply((box * std[cols].T)[:, :, None], _unit_samples(samples), out=cand[:, :, :samples])
+    cand[:, :, :samples] = sample_values(std[cols].T.ravel(), box, samples).reshape(3, nb, samples)
     cand[:, :, samples] = current
     delta = cand - current[:, :, None]                          # (3, B, s+1)
     e2 = np.einsum("pj,pj->p", offset, offset)
@@ -340,7 +340,7 @@ def _sample_batch(st, cols, support, rot, std, box, samples, refresh_mm=0.0):
     scored = vw > 0
     single = scored & (reach * reach > st.tau2)
     rot_b = rot[cols]                                           # (B, 3, 3): columns are the directions
-    normal = st.normal[rows] if st.tangential != 1.0 else None
+    normal = st.normal[rows] if st.use_normals else None
     g, h = _grouped_quadratic(st, scored & ~single, vw, wts, support, offset, normal, rot_b)
     one = _RowScorer(st, np.flatnonzero(single), rows, wts, owner, offset, e2, rot_b, nb, normal)
     ar = np.arange(nb)
@@ -431,7 +431,7 @@ _SYMMETRIC = np.array([[0, 1, 2], [1, 3, 4], [2, 4, 5]])
 
 
 class _RowScorer:
-    """The vertices of a batch scored one by one (near tau, or all with ``tangential < 1``).
+    """The vertices of a batch scored one by one: those that may cross tau over the sampled range.
 
     For each such vertex the squared distance after a step ``delta`` of
     component c is modelled as the quadratic ``q = e2 + 2 delta lin +
@@ -503,17 +503,6 @@ class _RowScorer:
         self.e2 += 2.0 * s * self.ao + s * s * self.wts * self.wts
         if self.an is not None:
             self.en += s * self.an
-
-
-def _unit_samples(samples: int) -> np.ndarray:
-    """``samples`` values evenly spaced in [-1, 1] (cached)."""
-    t = _UNIT_SAMPLES.get(samples)
-    if t is None:
-        t = _UNIT_SAMPLES[samples] = np.linspace(-1.0, 1.0, samples)
-    return t
-
-
-_UNIT_SAMPLES: dict = {}
 
 
 # ------------------------------------------------------- reference sampler
