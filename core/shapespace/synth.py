@@ -34,12 +34,11 @@ the default face lies in front of it at about ``(0, 0, 44)``.
 from __future__ import annotations
 
 import functools
-import os
 
 import numpy as np
 
 from .errors import ShapespaceError
-from .io.atomic import atomic_file
+from .io.figures import write_png
 from .surface import sample_triangles as sample_surface
 from .surface import vertex_normals
 
@@ -1074,10 +1073,7 @@ def render_png(vertices, faces, path, views=("front", "three_quarter"), values=N
             bar.set_label(value_label, fontsize=8)
     if title:
         fig.suptitle(title, fontsize=10)
-    path = os.fspath(path)
-    with atomic_file(path) as fh:
-        fig.savefig(fh, format="png", facecolor="white")
-    return path
+    return write_png(fig, path, facecolor="white")
 
 
 def render_grid_png(panels, path, ncols=None, value_range=(0.0, 5.0), value_label="error (mm)",
@@ -1172,10 +1168,7 @@ def render_grid_png(panels, path, ncols=None, value_range=(0.0, 5.0), value_labe
         bar.ax.tick_params(labelsize=7)
     if title:
         fig.suptitle(title, fontsize=9)
-    path = os.fspath(path)
-    with atomic_file(path) as fh:
-        fig.savefig(fh, format="png", facecolor="white")
-    return path
+    return write_png(fig, path, facecolor="white")
 
 
 __all__.append("render_grid_png")

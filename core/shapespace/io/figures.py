@@ -1,6 +1,8 @@
 """Optional matplotlib support: import on demand, save atomically."""
 from __future__ import annotations
 
+import os
+
 from ..errors import ShapespaceError
 from .atomic import atomic_file
 
@@ -17,10 +19,20 @@ def pyplot():
     return plt
 
 
+def write_png(fig, path, **savefig_kw) -> str:
+    """Write a matplotlib figure as PNG atomically (no pyplot needed); return the path as a string.
+
+    ``savefig_kw`` go to ``fig.savefig`` (e.g. ``dpi``, ``facecolor``).
+    """
+    path = os.fspath(path)
+    with atomic_file(path) as fh:
+        fig.savefig(fh, format="png", **savefig_kw)
+    return path
+
+
 def save_figure(fig, path) -> None:
-    """Save a matplotlib figure as PNG atomically, then close it."""
+    """Save a pyplot figure as PNG atomically, then close it."""
     try:
-        with atomic_file(path) as fh:
-            fig.savefig(fh, dpi=110, format="png")
+        write_png(fig, path, dpi=110)
     finally:
         pyplot().close(fig)
