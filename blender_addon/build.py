@@ -35,8 +35,9 @@ PLATFORM_TAGS = {
     "macos-arm64": ["macosx_12_0_arm64", "macosx_11_0_arm64"],
     "macos-x64": ["macosx_11_0_x86_64", "macosx_10_9_x86_64"],
 }
-#: packages Blender ships: never bundled
-BLENDER_SHIPS = {"numpy"}
+#: packages Blender ships (numpy), or that the add-on never imports (pygltflib writes the CLI's
+#: .glb heads; in Blender the head is an object, and Blender's own exporter writes glTF): never bundled
+BLENDER_SHIPS = {"numpy", "pygltflib"}
 #: versions known to work with Blender's numpy 1.26 (the ones the bpy tests use, .ci/blender.sh)
 PINS = {"scipy": "scipy>=1.11,<1.14"}
 #: add-on files that stay out of the zip

@@ -43,10 +43,12 @@ def load_training_set(source, samples: int = 100, seed: int = 0) -> TrainingSet:
         raise ShapespaceError(f"{path}: no such file or folder")
     from . import ict
     if path.is_file() and path.suffix == ".npz":
-        return ict.sample_ict(*ict.load_ict_npz(path), samples=samples, seed=seed, source=str(path))
+        return ict.sample_ict(*ict.load_ict_npz(path), samples=samples, seed=seed, source=str(path),
+                              head=ict.load_ict_head_npz(path))
     if path.is_dir() and ((path / "generic_neutral_mesh.obj").is_file()
                           or (path / "FaceXModel" / "generic_neutral_mesh.obj").is_file()):
-        return ict.sample_ict(*ict.load_ict_folder(path), samples=samples, seed=seed, source=str(path))
+        return ict.sample_ict(*ict.load_ict_folder(path), samples=samples, seed=seed, source=str(path),
+                              head=ict.load_ict_head_folder(path))
     if path.is_dir():
         files = sorted(p for p in path.iterdir() if p.suffix.lower() in MESH_SUFFIXES)
         if not files:

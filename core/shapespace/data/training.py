@@ -27,6 +27,9 @@ class TrainingSet:
         One name per shape (file name, identity id, ...).
     source : str
         Where the set came from (for model files and reports).
+    head : HeadAsset or None
+        The whole head the shapes are the face of (ICT-FaceKit sources), recorded
+        by the models trained on the set.
     """
 
     shapes: np.ndarray
@@ -35,6 +38,7 @@ class TrainingSet:
     units: str = "mm"
     names: list = field(default_factory=list)
     source: str = ""
+    head: object = None
 
     def __post_init__(self):
         self.shapes = np.asarray(self.shapes, dtype=np.float64)

@@ -75,7 +75,8 @@ def fit(model, scan, landmarks=None, align: str = "landmarks", tau: float = 10.0
         max_level=None, samples: int = 50, model_landmarks=None, units=None, gaussian: float = 0.0,
         refine: bool = False, gauss_newton: int = 30, max_evals: int = 1000,
         n_scan_samples: int = 80000, seed: int = 0,
-        progress=None, name=None) -> FitResult:
+        progress=None, name=None, head: bool = False, arkit: bool = False,
+        head_components: int = 0) -> FitResult:
     """Fit a shape model to a scan (paper Sec. 4).
 
     Parameters
@@ -125,7 +126,17 @@ def fit(model, scan, landmarks=None, align: str = "landmarks", tau: float = 10.0
         ``"<array>"``; a file is named by its path).
     progress : callable(stage, done, total), optional
         Called with the stage's name ("alignment", "global fit",
-        "level k of 0..L") and how much of it is done.
+        "level k of 0..L", "head") and how much of it is done.
+    head : bool
+        Complete the fit to the model's whole head (:attr:`FitResult.head`;
+        the model must have a head asset, see
+        :mod:`shapespace.head.completion`): the fitted face, the most likely
+        rest of the head given it, following the scan beyond the face within tau.
+    arkit : bool
+        The head's expressions under ARKit's names (51 of ARKit's 52; ICT has no tongueOut).
+    head_components : int
+        Global models: also the head's change along this many leading
+        components (``Head.identity_deltas``).
 
     Returns
     -------
@@ -141,6 +152,8 @@ def fit(model, scan, landmarks=None, align: str = "landmarks", tau: float = 10.0
         raise ShapespaceError(f"box must be > 0, got {box}")
     if int(samples) < 2:
         raise ShapespaceError(f"samples must be >= 2, got {samples}")
+    if head:
+        model.require_head()
     if max_level is not None:
         top = int(np.max(model.levels_of_coef_)) if hasattr(model, "levels_of_coef_") else None
         if top is None:
@@ -266,6 +279,21 @@ def fit(model, scan, landmarks=None, align: str = "landmarks", tau: float = 10.0
         result.landmarks.update({n: template[i]
                                  for n, i in getattr(model, "template_landmarks_", {}).items()})
     timings["outputs"] = time.perf_counter() - t4
+    if head:
+        t5 = time.perf_counter()
+        if progress is not None:
+            progress("head", 0, 1)
+        from ..head.build import complete_fit
+        face = model.to_template(fitted_model) if hasattr(model, "to_template") else fitted_model
+        if model.kind == "pca":
+            to_target, head_tau = transform, tau
+        else:
+            to_target, head_tau = Similarity.identity(), tau / transform.scale
+        result.head = complete_fit(model, face, to_scan, target=target, to_target=to_target, tau=head_tau,
+                                   arkit=arkit, identity_components=head_components, units=scan_obj.units)
+        timings["head"] = time.perf_counter() - t5
+        if progress is not None:
+            progress("head", 1, 1)
     timings["total"] = time.perf_counter() - t0
     return result
 

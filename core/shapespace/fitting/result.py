@@ -57,6 +57,9 @@ class FitResult:
     coverage_tau_mm : float
         A model vertex counts as covered by the scan when its distance is at
         most this (the fit's truncation distance tau).
+    head : Head or None
+        The fit completed to the model's whole head (``fit(..., head=True)``):
+        polygons, UVs, materials, parts and expressions, scan frame and units.
     """
 
     kind: str
@@ -78,6 +81,7 @@ class FitResult:
     units: str = "mm"
     scale_to_mm: float = 1.0
     coverage_tau_mm: float = 10.0
+    head: object = None
 
     @property
     def vertices_mm(self) -> np.ndarray:
@@ -194,6 +198,7 @@ class FitResult:
             "stats": self.stats,
             "n_params": int(self.params.size),
             "params": [float(x) for x in self.params] if self.params.size <= 200 else None,
+            **({"head": self.head.summary()} if self.head is not None else {}),
         }
 
     def save_params(self, path) -> None:
@@ -209,6 +214,17 @@ class FitResult:
                                 transform=self.transform.matrix(), vertices=self.vertices,
                                 vertices_model=self.vertices_model, units=np.array(self.units),
                                 scale_to_mm=np.array(self.scale_to_mm))
+
+    def save_head(self, path, stage=None) -> list:
+        """Write the whole head (:attr:`head`) as ``.glb``, ``.obj`` (+ ``.mtl``) or ``.ply``.
+
+        All its files are written atomically together; returns their paths.
+        See :meth:`shapespace.head.mesh.Head.save`.
+        """
+        if self.head is None:
+            raise ShapespaceError("this fit has no head: fit with head=True (--head on the command line) "
+                                  "and a model trained from an ICT-FaceKit head source")
+        return self.head.save(path, stage=stage)
 
     def save_report(self, path) -> None:
         """Write :meth:`to_report` as JSON, atomically."""

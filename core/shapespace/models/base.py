@@ -33,9 +33,30 @@ class ShapeModel:
         Length unit (``"mm"``).
     training_ : dict
         Training settings and provenance (JSON-serialisable).
+    head_ : HeadAsset or None
+        The whole head the model's face belongs to (models trained from an
+        ICT-FaceKit head source), used to complete fits to the whole head;
+        None for other models (:meth:`require_head` explains).
     """
 
     kind = "base"
+    head_ = None
+
+    def require_head(self):
+        """The model's :class:`~shapespace.head.HeadAsset`; a one-line error when it has none."""
+        if self.head_ is None:
+            source = (getattr(self, "training_", None) or {}).get("source", "?")
+            raise ShapespaceError(
+                f"this {self.kind} model has no head asset (trained from {source}); train it from an "
+                "ICT-FaceKit head source (ict_head_mm.npz or a FaceXModel folder) to get whole heads")
+        return self.head_
+
+    def _set_head(self, head, n_template: int) -> None:
+        """Record ``head`` (or None) after checking it matches a template of ``n_template`` vertices."""
+        if head is not None and head.face_vertices.shape[0] != n_template:
+            raise ShapespaceError(
+                f"head asset maps {head.face_vertices.shape[0]} face vertices, the model's template has {n_template}")
+        self.head_ = head
 
     # -- the generator -------------------------------------------------
     @property
@@ -103,6 +124,8 @@ class ShapeModel:
             "training": self.training_,
         }
         info.update(self._summary_extra())
+        if self.head_ is not None:
+            info["head"] = self.head_.summary()
         return info
 
     def _summary_extra(self) -> dict:
@@ -127,6 +150,7 @@ class ShapeModel:
             "landmark_indices": np.array([self.landmarks_[n] for n in names], dtype=np.int64),
             "std": self.std_.astype(np.float64),
             "training": np.array(json.dumps(self.training_)),
+            **(self.head_.to_arrays("head_") if self.head_ is not None else {}),
         }
 
     def to_arrays(self) -> dict:
@@ -142,6 +166,8 @@ class ShapeModel:
         idx = np.atleast_1d(arrays["landmark_indices"]).astype(np.int64)
         self.landmarks_ = dict(zip(names, idx.tolist()))
         self.training_ = json.loads(str(arrays["training"]))
+        from ..head.asset import HeadAsset
+        self.head_ = HeadAsset.from_arrays(arrays, "head_")
 
     def save(self, path) -> None:
         """Write the model to ``path`` (.npz); see :mod:`shapespace.io.modelfile`."""

@@ -67,6 +67,7 @@ class PCAModel(ShapeModel):
             "n_components": d, "requested": self.n_components,
             "procrustes_iterations": gpa.n_iter, "seconds": time.perf_counter() - t0,
         }
+        self._set_head(getattr(ts, "head", None), ts.n_vertices)
         return self
 
     def _choose_d(self, all_var: np.ndarray) -> int:
@@ -147,6 +148,7 @@ class PCAModel(ShapeModel):
         model.all_variance_ = np.asarray(arrays["all_variance"], dtype=np.float64)
         model.n_components = int(model.components_.shape[0])
         model.scale = bool(model.training_.get("scale", True))
+        model._set_head(model.head_, model.n_vertices)
         return model
 
     @staticmethod

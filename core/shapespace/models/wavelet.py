@@ -197,6 +197,7 @@ class WaveletModel(ShapeModel):
             "base": list(base), "levels": levels, "procrustes_iterations": gpa.n_iter,
             "seconds": time.perf_counter() - t0,
         }
+        self._set_head(getattr(ts, "head", None), ts.n_vertices)
         return self
 
     @staticmethod
@@ -400,6 +401,7 @@ class WaveletModel(ShapeModel):
                            arrays["template_mean"], tf, dict(zip(names, idx.tolist())))
         model.landmarks_, model.mean_ = landmarks, mean
         model.scale = bool(model.training_.get("scale", True))
+        model._set_head(model.head_, model.template_mean_.shape[0])
         return model
 
     @staticmethod

@@ -1,0 +1,125 @@
+"""A fitted whole head: the asset's topology, UVs, materials and parts at the fitted shape."""
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from ..errors import ShapespaceError
+
+#: what ``Head.save`` writes, by suffix
+HEAD_FORMATS = (".glb", ".obj", ".ply")
+
+
+@dataclass
+class Head:
+    """A completed head in the scan's frame and units (like every fit output).
+
+    Attributes
+    ----------
+    vertices : ndarray (N, 3)
+        Scan frame, scan units.
+    polygon_sizes : ndarray (P,)
+        Corners of each polygon (quads and a few triangles for ICT).
+    polygon_vertices, polygon_uvs : ndarray (sum(polygon_sizes),)
+        Vertex and UV index of each polygon corner, polygon after polygon.
+    uvs : ndarray (U, 2)
+        UV coordinates (v up, as in OBJ and Blender).
+    polygon_material : ndarray (P,)
+        Index into ``material_names`` per polygon.
+    material_names : list of str
+    parts : dict of str to (int, int)
+        Part name -> half-open vertex range.
+    expression_names : list of str
+    expression_deltas : ndarray (E, N, 3) float32
+        Additive expression shapes (head + delta), scan frame and units.
+    identity_names : list of str
+    identity_deltas : ndarray (K, N, 3) float32
+        Global (PCA) fits: the head's change for +1 standard deviation of each
+        model component, scan units (the Blender add-on's ``PC01``... keys).
+    units : str
+    info : dict
+        What the completion found (covered skin vertices, seam measure, seconds).
+    """
+
+    vertices: np.ndarray
+    polygon_sizes: np.ndarray
+    polygon_vertices: np.ndarray
+    uvs: np.ndarray
+    polygon_uvs: np.ndarray
+    polygon_material: np.ndarray
+    material_names: list
+    parts: dict
+    expression_names: list = field(default_factory=list)
+    expression_deltas: np.ndarray | None = None
+    identity_names: list = field(default_factory=list)
+    identity_deltas: np.ndarray | None = None
+    units: str = "mm"
+    info: dict = field(default_factory=dict)
+
+    @property
+    def n_vertices(self) -> int:
+        """Vertices N."""
+        return int(self.vertices.shape[0])
+
+    def polygon_offsets(self) -> np.ndarray:
+        """Start of each polygon in the corner arrays, shape (P,)."""
+        return np.concatenate([[0], np.cumsum(self.polygon_sizes[:-1], dtype=np.int64)])
+
+    def triangle_corners(self, polygons=None) -> np.ndarray:
+        """Corner indices (T, 3) of a fan split of the polygons (all, or those given)."""
+        sizes = self.polygon_sizes.astype(np.int64)
+        offsets = self.polygon_offsets()
+        if polygons is not None:
+            sizes, offsets = sizes[polygons], offsets[polygons]
+        fans = sizes - 2
+        first = np.repeat(offsets, fans)
+        k = np.arange(int(fans.sum())) - np.repeat(np.cumsum(fans) - fans, fans)
+        return np.stack([first, first + k + 1, first + k + 2], axis=1)
+
+    def triangles(self) -> np.ndarray:
+        """Vertex indices (T, 3) of the fan-split polygons."""
+        return self.polygon_vertices[self.triangle_corners()]
+
+    def part(self, name: str) -> np.ndarray:
+        """Vertices (n, 3) of part ``name``."""
+        if name not in self.parts:
+            raise ShapespaceError(f"head has no part {name!r} (parts: {', '.join(self.parts)})")
+        a, b = self.parts[name]
+        return self.vertices[a:b]
+
+    def with_expression(self, weights: dict) -> np.ndarray:
+        """Vertices (N, 3) with expressions applied additively, e.g. ``{"jawOpen": 1.0}``."""
+        v = self.vertices.astype(np.float64).copy()
+        for name, wgt in weights.items():
+            if name not in self.expression_names:
+                raise ShapespaceError(f"head has no expression {name!r}")
+            v += float(wgt) * self.expression_deltas[self.expression_names.index(name)]
+        return v
+
+    def summary(self) -> dict:
+        """JSON-ready facts for the fit report."""
+        return {"vertices": self.n_vertices, "polygons": int(self.polygon_sizes.size),
+                "materials": list(self.material_names), "parts": {k: list(v) for k, v in self.parts.items()},
+                "expressions": list(self.expression_names), "identity_shape_keys": len(self.identity_names),
+                "units": self.units, **self.info}
+
+    def save(self, path, stage=None) -> list:
+        """Write the head in the format of ``path``'s suffix; returns the files written.
+
+        ``.glb``: glTF 2.0 binary with UVs, one material per head material and
+        the expressions as named morph targets; ``.obj``: OBJ + MTL (quads,
+        UVs, material groups; no morphs); ``.ply``: polygons with per-corner
+        UVs as MeshLab reads them (``texcoord`` face lists).
+
+        Parameters
+        ----------
+        path : path
+        stage : callable(path) -> path, optional
+            Where to write each file instead (an
+            :class:`~shapespace.io.atomic.OutputSet`'s ``staging``); without
+            it, all files are written atomically together.
+        """
+        from ..io import head_files
+        return head_files.write_head(path, self, stage=stage)

@@ -1,0 +1,227 @@
+"""Writing a fitted head (:class:`~shapespace.head.mesh.Head`): glTF 2.0 binary, OBJ + MTL, PLY.
+
+glTF goes through pygltflib (a maintained glTF 2.0 library: it owns the JSON
+schema, the binary chunk layout and the padding rules, so none of that is
+packed by hand here). glTF stores one attribute set per vertex, so vertices
+are split where a vertex has several UVs (the UV seams); morph targets are
+sparse accessors (an expression moves a part of the head only), and their
+names go into ``mesh.extras.targetNames``, where Blender's glTF importer
+reads shape-key names.
+"""
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+
+from ..errors import ShapespaceError
+from .atomic import OutputSet
+
+#: base colours (linear RGBA) per ICT material; names not listed are grey
+MATERIAL_COLOURS = {
+    "M_Face": (0.80, 0.56, 0.45, 1.0), "M_BackHead": (0.80, 0.56, 0.45, 1.0),
+    "M_GumsTongue": (0.70, 0.25, 0.25, 1.0), "M_Teeth": (0.92, 0.90, 0.82, 1.0),
+    "M_ScleraLeft": (0.95, 0.95, 0.93, 1.0), "M_ScleraRight": (0.95, 0.95, 0.93, 1.0),
+    "M_IrisLeft": (0.20, 0.28, 0.35, 1.0), "M_IrisRight": (0.20, 0.28, 0.35, 1.0),
+    "M_LacrimalFluid": (0.90, 0.90, 0.95, 0.15), "M_EyeBlend": (0.50, 0.40, 0.35, 0.15),
+    "M_EyeOcclusion": (0.30, 0.25, 0.22, 0.15), "M_EyeLashes": (0.05, 0.04, 0.03, 1.0),
+}
+
+
+def head_files(path) -> list:
+    """Every file a head output ``path`` writes (the OBJ's MTL beside it), for an OutputSet."""
+    p = Path(path)
+    suffix = p.suffix.lower()
+    if suffix not in (".glb", ".obj", ".ply"):
+        raise ShapespaceError(f"{p}: a head is written as .glb (glTF binary with expressions), "
+                              f".obj (+ .mtl) or .ply; got {suffix or 'no suffix'!r}")
+    return [p, p.with_suffix(".mtl")] if suffix == ".obj" else [p]
+
+
+def write_head(path, head, stage=None) -> list:
+    """Write ``head`` to ``path`` (format by suffix); all files or none. Returns the final paths."""
+    files = head_files(path)
+    if stage is not None:
+        _write(files, head, stage)
+        return files
+    with OutputSet(files) as outputs:
+        _write(files, head, outputs.staging)
+        outputs.commit()
+    return files
+
+
+def _write(files, head, stage) -> None:
+    suffix = files[0].suffix.lower()
+    if suffix == ".glb":
+        write_glb(stage(files[0]), head)
+    elif suffix == ".obj":
+        write_obj(stage(files[0]), head, mtl_name=files[1].name)
+        write_mtl(stage(files[1]), head.material_names)
+    else:
+        write_ply(stage(files[0]), head)
+
+
+# ---------------------------------------------------------------------------
+# glTF 2.0 binary
+# ---------------------------------------------------------------------------
+def split_by_uv(head):
+    """One glTF vertex per distinct (vertex, UV) corner pair.
+
+    Returns
+    -------
+    source : ndarray (V,)
+        Head vertex of each glTF vertex.
+    uv : ndarray (V,)
+        UV index of each glTF vertex.
+    corner : ndarray (C,)
+        glTF vertex of each polygon corner.
+    """
+    key = head.polygon_vertices.astype(np.int64) * (len(head.uvs) + 1) + head.polygon_uvs
+    uniq, corner = np.unique(key, return_inverse=True)
+    return (uniq // (len(head.uvs) + 1)), (uniq % (len(head.uvs) + 1)), corner.ravel()
+
+
+def write_glb(path, head) -> None:
+    """glTF 2.0 binary: one mesh, one primitive per material, the expressions as morph targets."""
+    import pygltflib as g
+    source, uv_index, corner = split_by_uv(head)
+    positions = head.vertices[source].astype(np.float32)
+    texcoords = head.uvs[uv_index].astype(np.float32).copy()
+    texcoords[:, 1] = 1.0 - texcoords[:, 1]              # glTF's v runs downwards
+    tri_corners = head.triangle_corners()
+    tri = corner[tri_corners].astype(np.uint32)
+    tri_material = np.repeat(head.polygon_material, head.polygon_sizes - 2)
+
+    blob = bytearray()
+    views, accessors = [], []
+
+    def add_view(data: np.ndarray, target=None) -> int:
+        while len(blob) % 4:
+            blob.append(0)
+        views.append(g.BufferView(buffer=0, byteOffset=len(blob), byteLength=data.nbytes, target=target))
+        blob.extend(data.tobytes())
+        return len(views) - 1
+
+    def add_accessor(data: np.ndarray, kind: str, component: int, target=None, bounds=False) -> int:
+        view = add_view(np.ascontiguousarray(data), target)
+        acc = g.Accessor(bufferView=view, componentType=component, count=int(data.shape[0]), type=kind)
+        if bounds:
+            acc.min = data.min(axis=0).tolist()
+            acc.max = data.max(axis=0).tolist()
+        accessors.append(acc)
+        return len(accessors) - 1
+
+    def add_sparse_target(delta: np.ndarray) -> int:
+        rows = np.flatnonzero(np.abs(delta).max(axis=1) > 0).astype(np.uint32)
+        if rows.size == 0:
+            rows = np.array([0], np.uint32)
+        vals = np.ascontiguousarray(delta[rows].astype(np.float32))
+        iv = add_view(rows)
+        vv = add_view(vals)
+        full = delta.astype(np.float32)
+        acc = g.Accessor(componentType=g.FLOAT, count=int(delta.shape[0]), type=g.VEC3,
+                         min=full.min(axis=0).tolist(), max=full.max(axis=0).tolist(),
+                         sparse=g.Sparse(count=int(rows.size),
+                                         indices=g.AccessorSparseIndices(bufferView=iv, componentType=g.UNSIGNED_INT),
+                                         values=g.AccessorSparseValues(bufferView=vv)))
+        accessors.append(acc)
+        return len(accessors) - 1
+
+    pos_acc = add_accessor(positions, g.VEC3, g.FLOAT, g.ARRAY_BUFFER, bounds=True)
+    uv_acc = add_accessor(texcoords, g.VEC2, g.FLOAT, g.ARRAY_BUFFER)
+    deltas = head.expression_deltas if head.expression_deltas is not None else np.zeros((0, 1, 3))
+    targets = [g.Attributes(POSITION=add_sparse_target(d[source])) for d in deltas]
+    materials, primitives = [], []
+    for m, name in enumerate(head.material_names):
+        sel = tri[tri_material == m]
+        if len(sel) == 0:
+            continue
+        colour = MATERIAL_COLOURS.get(name, (0.6, 0.6, 0.6, 1.0))
+        materials.append(g.Material(
+            name=name, doubleSided=name in ("M_EyeLashes",),
+            alphaMode=g.BLEND if colour[3] < 1 else g.OPAQUE,
+            pbrMetallicRoughness=g.PbrMetallicRoughness(baseColorFactor=list(colour), metallicFactor=0.0,
+                                                        roughnessFactor=0.6)))
+        idx = add_accessor(sel.reshape(-1), g.SCALAR, g.UNSIGNED_INT, g.ELEMENT_ARRAY_BUFFER)
+        primitives.append(g.Primitive(attributes=g.Attributes(POSITION=pos_acc, TEXCOORD_0=uv_acc),
+                                      indices=idx, material=len(materials) - 1,
+                                      targets=[g.Attributes(POSITION=t.POSITION) for t in targets]))
+    names = list(head.expression_names)
+    mesh = g.Mesh(name="head", primitives=primitives, weights=[0.0] * len(names),
+                  extras={"targetNames": names} if names else {})
+    gltf = g.GLTF2(asset=g.Asset(generator="shapespace", version="2.0"),
+                   scene=0, scenes=[g.Scene(nodes=[0])], nodes=[g.Node(mesh=0, name="head")],
+                   meshes=[mesh], materials=materials, accessors=accessors, bufferViews=views,
+                   buffers=[g.Buffer(byteLength=len(blob))])
+    gltf.set_binary_blob(bytes(blob))
+    data = b"".join(gltf.save_to_bytes())
+    Path(path).write_bytes(data)
+
+
+# ---------------------------------------------------------------------------
+# OBJ + MTL, PLY
+# ---------------------------------------------------------------------------
+def _format_rows(fmt: str, rows: np.ndarray) -> str:
+    """Rows of numbers as text lines, one ``fmt % row`` each (vectorised through numpy's savetxt)."""
+    import io
+    buf = io.StringIO()
+    np.savetxt(buf, rows, fmt=fmt)
+    return buf.getvalue()
+
+
+def write_obj(path, head, mtl_name: str) -> None:
+    """OBJ with ``v``, ``vt`` and ``f v/vt`` polygons grouped by ``usemtl``; parts as ``g`` groups."""
+    offsets = head.polygon_offsets()
+    out = [f"# shapespace fitted head ({head.units}), {head.n_vertices} vertices\n", f"mtllib {mtl_name}\n",
+           _format_rows("v %.6g %.6g %.6g", head.vertices), _format_rows("vt %.6f %.6f", head.uvs)]
+    corners = np.char.add(np.char.add((head.polygon_vertices + 1).astype(str), "/"),
+                          (head.polygon_uvs + 1).astype(str))
+    for m, name in enumerate(head.material_names):
+        polys = np.flatnonzero(head.polygon_material == m)
+        if polys.size == 0:
+            continue
+        out.append(f"usemtl {name}\n")
+        for size in np.unique(head.polygon_sizes[polys]):
+            sel = polys[head.polygon_sizes[polys] == size]
+            idx = offsets[sel][:, None] + np.arange(size)
+            rows = corners[idx]
+            out.append("\n".join("f " + " ".join(r) for r in rows.tolist()) + "\n")
+    Path(path).write_text("".join(out), encoding="utf-8")
+
+
+def write_mtl(path, material_names) -> None:
+    """The MTL of :func:`write_obj`: diffuse colour and opacity per material."""
+    lines = ["# shapespace fitted head materials\n"]
+    for name in material_names:
+        r, gr, b, a = MATERIAL_COLOURS.get(name, (0.6, 0.6, 0.6, 1.0))
+        lines.append(f"newmtl {name}\nKa 0 0 0\nKd {r:.3f} {gr:.3f} {b:.3f}\nKs 0.05 0.05 0.05\n"
+                     f"Ns 18\nd {a:.2f}\nillum 2\n\n")
+    Path(path).write_text("".join(lines), encoding="utf-8")
+
+
+def write_ply(path, head) -> None:
+    """Binary PLY: vertices, polygons with per-corner UVs as MeshLab's ``texcoord`` list, material."""
+    n, p = head.n_vertices, int(head.polygon_sizes.size)
+    header = ("ply\nformat binary_little_endian 1.0\ncomment shapespace fitted head\n"
+              f"element vertex {n}\nproperty float x\nproperty float y\nproperty float z\n"
+              f"element face {p}\nproperty list uchar int vertex_indices\n"
+              "property list uchar float texcoord\nproperty short material\nend_header\n")
+    offsets = head.polygon_offsets()
+    parts = [header.encode("ascii"), head.vertices.astype("<f4").tobytes()]
+    uv = head.uvs[head.polygon_uvs].astype("<f4")
+    # polygons of one size share a record layout: pack each size at once, then restore the order
+    records = [None] * p
+    for size in np.unique(head.polygon_sizes):
+        sel = np.flatnonzero(head.polygon_sizes == size)
+        idx = offsets[sel][:, None] + np.arange(size)
+        dt = np.dtype([("n", "u1"), ("v", "<i4", (size,)), ("m", "u1"), ("t", "<f4", (2 * size,)),
+                       ("mat", "<i2")])
+        rec = np.empty(len(sel), dt)
+        rec["n"], rec["m"] = size, 2 * size
+        rec["v"] = head.polygon_vertices[idx]
+        rec["t"] = uv[idx].reshape(len(sel), -1)
+        rec["mat"] = head.polygon_material[sel]
+        for k, r in zip(sel.tolist(), rec):
+            records[k] = r.tobytes()
+    parts.append(b"".join(records))
+    Path(path).write_bytes(b"".join(parts))
