@@ -126,18 +126,23 @@ def find_landmarks(scan, landmarks_dir=None) -> Path | None:
 
 
 # ------------------------------------------------------------------ outputs
-def output_names(stem: str, params: bool = False, template: bool = False) -> dict:
-    """The output file names of a scan, by role: mesh, report and optional params / template mesh."""
+def output_names(stem: str, params: bool = False, template: bool = False, head=None) -> dict:
+    """The output file names of a scan, by role: mesh, report and optional params / template mesh /
+    whole head (``head``: its format, ``"glb"``, ``"obj"`` (with its ``.mtl``) or ``"ply"``)."""
     names = {"mesh": f"{stem}.ply"}
     if template:
         names["template"] = f"{stem}_template.ply"
+    if head:
+        names["head"] = f"{stem}_head.{head}"
+        if head == "obj":
+            names["head_mtl"] = f"{stem}_head.mtl"
     if params:
         names["params"] = f"{stem}.npz"
     names["report"] = f"{stem}.json"     # written last: it marks the scan as done
     return names
 
 
-def check_outputs(scans, out_dir, landmarks=(), params=False, template=False) -> None:
+def check_outputs(scans, out_dir, landmarks=(), params=False, template=False, head=None) -> None:
     """Refuse, before any work, outputs that collide with each other, the summary or an input.
 
     Raises
@@ -158,7 +163,7 @@ def check_outputs(scans, out_dir, landmarks=(), params=False, template=False) ->
         if scan.stem in summary_stems:
             raise ShapespaceError(f"{scan}: a scan named {scan.stem!r} would collide with the batch summary")
         by_stem[scan.stem] = scan
-        for name in output_names(scan.stem, params, template).values():
+        for name in output_names(scan.stem, params, template, head).values():
             if (out_dir / name).resolve() in inputs:
                 raise ShapespaceError(f"{out_dir / name}: this output would overwrite an input; "
                                       "choose another --out folder")
@@ -188,7 +193,7 @@ def _jsonable(value):
 
 
 def write_outputs(out_dir, stem: str, result, prov: dict, coords: str = "scan",
-                  params: bool = False, template: bool = False) -> dict:
+                  params: bool = False, template: bool = False, head=None) -> dict:
     """Write a scan's outputs, each atomically, the report last; returns the report written.
 
     An earlier report of the scan is removed first, so a batch killed
@@ -197,7 +202,7 @@ def write_outputs(out_dir, stem: str, result, prov: dict, coords: str = "scan",
     a ``batch`` block: the provenance and each output's size.
     """
     out_dir = Path(out_dir)
-    names = output_names(stem, params, template)
+    names = output_names(stem, params, template, head)
     report_path = out_dir / names["report"]
     try:
         report_path.unlink()
@@ -210,6 +215,8 @@ def write_outputs(out_dir, stem: str, result, prov: dict, coords: str = "scan",
         result.save_ply(out_dir / names["template"], coords=coords, topology="template")
     if params:
         result.save_params(out_dir / names["params"])
+    if head:
+        result.save_head(out_dir / names["head"])
     sizes = {}
     for role, name in names.items():
         if role != "report":
@@ -222,7 +229,7 @@ def write_outputs(out_dir, stem: str, result, prov: dict, coords: str = "scan",
 
 
 def completed_report(out_dir, stem: str, prov: dict, params: bool = False,
-                     template: bool = False) -> tuple[dict | None, str]:
+                     template: bool = False, head=None) -> tuple[dict | None, str]:
     """The report of a scan done earlier with the same inputs and settings, or None and why not.
 
     Done means: the report parses, its ``batch`` block names the same scan
@@ -232,7 +239,7 @@ def completed_report(out_dir, stem: str, prov: dict, params: bool = False,
     count: only the final names are looked at.
     """
     out_dir = Path(out_dir)
-    names = output_names(stem, params, template)
+    names = output_names(stem, params, template, head)
     path = out_dir / names["report"]
     if not path.is_file():
         return None, "no report"

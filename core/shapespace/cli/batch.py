@@ -29,6 +29,9 @@ def add_commands(sub) -> None:
     b.add_argument("--params", action="store_true", help="also write <stem>.npz (parameters, transform)")
     b.add_argument("--template", action="store_true",
                    help="wavelet: also write <stem>_template.ply (the fit on the original template)")
+    b.add_argument("--head", choices=("glb", "obj", "ply"),
+                   help="also write <stem>_head.glb/.obj/.ply: the fit completed to the model's whole head "
+                        "(see shapespace fit --head)")
     b.add_argument("--workers", type=int, default=None,
                    help="worker processes; 0 = fit in this process (default: one per core)")
     b.add_argument("--threads-per-worker", type=int, default=1,
@@ -47,7 +50,7 @@ def _fit_options(args) -> dict:
     return {"align": args.align, "tau": args.tau, "box": args.box, "max_level": args.max_level,
             "samples": args.samples, "units": args.units, "gaussian": args.gaussian,
             "refine": args.refine, "gauss_newton": args.gauss_newton, "seed": args.seed,
-            "model_landmarks": names}
+            "model_landmarks": names, **({"head": True, "arkit": args.arkit} if args.head else {})}
 
 
 def _check_options(args, model) -> None:
@@ -80,6 +83,8 @@ def _check_options(args, model) -> None:
         top = int(np.max(model.levels_of_coef_))
         if not 0 <= args.max_level <= top:
             raise ShapespaceError(f"--max-level must be within 0..{top} for this model, got {args.max_level}")
+    if args.head:
+        model.require_head()
     if args.landmarks_dir is not None and not Path(args.landmarks_dir).is_dir():
         raise ShapespaceError(f"{args.landmarks_dir}: --landmarks-dir is not a folder")
 
@@ -167,18 +172,20 @@ def cmd_batch(args) -> int:
     scans = plan.find_scans(args.scans)
     out = _out_dir(args.out)
     landmarks = {str(s): plan.find_landmarks(s, args.landmarks_dir) for s in scans}
-    plan.check_outputs(scans, out, landmarks.values(), args.params, args.template)
+    plan.check_outputs(scans, out, landmarks.values(), args.params, args.template, args.head)
     model_bytes = Path(args.model).read_bytes()
     model_stamp = {"path": str(Path(args.model).resolve()), "sha256": plan.sha256_bytes(model_bytes)}
     options = _fit_options(args)
-    settings = dict(options, coords=args.coords, params=args.params, template=args.template)
+    settings = dict(options, coords=args.coords, params=args.params, template=args.template,
+                    **({"head_format": args.head} if args.head else {}))
 
     rows, provs, todo = {}, {}, []
     for i, scan in enumerate(scans):
         lm = landmarks[str(scan)]
         provs[i] = plan.provenance(scan, lm, model_stamp, settings)
         if args.resume:
-            report, _why = plan.completed_report(out, scan.stem, provs[i], args.params, args.template)
+            report, _why = plan.completed_report(out, scan.stem, provs[i], args.params, args.template,
+                                                 args.head)
             if report is not None:
                 rows[i] = plan.summary_row(scan, "skipped", report, landmarks=lm,
                                            mesh=plan.output_names(scan.stem)["mesh"])
@@ -210,7 +217,8 @@ def cmd_batch(args) -> int:
             if item.status == "ok":
                 try:
                     report = plan.write_outputs(out, scan.stem, item.result, provs[i], coords=args.coords,
-                                                params=args.params, template=args.template)
+                                                params=args.params, template=args.template,
+                                                head=args.head)
                     row = plan.summary_row(scan, "ok", report, landmarks=item.landmarks,
                                            seconds=item.seconds, mesh=plan.output_names(scan.stem)["mesh"])
                 except ShapespaceError as exc:

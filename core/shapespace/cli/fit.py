@@ -25,7 +25,14 @@ def fit_outputs(args, model_kind=None):
     for opt, path, suffix in (("--report", args.report, ".json"), ("--params", args.params, ".npz")):
         if path and not str(path).lower().endswith(suffix):
             raise ShapespaceError(f"{path}: {opt} writes {suffix.upper()[1:]}; name the file *{suffix}")
-    return OutputSet([args.output, args.report, args.params, args.template_output])
+    head = head_files(args.head) if getattr(args, "head", None) else []
+    return OutputSet([args.output, args.report, args.params, args.template_output, *head])
+
+
+def head_files(path) -> list:
+    """The files a ``--head`` output writes (an OBJ's MTL too), checked like every output."""
+    from ..io.head_files import head_files as files
+    return files(path)
 
 
 def cmd_fit(args) -> int:
@@ -40,13 +47,16 @@ def cmd_fit(args) -> int:
         raise ShapespaceError("--align landmarks needs --landmarks FILE (or use --align auto)")
     if args.template_output and model.kind != "wavelet":
         raise ShapespaceError("--template-output applies to wavelet models only")
+    if args.head:
+        model.require_head()
     evaluation = _evaluation_landmarks(args) if args.eval_landmarks else None
     bar = ProgressBar()
     try:
         result = fit(model, args.scan, landmarks=args.landmarks, align=args.align, tau=args.tau,
                      box=args.box, max_level=args.max_level, samples=args.samples,
                      model_landmarks=names, units=args.units, gaussian=args.gaussian,
-                     refine=args.refine, gauss_newton=args.gauss_newton, seed=args.seed, progress=bar)
+                     refine=args.refine, gauss_newton=args.gauss_newton, seed=args.seed, progress=bar,
+                     head=bool(args.head), arkit=args.arkit)
     finally:
         bar.close()
     dropped = result.scan.get("dropped_points", 0)
@@ -66,6 +76,8 @@ def cmd_fit(args) -> int:
             result.save_report(outputs.staging(args.report))
         if args.params:
             result.save_params(outputs.staging(args.params))
+        if args.head:
+            result.save_head(args.head, stage=outputs.staging)
         outputs.commit()
     st = result.distance_stats()
     cov = result.distance_stats(covered=True)
@@ -76,6 +88,10 @@ def cmd_fit(args) -> int:
           f"mean {st['mean']:.3f} mm; {100 * result.coverage():.0f} % of the model within tau of the "
           f"scan (median there {cov['median']:.3f} mm) -> {args.output} (in {units}"
           f"{', scan frame' if args.coords == 'scan' else ', model frame mm'})")
+    if args.head:
+        h = result.head
+        print(f"head: {h.n_vertices} vertices, {len(h.material_names)} materials, "
+              f"{len(h.expression_names)} expressions, completed in {result.timings['head']:.2f} s -> {args.head}")
     return 0
 
 
@@ -118,6 +134,9 @@ def add_fit_options(f) -> None:
     f.add_argument("--coords", choices=("scan", "model"), default="scan",
                    help="output coordinates: the scan's own frame and units, or the model frame (mm)")
     f.add_argument("--seed", type=int, default=0, help="seed of the surface sampling and RANSAC")
+    f.add_argument("--arkit", action="store_true",
+                   help="head expressions under ARKit's blendshape names (browInnerUp and cheekPuff "
+                        "merged, ICT's extras left out: 51 of ARKit's 52, ICT has no tongueOut)")
 
 
 def resolve_align(args) -> str:
@@ -142,4 +161,8 @@ def add_commands(sub) -> None:
                    "distances to the fitted model landmarks go into the report")
     f.add_argument("--eval-model-landmarks", help="model landmark names of --eval-landmarks")
     f.add_argument("--template-output", help="wavelet: the fit on the original template mesh")
+    f.add_argument("--head", help="the fit completed to the model's whole head (models trained from "
+                   "an ICT-FaceKit head source): .glb (UVs, materials, the expressions as morph "
+                   "targets), .obj (+ .mtl: quads, UVs, material groups) or .ply (triangles with MeshLab's "
+                   "per-corner UVs)")
     f.set_defaults(func=cmd_fit)

@@ -74,6 +74,13 @@ def cmd_info(args) -> int:
               f"{'  (all: --landmarks)' if len(lms) > 12 else ''}")
     tr = info["training"]
     print(f"  trained on   {tr.get('n_shapes')} shapes from {tr.get('source')}")
+    head = info.get("head")
+    if head:
+        print(f"  head         {head['vertices']} vertices ({head['quads']} quads of {head['polygons']} polygons), "
+              f"{len(head['materials'])} materials, {len(head['parts'])} parts, {head['expressions']} expressions, "
+              f"{head['identity_modes']} identity modes (--head on fit)")
+    else:
+        print("  head         none (train from an ICT-FaceKit head source for whole heads)")
     return 0
 
 

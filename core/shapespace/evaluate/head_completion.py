@@ -19,7 +19,7 @@ import numpy as np
 from ..align.similarity import fit_similarity
 from ..errors import ShapespaceError
 from ..surface import sample_triangles
-from .errors import error_stats
+from .errors import error_stats, surface_distance
 
 #: scan kinds: the head parts whose surface the synthetic scan samples
 SCAN_PARTS = {"face": None, "head": ("face", "head_and_neck")}
@@ -76,8 +76,13 @@ def completion_errors(model, n_faces: int = 3, kinds=("face", "head"), part: str
     Returns
     -------
     dict
-        Per kind: ``completed`` and ``baseline`` error statistics (mm) over
-        all faces' part vertices, ``face`` (the fitted narrow face), seconds
+        Per kind: ``completed`` (vertex to true vertex), ``completed_surface``
+        (vertex to the true skin surface) and ``baseline_neutral_head`` error
+        statistics (mm) over all faces' part vertices; ``completed_pose_free``
+        and ``baseline_pose_free``, the same after rigidly aligning each head's
+        narrow face onto the true one (what remains is the predicted shape, not
+        the fitted face's pose error, which tilts the whole head); ``fitted_face`` (the
+        fitted narrow face, vertex to vertex), seconds
         of the completion and of the fit; and the faces and settings used.
     """
     from ..fitting.api import fit
@@ -95,8 +100,12 @@ def completion_errors(model, n_faces: int = 3, kinds=("face", "head"), part: str
     out = {"faces": int(n_faces), "part": part, "training_samples": samples, "seed": int(seed),
            "noise_mm": noise}
     weights = test_identities(asset, n_faces, samples, seed)
+    skin = asset.part_mask(("face", "head_and_neck"))
+    skin_tri = asset.polygon_vertices[asset.triangles()]
+    skin_tri = skin_tri[skin[skin_tri].all(axis=1)]
     for kind in kinds:
-        comp, base, face_err, head_s, fit_s = [], [], [], [], []
+        comp, surf, base, face_err, head_s, fit_s = [], [], [], [], [], []
+        comp_pose, base_pose = [], []
         for k, w in enumerate(weights):
             truth = true_head(asset, w)
             pts = synthetic_scan(asset, truth, kind, noise=noise, rng=1000 + k)
@@ -107,12 +116,21 @@ def completion_errors(model, n_faces: int = 3, kinds=("face", "head"), part: str
             head_s.append(r.timings["head"])
             h = r.head.vertices
             comp.append(np.linalg.norm(h[sl] - truth[sl], axis=1))
+            surf.append(surface_distance(h[sl], truth, skin_tri))
             face_err.append(np.linalg.norm(h[asset.face_vertices] - truth[asset.face_vertices], axis=1))
             # baseline: the generic head, rigidly placed on the fitted face
             neutral = asset.neutral.astype(np.float64)
             place = fit_similarity(neutral[asset.face_vertices], h[asset.face_vertices], scale=False)
             base.append(np.linalg.norm(place.apply(neutral)[sl] - truth[sl], axis=1))
-        out[kind] = {"completed": _stats(comp), "baseline_neutral_head": _stats(base),
+            # without the fit's pose error: both heads rigidly aligned on the true face first
+            fv = asset.face_vertices
+            comp_pose.append(np.linalg.norm(
+                fit_similarity(h[fv], truth[fv], scale=False).apply(h)[sl] - truth[sl], axis=1))
+            base_pose.append(np.linalg.norm(
+                fit_similarity(neutral[fv], truth[fv], scale=False).apply(neutral)[sl] - truth[sl], axis=1))
+        out[kind] = {"completed": _stats(comp), "completed_surface": _stats(surf),
+                     "baseline_neutral_head": _stats(base), "completed_pose_free": _stats(comp_pose),
+                     "baseline_pose_free": _stats(base_pose),
                      "fitted_face": _stats(face_err), "head_seconds": float(np.median(head_s)),
                      "fit_seconds": float(np.median(fit_s))}
     return out

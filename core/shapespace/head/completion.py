@@ -67,6 +67,9 @@ class CompletionSettings:
         for the scalp beside it).
     iterations : int
         Re-linearisations of the identity solve.
+    robust : float
+        Scale (mm) of the Cauchy weights ``1 / (1 + r^2 / robust^2)`` that face vertices
+        get from their distance ``r`` to the identity head (0: all weigh 1).
     """
 
     ridge: float = 30.0
@@ -77,6 +80,7 @@ class CompletionSettings:
     normal_cos: float = 0.5
     sideways: float = 0.2
     iterations: int = 6
+    robust: float = 1.0
 
 
 @dataclass
@@ -205,17 +209,23 @@ class HeadCompleter:
         w = np.zeros(self.k)
         rows, q, qn = np.zeros(0, np.int64), np.zeros((0, 3)), np.zeros((0, 3))
         sel = np.zeros(0, np.int64)
+        data_gram = _SelectedGram(self.md)
+        face_weight = np.ones(len(self.face))
         for it in range(max(1, st.iterations)):
             face_a = to_asset.apply(face)
-            rhs = self.mf.T @ (face_a - nf).ravel()
-            gram = self.face_gram + st.ridge * np.eye(self.k)
+            gram, rhs = self._face_system(face_a - nf, face_weight)
+            gram = gram + st.ridge * np.eye(self.k)
             if rows.size:
+                gram = gram + st.beta * data_gram.update(sel)
                 mb = self.md[sel].reshape(-1, self.k)
-                gram = gram + st.beta * mb.T @ mb
                 rhs = rhs + st.beta * mb.T @ (q - self.neutral[rows]).ravel()
             w = scipy.linalg.solve(gram, rhs, assume_a="pos")
             head_face = nf + (self.mf @ w).reshape(-1, 3)
-            to_asset = fit_similarity(face, head_face, scale=False)
+            # robust: face vertices the identity modes cannot follow (a fit's stray rim) count less
+            if st.robust > 0:
+                r2 = ((to_asset.apply(face) - head_face) ** 2).sum(axis=1)
+                face_weight = 1.0 / (1.0 + r2 / st.robust ** 2)
+            to_asset = fit_similarity(face, head_face, weights=face_weight, scale=False)
             if target is not None:
                 skin_a = self.neutral[self.data] + self.md @ w
                 sel, q, qn = self._covered(skin_a, self.data, target, to_target, to_asset, tau)
@@ -234,6 +244,20 @@ class HeadCompleter:
                 "seconds": time.perf_counter() - t0}
         info.update(seam_measure(self.asset, out, head))
         return CompletedHead(vertices, to_asset, w, info, solver)
+
+    def _face_system(self, residual, weight):
+        """Normal equations ``(M_f^T W M_f, M_f^T W r)`` of the face term, per-vertex weights ``weight``.
+
+        Most weights are near 1, so the Gram matrix is the precomputed one minus the few
+        vertices that weigh noticeably less.
+        """
+        gram = self.face_gram
+        low = np.flatnonzero(weight < 0.98)
+        if low.size:
+            m = self.mf.reshape(-1, 3, self.k)[low].reshape(-1, self.k)
+            gram = gram - m.T @ (m * np.repeat(1.0 - weight[low], 3)[:, None])
+        rhs = self.mf.T @ (residual * weight[:, None]).ravel()
+        return gram, rhs
 
     def _covered(self, skin_a, rows, target, to_target, to_asset, tau):
         """Skin vertices (asset frame ``skin_a``) with a scan point within tau facing the same way.
@@ -312,6 +336,29 @@ class HeadCompleter:
         out[self.face] = dfa
         out[self.other] = dh[self.other] + self._follow(field_)[self.other]
         return done.to_asset.inverse().apply_vectors(out)
+
+
+class _SelectedGram:
+    """``M_S^T M_S`` of the rows ``S`` of per-vertex blocks ``M`` (n, 3, K), updated as ``S`` changes.
+
+    Between re-linearisations only a few vertices enter or leave the covered
+    set, so adding and removing their blocks costs far less than recomputing.
+    """
+
+    def __init__(self, blocks):
+        self.blocks = blocks
+        self.mask = np.zeros(blocks.shape[0], bool)
+        self.gram = np.zeros((blocks.shape[2], blocks.shape[2]))
+
+    def update(self, selected) -> np.ndarray:
+        new = np.zeros_like(self.mask)
+        new[selected] = True
+        for rows, sign in ((np.flatnonzero(new & ~self.mask), 1.0), (np.flatnonzero(self.mask & ~new), -1.0)):
+            if rows.size:
+                m = self.blocks[rows].reshape(-1, self.blocks.shape[2])
+                self.gram += sign * (m.T @ m)
+        self.mask = new
+        return self.gram
 
 
 def completer_for(asset: HeadAsset) -> HeadCompleter:

@@ -110,8 +110,9 @@ class Head:
 
         ``.glb``: glTF 2.0 binary with UVs, one material per head material and
         the expressions as named morph targets; ``.obj``: OBJ + MTL (quads,
-        UVs, material groups; no morphs); ``.ply``: polygons with per-corner
-        UVs as MeshLab reads them (``texcoord`` face lists).
+        UVs, material groups; no morphs); ``.ply``: the polygons fan-split
+        into triangles with per-corner UVs as MeshLab reads them (``texcoord``
+        face lists).
 
         Parameters
         ----------

@@ -200,28 +200,22 @@ def write_mtl(path, material_names) -> None:
 
 
 def write_ply(path, head) -> None:
-    """Binary PLY: vertices, polygons with per-corner UVs as MeshLab's ``texcoord`` list, material."""
-    n, p = head.n_vertices, int(head.polygon_sizes.size)
+    """Binary PLY of the fan-split polygons with MeshLab's per-corner UVs (``texcoord`` face lists).
+
+    MeshLab (and trimesh) read it with wedge texture coordinates; the quads
+    stay quads in the OBJ and glTF outputs.
+    """
+    corners = head.triangle_corners()
+    tri_material = np.repeat(head.polygon_material, head.polygon_sizes - 2)
+    n, t = head.n_vertices, len(corners)
     header = ("ply\nformat binary_little_endian 1.0\ncomment shapespace fitted head\n"
               f"element vertex {n}\nproperty float x\nproperty float y\nproperty float z\n"
-              f"element face {p}\nproperty list uchar int vertex_indices\n"
+              f"element face {t}\nproperty list uchar int vertex_indices\n"
               "property list uchar float texcoord\nproperty short material\nend_header\n")
-    offsets = head.polygon_offsets()
-    parts = [header.encode("ascii"), head.vertices.astype("<f4").tobytes()]
-    uv = head.uvs[head.polygon_uvs].astype("<f4")
-    # polygons of one size share a record layout: pack each size at once, then restore the order
-    records = [None] * p
-    for size in np.unique(head.polygon_sizes):
-        sel = np.flatnonzero(head.polygon_sizes == size)
-        idx = offsets[sel][:, None] + np.arange(size)
-        dt = np.dtype([("n", "u1"), ("v", "<i4", (size,)), ("m", "u1"), ("t", "<f4", (2 * size,)),
-                       ("mat", "<i2")])
-        rec = np.empty(len(sel), dt)
-        rec["n"], rec["m"] = size, 2 * size
-        rec["v"] = head.polygon_vertices[idx]
-        rec["t"] = uv[idx].reshape(len(sel), -1)
-        rec["mat"] = head.polygon_material[sel]
-        for k, r in zip(sel.tolist(), rec):
-            records[k] = r.tobytes()
-    parts.append(b"".join(records))
-    Path(path).write_bytes(b"".join(parts))
+    dt = np.dtype([("n", "u1"), ("v", "<i4", (3,)), ("m", "u1"), ("t", "<f4", (6,)), ("mat", "<i2")])
+    rec = np.empty(t, dt)
+    rec["n"], rec["m"] = 3, 6
+    rec["v"] = head.polygon_vertices[corners]
+    rec["t"] = head.uvs[head.polygon_uvs[corners]].reshape(t, 6)
+    rec["mat"] = tri_material
+    Path(path).write_bytes(header.encode("ascii") + head.vertices.astype("<f4").tobytes() + rec.tobytes())
