@@ -145,20 +145,37 @@ def test_no_seam_at_the_face_rim(demo_fit, head_models):
 
 
 def test_separate_meshes_stay_in_their_sockets(demo_fit, head_models):
-    """Eyeballs, teeth and gums poke through the skin no more than in the neutral head.
+    """Eyeballs show through the lids, and teeth and gums through the skin, no more than in the neutral head.
 
-    Each vertex of those parts is paired, in the neutral head, with its nearest skin vertex;
-    its offset along that vertex's normal must not cross the skin (0.1 mm tolerance) where it
-    did not in the neutral head (at most 1 % of a part's vertices, none by more than 0.5 mm).
+    Eyeballs: the face vertices within 2 radii of an eyeball's centre that lie inside its
+    sphere (0.1 mm tolerance): no more of them than in the neutral head, none deeper than the
+    neutral's deepest plus 0.5 mm. Teeth and gums: each vertex is paired, in the neutral head,
+    with its nearest skin vertex; its offset along that vertex's normal must not cross the skin
+    (0.1 mm tolerance) where it did not in the neutral head (at most 1 % of a part's vertices,
+    none by more than 0.5 mm).
     """
     from scipy.spatial import cKDTree
     from shapespace.head.completion import vertex_normals
     asset = head_models["wavelet"].require_head()
     skin = np.flatnonzero(asset.part_mask(("face", "head_and_neck")))
+    face = np.flatnonzero(asset.part_mask(("face",)))
     neutral = asset.neutral.astype(np.float64)
     fitted = demo_fit.transform.inverse().apply(demo_fit.head.vertices)     # model frame, mm
+
+    def inside_sphere(v, part):
+        ball = v[asset.part_slice(part)]
+        centre = ball.mean(axis=0)
+        radius = np.median(np.linalg.norm(ball - centre, axis=1))
+        d = np.linalg.norm(v[face] - centre, axis=1)
+        margin = d[d < 2 * radius] - radius
+        return int(np.sum(margin < -0.1)), float(margin.min())
+
+    for part in ("eyeball_left", "eyeball_right"):
+        (n0, worst0), (n1, worst1) = inside_sphere(neutral, part), inside_sphere(fitted, part)
+        assert n1 <= n0 and worst1 >= worst0 - 0.5, (part, n0, n1, worst0, worst1)
+
     n0, n1 = vertex_normals(neutral, asset), vertex_normals(fitted, asset)
-    for part in ("eyeball_left", "eyeball_right", "teeth", "gums_and_tongue"):
+    for part in ("teeth", "gums_and_tongue"):
         rows = np.arange(*asset.part_ranges[asset.part_names.index(part)])
         _, nearest = cKDTree(neutral[skin]).query(neutral[rows])
         pair = skin[nearest]

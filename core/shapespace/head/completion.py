@@ -22,7 +22,8 @@ narrow face of the head; the rest is the most likely head given that face:
    fluid, eye blend and occlusion meshes) are placed by the identity modes
    and take the skin's detail field: interpolated from the nearest skin
    vertices, and as one translation per rigid group (eyeballs, teeth with
-   gums) so they keep their shape.
+   gums) so they keep their shape; an eyeball whose lids came nearer to it
+   than in the identity head moves back until they are as far as there.
 """
 from __future__ import annotations
 
@@ -174,6 +175,20 @@ class HeadCompleter:
         w = 1.0 / (dist + 1e-3) ** 2
         self.other_nbrs = self.skin[idx]
         self.other_w = w / w.sum(axis=1, keepdims=True)
+        # each eyeball with the skin vertices around its front (the lids): face vertices within
+        # 1.3 radii of its centre and in front of it (+z is out of the face)
+        self.eyes = []
+        lid_candidates = np.flatnonzero(self.asset.part_mask(("face",)))
+        skin_pos = self.neutral[lid_candidates]
+        for part in ("eyeball_left", "eyeball_right"):
+            if part in self.asset.part_names:
+                ball = np.arange(*self.asset.part_ranges[self.asset.part_names.index(part)])
+                centre = self.neutral[ball].mean(axis=0)
+                radius = float(np.median(np.linalg.norm(self.neutral[ball] - centre, axis=1)))
+                near = (np.linalg.norm(skin_pos - centre, axis=1) < 1.3 * radius) & \
+                    (skin_pos[:, 2] > centre[2])
+                if ball.size and near.any():
+                    self.eyes.append((ball, lid_candidates[near]))
         pos = np.full(n, -1, np.int64)
         pos[other] = np.arange(other.size)
         self.rigid = []
@@ -238,6 +253,7 @@ class HeadCompleter:
         out[self.face] = face_a
         out[self.free] += detail[self.free]
         out[self.other] += self._follow(detail)[self.other]
+        self._seat_eyeballs(out, head)
         vertices = to_asset.inverse().apply(out)
         vertices[self.face] = face
         info = {"covered_skin_vertices": int(rows.size), "skin_vertices_beyond_face": int(self.data.size),
@@ -301,6 +317,26 @@ class HeadCompleter:
         field_[self.face] = d_face
         field_[self.free] = solver.solve(rhs)
         return field_, (solver, gamma)
+
+    def _seat_eyeballs(self, out, reference, rounds: int = 3) -> None:
+        """Move each eyeball back until no lid vertex is closer to it than in ``reference``.
+
+        The lids follow the fit's detail, the eyeball one translation; where a lid came
+        nearer the eyeball's centre than in the identity-mode head ``reference`` (the
+        eyeball would show through it), the eyeball moves back along the line from its
+        lids to its centre by the largest such difference. In place, asset frame.
+        """
+        for ball, lids in self.eyes:
+            ref_margin = np.linalg.norm(reference[lids] - reference[ball].mean(axis=0), axis=1)
+            for _ in range(rounds):
+                centre = out[ball].mean(axis=0)
+                margin = np.linalg.norm(out[lids] - centre, axis=1)
+                need = float(np.max(ref_margin - margin))
+                if need <= 1e-3:
+                    break
+                back = centre - out[lids].mean(axis=0)
+                back /= max(float(np.linalg.norm(back)), 1e-12)
+                out[ball] += need * back
 
     def _follow(self, detail) -> np.ndarray:
         """The skin field carried onto the separate meshes (N, 3): interpolated, rigid groups translated."""
