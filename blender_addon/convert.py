@@ -79,12 +79,15 @@ def model_info(path: str) -> dict:
 
 
 def model_info_line(info: dict) -> str:
-    """One line: kind, vertices, parameters, units."""
+    """One line: kind, vertices, parameters, units, and whether it has a whole head."""
     if info["kind"] == "pca":
-        return f"global PCA: {info['vertices']} vertices, {info['parameters']} components, {info['units']}"
+        return (f"global PCA: {info['vertices']} vertices, {info['parameters']} components, {info['units']}"
+                + (", with head" if info.get("head") else ""))
     line = f"wavelet PCA: {info['vertices']} vertices, {info['parameters']} parameters, {info['units']}"
     if info.get("levels") is not None:
         line += f", {info['levels']} levels"
+    if info.get("head"):
+        line += ", with head"
     return line
 
 
@@ -218,6 +221,38 @@ class FitOutput:
     transform_world: np.ndarray     # (4, 4) model frame (model units) -> world
     report: dict = field(default_factory=dict)
     result: object = None           # the core's FitResult
+    head: object = None             # HeadOutput, when the fit was completed to the whole head
+
+
+@dataclass
+class HeadOutput:
+    """The fitted whole head, ready for Blender data (world coordinates, BU)."""
+
+    vertices: np.ndarray            # (N, 3) world
+    polygon_sizes: np.ndarray       # (P,)
+    polygon_vertices: np.ndarray    # (sum sizes,) loop vertex indices
+    loop_uvs: np.ndarray            # (sum sizes, 2) UV per loop
+    polygon_material: np.ndarray    # (P,)
+    material_names: list
+    parts: dict                     # name -> (start, stop) vertex range
+    shape_keys: list                # [(name, (N, 3) world, slider_min, slider_max)]
+    info: dict
+
+
+def head_output(head, r: float) -> HeadOutput:
+    """The core's :class:`~shapespace.head.mesh.Head` in world coordinates (``r``: BU per scan unit)."""
+    vertices = np.asarray(head.vertices, dtype=np.float64) * r
+    keys = [(name, vertices + np.asarray(d, dtype=np.float64) * r, 0.0, 1.0)
+            for name, d in zip(head.expression_names, head.expression_deltas)]
+    if head.identity_deltas is not None:
+        keys += [(name, vertices + np.asarray(d, dtype=np.float64) * r, -3.0, 3.0)
+                 for name, d in zip(head.identity_names, head.identity_deltas)]
+    return HeadOutput(vertices=vertices, polygon_sizes=np.asarray(head.polygon_sizes),
+                      polygon_vertices=np.asarray(head.polygon_vertices),
+                      loop_uvs=np.asarray(head.uvs)[np.asarray(head.polygon_uvs)],
+                      polygon_material=np.asarray(head.polygon_material),
+                      material_names=list(head.material_names), parts=dict(head.parts),
+                      shape_keys=keys, info=dict(head.info))
 
 
 def error_colors(distances, error_range_mm: float = DEFAULT_ERROR_RANGE_MM) -> np.ndarray:
@@ -237,7 +272,8 @@ def legend(error_range_mm: float = DEFAULT_ERROR_RANGE_MM, steps: int = 5) -> li
 def fit_points(model, points_world, *, alignment="LANDMARKS_OR_AUTO", landmarks=None,
                tau=10.0, box=1.0, max_level=-1, samples=50, units="AUTO", scale_length=1.0,
                shape_keys=10, error_range_mm=DEFAULT_ERROR_RANGE_MM, progress=None,
-               cancel: threading.Event | None = None, triangles=None, name: str = "scan") -> FitOutput:
+               cancel: threading.Event | None = None, triangles=None, name: str = "scan",
+               head: bool = False, arkit: bool = False) -> FitOutput:
     """Fit ``model`` to world-space points with ``shapespace.fit`` and map the result back.
 
     Parameters
@@ -263,6 +299,11 @@ def fit_points(model, points_world, *, alignment="LANDMARKS_OR_AUTO", landmarks=
         mesh file) and measures distances to it, instead of to the points.
     name : str
         What error messages call the scan (the object's name).
+    head : bool
+        Complete the fit to the model's whole head (:class:`HeadOutput`; the
+        global model's ``shape_keys`` components become whole-head keys too).
+    arkit : bool
+        The head's expressions under ARKit's names.
     """
     import shapespace
     pts = np.asarray(points_world, dtype=np.float64).reshape(-1, 3)
@@ -280,6 +321,9 @@ def fit_points(model, points_world, *, alignment="LANDMARKS_OR_AUTO", landmarks=
     kwargs = dict(align=align, tau=float(tau), box=float(box),
                   max_level=None if max_level is None or int(max_level) < 0 else int(max_level),
                   samples=int(samples), units=unit_arg, progress=report)
+    if head:
+        kwargs.update(head=True, arkit=bool(arkit),
+                      head_components=int(shape_keys) if model.kind == "pca" else 0)
     if align == "landmarks":
         kwargs["landmarks"] = {n: np.asarray(p, dtype=np.float64) * factor for n, p in landmarks.items()}
     t0 = time.perf_counter()
@@ -325,7 +369,8 @@ def fit_points(model, points_world, *, alignment="LANDMARKS_OR_AUTO", landmarks=
                      distances=np.asarray(result.distances, dtype=np.float64),
                      colors=error_colors(result.distances, error_range_mm), shape_keys=keys,
                      figures=figures, params=np.asarray(result.params, dtype=np.float64),
-                     transform_world=to_world, report=result.to_report(), result=result)
+                     transform_world=to_world, report=result.to_report(), result=result,
+                     head=None if result.head is None else head_output(result.head, r))
 
 
 class FitJob:

@@ -3,6 +3,7 @@
 Blender data is read into numpy arrays here and written back here; everything
 in between is ``convert`` and the shapespace core (imported lazily).
 """
+import json
 import math
 import os
 import re
@@ -212,6 +213,73 @@ def create_fit_object(context, out: convert.FitOutput, scan_name: str, matrix, c
     return obj
 
 
+HEAD_MATERIAL_PREFIX = "Shape Space head "
+
+
+def head_material(name: str) -> bpy.types.Material:
+    """The material of one head material name (reused when it exists): base colour and alpha."""
+    from shapespace.io.head_files import MATERIAL_COLOURS
+    full = HEAD_MATERIAL_PREFIX + name
+    mat = bpy.data.materials.get(full)
+    if mat is not None:
+        return mat
+    mat = bpy.data.materials.new(full)
+    rgba = MATERIAL_COLOURS.get(name, (0.6, 0.6, 0.6, 1.0))
+    mat.diffuse_color = rgba
+    mat.use_nodes = True
+    bsdf = next((n for n in mat.node_tree.nodes if n.type == "BSDF_PRINCIPLED"), None)
+    if bsdf is not None:
+        bsdf.inputs["Base Color"].default_value = rgba
+        bsdf.inputs["Alpha"].default_value = rgba[3]
+        bsdf.inputs["Roughness"].default_value = 0.6
+    if rgba[3] < 1.0 and hasattr(mat, "surface_render_method"):
+        mat.surface_render_method = "BLENDED"
+    return mat
+
+
+def new_polygon_mesh(name: str, vertices_local, sizes, loop_vertices) -> bpy.types.Mesh:
+    """A mesh of polygons of any size (``sizes`` corners each, ``loop_vertices`` flattened)."""
+    me = bpy.data.meshes.new(name)
+    sizes = np.asarray(sizes, dtype=np.int32)
+    me.vertices.add(len(vertices_local))
+    me.vertices.foreach_set("co", np.asarray(vertices_local, dtype=np.float32).ravel())
+    me.loops.add(int(sizes.sum()))
+    me.loops.foreach_set("vertex_index", np.asarray(loop_vertices, dtype=np.int32))
+    me.polygons.add(len(sizes))
+    me.polygons.foreach_set("loop_start", np.concatenate([[0], np.cumsum(sizes[:-1])]).astype(np.int32))
+    me.update(calc_edges=True)
+    return me
+
+
+def create_head_object(context, head: convert.HeadOutput, scan_name: str, matrix, collection):
+    """The whole head "<scan>_head": quads, a UV map, a material slot per head material, a vertex
+    group per part, the expressions (0 to 1) and, for a global model, the components as shape keys."""
+    name = f"{scan_name}_head"
+    me = new_polygon_mesh(name, convert.local_points(head.vertices, matrix), head.polygon_sizes,
+                          head.polygon_vertices)
+    uv = me.uv_layers.new(name="UVMap")
+    uv.data.foreach_set("uv", head.loop_uvs.astype(np.float32).ravel())
+    for mname in head.material_names:
+        me.materials.append(head_material(mname))
+    me.polygons.foreach_set("material_index", head.polygon_material.astype(np.int32))
+    me.polygons.foreach_set("use_smooth", np.ones(len(head.polygon_sizes), dtype=bool))
+    me.update()
+    obj = bpy.data.objects.new(name, me)
+    obj.matrix_world = Matrix(np.asarray(matrix, dtype=np.float64).tolist())
+    collection.objects.link(obj)
+    for part, (a, b) in head.parts.items():
+        obj.vertex_groups.new(name=part).add(list(range(int(a), int(b))), 1.0, "REPLACE")
+    if head.shape_keys:
+        obj.shape_key_add(name="Basis", from_mix=False)
+        for key_name, world, lo, hi in head.shape_keys:
+            key = obj.shape_key_add(name=key_name, from_mix=False)
+            key.data.foreach_set("co", convert.local_points(world, matrix).astype(np.float32).ravel())
+            key.slider_min, key.slider_max = lo, hi
+    obj["fit_scan"] = scan_name
+    obj["head_info"] = json.dumps(head.info)
+    return obj
+
+
 def remember_fit(settings, obj, out: convert.FitOutput) -> None:
     f = out.figures
     settings.last_object = obj.name
@@ -310,11 +378,15 @@ class SHAPESPACE_OT_fit_model(bpy.types.Operator):
         landmarks = {}
         if s["alignment"] in ("LANDMARKS_OR_AUTO", "LANDMARKS"):
             landmarks = scan_landmarks(context, obj, points, model.landmarks_)
+        head = bool(s["head"]) and model.head_ is not None
+        if self.properties.is_property_set("head") and self.head and model.head_ is None:
+            raise convert.AddonError(f"head: {os.path.basename(model_path)} has no head asset (train it from an "
+                                     "ICT-FaceKit head source) - untick 'Whole head'")
         kwargs = dict(alignment=s["alignment"], landmarks=landmarks, tau=s["tau"], box=s["box"],
                       max_level=s["max_level"], samples=s["samples"], units=s["units"],
                       scale_length=context.scene.unit_settings.scale_length,
                       shape_keys=s["shape_keys"], error_range_mm=s["error_range"],
-                      triangles=triangles, name=f"'{obj.name}'")
+                      triangles=triangles, name=f"'{obj.name}'", head=head, arkit=s["arkit"])
         collection = obj.users_collection[0] if obj.users_collection else context.scene.collection
         coll_name = None if collection == context.scene.collection else collection.name
         self._scan = (obj.name, _matrix(obj), coll_name, model_path)
@@ -324,15 +396,21 @@ class SHAPESPACE_OT_fit_model(bpy.types.Operator):
         # the scan may have been changed while a modal fit ran: only names and copies are kept
         scan_name, matrix, coll_name, model_path = self._scan
         collection = bpy.data.collections.get(coll_name) if coll_name else None
-        obj = create_fit_object(context, out, scan_name, matrix, collection or context.scene.collection,
-                                model_path)
+        collection = collection or context.scene.collection
+        head_obj = None
+        if out.head is not None:
+            head_obj = create_head_object(context, out.head, scan_name, matrix, collection)
+        obj = create_fit_object(context, out, scan_name, matrix, collection, model_path)
+        if head_obj is not None:
+            obj["fit_head_object"] = head_obj.name
         settings = context.scene.shapespace
         remember_fit(settings, obj, out)
         if settings.model_path and _abspath(settings.model_path) == model_path:
             refresh_model_info(settings, settings.model_path)      # cached: the model was just used
         f = out.figures
         self.report({"INFO"}, f"{obj.name}: median {f['fit_median_mm']:.2f} mm, max {f['fit_max_mm']:.2f} mm, "
-                              f"{f['fit_time_s']:.1f} s, alignment {f['fit_alignment']}, units {f['fit_units']}")
+                              f"{f['fit_time_s']:.1f} s, alignment {f['fit_alignment']}, units {f['fit_units']}"
+                              + (f"; head {head_obj.name}" if head_obj is not None else ""))
 
     def _rename(self, exc, name):
         """The core names array scans "<array>": name the object instead."""

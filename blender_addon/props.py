@@ -11,7 +11,7 @@ from .convert import ALIGNMENT_ITEMS, DEFAULT_ERROR_RANGE_MM, UNIT_ITEMS
 
 #: settings shared by the scene and the fit operator, in panel order
 FIT_SETTINGS = ("model_path", "alignment", "units", "tau", "box", "max_level", "samples",
-                "shape_keys", "error_range")
+                "shape_keys", "error_range", "head", "arkit")
 
 
 def fit_annotations(operator: bool) -> dict:
@@ -46,6 +46,15 @@ def fit_annotations(operator: bool) -> dict:
         "error_range": FloatProperty(
             name="Colour range (mm)", description="Distance shown as full red in the error colours",
             default=DEFAULT_ERROR_RANGE_MM, min=1e-3, soft_max=50.0, **opts),
+        "head": BoolProperty(
+            name="Whole head", description="Also create '<scan>_head': the fit completed to the model's "
+            "whole head, with UVs, materials, parts as vertex groups and the expressions as shape keys "
+            "(models trained from an ICT-FaceKit head source; skipped for other models)",
+            default=True, **opts),
+        "arkit": BoolProperty(
+            name="ARKit names", description="Name the head's expression shape keys as ARKit's blendshapes "
+            "(browInnerUp and cheekPuff merged, ICT's extras left out)",
+            default=False, **opts),
     }
 
 

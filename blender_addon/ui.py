@@ -40,6 +40,10 @@ class VIEW3D_PT_shapespace(bpy.types.Panel):
         sub.active = not wavelet
         sub.prop(s, "shape_keys")
         col.prop(s, "error_range")
+        sub = col.column()
+        sub.active = "head" in s.model_info or not s.model_info
+        sub.prop(s, "head")
+        sub.prop(s, "arkit")
         layout.operator("shapespace.fit_model", icon="MOD_SHRINKWRAP")
 
         if s.last_object:

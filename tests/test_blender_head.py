@@ -1,0 +1,66 @@
+"""The whole head in Blender (bpy in its own process, as in test_blender_addon.py).
+
+Needs the ICT-FaceKit head data (``../shared/data``) and a bpy interpreter.
+"""
+import json
+
+import pytest
+
+from conftest import shared_data
+from test_blender_addon import bpy_python, run_bpy  # noqa: F401  (fixture and helper)
+
+import shapespace
+
+CHECK_HEAD = __import__("pathlib").Path(__file__).resolve().parent / "blender" / "check_head.py"
+
+
+@pytest.fixture(scope="module")
+def head_inputs(tmp_path_factory):
+    tmp = tmp_path_factory.mktemp("blender_head")
+    head_npz = shared_data("ict-facekit", "ict_head_mm.npz")
+    narrow_npz = shared_data("ict-facekit", "ict_narrow_face_mm.npz")
+    scan = shared_data("scans", "fran", "fran_cut.vtk")
+    ts = shapespace.load_training_set(head_npz, samples=20)
+    paths = {"pca": tmp / "pca.npz", "wavelet": tmp / "wavelet.npz", "narrow": tmp / "narrow.npz",
+             "glb": tmp / "head.glb", "scan": scan}
+    pca = shapespace.PCAModel(n_components=10).fit(ts)
+    pca.save(paths["pca"])
+    shapespace.WaveletModel(levels=4).fit(ts).save(paths["wavelet"])
+    shapespace.PCAModel(n_components=5).fit(shapespace.load_training_set(narrow_npz, samples=10)).save(paths["narrow"])
+    shapespace.fit(pca, scan, align="auto", head=True).save_head(paths["glb"])
+    return {k: str(v) for k, v in paths.items()}
+
+
+def test_head_in_blender(bpy_python, head_inputs, tmp_path):  # noqa: F811
+    cfg = tmp_path / "cfg.json"
+    cfg.write_text(json.dumps(dict(head_inputs, out=str(tmp_path))))
+    proc = run_bpy(bpy_python, [CHECK_HEAD, cfg], tmp_path, timeout=400)
+    facts_file = tmp_path / "head_facts.json"
+    assert facts_file.is_file(), f"rc {proc.returncode}: {proc.stderr[-3000:]}"
+    f = json.loads(facts_file.read_text())
+    assert "crash" not in f, f["crash"]
+    assert proc.returncode == 0, proc.stderr[-3000:]
+
+    h = f["wavelet_head"]
+    assert f["wavelet_objects"] == ["scan", "scan_fit", "scan_head"]
+    assert f["wavelet_fit_points_to_head"] == "scan_head"
+    assert h["vertices"] == 26719 and h["polygons"] == 26384 and h["quads"] == 25836
+    assert h["uv_layers"] == ["UVMap"] and len(h["materials"]) == 12 and h["material_indices"] == list(range(12))
+    assert h["vertex_groups"][:2] == ["face", "head_and_neck"] and len(h["vertex_groups"]) == 17
+    assert h["shape_keys"][0] == "Basis" and len(h["shape_keys"]) == 58 and "jawOpen" in h["shape_keys"]
+    assert h["key_ranges"]["jawOpen"] == [0.0, 1.0]
+    assert 0.005 < f["jaw_open_moves"] < 0.05                     # metres: fran is a metre scan
+    assert 0.2 < f["head_extent"] < 0.5                            # a head, in metres
+    assert f["head_info"]["skin_vertices_beyond_face"] > 0
+
+    p = f["pca_head"]                                              # ARKit names + identity components
+    assert len(p["shape_keys"]) == 1 + 51 + 3 and p["shape_keys"][-3:] == ["PC01", "PC02", "PC03"]
+    assert "browInnerUp" in p["shape_keys"] and "PupilDilate_L" not in p["shape_keys"]
+    assert p["key_ranges"]["PC01"] == [-3.0, 3.0]
+
+    assert f["narrow_objects"] == ["scan3", "scan3_fit"]          # no head asset: the face fit only
+    assert "has no head asset" in f["narrow_refused"]["message"] and f["narrow_refused"]["unchanged"]
+
+    g = f["glb_head"]                                              # Blender's own glTF importer
+    assert f["glb_meshes"] == 1 and g["uv_layers"] and len(g["materials"]) == 12
+    assert g["shape_keys"][0] == "Basis" and len(g["shape_keys"]) == 58 and "eyeBlink_L" in g["shape_keys"]
