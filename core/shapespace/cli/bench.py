@@ -1,6 +1,8 @@
 """``shapespace bench``: benchmarks as commands (timings, accuracy, occlusion, clean scans, the evaluation report)."""
 from __future__ import annotations
 
+from pathlib import Path
+
 from .common import add_parser
 
 
@@ -53,7 +55,49 @@ def add_commands(sub) -> None:
     bc.add_argument("--nricp-iter", type=int, help="cap on the iterations of each of nricp's 4 stages (None: trimesh's 10)")
     _add_fit_bench_options(bc, box=False)
     bc.set_defaults(func=cmd_bench_clean)
+    bh = add_parser(bsub, "head", "whole-head completion on held-out ICT identities: face-only and "
+                    "whole-head scans, errors on a head part against the generic head, seam, time",
+                    "shapespace bench head ict_pca.npz ict_wavelet.npz --faces 3")
+    bh.add_argument("models", nargs="+", help="model files with a head (trained from an ICT head source)")
+    bh.add_argument("--faces", type=int, default=3, help="held-out identities (the rows after the training ones)")
+    bh.add_argument("--part", default="head_and_neck", help="head part the errors are measured on")
+    bh.add_argument("--noise", type=float, default=0.1, help="scan noise, mm")
+    bh.add_argument("--max-level", type=int, help="wavelet: finest level fitted (default: all)")
+    bh.add_argument("--json", help="write every number as JSON")
+    bh.set_defaults(func=cmd_bench_head)
     _add_report(bsub)
+
+
+def cmd_bench_head(args) -> int:
+    """Print the completion table of :func:`shapespace.evaluate.head_completion.completion_errors`."""
+    import json
+    from ..evaluate.head_completion import completion_errors
+    from ..io.atomic import atomic_file, check_writable
+    from ..io.modelfile import load_model
+    if args.json:
+        check_writable(args.json)
+    rows = {}
+    print(f"{'model':<22} {'scan':<6} {'v2v med':>8} {'v2v p90':>8} {'pose-free med':>14} {'p90':>6} "
+          f"{'generic med':>12} {'p90':>6} {'surface med':>12} {'p90':>6} {'head s':>7} {'fit s':>6}")
+    for path in args.models:
+        model = load_model(path)
+        model.require_head()
+        kw = {"max_level": args.max_level} if model.kind == "wavelet" and args.max_level is not None else {}
+        r = completion_errors(model, n_faces=args.faces, part=args.part, noise=args.noise, fit_kw=kw)
+        rows[path] = r
+        for kind in ("face", "head"):
+            k = r[kind]
+            c, pf, b, s = (k[x] for x in ("completed", "completed_pose_free", "baseline_pose_free",
+                                           "completed_surface"))
+            print(f"{Path(path).name:<22} {kind:<6} {c['median']:8.2f} {c['p90']:8.2f} {pf['median']:14.2f} "
+                  f"{pf['p90']:6.2f} {b['median']:12.2f} {b['p90']:6.2f} {s['median']:12.2f} {s['p90']:6.2f} "
+                  f"{k['head_seconds']:7.2f} {k['fit_seconds']:6.2f}")
+    print(f"errors in mm on '{args.part}', {args.faces} held-out identities per row; 'generic': the neutral "
+          "head rigidly placed on the true face; 'pose-free': each head aligned on the true face first")
+    if args.json:
+        with atomic_file(args.json, "w") as fh:
+            fh.write(json.dumps(rows, indent=2))
+    return 0
 
 
 def _add_report(bsub) -> None:
