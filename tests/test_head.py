@@ -191,8 +191,8 @@ def test_expressions_are_the_asset_shapes_in_the_scan_frame(demo_fit, head_model
     asset = head_models["wavelet"].require_head()
     head = demo_fit.head
     assert head.expression_names == asset.expression_names
-    s = demo_fit.transform.scale
-    # one rotation and the fit's scale for every expression: head delta = s * asset delta @ R^T
+    s = 1.0 / demo_fit.scale_to_mm
+    # one rotation for every expression, in the scan's units: head delta = asset delta (mm) @ R^T / mm per unit
     a0, b0 = (x[30].astype(np.float64) for x in (asset.expression_deltas, head.expression_deltas))
     u, _, vt = np.linalg.svd(a0.T @ b0)
     rot = (u @ vt).T

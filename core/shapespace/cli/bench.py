@@ -63,6 +63,7 @@ def add_commands(sub) -> None:
     bh.add_argument("--part", default="head_and_neck", help="head part the errors are measured on")
     bh.add_argument("--noise", type=float, default=0.1, help="scan noise, mm")
     bh.add_argument("--max-level", type=int, help="wavelet: finest level fitted (default: all)")
+    bh.add_argument("--box", type=float, default=1.0, help="hyper-box prior of the face fits, multiples of sigma")
     bh.add_argument("--json", help="write every number as JSON")
     bh.set_defaults(func=cmd_bench_head)
     _add_report(bsub)
@@ -83,6 +84,7 @@ def cmd_bench_head(args) -> int:
         model = load_model(path)
         model.require_head()
         kw = {"max_level": args.max_level} if model.kind == "wavelet" and args.max_level is not None else {}
+        kw["box"] = args.box
         r = completion_errors(model, n_faces=args.faces, part=args.part, noise=args.noise, fit_kw=kw)
         rows[path] = r
         for kind in ("face", "head"):

@@ -285,12 +285,19 @@ def fit(model, scan, landmarks=None, align: str = "landmarks", tau: float = 10.0
             progress("head", 0, 1)
         from ..head.build import complete_fit
         face = model.to_template(fitted_model) if hasattr(model, "to_template") else fitted_model
-        if model.kind == "pca":
-            to_target, head_tau = transform, tau
-        else:
-            to_target, head_tau = Similarity.identity(), tau / transform.scale
-        result.head = complete_fit(model, face, to_scan, target=target, to_target=to_target, tau=head_tau,
-                                   arkit=arkit, identity_components=head_components, units=scan_obj.units)
+        if model.kind == "pca":                    # the target is in the scan frame (mm)
+            to_target, head_tau = Similarity.identity(), tau
+        else:                                      # ... in the model frame
+            to_target, head_tau = transform.inverse(), tau / transform.scale
+        components = None
+        k = min(int(head_components), model.n_params) if model.kind == "pca" else 0
+        if k > 0:
+            steps = [transform.scale * (model.std_[i] * model.components_[i]) @ transform.rotation.T
+                     for i in range(k)]
+            components = (steps, [f"PC{i + 1:02d}" for i in range(k)])
+        result.head = complete_fit(model, transform.apply(face), target=target, to_target=to_target,
+                                   tau=head_tau, to_units=to_units, arkit=arkit,
+                                   identity_components=components, units=scan_obj.units)
         timings["head"] = time.perf_counter() - t5
         if progress is not None:
             progress("head", 1, 1)

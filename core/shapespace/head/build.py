@@ -10,50 +10,51 @@ from .completion import completer_for
 from .mesh import Head
 
 
-def complete_fit(model, face_model, to_scan, target=None, to_target=None, tau=10.0, arkit=False,
-                 identity_components=0, units="mm") -> Head:
+def complete_fit(model, face_mm, target=None, to_target=None, tau=10.0, to_units=1.0, arkit=False,
+                 identity_components=None, units="mm") -> Head:
     """The whole head of a fit.
+
+    The completion works in the scan's frame in millimetres, where the fitted
+    face has its true size (a model trained with scale normalisation leaves
+    the face's size to the fit's similarity; ICT's identity modes know how a
+    head's size goes with its face's).
 
     Parameters
     ----------
     model : ShapeModel
         A model with a head asset (:meth:`~shapespace.models.base.ShapeModel.require_head`).
-    face_model : ndarray (n_face, 3)
-        The fitted face on the model's template, model frame (mm).
-    to_scan : Similarity
-        Model frame -> scan coordinates in scan units (the fit's transform).
+    face_mm : ndarray (n_face, 3)
+        The fitted face on the model's template, scan frame, mm.
     target : ScanTarget, optional
         The scan points the fit used, so that the head follows the scan beyond the face.
     to_target : Similarity, optional
-        Model frame -> the target's frame.
+        Scan frame (mm) -> the target's frame.
     tau : float
         Truncation distance in the target's frame.
+    to_units : float
+        Scan units per mm.
     arkit : bool
         ARKit's expression names (see :func:`~shapespace.head.asset.expression_set`).
-    identity_components : int
-        Global models: the head's change along this many leading components,
-        as ``identity_deltas`` (+1 sigma each).
+    identity_components : tuple (steps, names), optional
+        Face displacements (k, n_face, 3), scan frame mm, whose whole-head
+        versions become ``identity_deltas`` (the global model's components).
     units : str
         The scan's unit.
     """
     t0 = time.perf_counter()
     asset = model.require_head()
     completer = completer_for(asset)
-    done = completer.complete(face_model, target=target, to_target=to_target, tau=tau)
-    vertices = to_scan.apply(done.vertices)
-    # asset-frame deltas -> scan units: the rigid asset alignment, then the fit's similarity
-    linear = to_scan.scale * to_scan.rotation @ done.to_asset.rotation.T
+    done = completer.complete(face_mm, target=target, to_target=to_target, tau=tau)
+    vertices = done.vertices * to_units
+    # asset-frame deltas (mm) -> scan units: the rigid alignment's rotation back, and the units
+    linear = (to_units * done.to_asset.rotation.T).astype(np.float32)
     names, deltas = expression_set(asset, arkit=arkit)
-    expr = (deltas.reshape(-1, 3) @ linear.T.astype(np.float32)).reshape(deltas.shape)
+    expr = (deltas.reshape(-1, 3) @ linear.T).reshape(deltas.shape)
     id_names, id_deltas = [], None
-    k = min(int(identity_components), getattr(model, "n_params", 0)) if model.kind == "pca" else 0
-    if k > 0:
-        rows = []
-        for i in range(k):
-            step = model.std_[i] * model.components_[i]
-            rows.append(to_scan.scale * (completer.complete_delta(done, step) @ to_scan.rotation.T))
-        id_deltas = np.stack(rows).astype(np.float32)
-        id_names = [f"PC{i + 1:02d}" for i in range(k)]
+    if identity_components is not None and len(identity_components[0]):
+        steps, id_names = identity_components
+        id_deltas = np.stack([completer.complete_delta(done, step) * to_units for step in steps]).astype(np.float32)
+        id_names = list(id_names)
     info = dict(done.info)
     info["seconds"] = time.perf_counter() - t0
     return Head(vertices=vertices, polygon_sizes=asset.polygon_sizes, polygon_vertices=asset.polygon_vertices,
