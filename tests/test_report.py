@@ -148,7 +148,7 @@ def test_user_scans_are_found_with_their_landmarks(tmp_path):
         _real_scans(PRESETS["tiny"], None, tmp_path / "empty", None, print)
 
 
-def test_given_models_fix_the_test_identities():
+def test_given_models_fix_the_held_out_identities():
     from types import SimpleNamespace
     from shapespace.evaluate.report import _model_stream
     ict = SimpleNamespace(training_={"source": "../shared/data/ict-facekit/ict_narrow_face_mm.npz "

@@ -215,12 +215,15 @@ def write_outputs(out_dir, stem: str, result, prov: dict, coords: str = "scan",
         result.save_ply(out_dir / names["template"], coords=coords, topology="template")
     if params:
         result.save_params(out_dir / names["params"])
+    extra = []
     if head:
-        result.save_head(out_dir / names["head"])
+        extra = [p for p in result.save_head(out_dir / names["head"]) if p.name not in names.values()]
     sizes = {}
     for role, name in names.items():
         if role != "report":
             sizes[name] = (out_dir / name).stat().st_size
+    for p in extra:                       # the head's PNG textures, when the scan had colours
+        sizes[p.name] = p.stat().st_size
     report = result.to_report()
     report["batch"] = dict(prov, outputs=sizes)
     with atomic_file(report_path, "w") as fh:

@@ -50,7 +50,8 @@ def _fit_options(args) -> dict:
     return {"align": args.align, "tau": args.tau, "box": args.box, "max_level": args.max_level,
             "samples": args.samples, "units": args.units, "gaussian": args.gaussian,
             "refine": args.refine, "gauss_newton": args.gauss_newton, "seed": args.seed,
-            "model_landmarks": names, **({"head": True, "arkit": args.arkit} if args.head else {})}
+            "model_landmarks": names, **({"head": True, "arkit": args.arkit, "texture": not args.no_texture,
+                                       "texture_size": args.texture_size} if args.head else {})}
 
 
 def _check_options(args, model) -> None:

@@ -8,7 +8,7 @@ from ..progress import ProgressBar
 from .common import add_parser
 
 
-def fit_outputs(args, model_kind=None):
+def fit_outputs(args, model_kind=None, textured=()):
     """Check the fit command's output paths before any work.
 
     Returns
@@ -25,20 +25,30 @@ def fit_outputs(args, model_kind=None):
     for opt, path, suffix in (("--report", args.report, ".json"), ("--params", args.params, ".npz")):
         if path and not str(path).lower().endswith(suffix):
             raise ShapespaceError(f"{path}: {opt} writes {suffix.upper()[1:]}; name the file *{suffix}")
-    head = head_files(args.head) if getattr(args, "head", None) else []
+    head = head_files(args.head, textured) if getattr(args, "head", None) else []
     return OutputSet([args.output, args.report, args.params, args.template_output, *head])
 
 
-def head_files(path) -> list:
-    """The files a ``--head`` output writes (an OBJ's MTL too), checked like every output."""
+def head_files(path, textured=()) -> list:
+    """The files a ``--head`` output writes (an OBJ's MTL, PNG textures), checked like every output."""
     from ..io.head_files import head_files as files
-    return files(path)
+    return files(path, textured)
+
+
+def scan_colours(args):
+    """The scan's colours for the head's texture (None: no ``--head``, ``--no-texture`` or none in the scan)."""
+    if not args.head or args.no_texture:
+        return None
+    from ..io.scan_colours import read_scan_colours
+    return read_scan_colours(args.scan)
 
 
 def cmd_fit(args) -> int:
     from ..io.modelfile import load_model
     from ..fitting.api import fit
-    outputs = fit_outputs(args)
+    from ..head.texture import SKIN_MATERIALS
+    colours = scan_colours(args)
+    outputs = fit_outputs(args, textured=SKIN_MATERIALS if colours is not None else ())
     model = load_model(args.model)
     names = args.model_landmarks.split(",") if args.model_landmarks else None
     # every input and output is checked before the fit; the outputs are written together
@@ -56,7 +66,8 @@ def cmd_fit(args) -> int:
                      box=args.box, max_level=args.max_level, samples=args.samples,
                      model_landmarks=names, units=args.units, gaussian=args.gaussian,
                      refine=args.refine, gauss_newton=args.gauss_newton, seed=args.seed, progress=bar,
-                     head=bool(args.head), arkit=args.arkit)
+                     head=bool(args.head), arkit=args.arkit, texture=colours if colours is not None else False,
+                     texture_size=args.texture_size)
     finally:
         bar.close()
     dropped = result.scan.get("dropped_points", 0)
@@ -90,8 +101,11 @@ def cmd_fit(args) -> int:
           f"{', scan frame' if args.coords == 'scan' else ', model frame mm'})")
     if args.head:
         h = result.head
+        tex = (f"; scan colours baked into {len(h.textures)} textures of {args.texture_size} px in "
+               f"{result.timings['texture']:.2f} s" if h.textures else
+               "; no texture (--no-texture)" if args.no_texture else "; no texture: the scan has no colour")
         print(f"head: {h.n_vertices} vertices, {len(h.material_names)} materials, "
-              f"{len(h.expression_names)} expressions, completed in {result.timings['head']:.2f} s -> {args.head}")
+              f"{len(h.expression_names)} expressions, completed in {result.timings['head']:.2f} s{tex} -> {args.head}")
     return 0
 
 
@@ -134,6 +148,9 @@ def add_fit_options(f) -> None:
     f.add_argument("--coords", choices=("scan", "model"), default="scan",
                    help="output coordinates: the scan's own frame and units, or the model frame (mm)")
     f.add_argument("--seed", type=int, default=0, help="seed of the surface sampling and RANSAC")
+    f.add_argument("--no-texture", action="store_true",
+                   help="head: do not bake the scan's colours (vertex colours or texture) onto the head's UVs")
+    f.add_argument("--texture-size", type=int, default=2048, help="head: width and height of each baked texture")
     f.add_argument("--arkit", action="store_true",
                    help="head expressions under ARKit's blendshape names (browInnerUp and cheekPuff "
                         "merged, ICT's extras left out: 51 of ARKit's 52, ICT has no tongueOut)")

@@ -25,7 +25,7 @@ from .errors import error_stats, surface_distance
 SCAN_PARTS = {"face": None, "head": ("face", "head_and_neck")}
 
 
-def test_identities(asset, n: int, samples: int, seed: int) -> np.ndarray:
+def held_out_identities(asset, n: int, samples: int, seed: int) -> np.ndarray:
     """Identity weights (n, K) of the ``n`` rows after the ``samples`` training rows of seed ``seed``."""
     w = np.random.default_rng(seed).standard_normal((samples + n, asset.identity_modes.shape[0]))
     return w[samples:]
@@ -99,7 +99,7 @@ def completion_errors(model, n_faces: int = 3, kinds=("face", "head"), part: str
     sl = asset.part_slice(part)
     out = {"faces": int(n_faces), "part": part, "training_samples": samples, "seed": int(seed),
            "noise_mm": noise}
-    weights = test_identities(asset, n_faces, samples, seed)
+    weights = held_out_identities(asset, n_faces, samples, seed)
     skin = asset.part_mask(("face", "head_and_neck"))
     skin_tri = asset.polygon_vertices[asset.triangles()]
     skin_tri = skin_tri[skin[skin_tri].all(axis=1)]

@@ -76,7 +76,7 @@ def fit(model, scan, landmarks=None, align: str = "landmarks", tau: float = 10.0
         refine: bool = False, gauss_newton: int = 30, max_evals: int = 1000,
         n_scan_samples: int = 80000, seed: int = 0,
         progress=None, name=None, head: bool = False, arkit: bool = False,
-        head_components: int = 0) -> FitResult:
+        head_components: int = 0, texture=True, texture_size: int = 2048) -> FitResult:
     """Fit a shape model to a scan (paper Sec. 4).
 
     Parameters
@@ -137,6 +137,15 @@ def fit(model, scan, landmarks=None, align: str = "landmarks", tau: float = 10.0
     head_components : int
         Global models: also the head's change along this many leading
         components (``Head.identity_deltas``).
+    texture : bool or ColourSource
+        With ``head``: bake the scan's colours onto the head's UV layout
+        (``Head.textures``; :mod:`shapespace.head.texture`). True reads them
+        from the scan file (vertex colours, or a texture through its UVs); a
+        :class:`~shapespace.io.scan_colours.ColourSource` gives them (scan
+        units and frame); False skips it. A scan without colour gives no
+        texture, and the report says so.
+    texture_size : int
+        Width and height of each baked texture, texels.
 
     Returns
     -------
@@ -299,10 +308,30 @@ def fit(model, scan, landmarks=None, align: str = "landmarks", tau: float = 10.0
                                    tau=head_tau, to_units=to_units, arkit=arkit,
                                    identity_components=components, units=scan_obj.units)
         timings["head"] = time.perf_counter() - t5
+        if texture is not False and texture is not None:
+            _bake_texture(result, scan, texture, tau * to_units, texture_size)
         if progress is not None:
             progress("head", 1, 1)
     timings["total"] = time.perf_counter() - t0
     return result
+
+
+def _bake_texture(result, scan, texture, tau_units, size) -> None:
+    """Bake the scan's colours onto ``result.head`` (in place); the report says where they came from."""
+    t0 = time.perf_counter()
+    source = texture
+    if texture is True:
+        from ..io.scan_colours import read_scan_colours
+        source = read_scan_colours(scan) if isinstance(scan, (str, Path)) else None
+    head = result.head
+    if source is None:
+        head.info["texture"] = "none: the scan has no colour (vertex colours or a texture)"
+        return
+    from ..head.texture import bake
+    baked = bake(head, source, tau=tau_units, size=size)
+    head.textures = baked["images"]
+    head.info["texture"] = baked["info"]
+    result.timings["texture"] = time.perf_counter() - t0
 
 
 def _target_in_model_frame(transform, points, normals):

@@ -41,6 +41,10 @@ class Head:
     units : str
     info : dict
         What the completion found (covered skin vertices, seam measure, seconds).
+    textures : dict of str to ndarray (size, size, 3) uint8
+        The scan's colours baked per skin material (``M_Face``, ``M_BackHead``;
+        row 0 at the top, as in PNG), empty when the scan had no colour or
+        none was asked for (:mod:`shapespace.head.texture`).
     """
 
     vertices: np.ndarray
@@ -57,6 +61,7 @@ class Head:
     identity_deltas: np.ndarray | None = None
     units: str = "mm"
     info: dict = field(default_factory=dict)
+    textures: dict = field(default_factory=dict)
 
     @property
     def n_vertices(self) -> int:
@@ -97,6 +102,11 @@ class Head:
                 raise ShapespaceError(f"head has no expression {name!r}")
             v += float(wgt) * self.expression_deltas[self.expression_names.index(name)]
         return v
+
+    def texture_files(self, path) -> dict:
+        """The PNG written beside a head file ``path`` for each baked material: material -> path."""
+        p = Path(path)
+        return {m: p.with_name(f"{p.stem}_{m}.png") for m in self.textures}
 
     def summary(self) -> dict:
         """JSON-ready facts for the fit report."""

@@ -28,19 +28,29 @@ MATERIAL_COLOURS = {
 }
 
 
-def head_files(path) -> list:
-    """Every file a head output ``path`` writes (the OBJ's MTL beside it), for an OutputSet."""
+def texture_paths(path, materials) -> dict:
+    """The PNG beside a head file ``path`` for each textured material: material -> path."""
+    p = Path(path)
+    return {m: p.with_name(f"{p.stem}_{m}.png") for m in materials}
+
+
+def head_files(path, textured=()) -> list:
+    """Every file a head output ``path`` writes, for an OutputSet: the OBJ's MTL, and the PNG
+    textures of the materials ``textured`` beside an OBJ or PLY (a GLB embeds them)."""
     p = Path(path)
     suffix = p.suffix.lower()
     if suffix not in (".glb", ".obj", ".ply"):
         raise ShapespaceError(f"{p}: a head is written as .glb (glTF binary with expressions), "
                               f".obj (+ .mtl) or .ply; got {suffix or 'no suffix'!r}")
-    return [p, p.with_suffix(".mtl")] if suffix == ".obj" else [p]
+    files = [p, p.with_suffix(".mtl")] if suffix == ".obj" else [p]
+    if suffix != ".glb":
+        files += list(texture_paths(p, textured).values())
+    return files
 
 
 def write_head(path, head, stage=None) -> list:
     """Write ``head`` to ``path`` (format by suffix); all files or none. Returns the final paths."""
-    files = head_files(path)
+    files = head_files(path, head.textures)
     if stage is not None:
         _write(files, head, stage)
         return files
@@ -52,13 +62,30 @@ def write_head(path, head, stage=None) -> list:
 
 def _write(files, head, stage) -> None:
     suffix = files[0].suffix.lower()
+    pngs = texture_paths(files[0], head.textures) if suffix != ".glb" else {}
+    for material, png in pngs.items():
+        write_png(stage(png), head.textures[material])
     if suffix == ".glb":
         write_glb(stage(files[0]), head)
     elif suffix == ".obj":
         write_obj(stage(files[0]), head, mtl_name=files[1].name)
-        write_mtl(stage(files[1]), head.material_names)
+        write_mtl(stage(files[1]), head.material_names, {m: p.name for m, p in pngs.items()})
     else:
-        write_ply(stage(files[0]), head)
+        write_ply(stage(files[0]), head, {m: p.name for m, p in pngs.items()})
+
+
+def write_png(path, image) -> None:
+    """An (h, w, 3) uint8 image as PNG (Pillow)."""
+    from PIL import Image
+    Image.fromarray(np.asarray(image, dtype=np.uint8)).save(path, format="PNG")
+
+
+def _png_bytes(image) -> bytes:
+    import io
+    from PIL import Image
+    buf = io.BytesIO()
+    Image.fromarray(np.asarray(image, dtype=np.uint8)).save(buf, format="PNG")
+    return buf.getvalue()
 
 
 # ---------------------------------------------------------------------------
@@ -131,17 +158,24 @@ def write_glb(path, head) -> None:
     uv_acc = add_accessor(texcoords, g.VEC2, g.FLOAT, g.ARRAY_BUFFER)
     deltas = head.expression_deltas if head.expression_deltas is not None else np.zeros((0, 1, 3))
     targets = [g.Attributes(POSITION=add_sparse_target(d[source])) for d in deltas]
+    images, textures = [], {}
+    for name, image in (head.textures or {}).items():
+        images.append(g.Image(bufferView=add_view(np.frombuffer(_png_bytes(image), dtype=np.uint8)),
+                              mimeType="image/png", name=name))
+        textures[name] = len(textures)
     materials, primitives = [], []
     for m, name in enumerate(head.material_names):
         sel = tri[tri_material == m]
         if len(sel) == 0:
             continue
         colour = MATERIAL_COLOURS.get(name, (0.6, 0.6, 0.6, 1.0))
+        pbr = g.PbrMetallicRoughness(baseColorFactor=list(colour), metallicFactor=0.0, roughnessFactor=0.6)
+        if name in textures:      # the scan's colours; UV tiles beyond 0..1 wrap (the default sampler)
+            pbr.baseColorFactor = [1.0, 1.0, 1.0, 1.0]
+            pbr.baseColorTexture = g.TextureInfo(index=textures[name], texCoord=0)
         materials.append(g.Material(
             name=name, doubleSided=name in ("M_EyeLashes",),
-            alphaMode=g.BLEND if colour[3] < 1 else g.OPAQUE,
-            pbrMetallicRoughness=g.PbrMetallicRoughness(baseColorFactor=list(colour), metallicFactor=0.0,
-                                                        roughnessFactor=0.6)))
+            alphaMode=g.BLEND if colour[3] < 1 else g.OPAQUE, pbrMetallicRoughness=pbr))
         idx = add_accessor(sel.reshape(-1), g.SCALAR, g.UNSIGNED_INT, g.ELEMENT_ARRAY_BUFFER)
         primitives.append(g.Primitive(attributes=g.Attributes(POSITION=pos_acc, TEXCOORD_0=uv_acc),
                                       indices=idx, material=len(materials) - 1,
@@ -152,7 +186,9 @@ def write_glb(path, head) -> None:
     gltf = g.GLTF2(asset=g.Asset(generator="shapespace", version="2.0"),
                    scene=0, scenes=[g.Scene(nodes=[0])], nodes=[g.Node(mesh=0, name="head")],
                    meshes=[mesh], materials=materials, accessors=accessors, bufferViews=views,
-                   buffers=[g.Buffer(byteLength=len(blob))])
+                   buffers=[g.Buffer(byteLength=len(blob))],
+                   images=images, samplers=[g.Sampler()] if images else [],
+                   textures=[g.Texture(source=i, sampler=0) for i in range(len(images))])
     gltf.set_binary_blob(bytes(blob))
     data = b"".join(gltf.save_to_bytes())
     Path(path).write_bytes(data)
@@ -170,7 +206,7 @@ def _format_rows(fmt: str, rows: np.ndarray) -> str:
 
 
 def write_obj(path, head, mtl_name: str) -> None:
-    """OBJ with ``v``, ``vt`` and ``f v/vt`` polygons grouped by ``usemtl``; parts as ``g`` groups."""
+    """OBJ with ``v``, ``vt`` and ``f v/vt`` polygons grouped by ``usemtl``."""
     offsets = head.polygon_offsets()
     out = [f"# shapespace fitted head ({head.units}), {head.n_vertices} vertices\n", f"mtllib {mtl_name}\n",
            _format_rows("v %.6g %.6g %.6g", head.vertices), _format_rows("vt %.6f %.6f", head.uvs)]
@@ -189,33 +225,53 @@ def write_obj(path, head, mtl_name: str) -> None:
     Path(path).write_text("".join(out), encoding="utf-8")
 
 
-def write_mtl(path, material_names) -> None:
-    """The MTL of :func:`write_obj`: diffuse colour and opacity per material."""
+def write_mtl(path, material_names, textures=None) -> None:
+    """The MTL of :func:`write_obj`: diffuse colour and opacity per material, ``map_Kd`` for the
+    baked textures (``textures``: material -> PNG file name beside the MTL)."""
+    textures = textures or {}
     lines = ["# shapespace fitted head materials\n"]
     for name in material_names:
         r, gr, b, a = MATERIAL_COLOURS.get(name, (0.6, 0.6, 0.6, 1.0))
+        if name in textures:
+            r = gr = b = 1.0
         lines.append(f"newmtl {name}\nKa 0 0 0\nKd {r:.3f} {gr:.3f} {b:.3f}\nKs 0.05 0.05 0.05\n"
-                     f"Ns 18\nd {a:.2f}\nillum 2\n\n")
+                     f"Ns 18\nd {a:.2f}\nillum 2\n" + (f"map_Kd {textures[name]}\n" if name in textures else "")
+                     + "\n")
     Path(path).write_text("".join(lines), encoding="utf-8")
 
 
-def write_ply(path, head) -> None:
+def write_ply(path, head, textures=None) -> None:
     """Binary PLY of the fan-split polygons with MeshLab's per-corner UVs (``texcoord`` face lists).
 
     MeshLab (and trimesh) read it with wedge texture coordinates; the quads
-    stay quads in the OBJ and glTF outputs.
+    stay quads in the OBJ and glTF outputs. Baked textures (``textures``:
+    material -> PNG file name) are named by ``comment TextureFile`` lines, and
+    each triangle's ``texnumber`` is its texture (-1: none), MeshLab's
+    convention; UVs of a material's tile are shifted into 0..1.
     """
+    textures = textures or {}
     corners = head.triangle_corners()
     tri_material = np.repeat(head.polygon_material, head.polygon_sizes - 2)
     n, t = head.n_vertices, len(corners)
+    names = list(textures)
     header = ("ply\nformat binary_little_endian 1.0\ncomment shapespace fitted head\n"
+              + "".join(f"comment TextureFile {textures[m]}\n" for m in names) +
               f"element vertex {n}\nproperty float x\nproperty float y\nproperty float z\n"
               f"element face {t}\nproperty list uchar int vertex_indices\n"
-              "property list uchar float texcoord\nproperty short material\nend_header\n")
-    dt = np.dtype([("n", "u1"), ("v", "<i4", (3,)), ("m", "u1"), ("t", "<f4", (6,)), ("mat", "<i2")])
+              "property list uchar float texcoord\nproperty int texnumber\nproperty short material\n"
+              "end_header\n")
+    dt = np.dtype([("n", "u1"), ("v", "<i4", (3,)), ("m", "u1"), ("t", "<f4", (6,)), ("tex", "<i4"),
+                   ("mat", "<i2")])
     rec = np.empty(t, dt)
     rec["n"], rec["m"] = 3, 6
     rec["v"] = head.polygon_vertices[corners]
-    rec["t"] = head.uvs[head.polygon_uvs[corners]].reshape(t, 6)
+    uv = head.uvs[head.polygon_uvs[corners]].astype(np.float32)           # (t, 3, 2)
+    tex = np.full(t, -1, np.int32)
+    for k, m in enumerate(names):
+        sel = tri_material == head.material_names.index(m)
+        tex[sel] = k
+        uv[sel, :, 0] -= np.floor(np.median(uv[sel, :, 0]))
+    rec["t"] = uv.reshape(t, 6)
+    rec["tex"] = tex
     rec["mat"] = tri_material
     Path(path).write_bytes(header.encode("ascii") + head.vertices.astype("<f4").tobytes() + rec.tobytes())
