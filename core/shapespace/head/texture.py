@@ -82,7 +82,7 @@ def rasterize(texel_tris, size: int, max_candidates: int = 4_000_000):
     return np.concatenate(out_t), np.concatenate(out_tri), np.concatenate(out_b)
 
 
-def bake(head, source, tau: float, size: int = 2048, grow: int = 8) -> dict:
+def bake(head, source, tau: float, size: int = 2048, grow: int = 8, max_query: int = 512) -> dict:
     """Textures of the skin materials from a coloured scan.
 
     A scan's colour has a finest detail: its vertex spacing (vertex colours)
@@ -105,6 +105,8 @@ def bake(head, source, tau: float, size: int = 2048, grow: int = 8) -> dict:
     grow : int
         Texels without scan data take the colour of the nearest texel with data up to this
         far (texels of ``size``); farther ones the face's mean colour.
+    max_query : int
+        The finest query resolution.
 
     Returns
     -------
@@ -130,7 +132,7 @@ def bake(head, source, tau: float, size: int = 2048, grow: int = 8) -> dict:
     detail = source.detail()
     spacing = _texel_spacing(head, tiles.get("M_Face", next(iter(tiles.values()))), size)
     query = size
-    while query >= 256 and 2 * spacing * (size / query) <= 0.5 * detail:
+    while query >= 256 and (query > max_query or 2 * spacing * (size / query) <= 0.5 * detail):
         query //= 2
     q_spacing = spacing * size / query
     area = source.area()
