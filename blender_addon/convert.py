@@ -237,6 +237,7 @@ class HeadOutput:
     parts: dict                     # name -> (start, stop) vertex range
     shape_keys: list                # [(name, (N, 3) world, slider_min, slider_max)]
     info: dict
+    textures: dict = field(default_factory=dict)    # material -> (h, w, 3) uint8, row 0 at the top
 
 
 def head_output(head, r: float) -> HeadOutput:
@@ -252,7 +253,7 @@ def head_output(head, r: float) -> HeadOutput:
                       loop_uvs=np.asarray(head.uvs)[np.asarray(head.polygon_uvs)],
                       polygon_material=np.asarray(head.polygon_material),
                       material_names=list(head.material_names), parts=dict(head.parts),
-                      shape_keys=keys, info=dict(head.info))
+                      shape_keys=keys, info=dict(head.info), textures=dict(head.textures))
 
 
 def error_colors(distances, error_range_mm: float = DEFAULT_ERROR_RANGE_MM) -> np.ndarray:
@@ -273,7 +274,7 @@ def fit_points(model, points_world, *, alignment="LANDMARKS_OR_AUTO", landmarks=
                tau=10.0, box=1.0, max_level=-1, samples=50, units="AUTO", scale_length=1.0,
                shape_keys=10, error_range_mm=DEFAULT_ERROR_RANGE_MM, progress=None,
                cancel: threading.Event | None = None, triangles=None, name: str = "scan",
-               head: bool = False, arkit: bool = False) -> FitOutput:
+               head: bool = False, arkit: bool = False, colours=None) -> FitOutput:
     """Fit ``model`` to world-space points with ``shapespace.fit`` and map the result back.
 
     Parameters
@@ -304,6 +305,10 @@ def fit_points(model, points_world, *, alignment="LANDMARKS_OR_AUTO", landmarks=
         global model's ``shape_keys`` components become whole-head keys too).
     arkit : bool
         The head's expressions under ARKit's names.
+    colours : tuple, optional
+        The scan's colour for the head's texture, world coordinates: (vertices (n, 3),
+        triangles (F, 3), vertex colours (n, 3) in 0..1 or None, corner UVs (F, 3, 2) or None,
+        image (h, w, 3) in 0..1 (row 0 at the top) or None).
     """
     import shapespace
     pts = np.asarray(points_world, dtype=np.float64).reshape(-1, 3)
@@ -323,7 +328,13 @@ def fit_points(model, points_world, *, alignment="LANDMARKS_OR_AUTO", landmarks=
                   samples=int(samples), units=unit_arg, progress=report)
     if head:
         kwargs.update(head=True, arkit=bool(arkit),
-                      head_components=int(shape_keys) if model.kind == "pca" else 0)
+                      head_components=int(shape_keys) if model.kind == "pca" else 0, texture=False)
+        if colours is not None:
+            from shapespace.io.scan_colours import ColourSource
+            cv, ct, vcol, cuv, img = colours
+            kwargs["texture"] = ColourSource(np.asarray(cv, dtype=np.float64) * factor, ct, vertex_colours=vcol,
+                                             corner_uvs=cuv, image=img,
+                                             kind="texture" if img is not None else "vertex colours")
     if align == "landmarks":
         kwargs["landmarks"] = {n: np.asarray(p, dtype=np.float64) * factor for n, p in landmarks.items()}
     t0 = time.perf_counter()

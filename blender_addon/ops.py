@@ -114,6 +114,66 @@ def mesh_arrays(obj, depsgraph):
     return convert.world_points(verts.reshape(-1, 3), _matrix(obj)), tris.reshape(-1, 3)
 
 
+def scan_colours(obj, depsgraph):
+    """The scan's colour as arrays (world coordinates): (vertices, triangles, vertex colours or None,
+    corner UVs or None, image or None), or None when the mesh has neither a colour attribute nor an
+    image texture through a UV map."""
+    if obj.type != "MESH" or not len(obj.data.polygons):
+        return None
+    ev = obj.evaluated_get(depsgraph)
+    me = ev.to_mesh()
+    try:
+        n = len(me.vertices)
+        verts = np.empty(n * 3, dtype=np.float32)
+        me.vertices.foreach_get("co", verts)
+        me.calc_loop_triangles()
+        tris = np.empty(len(me.loop_triangles) * 3, dtype=np.int64)
+        me.loop_triangles.foreach_get("vertices", tris)
+        loops = np.empty(len(me.loop_triangles) * 3, dtype=np.int64)
+        me.loop_triangles.foreach_get("loops", loops)
+        vcol = None
+        attr = me.color_attributes.active_color
+        if attr is not None and attr.domain in ("POINT", "CORNER"):
+            c = np.empty(len(attr.data) * 4, dtype=np.float32)
+            attr.data.foreach_get("color_srgb", c)
+            c = c.reshape(-1, 4)[:, :3].astype(np.float64)
+            if attr.domain == "CORNER":        # average the corners of each vertex
+                lv = np.empty(len(me.loops), dtype=np.int64)
+                me.loops.foreach_get("vertex_index", lv)
+                acc = np.zeros((n, 3))
+                np.add.at(acc, lv, c)
+                cnt = np.bincount(lv, minlength=n)[:, None]
+                c = acc / np.maximum(cnt, 1)
+            vcol = c
+        uvs = image = None
+        if me.uv_layers.active is not None:
+            img = _first_image(obj)
+            if img is not None and img.size[0] > 0 and img.size[1] > 0:
+                luv = np.empty(len(me.loops) * 2, dtype=np.float32)
+                me.uv_layers.active.data.foreach_get("uv", luv)
+                uvs = luv.reshape(-1, 2)[loops].reshape(-1, 3, 2).astype(np.float64)
+                px = np.empty(img.size[0] * img.size[1] * img.channels, dtype=np.float32)
+                img.pixels.foreach_get(px)
+                image = px.reshape(img.size[1], img.size[0], img.channels)[::-1, :, :3].astype(np.float64)
+    finally:
+        ev.to_mesh_clear()
+    if vcol is None and image is None:
+        return None
+    return (convert.world_points(verts.reshape(-1, 3), _matrix(obj)), tris.reshape(-1, 3), vcol, uvs, image)
+
+
+def _first_image(obj):
+    """The image of the first Image Texture node in the object's materials, or None."""
+    for slot in obj.material_slots:
+        mat = slot.material
+        if mat is None or not mat.use_nodes or mat.node_tree is None:
+            continue
+        for node in mat.node_tree.nodes:
+            if node.type == "TEX_IMAGE" and node.image is not None:
+                return node.image
+    return None
+
+
 def group_landmarks(obj, model_vertex_count) -> dict:
     """Vertex groups as model landmarks: name -> the vertex of largest weight."""
     if not obj.vertex_groups or len(obj.data.vertices) != model_vertex_count:
@@ -237,6 +297,28 @@ def head_material(name: str) -> bpy.types.Material:
     return mat
 
 
+def textured_material(name: str, pixels) -> bpy.types.Material:
+    """A material showing a baked texture (``pixels``: (h, w, 3) uint8, row 0 at the top), packed
+    into the .blend so that it travels with it."""
+    h, w = pixels.shape[:2]
+    img = bpy.data.images.new(name, width=w, height=h, alpha=False)
+    rgba = np.ones((h, w, 4), dtype=np.float32)
+    rgba[:, :, :3] = pixels[::-1].astype(np.float32) / 255.0          # Blender's rows start at the bottom
+    img.pixels.foreach_set(rgba.ravel())
+    img.pack()
+    mat = bpy.data.materials.new(name)
+    mat.use_nodes = True
+    nodes = mat.node_tree.nodes
+    bsdf = next((n for n in nodes if n.type == "BSDF_PRINCIPLED"), None)
+    tex = nodes.new("ShaderNodeTexImage")
+    tex.image = img
+    tex.location = (-300, 300)
+    if bsdf is not None:
+        mat.node_tree.links.new(tex.outputs["Color"], bsdf.inputs["Base Color"])
+        bsdf.inputs["Roughness"].default_value = 0.6
+    return mat
+
+
 def new_polygon_mesh(name: str, vertices_local, sizes, loop_vertices) -> bpy.types.Mesh:
     """A mesh of polygons of any size (``sizes`` corners each, ``loop_vertices`` flattened)."""
     me = bpy.data.meshes.new(name)
@@ -260,7 +342,10 @@ def create_head_object(context, head: convert.HeadOutput, scan_name: str, matrix
     uv = me.uv_layers.new(name="UVMap")
     uv.data.foreach_set("uv", head.loop_uvs.astype(np.float32).ravel())
     for mname in head.material_names:
-        me.materials.append(head_material(mname))
+        if mname in head.textures:
+            me.materials.append(textured_material(f"{name} {mname}", head.textures[mname]))
+        else:
+            me.materials.append(head_material(mname))
     me.polygons.foreach_set("material_index", head.polygon_material.astype(np.int32))
     me.polygons.foreach_set("use_smooth", np.ones(len(head.polygon_sizes), dtype=bool))
     me.update()
@@ -379,6 +464,7 @@ class SHAPESPACE_OT_fit_model(bpy.types.Operator):
         if s["alignment"] in ("LANDMARKS_OR_AUTO", "LANDMARKS"):
             landmarks = scan_landmarks(context, obj, points, model.landmarks_)
         head = bool(s["head"]) and model.head_ is not None
+        colours = scan_colours(obj, depsgraph) if head else None
         if self.properties.is_property_set("head") and self.head and model.head_ is None:
             raise convert.AddonError(f"head: {os.path.basename(model_path)} has no head asset (train it from an "
                                      "ICT-FaceKit head source) - untick 'Whole head'")
@@ -386,7 +472,8 @@ class SHAPESPACE_OT_fit_model(bpy.types.Operator):
                       max_level=s["max_level"], samples=s["samples"], units=s["units"],
                       scale_length=context.scene.unit_settings.scale_length,
                       shape_keys=s["shape_keys"], error_range_mm=s["error_range"],
-                      triangles=triangles, name=f"'{obj.name}'", head=head, arkit=s["arkit"])
+                      triangles=triangles, name=f"'{obj.name}'", head=head, arkit=s["arkit"],
+                      colours=colours)
         collection = obj.users_collection[0] if obj.users_collection else context.scene.collection
         coll_name = None if collection == context.scene.collection else collection.name
         self._scan = (obj.name, _matrix(obj), coll_name, model_path)

@@ -28,7 +28,25 @@ def head_inputs(tmp_path_factory):
     shapespace.WaveletModel(levels=4).fit(ts).save(paths["wavelet"])
     shapespace.PCAModel(n_components=5).fit(shapespace.load_training_set(narrow_npz, samples=10)).save(paths["narrow"])
     shapespace.fit(pca, scan, align="auto", head=True).save_head(paths["glb"])
+    paths["coloured_scan"] = _coloured_scan(tmp, ts.head)
     return {k: str(v) for k, v in paths.items()}
+
+
+def _coloured_scan(tmp, asset):
+    """The ICT head's face and scalp with vertex colours (a colour that varies with position)."""
+    import numpy as np
+    from shapespace.io.meshes import write_ply
+    tri = asset.polygon_vertices[asset.triangles()]
+    mask = asset.part_mask(("face", "head_and_neck"))
+    tri = tri[mask[tri].all(axis=1)]
+    used = np.unique(tri)
+    remap = np.full(asset.n_vertices, -1)
+    remap[used] = np.arange(len(used))
+    v = asset.neutral[used].astype(np.float64)
+    colour = 0.5 + 0.4 * np.sin(np.stack([v[:, 0] / 40.0, v[:, 1] / 50.0 + 1.0, v[:, 2] / 30.0 + 2.0], axis=1))
+    path = tmp / "coloured_head.ply"
+    write_ply(path, v, remap[tri], colors=np.round(colour * 255).astype(np.uint8))
+    return path
 
 
 def test_head_in_blender(bpy_python, head_inputs, tmp_path):  # noqa: F811
@@ -60,6 +78,14 @@ def test_head_in_blender(bpy_python, head_inputs, tmp_path):  # noqa: F811
 
     assert f["narrow_objects"] == ["scan3", "scan3_fit"]          # no head asset: the face fit only
     assert "has no head asset" in f["narrow_refused"]["message"] and f["narrow_refused"]["unchanged"]
+
+    # the scan's vertex colours baked into the head's skin textures, packed into the .blend
+    assert f["coloured_scan_attributes"], "Blender's PLY importer read no colours"
+    t = f["textured_materials"]
+    assert sorted(k.rsplit(" ", 1)[-1] for k in t) == ["M_BackHead", "M_Face"], t
+    assert all(v["size"] == [2048, 2048] and v["packed"] for v in t.values()), t
+    assert f["coloured_head_info"]["source"] == "vertex colours"
+    assert all(0.2 < c < 0.8 for v in t.values() for c in v["mean"]), t       # the scan's colours, not black
 
     g = f["glb_head"]                                              # Blender's own glTF importer
     assert f["glb_meshes"] == 1 and g["uv_layers"] and len(g["materials"]) == 12

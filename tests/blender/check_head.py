@@ -103,6 +103,27 @@ try:
     except RuntimeError as exc:
         facts["narrow_refused"] = {"message": str(exc).strip(), "unchanged": len(bpy.data.objects) == n}
 
+    # a scan with vertex colours (Blender's PLY importer): the skin materials show the baked texture
+    for o in list(bpy.data.objects):
+        bpy.data.objects.remove(o)
+    bpy.ops.wm.ply_import(filepath=cfg["coloured_scan"])
+    coloured = bpy.context.selected_objects[0]
+    bpy.context.view_layer.objects.active = coloured
+    facts["coloured_scan_attributes"] = [a.name for a in coloured.data.color_attributes]
+    bpy.ops.shapespace.fit_model(model_path=cfg["pca"], alignment="AUTO")
+    chead = bpy.data.objects[f"{coloured.name}_head"]
+    textured = {}
+    for mat in chead.data.materials:
+        images = [n.image for n in mat.node_tree.nodes if n.type == "TEX_IMAGE" and n.image is not None]
+        if images:
+            img = images[0]
+            px = np.empty(img.size[0] * img.size[1] * 4, dtype=np.float32)
+            img.pixels.foreach_get(px)
+            textured[mat.name] = {"size": list(img.size), "packed": img.packed_file is not None,
+                                  "mean": [float(x) for x in px.reshape(-1, 4)[:, :3].mean(axis=0)]}
+    facts["textured_materials"] = textured
+    facts["coloured_head_info"] = json.loads(chead["head_info"]).get("texture")
+
     # the core's GLB through Blender's own glTF importer
     for o in list(bpy.data.objects):
         bpy.data.objects.remove(o)
