@@ -137,7 +137,7 @@ def test_no_seam_at_the_face_rim(demo_fit, head_models):
     comp = completer_for(head_models["wavelet"].require_head())
     face = demo_fit.transform.inverse().apply(demo_fit.head.vertices[comp.face])
     done = comp.complete(face)
-    identity_head = comp.neutral + comp.modes @ done.weights.astype(np.float32)
+    identity_head = comp.identity_head(done.weights)
     pasted = identity_head.copy()
     pasted[comp.face] = done.to_asset.apply(face)
     naive = seam_measure(comp.asset, pasted, identity_head)

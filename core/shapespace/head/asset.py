@@ -76,6 +76,10 @@ class HeadAsset:
         Head vertex of each vertex of the model's template (the narrow face).
     source : str
         Where the asset came from.
+    face_gram : ndarray (K, K) float64, optional
+        ``M_f^T M_f`` of the modes on the face vertices (flattened), kept in the
+        model file so that a fit's completion need not compute it (computed on
+        first use otherwise).
     """
 
     neutral: np.ndarray
@@ -92,6 +96,7 @@ class HeadAsset:
     expression_deltas: np.ndarray
     face_vertices: np.ndarray
     source: str = ""
+    face_gram: np.ndarray | None = None
 
     def __post_init__(self):
         self.neutral = np.asarray(self.neutral, dtype=np.float32)
@@ -107,7 +112,24 @@ class HeadAsset:
         self.expression_names = [str(n) for n in self.expression_names]
         self.expression_deltas = np.asarray(self.expression_deltas, dtype=np.float32)
         self.face_vertices = np.asarray(self.face_vertices, dtype=np.int64)
+        if self.face_gram is not None:
+            self.face_gram = np.asarray(self.face_gram, dtype=np.float64)
+            k = self.identity_modes.shape[0]
+            if self.face_gram.shape != (k, k):
+                raise ShapespaceError(f"head asset: face_gram has shape {self.face_gram.shape}, expected ({k}, {k})")
         self._validate()
+
+    def face_modes(self) -> np.ndarray:
+        """The modes on the face vertices as a (3 n_face, K) float64 matrix."""
+        k = self.identity_modes.shape[0]
+        return self.identity_modes[:, self.face_vertices].reshape(k, -1).T.astype(np.float64)
+
+    def gram(self) -> np.ndarray:
+        """:attr:`face_gram`, computed and kept on first use."""
+        if self.face_gram is None:
+            mf = self.face_modes()
+            self.face_gram = mf.T @ mf
+        return self.face_gram
 
     # -- facts ------------------------------------------------------------
     @property
@@ -178,6 +200,7 @@ class HeadAsset:
             "expression_names": np.array(self.expression_names, dtype=np.str_),
             "expression_deltas": self.expression_deltas,
             "face_vertices": self.face_vertices, "source": np.array(self.source),
+            "face_gram": self.gram(),
         }
         return {prefix + k: v for k, v in arrays.items()}
 
@@ -197,6 +220,8 @@ class HeadAsset:
         if missing:
             raise ShapespaceError(f"head asset incomplete (missing {prefix + missing[0]!r})")
         a = {k: arrays[prefix + k] for k in _KEYS}
+        if prefix + "face_gram" in arrays:
+            a["face_gram"] = arrays[prefix + "face_gram"]
         for key in ("material_names", "part_names", "expression_names"):
             a[key] = [str(x) for x in np.atleast_1d(a[key])]
         a["source"] = str(a["source"])

@@ -132,11 +132,12 @@ class HeadCompleter:
         self.neutral = asset.neutral.astype(np.float64)
         modes = asset.identity_modes                              # (K, N, 3) float32
         self.k = modes.shape[0]
-        # (N, 3, K) rows per vertex; float32 for the whole head, float64 where solves use them
-        self.modes = np.ascontiguousarray(modes.transpose(1, 2, 0))
-        self.mf = self.modes[self.face].reshape(-1, self.k).astype(np.float64)
-        self.md = self.modes[self.data].astype(np.float64)         # (n_data, 3, K)
-        self.face_gram = self.mf.T @ self.mf
+        self.modes_flat = modes.reshape(self.k, -1)                # (K, 3N): a head is w @ this
+        self.mf = asset.face_modes()                               # (3 n_face, K) float64
+        self.md = modes[:, self.data].transpose(1, 2, 0).astype(np.float64)   # (n_data, 3, K)
+        self.data_pos = np.full(n, -1, np.int64)
+        self.data_pos[self.data] = np.arange(len(self.data))
+        self.face_gram = asset.gram()
         self.neutral_normals = vertex_normals(self.neutral, asset)
         self._laplacian(n)
         self._accessories()
@@ -245,7 +246,7 @@ class HeadCompleter:
                 skin_a = self.neutral[self.data] + self.md @ w
                 sel, q, qn = self._covered(skin_a, self.data, target, to_target, to_asset, tau)
                 rows = self.data[sel]
-        head = self.neutral + self.modes @ w.astype(np.float32)
+        head = self.identity_head(w)
         face_a = to_asset.apply(face)
         d_face = face_a - head[self.face]
         detail, solver = self._detail_field(head, d_face, rows, q, qn)
@@ -260,6 +261,10 @@ class HeadCompleter:
                 "seconds": time.perf_counter() - t0}
         info.update(seam_measure(self.asset, out, head))
         return CompletedHead(vertices, to_asset, w, info, solver)
+
+    def identity_head(self, weights) -> np.ndarray:
+        """The head ``neutral + sum_k w_k mode_k`` (N, 3), asset frame, mm."""
+        return self.neutral + (np.asarray(weights, dtype=np.float32) @ self.modes_flat).reshape(-1, 3)
 
     def _face_system(self, residual, weight):
         """Normal equations ``(M_f^T W M_f, M_f^T W r)`` of the face term, per-vertex weights ``weight``.
@@ -359,10 +364,10 @@ class HeadCompleter:
         solver, gamma = done._solver
         rows = self.free[gamma > 0]
         if rows.size:
-            mb = self.modes[rows].reshape(-1, self.k).astype(np.float64)
+            mb = self.md[self.data_pos[rows]].reshape(-1, self.k)
             gram = gram + st.beta * mb.T @ mb
         dw = scipy.linalg.solve(gram, self.mf.T @ dfa.ravel(), assume_a="pos")
-        dh = (self.modes @ dw.astype(np.float32)).astype(np.float64)
+        dh = (dw.astype(np.float32) @ self.modes_flat).reshape(-1, 3).astype(np.float64)
         rhs = -st.alpha * (self.l_fn @ (dfa - dh[self.face]))
         rhs -= gamma[:, None] * dh[self.free]
         field_ = np.zeros_like(dh)
