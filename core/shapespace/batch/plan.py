@@ -18,12 +18,14 @@ import os
 from pathlib import Path
 
 from ..errors import ShapespaceError, one_line
+from ..fitting.quality import summary_line
+from ..io.jsontext import dumps
 from ..io.atomic import atomic_file
 
 #: suffixes read as scans (see :func:`shapespace.io.scans.read_scan`)
 SCAN_SUFFIXES = (".ply", ".obj", ".off", ".stl", ".vtk", ".xyz", ".pts", ".asc", ".txt", ".csv")
 #: suffixes of landmark files, in the order they are looked for
-LANDMARK_SUFFIXES = (".pp", ".json", ".csv", ".txt")
+LANDMARK_SUFFIXES = (".pp", ".json", ".ljson", ".csv", ".txt")
 #: file names looked for, per scan stem, in the order they are tried
 LANDMARK_NAMES = ("{stem}", "{stem}_landmarks")
 #: the summary files in the output folder
@@ -217,7 +219,7 @@ def write_outputs(out_dir, stem: str, result, prov: dict, coords: str = "scan",
     report = result.to_report()
     report["batch"] = dict(prov, outputs=sizes)
     with atomic_file(report_path, "w") as fh:
-        fh.write(json.dumps(report, indent=2))
+        fh.write(dumps(report, indent=2))
     return report
 
 
@@ -262,7 +264,7 @@ def completed_report(out_dir, stem: str, prov: dict, params: bool = False,
 #: summary columns, in order
 COLUMNS = ("scan", "status", "error", "landmarks", "units", "units_inferred", "alignment",
            "energy_mm2", "distance_mean_mm", "distance_median_mm", "distance_max_mm", "coverage",
-           "seconds", "mesh")
+           "quality", "seconds", "mesh")
 
 
 def _num(x):
@@ -286,7 +288,8 @@ def summary_row(scan, status: str, report: dict | None = None, error: str = "", 
         row.update(units=sc.get("units"), units_inferred=sc.get("units_inferred"), alignment=align,
                    energy_mm2=_num((report.get("energy") or {}).get("final")),
                    distance_mean_mm=_num(st.get("mean")), distance_median_mm=_num(st.get("median")),
-                   distance_max_mm=_num(st.get("max")), coverage=_num(report.get("coverage")))
+                   distance_max_mm=_num(st.get("max")), coverage=_num(report.get("coverage")),
+                   quality=summary_line(report.get("quality")) or None)
         if seconds is None:
             seconds = (report.get("timings_s") or {}).get("total")
     row["seconds"] = _num(seconds)
@@ -305,5 +308,5 @@ def write_summary(out_dir, rows, meta: dict) -> tuple[Path, Path]:
     with atomic_file(csv_path, "w") as fh:
         fh.write(buf.getvalue())
     with atomic_file(json_path, "w") as fh:
-        fh.write(json.dumps(dict(meta, scans=list(rows)), indent=2))
+        fh.write(dumps(dict(meta, scans=list(rows)), indent=2))
     return csv_path, json_path

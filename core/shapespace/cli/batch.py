@@ -122,14 +122,16 @@ class _Progress:
         k = self.skipped + self.ok + self.failed
         if row["status"] == "ok":
             med = row.get("distance_median_mm")
-            line = (f"[{k}/{self.total}] ok {row['scan']} ({row['seconds'] or 0:.1f} s, median distance "
-                    f"{med if med is not None else float('nan'):.3f} mm)")
+            med = f"{med:.3f} mm" if med is not None else "none"
+            line = f"[{k}/{self.total}] ok {row['scan']} ({row['seconds'] or 0:.1f} s, median distance {med})"
+            if (row.get("quality") or "").startswith("poor"):
+                line += f"; warning: {row['quality']}"
         else:
             error = row["error"]
             line = f"[{k}/{self.total}] failed " + (error if error.startswith(row["scan"]) else
                                                     f"{row['scan']}: {error}")
         if self.bar is not None:
-            if row["status"] != "ok":
+            if row["status"] != "ok" or "; warning: " in line:
                 self.bar.write(f"shapespace: {line}", file=sys.stderr)
             self.bar.update(1)
             self._postfix()
@@ -207,7 +209,10 @@ def cmd_batch(args) -> int:
             i = todo[item.index]
             scan = scans[i]
             row = None
-            if item.status == "ok":
+            if item.status == "ok" and args.strict and (item.result.quality or {}).get("verdict") == "poor":
+                from ..fitting.quality import summary_line
+                item.error = f"{summary_line(item.result.quality)} (--strict: nothing written)"
+            elif item.status == "ok":
                 try:
                     report = plan.write_outputs(out, scan.stem, item.result, provs[i], coords=args.coords,
                                                 params=args.params, template=args.template)

@@ -53,6 +53,7 @@ def cmd_fit(args) -> int:
     if dropped:
         print(f"shapespace: warning: {args.scan}: dropped {dropped} of {dropped + result.scan['points']} "
               "points with NaN or infinite coordinates", file=sys.stderr)
+    _check_quality(args, result)
     if evaluation is not None:
         enames, epts = evaluation
         errs = result.landmark_errors(epts, enames)
@@ -71,12 +72,24 @@ def cmd_fit(args) -> int:
     cov = result.distance_stats(covered=True)
     inferred = " (inferred)" if result.scan["units_inferred"] else ""
     units = result.scan["units"]
+    there = f"median there {cov['median']:.3f} mm" if cov["n"] else "no vertex there"
     print(f"fitted {model.kind} model to {args.scan} (units {units}{inferred}) in "
           f"{result.timings['total']:.2f} s: surface distance median {st['median']:.3f} mm, "
           f"mean {st['mean']:.3f} mm; {100 * result.coverage():.0f} % of the model within tau of the "
-          f"scan (median there {cov['median']:.3f} mm) -> {args.output} (in {units}"
+          f"scan ({there}) -> {args.output} (in {units}"
           f"{', scan frame' if args.coords == 'scan' else ', model frame mm'})")
     return 0
+
+
+def _check_quality(args, result) -> None:
+    """A poor fit: one warning line on stderr, or with ``--strict`` an error (nothing is written)."""
+    from ..fitting.quality import summary_line
+    quality = result.quality or {}
+    if quality.get("verdict") != "poor":
+        return
+    if args.strict:
+        raise ShapespaceError(f"{args.scan}: {summary_line(quality)} (--strict: nothing written)")
+    print(f"shapespace: warning: {args.scan}: {summary_line(quality)}", file=sys.stderr)
 
 
 def _fmt(path) -> str:
@@ -118,6 +131,9 @@ def add_fit_options(f) -> None:
     f.add_argument("--coords", choices=("scan", "model"), default="scan",
                    help="output coordinates: the scan's own frame and units, or the model frame (mm)")
     f.add_argument("--seed", type=int, default=0, help="seed of the surface sampling and RANSAC")
+    f.add_argument("--strict", action="store_true",
+                   help="a poor fit (see the report's quality block) is an error: exit status 1, "
+                        "nothing written")
 
 
 def resolve_align(args) -> str:

@@ -162,6 +162,7 @@ def fit(model, scan, landmarks=None, align: str = "landmarks", tau: float = 10.0
     mean = model.mean_
     weights = fit_weights(model)
     align_info = {"method": align}
+    names = scan_lm = None          # the scan landmarks of a landmark alignment (mm)
     if align == "landmarks":
         if landmarks is None:
             raise ShapespaceError("align='landmarks' needs scan landmarks (or use align='auto')")
@@ -265,6 +266,9 @@ def fit(model, scan, landmarks=None, align: str = "landmarks", tau: float = 10.0
         result.template_distances = all_distances[len(fitted):]
         result.landmarks.update({n: template[i]
                                  for n, i in getattr(model, "template_landmarks_", {}).items()})
+    from .quality import assess
+    result.quality = assess(result, names, scan_lm,
+                            None if names is None else model.landmark_positions(mean, names))
     timings["outputs"] = time.perf_counter() - t4
     timings["total"] = time.perf_counter() - t0
     return result

@@ -1,7 +1,6 @@
 """The outcome of a fit: fitted mesh, distances, landmarks, parameters, transform, timings."""
 from __future__ import annotations
 
-import json
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -57,6 +56,9 @@ class FitResult:
     coverage_tau_mm : float
         A model vertex counts as covered by the scan when its distance is at
         most this (the fit's truncation distance tau).
+    quality : dict or None
+        The fit-quality verdict (:func:`shapespace.fitting.quality.assess`):
+        ``verdict`` ``"ok"`` or ``"poor"``, ``reasons`` in words, ``measures``.
     """
 
     kind: str
@@ -78,6 +80,7 @@ class FitResult:
     units: str = "mm"
     scale_to_mm: float = 1.0
     coverage_tau_mm: float = 10.0
+    quality: dict | None = None
 
     @property
     def vertices_mm(self) -> np.ndarray:
@@ -172,12 +175,14 @@ class FitResult:
         return out
 
     def to_report(self) -> dict:
-        """A JSON-serialisable report.
+        """A report that strict JSON can hold (``None`` where there is no value, never NaN).
 
         Coordinates (``transform``, ``landmarks``) are in the scan's units
-        (``units``); distances and energies in mm, as their keys say.
+        (``units``); distances and energies in mm, as their keys say;
+        ``quality`` is the fit-quality verdict.
         """
-        return {
+        from ..io.jsontext import json_ready
+        return json_ready({
             "kind": self.kind,
             "units": self.units,
             "scale_to_mm": float(self.scale_to_mm),
@@ -194,7 +199,8 @@ class FitResult:
             "stats": self.stats,
             "n_params": int(self.params.size),
             "params": [float(x) for x in self.params] if self.params.size <= 200 else None,
-        }
+            "quality": self.quality,
+        })
 
     def save_params(self, path) -> None:
         """Write the parameters, the transform (4 x 4) and the fitted vertices as ``.npz``, atomically.
@@ -212,8 +218,9 @@ class FitResult:
 
     def save_report(self, path) -> None:
         """Write :meth:`to_report` as JSON, atomically."""
+        from ..io.jsontext import dumps
         with atomic_file(path, "w") as fh:
-            fh.write(json.dumps(self.to_report(), indent=2))
+            fh.write(dumps(self.to_report(), indent=2))
 
     def save_mesh(self, path, coords: str = "scan", topology: str = "model", vmax: float = 5.0,
                   fmt=None) -> None:

@@ -7,9 +7,19 @@ Formats, chosen by suffix:
 * ``.json`` -- ``{"name": [x, y, z], ...}``, ``[{"name": .., "x": .., "y": ..,
   "z": ..}, ...]``, ``[[x, y, z], ...]``, or any of them under a
   ``"landmarks"`` key;
-* anything else (``.csv``, ``.txt``, ...) -- text, one landmark a line:
-  ``x y z`` or ``name x y z``, separated by commas or whitespace (commas win
-  when a line has one), ``#`` comments, an optional header line.
+* ``.ljson`` -- menpo's landmark JSON (versions 1 to 3, as menpo and
+  menpo3d write it): labelled groups of points. Points are named by their
+  labels: menpo's iBUG 68 labelling (``jaw``, ``left_eyebrow``,
+  ``right_eyebrow``, ``nose``, ``left_eye``, ``right_eye``, ``mouth``) maps
+  onto the Multi-PIE numbers ``"0"`` to ``"67"`` the models use (the k-th
+  point of ``mouth`` is ``48 + k``, wherever it is in the file); a label with
+  one point names it (``nose_tip``). Points with ``null`` coordinates (not
+  annotated) are skipped;
+* ``.csv`` and ``.txt`` -- text, one landmark a line: ``x y z`` or
+  ``name x y z``, separated by commas or whitespace (commas win when a line
+  has one), ``#`` comments, an optional header line.
+
+Any other suffix is refused with the list of supported ones.
 """
 from __future__ import annotations
 
@@ -28,6 +38,11 @@ from .meshes import _atomic_write, _existing_file, _read_text
 __all__ = ["read_landmarks", "write_landmarks"]
 
 LANDMARK_SUFFIXES = (".pp", ".json", ".csv", ".txt")
+#: what :func:`read_landmarks` reads (the writer writes :data:`LANDMARK_SUFFIXES`)
+READ_SUFFIXES = (".pp", ".json", ".ljson", ".csv", ".txt")
+#: menpo's iBUG 68 labels -> (first Multi-PIE number, number of points)
+IBUG68_LABELS = {"jaw": (0, 17), "left_eyebrow": (17, 5), "right_eyebrow": (22, 5), "nose": (27, 9),
+                 "left_eye": (36, 6), "right_eye": (42, 6), "mouth": (48, 20)}
 
 
 # ----------------------------------------------------------------------------
@@ -197,13 +212,116 @@ def _read_pp_landmarks(path: Path):
     return _finish(path, names, coords, wheres)
 
 
+# ----------------------------------------------------------------------------
+# menpo LJSON
+# ----------------------------------------------------------------------------
+def _ljson_point(where: str, value):
+    """[x, y, z] or None (a point not annotated)."""
+    if isinstance(value, (list, tuple)) and any(v is None for v in value):
+        return None
+    if isinstance(value, (list, tuple)) and len(value) == 2:
+        raise ShapespaceError(f"{where}: 2D point {value!r}: 3D landmarks are needed (menpo3d's, "
+                              "not an image's)")
+    return _xyz(where, value)
+
+
+def _ljson_groups(path: Path, obj) -> tuple[str, list, list]:
+    """(group name, points, [(label, point indices)]) of an LJSON document, any version."""
+    if not isinstance(obj, dict):
+        raise ShapespaceError(f"{path}: expected an LJSON object with 'version'")
+    version = obj.get("version")
+    try:
+        if version == 1:
+            points, labels = [], []
+            for g in obj["groups"]:
+                start = len(points)
+                points += [lm["point"] for lm in g["landmarks"]]
+                labels.append((str(g["label"]), list(range(start, len(points)))))
+            return "", points, labels
+        if version == 2:
+            groups = {"": obj}
+        elif version == 3:
+            groups = obj["groups"]
+            if not isinstance(groups, dict) or not groups:
+                raise ShapespaceError(f"{path}: LJSON version 3 without groups")
+        else:
+            raise ShapespaceError(f"{path}: LJSON version {version!r} is not 1, 2 or 3")
+        if len(groups) > 1:
+            named = [k for k in groups if "68" in k] or [k for k in groups
+                                                         if len(groups[k]["landmarks"]["points"]) == 68]
+            if len(named) != 1:
+                raise ShapespaceError(f"{path}: several landmark groups ({', '.join(groups)}); "
+                                      "keep one (e.g. face_ibug_68) in the file")
+            key = named[0]
+        else:
+            key = next(iter(groups))
+        group = groups[key]
+        points = group["landmarks"]["points"]
+        labels = [(str(lb["label"]), sorted(int(i) for i in lb["mask"])) for lb in group.get("labels") or []]
+        return str(key), points, labels
+    except ShapespaceError:
+        raise
+    except (KeyError, TypeError, ValueError, AttributeError) as exc:
+        what = repr(exc.args[0]) if isinstance(exc, KeyError) and exc.args else _one_line(exc)
+        raise ShapespaceError(f"{path}: not LJSON version {version} (missing or bad {what})") from None
+
+
+def _ljson_names(path: Path, group: str, n_points: int, labels: list) -> list:
+    """A name per point, from the labels: Multi-PIE numbers for iBUG 68, else one-point labels."""
+    names = [None] * n_points
+    known = {label for label, _ in labels} <= set(IBUG68_LABELS) and labels
+    if known:
+        for label, idx in labels:
+            start, count = IBUG68_LABELS[label]
+            if len(idx) != count:
+                raise ShapespaceError(f"{path}: label {label!r} has {len(idx)} points; menpo's iBUG 68 "
+                                      f"labelling has {count}")
+            for k, i in enumerate(idx):
+                names[i] = str(start + k)
+    elif labels and all(len(idx) == 1 for _, idx in labels):
+        for label, idx in labels:
+            names[idx[0]] = label
+    elif "ibug_68" in group and n_points == 68:        # the group itself says the order
+        names = [str(i) for i in range(68)]
+    else:
+        raise ShapespaceError(
+            f"{path}: cannot tell which landmarks the points are from the labels "
+            f"({', '.join(lb for lb, _ in labels) or 'none'}): use menpo's iBUG 68 labels "
+            f"({', '.join(IBUG68_LABELS)}) or one point per label named after a model landmark")
+    return names
+
+
+def _read_ljson_landmarks(path: Path):
+    """menpo LJSON: points named by their labels (see the module docstring)."""
+    try:
+        obj = json.loads(_read_text(path))
+    except json.JSONDecodeError as exc:
+        raise ShapespaceError(f"{path} line {exc.lineno}: invalid JSON ({exc.msg})") from None
+    group, points, labels = _ljson_groups(path, obj)
+    for label, idx in labels:
+        if any(not 0 <= i < len(points) for i in idx):
+            raise ShapespaceError(f"{path}: label {label!r} points outside the {len(points)} points")
+    names = _ljson_names(path, group, len(points), labels)
+    out_names, coords, wheres = [], [], []
+    for i, (name, value) in enumerate(zip(names, points)):
+        where = f"{path}: point {i}" + (f" ({name!r})" if name else "")
+        xyz = _ljson_point(where, value)
+        if xyz is None or name is None:
+            continue            # not annotated, or in no label
+        out_names.append(name)
+        coords.append(xyz)
+        wheres.append(where)
+    return _finish(path, out_names, coords, wheres)
+
+
 def read_landmarks(path) -> tuple[list[str] | None, np.ndarray]:
     """Read landmarks from ``.pp``, ``.json`` or text (``.csv``, ``.txt``, ...).
 
     Parameters
     ----------
     path : str or Path
-        Landmark file; the format follows the suffix (see module docstring).
+        Landmark file; the format follows the suffix (see module docstring):
+        ``.pp``, ``.json``, ``.ljson``, ``.csv`` or ``.txt``.
 
     Returns
     -------
@@ -220,12 +338,18 @@ def read_landmarks(path) -> tuple[list[str] | None, np.ndarray]:
         coordinate, duplicate or empty names, invalid JSON/XML; the message
         names the file and the line (or the landmark).
     """
-    p = _existing_file(path)
+    p = Path(path)
     ext = p.suffix.lower()
+    if ext not in READ_SUFFIXES:
+        raise ShapespaceError(f"{p}: unsupported landmark file type {ext or '(no suffix)'} "
+                              f"(supported: {', '.join(READ_SUFFIXES)})")
+    p = _existing_file(p)
     if ext == ".pp":
         return _read_pp_landmarks(p)
     if ext == ".json":
         return _read_json_landmarks(p)
+    if ext == ".ljson":
+        return _read_ljson_landmarks(p)
     return _read_text_landmarks(p)
 
 
