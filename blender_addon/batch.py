@@ -12,16 +12,24 @@ report); ``DIR/summary.json`` lists every scan with its outcome. With
 cannot be read or fitted is reported on stderr and skipped; the exit status
 is 0 when every scan was fitted, 1 otherwise, 2 for bad arguments.
 
-The add-on is used when it is already enabled (an installed extension);
-otherwise the add-on next to this script is registered for the run, and
-unregistered before the end (a process that exits with registered classes
-hangs in the bpy module).
+Scans are files, folders (their PLY and OBJ files, sorted) and quoted glob
+patterns, as for ``shapespace batch``; a folder or pattern with no scan, a
+missing file, or an output folder that cannot be written is an argument
+error found before any fit (exit status 2). Each fit's quality verdict
+(``ok`` or ``poor fit: <reasons>``) is printed and kept in the summary.
+
+The add-on is used when it is already enabled; an installed extension that
+is not enabled in this process (pip's bpy enables none by itself) is enabled
+for the run; otherwise the add-on next to this script is registered for the
+run. Either is disabled or unregistered before the end (a process that
+exits with registered classes hangs in the bpy module).
 """
 import argparse
+import glob
 import importlib.util
-import json
 import os
 import sys
+import tempfile
 import time
 from pathlib import Path
 
@@ -32,7 +40,7 @@ SCAN_TYPES = (".ply", ".obj")
 
 def parse_args(argv):
     ap = argparse.ArgumentParser(prog="batch.py", description="Fit a shape model to scans with Blender.")
-    ap.add_argument("scans", nargs="+", type=Path, help="PLY or OBJ scans")
+    ap.add_argument("scans", nargs="+", help="PLY or OBJ scans, folders of them, quoted glob patterns")
     ap.add_argument("--model", required=True, type=Path, help="model file (.npz)")
     ap.add_argument("--out", required=True, type=Path, help="output folder")
     ap.add_argument("--blend", type=Path, help="also save the scans and fits as this .blend")
@@ -51,10 +59,77 @@ def parse_args(argv):
     return ap.parse_args(argv)
 
 
+class ArgumentError(Exception):
+    """A bad argument, found before any work (exit status 2)."""
+
+
+def find_scans(inputs) -> list:
+    """The PLY/OBJ scans named by files, folders and glob patterns, in order, each once."""
+    seen, out = set(), []
+    for text in inputs:
+        path = Path(text).expanduser()
+        if path.is_dir():
+            found = sorted(f for f in path.iterdir()
+                           if f.is_file() and not f.name.startswith(".") and f.suffix.lower() in SCAN_TYPES)
+            if not found:
+                raise ArgumentError(f"{path}: no PLY or OBJ scan in this folder")
+        elif path.is_file():
+            found = [path]
+        elif any(c in text for c in "*?["):
+            found = sorted(Path(f) for f in glob.glob(os.path.expanduser(text))
+                           if Path(f).is_file() and Path(f).suffix.lower() in SCAN_TYPES)
+            if not found:
+                raise ArgumentError(f"{text}: no PLY or OBJ scan matches this pattern")
+        else:
+            raise ArgumentError(f"{path}: no such scan file or folder")
+        for f in found:
+            if f.resolve() not in seen:
+                seen.add(f.resolve())
+                out.append(f)
+    return out
+
+
+def check_writable_folder(folder: Path, option: str) -> None:
+    """Create ``folder`` if needed and check that a file can be written into it."""
+    try:
+        if folder.exists() and not folder.is_dir():
+            raise ArgumentError(f"{option} {folder}: not a folder")
+        folder.mkdir(parents=True, exist_ok=True)
+        with tempfile.TemporaryFile(dir=folder):
+            pass
+    except OSError as exc:
+        raise ArgumentError(f"{option} {folder}: cannot write into this folder "
+                            f"({exc.strerror or exc})") from None
+
+
+def _enable_installed_extension():
+    """Enable an installed shapespace extension in this process; its disable function, or None.
+
+    pip's bpy (and ``blender -b`` with a fresh preferences file) does not
+    enable an installed extension in a new process until ``addon_enable``
+    is called.
+    """
+    import addon_utils
+    for mod in addon_utils.modules(refresh=False):
+        name = mod.__name__
+        if name.endswith(".shapespace") or name == "shapespace_blender_addon":
+            addon_utils.enable(name, default_set=False)
+            if hasattr(bpy.types, "SHAPESPACE_OT_fit_model"):
+                return lambda: addon_utils.disable(name, default_set=False)
+    return None
+
+
 def ensure_addon():
-    """Register the add-on beside this script unless one is enabled; returns its unregister or None."""
+    """Make the fit operator available; returns what undoes it (or None when it was there already).
+
+    An enabled add-on is used as it is; else an installed extension is
+    enabled; else the add-on beside this script is registered.
+    """
     if hasattr(bpy.types, "SHAPESPACE_OT_fit_model"):
         return None
+    disable = _enable_installed_extension()
+    if disable is not None:
+        return disable
     here = Path(__file__).resolve().parent
     spec = importlib.util.spec_from_file_location("shapespace_blender_addon", here / "__init__.py",
                                                   submodule_search_locations=[str(here)])
@@ -132,14 +207,14 @@ def write_outputs(fit, out: Path, stem: str) -> dict:
     return {"ply": str(ply), "report": str(report)}
 
 
-def run(args) -> int:
+def run(args, scans) -> int:
+    from shapespace.io.jsontext import dumps
     clear_startup_scene()
-    args.out.mkdir(parents=True, exist_ok=True)
     options = dict(model_path=str(args.model.resolve()), alignment=args.alignment, units=args.units,
                    tau=args.tau, box=args.box, max_level=args.max_level, samples=args.samples,
                    shape_keys=args.shape_keys)
     summary, stems = [], set()
-    for path in args.scans:
+    for path in scans:
         stem = path.stem
         while stem in stems:
             stem += "_"
@@ -156,10 +231,13 @@ def run(args) -> int:
                 raise RuntimeError("the fit operator created no fitted object")
             entry.update(write_outputs(fit, args.out, stem), ok=True,
                          median_mm=fit["fit_median_mm"], max_mm=fit["fit_max_mm"],
-                         fit_seconds=fit["fit_time_s"], alignment=fit["fit_alignment"], units=fit["fit_units"])
+                         fit_seconds=fit["fit_time_s"], alignment=fit["fit_alignment"], units=fit["fit_units"],
+                         quality=fit["fit_quality"])
             print(f"{path}: median {fit['fit_median_mm']:.2f} mm, max {fit['fit_max_mm']:.2f} mm, "
                   f"{fit['fit_time_s']:.1f} s, alignment {fit['fit_alignment']}, units {fit['fit_units']} "
                   f"-> {entry['ply']}", flush=True)
+            if not fit["fit_quality_ok"]:
+                print(f"{path}: warning: {fit['fit_quality']}", file=sys.stderr, flush=True)
         except Exception as exc:            # one bad scan must not stop the batch
             msg = str(exc).strip().splitlines()
             msg = " ".join(line.strip() for line in msg if line.strip()) or type(exc).__name__
@@ -168,7 +246,7 @@ def run(args) -> int:
             print(f"{path}: skipped: {msg}", file=sys.stderr, flush=True)
         entry["seconds"] = time.perf_counter() - t0
         summary.append(entry)
-    (args.out / "summary.json").write_text(json.dumps(summary, indent=2))
+    (args.out / "summary.json").write_text(dumps(summary, indent=2))
     if args.blend is not None:
         args.blend.parent.mkdir(parents=True, exist_ok=True)
         bpy.ops.wm.save_as_mainfile(filepath=str(args.blend.resolve()), copy=True)
@@ -180,12 +258,19 @@ def run(args) -> int:
 
 def main(argv=None) -> int:
     args = parse_args(sys.argv[1:] if argv is None else argv)
-    if not args.model.is_file():
-        print(f"batch.py: error: model file not found: {args.model}", file=sys.stderr)
+    try:         # every argument and output is checked before the first fit
+        if not args.model.is_file():
+            raise ArgumentError(f"model file not found: {args.model}")
+        scans = find_scans(args.scans)
+        check_writable_folder(args.out, "--out")
+        if args.blend is not None:
+            check_writable_folder(args.blend.parent, "--blend")
+    except ArgumentError as exc:
+        print(f"batch.py: error: {exc}", file=sys.stderr)
         return 2
     unregister = ensure_addon()
     try:
-        return run(args)
+        return run(args, scans)
     finally:
         if unregister is not None:
             unregister()

@@ -283,8 +283,10 @@ def fit_points(model, points_world, *, alignment="LANDMARKS_OR_AUTO", landmarks=
     if align == "landmarks":
         kwargs["landmarks"] = {n: np.asarray(p, dtype=np.float64) * factor for n, p in landmarks.items()}
     t0 = time.perf_counter()
-    scan = shapespace.Scan.from_arrays(pts * factor, triangles, units=kwargs.pop("units"), name=name)
-    result = shapespace.fit(model, scan, **kwargs)
+    from shapespace.errors import using_front_end
+    with using_front_end("blender"):      # messages name panel fields, not command-line options
+        scan = shapespace.Scan.from_arrays(pts * factor, triangles, units=kwargs.pop("units"), name=name)
+        result = shapespace.fit(model, scan, **kwargs)
     seconds = time.perf_counter() - t0
     report("outputs", 1, 1)
 
@@ -318,6 +320,9 @@ def fit_points(model, points_world, *, alignment="LANDMARKS_OR_AUTO", landmarks=
         "fit_points": int(len(pts)),
         "fit_triangles": 0 if triangles is None else int(len(triangles)),
         "fit_tau_mm": float(tau), "fit_box": float(box),
+        # the fit-quality verdict: "ok", or "poor fit: <reasons>"
+        "fit_quality": quality_line(result.quality),
+        "fit_quality_ok": (result.quality or {}).get("verdict") != "poor",
     }
     if unit_arg is not None and factor != 1.0:
         figures["fit_units"] = f"scene ({result.scan.get('units')} x {factor:g})"
@@ -440,6 +445,21 @@ def model_to_world_factor(model_units: str, units: str, scale_length: float, las
         return mm / 1000.0 / float(scale_length)
     factor, unit = unit_arguments(choice, scale_length)
     return mm / unit_scale_to_mm(unit) / factor
+
+
+def quality_line(quality) -> str:
+    """The verdict in one line: "ok" or "poor fit: <reason>; <reason>"."""
+    from shapespace.fitting.quality import summary_line
+    return summary_line(quality) or "ok"
+
+
+def number_text(value, fmt: str = ".2f", unit: str = " mm") -> str:
+    """A figure for the interface; "none" where there is no value (NaN)."""
+    try:
+        value = float(value)
+    except (TypeError, ValueError):
+        return "none"
+    return f"{value:{fmt}}{unit}" if np.isfinite(value) else "none"
 
 
 def figures_json(output: FitOutput) -> str:

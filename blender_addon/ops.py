@@ -222,6 +222,7 @@ def remember_fit(settings, obj, out: convert.FitOutput) -> None:
     settings.last_alignment = f["fit_alignment"]
     settings.last_units = f["fit_units"]
     settings.last_units_inferred = f["fit_units_inferred"]
+    settings.last_quality = f["fit_quality"]
     for i, (_, rgb) in enumerate(convert.legend(settings.error_range)):
         setattr(settings, f"legend{i}", rgb)
 
@@ -331,8 +332,11 @@ class SHAPESPACE_OT_fit_model(bpy.types.Operator):
         if settings.model_path and _abspath(settings.model_path) == model_path:
             refresh_model_info(settings, settings.model_path)      # cached: the model was just used
         f = out.figures
-        self.report({"INFO"}, f"{obj.name}: median {f['fit_median_mm']:.2f} mm, max {f['fit_max_mm']:.2f} mm, "
+        text = convert.number_text
+        self.report({"INFO"}, f"{obj.name}: median {text(f['fit_median_mm'])}, max {text(f['fit_max_mm'])}, "
                               f"{f['fit_time_s']:.1f} s, alignment {f['fit_alignment']}, units {f['fit_units']}")
+        if not f["fit_quality_ok"]:
+            self.report({"WARNING"}, f"{obj.name}: {f['fit_quality']}")
 
     def _rename(self, exc, name):
         """The core names array scans "<array>": name the object instead."""

@@ -86,6 +86,8 @@ class ShapespaceSettings(bpy.types.PropertyGroup):
         last_alignment=StringProperty(name="Alignment used", default=""),
         last_units=StringProperty(name="Detected units", default=""),
         last_units_inferred=BoolProperty(name="Units inferred", default=False),
+        last_quality=StringProperty(name="Fit quality", description="The fit-quality verdict: ok, or "
+                                    "poor fit and why", default=""),
         legend0=_legend_color(0), legend1=_legend_color(1), legend2=_legend_color(2),
         legend3=_legend_color(3), legend4=_legend_color(4),
     )

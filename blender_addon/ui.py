@@ -44,9 +44,14 @@ class VIEW3D_PT_shapespace(bpy.types.Panel):
 
         if s.last_object:
             box = layout.box()
-            box.label(text=f"Last fit: {s.last_object}", icon="CHECKMARK")
+            poor = s.last_quality.startswith("poor")
+            box.label(text=f"Last fit: {s.last_object}", icon="ERROR" if poor else "CHECKMARK")
+            if poor:            # the verdict, one reason a line
+                for reason in s.last_quality[len("poor fit: "):].split("; "):
+                    box.label(text=reason)
             grid = box.grid_flow(columns=2, even_columns=False)
-            for label, value in (("Median", f"{s.last_median:.2f} mm"), ("Max", f"{s.last_max:.2f} mm"),
+            for label, value in (("Quality", "poor" if poor else "ok"),
+                                 ("Median", f"{s.last_median:.2f} mm"), ("Max", f"{s.last_max:.2f} mm"),
                                  ("Coverage", f"{100 * s.last_coverage:.0f} % within tau"),
                                  ("Time", f"{s.last_time:.1f} s"), ("Alignment", s.last_alignment),
                                  ("Units", s.last_units + (" (detected)" if s.last_units_inferred else ""))):

@@ -19,7 +19,8 @@ ROOT = Path(__file__).resolve().parents[1]
 SCAN = ROOT / "samples" / "data" / "synthetic_scan.ply"
 PP = ROOT / "samples" / "data" / "synthetic_scan_landmarks.pp"
 FIGURES = {"median_distance_mm", "mean_distance_mm", "max_distance_mm", "std_distance_mm",
-           "energy", "seconds", "scale_to_mm", "vertices"}
+           "energy", "seconds", "scale_to_mm", "vertices", "coverage", "quality", "quality_ok",
+           "quality_reasons"}
 
 
 def meshlab_required() -> bool:
@@ -217,7 +218,7 @@ def test_train_wavelet(pymeshlab, model, tmp_path):
 
 
 @pytest.mark.parametrize("case", ["bad_model", "missing_model", "too_few_landmarks", "no_landmarks_file",
-                                  "bad_python", "scan_of_no_size"])
+                                  "bad_python", "scan_of_no_size", "unnamed_landmarks", "report_folder"])
 def test_failing_filter_leaves_the_meshset(pymeshlab, model, tmp_path, case):
     ms = pymeshlab.MeshSet()
     ms.load_new_mesh(str(SCAN))
@@ -242,6 +243,12 @@ def test_failing_filter_leaves_the_meshset(pymeshlab, model, tmp_path, case):
         kw["landmarks"], expect = "", "parameter 'landmarks' is empty"
     elif case == "bad_python":
         kw["python"], expect = str(tmp_path / "no-python"), "cannot start"
+    elif case == "unnamed_landmarks":     # the core's hint names the filter's parameter, not a CLI option
+        txt = tmp_path / "nine.txt"
+        np.savetxt(txt, np.random.default_rng(0).normal(size=(9, 3)) * 30)
+        kw["landmarks"], expect = str(txt), "give model_landmarks (the filter's 'model_landmarks' parameter"
+    elif case == "report_folder":
+        kw["report"], expect = str(tmp_path / "no" / "r.json"), "parameter 'report': folder"
     else:  # the core's message names the layer, not the temporary file
         ms.compute_matrix_from_scaling_or_normalization(axisx=1e-6, axisy=1e-6, axisz=1e-6, freeze=True)
         kw["alignment"], expect = "automatic", f"layer '{SCAN.name}': cannot infer units"
@@ -250,6 +257,7 @@ def test_failing_filter_leaves_the_meshset(pymeshlab, model, tmp_path, case):
     msg = str(err.value)
     print(msg)
     assert expect in msg
+    assert "command line" not in msg
     assert state(ms) == before
     if case == "too_few_landmarks":
         assert "shapespace: error:" in msg and "3" in msg
@@ -326,3 +334,36 @@ def test_failed_filters_do_not_crash_later_loads(pymeshlab):
     proc = subprocess.run([sys.executable, "-c", _FAILING_FILTER_LOOP, str(SCAN)], capture_output=True,
                           text=True, timeout=300)
     assert proc.returncode == 0 and "survived 12" in proc.stdout, proc.stderr[-2000:]
+
+
+def test_fit_of_a_fit_is_refused(pymeshlab, model):
+    """The fit layer becomes current; fitting it again is refused with what to do, nothing changed."""
+    ms = pymeshlab.MeshSet()
+    ms.load_new_mesh(str(SCAN))
+    out = ms.fit_statistical_shape_model(model=str(model), alignment="landmarks", landmarks=str(PP))
+    assert out["quality"] == "ok" and out["quality_ok"] is True and out["quality_reasons"] == 0
+    assert ms.current_mesh_id() == 1
+    with pytest.raises(pymeshlab.PyMeshLabException) as err:
+        ms.fit_statistical_shape_model(model=str(model), alignment="landmarks", landmarks=str(PP))
+    assert f"the current layer '{SCAN.name} fit' is a shapespace fit" in str(err.value)
+    assert "ms.set_current_mesh" in str(err.value)
+    assert ms.mesh_number() == 2
+    ms.set_current_mesh(0)                     # the scan again: fits
+    ms.fit_statistical_shape_model(model=str(model), alignment="landmarks", landmarks=str(PP))
+    assert ms.mesh_number() == 3
+
+
+def test_poor_fit_is_returned_and_logged(pymeshlab, model, tmp_path):
+    """A plane with alignment none: no value -> null in the report (it used to be NaN, which the plugin
+    could not parse); the filter returns the verdict and saves the report where asked."""
+    import json
+    g = np.mgrid[-100:100:2.0, -100:100:2.0].reshape(2, -1).T
+    ms = pymeshlab.MeshSet()
+    ms.add_mesh(pymeshlab.Mesh(vertex_matrix=np.c_[g, np.full(len(g), 300.0)]), "plane")
+    report = tmp_path / "plane.json"
+    out = ms.fit_statistical_shape_model(model=str(model), alignment="none", report=str(report))
+    assert out["coverage"] == 0.0 and out["quality_ok"] is False and out["quality_reasons"] >= 1
+    assert out["quality"].startswith("poor fit: no model vertex is within tau")
+    rep = json.loads(report.read_text(), parse_constant=lambda c: pytest.fail(f"{c} in the report"))
+    assert rep["covered_surface_distance_mm"]["median"] is None and rep["quality"]["verdict"] == "poor"
+    assert ms.mesh_number() == 2

@@ -21,13 +21,14 @@ PLUGIN_FILE = "libfilter_shapespace.so"
 LOADER_TEST_FILE = "shapespace_plugin_loader_test"
 PYMESHLAB_VERSION = "2025.7.post1"
 DEBIAN_PACKAGES = "qtbase5-dev libqt5opengl5-dev libglew-dev libeigen3-dev"
-APT_COMMAND = f"sudo apt-get install -y cmake g++ {DEBIAN_PACKAGES}"
+#: works as root (a container without sudo) and as a user with sudo
+APT_COMMAND = f'$([ "$(id -u)" = 0 ] || echo sudo) apt-get install -y cmake g++ {DEBIAN_PACKAGES}'
 
 #: The filters, with their Python parameters and defaults (as the plugin declares them).
 FILTERS = {
     "fit_statistical_shape_model": dict(
         model="", alignment="automatic", landmarks="", model_landmarks="", tau=10.0, box=1.0,
-        max_level=-1, samples=50, units="auto", python=""),
+        max_level=-1, samples=50, units="auto", report="", python=""),
     "generate_statistical_shape_model_sample": dict(model="", seed=0, sigma=1.0, python=""),
     "train_statistical_shape_model": dict(
         output="", kind="global", components=0, base="5x7", levels=6, python=""),
@@ -39,9 +40,12 @@ _DOCS = {
         "quality = distance to the scan in mm, vertex colours = error colour map, in the scan's "
         "frame and units) and makes it current. alignment: 'automatic', 'landmarks' (needs "
         "landmarks: a MeshLab .pp picked-points file with the model's landmark names, or "
-        "CSV/JSON/TXT) or 'none'; units: 'auto', 'mm', 'cm' or 'm'; max_level -1 = all levels. "
+        "CSV/JSON/TXT) or 'none'; units: 'auto', 'mm', 'cm' or 'm'; max_level -1 = all levels; "
+        "report: also save the JSON report there. A layer that is itself a fit is refused: "
+        "select the scan again (ms.set_current_mesh(id)) before the next fit. "
         "Returns {'median_distance_mm', 'mean_distance_mm', 'max_distance_mm', "
-        "'std_distance_mm', 'energy', 'seconds', 'scale_to_mm', 'vertices'}."),
+        "'std_distance_mm' (NaN: no value), 'coverage', 'energy', 'seconds', 'scale_to_mm', "
+        "'vertices', 'quality' ('ok' or 'poor fit: <reasons>'), 'quality_ok', 'quality_reasons'}."),
     "generate_statistical_shape_model_sample": (
         "Add a layer with a face of the model: the mean face (sigma=0) or a random one "
         "(parameters ~ N(0, (sigma * sigma_i)^2), seed). Returns {'vertices'}."),
@@ -264,10 +268,37 @@ def load(build: bool | None = None, precision: str = "double") -> Path:
     _guard_failed_filters(pymeshlab)
     for name in FILTERS:
         fn = pymeshlab.bind_function(name)
+        if name == "fit_statistical_shape_model":
+            fn = _with_quality_text(fn)
         fn.__doc__ = _DOCS[name]
         fn.__signature__ = _signature(name)
         setattr(pymeshlab.MeshSet, name, fn)
     return so
+
+
+def _with_quality_text(fit):
+    """The fit filter, returning also the verdict in words (``quality``): pymeshlab returns numbers only.
+
+    The filter saves its report where ``report`` says (a temporary file when
+    not given); the verdict's reasons are read from it.
+    """
+    import json
+    import tempfile
+
+    def fit_statistical_shape_model(self, **kwargs):
+        given = kwargs.get("report") or ""
+        with tempfile.TemporaryDirectory(prefix="shapespace-meshlab-") as tmp:
+            path = given or os.path.join(tmp, "fit.json")
+            out = fit(self, **dict(kwargs, report=path)) or {}
+            try:
+                quality = json.loads(Path(path).read_text(encoding="utf-8")).get("quality") or {}
+            except (OSError, ValueError):
+                quality = {}
+        reasons = quality.get("reasons") or []
+        out["quality"] = "poor fit: " + "; ".join(reasons) if quality.get("verdict") == "poor" else "ok"
+        return out
+
+    return fit_statistical_shape_model
 
 
 def _guard_failed_filters(pymeshlab) -> None:

@@ -12,9 +12,12 @@
 #include <vcg/complex/algorithms/update/bounding.h>
 #include <vcg/complex/algorithms/update/normal.h>
 
+#include <limits>
+
 #include <QDir>
 #include <QFile>
 #include <QFileInfo>
+#include <QJsonArray>
 #include <QJsonDocument>
 #include <QJsonObject>
 #include <QProcess>
@@ -42,6 +45,11 @@ const char* P_COMPONENTS = "components";
 const char* P_BASE = "base";
 const char* P_LEVELS = "levels";
 const char* P_PYTHON = "python";
+const char* P_REPORT = "report";
+
+// marks a layer made by the fit filter (the fit layer becomes current: fitting it again is a mistake)
+const char* FIT_LAYER_ATTRIBUTE = "shapespace_fit";
+const double NO_VALUE = std::numeric_limits<double>::quiet_NaN();
 
 const QStringList ALIGNMENTS = {"automatic", "landmarks", "none"};
 const QStringList ALIGN_ARGS = {"auto", "landmarks", "none"};
@@ -175,8 +183,12 @@ QString FilterShapespacePlugin::filterInfo(ActionIDType f) const
 			"picked-points <tt>.pp</tt> file with named points, or a CSV/JSON/TXT file), or none. "
 			"Then the truncated nearest-neighbour energy (truncation <i>tau</i>, mm) is minimised "
 			"with every parameter in the hyper-box |s_i| &le; <i>box</i> &sigma;_i.<br>"
-			"Returns median_distance_mm, mean_distance_mm, max_distance_mm, std_distance_mm, "
-			"energy, seconds, scale_to_mm and vertices.<br>"
+			"Returns median_distance_mm, mean_distance_mm, max_distance_mm, std_distance_mm "
+			"(NaN when there is no value), coverage, energy, seconds, scale_to_mm, vertices, and "
+			"the fit-quality verdict: quality_ok and quality_reasons (their number); a poor fit "
+			"is logged as a warning with its reasons, which the report file holds too.<br>"
+			"The fit layer becomes the current layer; select the scan layer again before the "
+			"next fit (fitting a fit layer is refused).<br>"
 			"Runs the shapespace command line (Python) in a child process.") + CITATION;
 	case FP_SAMPLE:
 		return QString(
@@ -255,6 +267,9 @@ RichParameterList FilterShapespacePlugin::initParameterList(const QAction* a, co
 			"Wavelet models: values sampled per coefficient component and sweep."));
 		p.addParam(RichEnum(P_UNITS, 0, UNITS, "Scan units",
 			"Units of the scan's coordinates; auto infers them from the scan's size (reported as scale_to_mm)."));
+		p.addParam(RichFileSave(P_REPORT, "", "*.json", "Report file",
+			"Also save the fit's JSON report here (empty: none): distances, transform, landmarks and "
+			"the fit-quality verdict with its reasons."));
 		pythonParam(p);
 		break;
 	case FP_SAMPLE:
@@ -321,6 +336,10 @@ QByteArray FilterShapespacePlugin::runCore(const QString& pythonParam, const QSt
 
 	QProcess proc;
 	proc.setProcessChannelMode(QProcess::SeparateChannels);
+	// the core then names inputs as this filter does (its parameters), not as the command line
+	QProcessEnvironment env = QProcessEnvironment::systemEnvironment();
+	env.insert("SHAPESPACE_FRONT_END", "meshlab");
+	proc.setProcessEnvironment(env);
 	proc.start(program, argv);
 	if (!proc.waitForStarted(-1))
 		throw MLException(QString("cannot start %1: %2").arg(program, proc.errorString()));
@@ -351,6 +370,11 @@ std::map<std::string, QVariant> FilterShapespacePlugin::fit(
 	MeshModel* src = md.mm();
 	if (src == nullptr || src->cm.vn == 0)
 		throw MLException("the current layer is empty: load a scan first");
+	if (vcg::tri::HasPerMeshAttribute(src->cm, FIT_LAYER_ATTRIBUTE))
+		throw MLException(QString(
+			"the current layer '%1' is a shapespace fit (the fit filter makes its layer current): "
+			"select the scan layer first (pymeshlab: ms.set_current_mesh(<scan id>); MeshLab: click "
+			"the scan in the Layer Dialog)").arg(src->label()));
 	const QString model = requireFile(par, P_MODEL, "a shapespace model file (.npz)");
 	const int align = par.getEnum(P_ALIGNMENT);
 	if (align < 0 || align >= ALIGN_ARGS.size())
@@ -366,6 +390,10 @@ std::map<std::string, QVariant> FilterShapespacePlugin::fit(
 	const int units = par.getEnum(P_UNITS);
 	if (units < 0 || units >= UNITS.size())
 		throw MLException("parameter 'units': must be auto, mm, cm or m");
+	const QString reportParam = par.getString(P_REPORT).trimmed();
+	if (!reportParam.isEmpty() && !QFileInfo(reportParam).absoluteDir().exists())
+		throw MLException(QString("parameter 'report': folder %1 does not exist")
+		                      .arg(QFileInfo(reportParam).absolutePath()));
 
 	QTemporaryDir tmp;
 	if (!tmp.isValid())
@@ -399,20 +427,43 @@ std::map<std::string, QVariant> FilterShapespacePlugin::fit(
 	const QJsonObject scan = rep.value("scan").toObject();
 	double scale = rep.contains("scale_to_mm") ? rep.value("scale_to_mm").toDouble()
 	                                           : scan.value("scale_to_mm").toDouble(1.0);
+	// the report is strict JSON: null where there is no value (e.g. no vertex near the scan) -> NaN
 	std::map<std::string, QVariant> out;
-	out["median_distance_mm"] = dist.value("median").toDouble();
-	out["mean_distance_mm"] = dist.value("mean").toDouble();
-	out["max_distance_mm"] = dist.value("max").toDouble();
-	out["std_distance_mm"] = dist.value("std").toDouble();
-	out["energy"] = rep.value("energy").toObject().value("final").toDouble();
-	out["seconds"] = rep.value("timings_s").toObject().value("total").toDouble();
+	out["median_distance_mm"] = dist.value("median").toDouble(NO_VALUE);
+	out["mean_distance_mm"] = dist.value("mean").toDouble(NO_VALUE);
+	out["max_distance_mm"] = dist.value("max").toDouble(NO_VALUE);
+	out["std_distance_mm"] = dist.value("std").toDouble(NO_VALUE);
+	out["coverage"] = rep.value("coverage").toDouble(NO_VALUE);
+	out["energy"] = rep.value("energy").toObject().value("final").toDouble(NO_VALUE);
+	out["seconds"] = rep.value("timings_s").toObject().value("total").toDouble(NO_VALUE);
 	out["scale_to_mm"] = scale;
 	out["vertices"] = int(fitted.vn);
+	const QJsonObject quality = rep.value("quality").toObject();
+	QStringList reasons;
+	for (const QJsonValue& r : quality.value("reasons").toArray())
+		reasons << r.toString();
+	const bool poor = quality.value("verdict").toString() == "poor";
+	out["quality_ok"] = !poor;
+	out["quality_reasons"] = int(reasons.size());
+	if (!reportParam.isEmpty()) {
+		// the whole report, with the verdict's reasons (pymeshlab returns numbers only)
+		const QString dest = QFileInfo(reportParam).absoluteFilePath();
+		const QString part = dest + ".part";
+		QFile::remove(part);
+		if (!QFile::copy(report, part) || (QFile::exists(dest) && !QFile::remove(dest)) ||
+		    !QFile::rename(part, dest)) {
+			QFile::remove(part);
+			throw MLException(QString("parameter 'report': cannot write %1").arg(dest));
+		}
+	}
 
-	addLayer(md, fitted, src->label() + " fit", src->cm.Tr, hasQ, hasC);
-	log("shapespace fit: median %.3f mm, mean %.3f mm, max %.3f mm, %.1f s",
+	MeshModel* fit = addLayer(md, fitted, src->label() + " fit", src->cm.Tr, hasQ, hasC);
+	vcg::tri::Allocator<CMeshO>::AddPerMeshAttribute<int>(fit->cm, FIT_LAYER_ATTRIBUTE);
+	log("shapespace fit: median %.3f mm, mean %.3f mm, max %.3f mm, %.0f %% within tau, %.1f s",
 	    out["median_distance_mm"].toDouble(), out["mean_distance_mm"].toDouble(),
-	    out["max_distance_mm"].toDouble(), out["seconds"].toDouble());
+	    out["max_distance_mm"].toDouble(), 100 * out["coverage"].toDouble(), out["seconds"].toDouble());
+	if (poor)
+		log(GLLogStream::WARNING, "shapespace fit: poor fit: %s", qUtf8Printable(reasons.join("; ")));
 	if (cb) cb(100, "shapespace: done");
 	return out;
 }

@@ -287,8 +287,9 @@ def auto_align(model_points, scan_points, model_normals=None, scan_normals=None,
 
 def no_pose_message(detail: str) -> str:
     """The one message for a failed automatic alignment, whichever stage failed."""
+    from shapespace.errors import input_name
     return (f"automatic alignment found no consistent pose ({detail}); give scan landmarks instead "
-            "(at least 3 named points; --landmarks FILE on the command line)")
+            f"(at least 3 named points; {input_name('landmarks')})")
 
 
 _MODEL_CACHE: dict = {}

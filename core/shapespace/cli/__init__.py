@@ -46,14 +46,24 @@ def build_parser() -> _Parser:
 
 
 def main(argv=None) -> int:
+    try:
+        return _main(argv)
+    except BrokenPipeError:         # help, or a command's output, into a closed pipe
+        return _reader_gone()
+
+
+def _main(argv) -> int:
     parser = build_parser()
     argv = sys.argv[1:] if argv is None else list(argv)
     if not [a for a in argv if a != "--debug"]:
         parser.print_help()
+        sys.stdout.flush()
         return 0
     args = parser.parse_args(argv)
     try:
-        return args.func(args)
+        status = args.func(args)
+        sys.stdout.flush()          # a closed pipe shows here, not at the interpreter's exit
+        return status
     except ShapespaceError as exc:
         if args.debug:
             raise
@@ -62,3 +72,18 @@ def main(argv=None) -> int:
     except KeyboardInterrupt:
         print("shapespace: interrupted", file=sys.stderr)
         return 130
+
+
+def _reader_gone() -> int:
+    """The reader of stdout closed the pipe (``shapespace info M --landmarks | head``): end quietly.
+
+    What is still buffered goes to /dev/null, so that Python's flush at exit
+    does not raise again; the status is a shell's for SIGPIPE (128 + 13).
+    """
+    import os
+    try:
+        devnull = os.open(os.devnull, os.O_WRONLY)
+        os.dup2(devnull, sys.stdout.fileno())
+    except (OSError, ValueError, AttributeError):
+        pass
+    return 141

@@ -7,7 +7,7 @@ from pathlib import Path
 import numpy as np
 
 from ..align.similarity import Similarity
-from ..errors import ShapespaceError
+from ..errors import ShapespaceError, input_name
 from .energy import ScanTarget, scan_points_for_fit
 from .result import FitResult
 
@@ -53,13 +53,14 @@ def _scan_landmarks(landmarks, model, model_landmarks, scale_to_mm):
         unknown = [n for n in names if n not in model.landmarks_]
         raise ShapespaceError(
             f"{source}: landmark {unknown[0]!r} is not a landmark of the model; rename it or give "
-            f"model_landmarks (--model-landmarks on the command line; e.g. {','.join(DEFAULT_LANDMARKS[:3])},...)")
+            f"model_landmarks ({input_name('model_landmarks')}; e.g. {','.join(DEFAULT_LANDMARKS[:3])},...)")
     elif len(pts) == len(DEFAULT_LANDMARKS) and all(n in model.landmarks_ for n in DEFAULT_LANDMARKS):
         model_names = list(DEFAULT_LANDMARKS)
     else:
         raise ShapespaceError(
             f"{source}: cannot tell which model landmarks the {len(pts)} scan landmarks are: "
-            f"name them in the file or give model_landmarks (--model-landmarks on the command line; default order: {','.join(DEFAULT_LANDMARKS)})")
+            f"name them in the file or give model_landmarks ({input_name('model_landmarks')}; default order: "
+            f"{','.join(DEFAULT_LANDMARKS)})")
     model.landmark_index(model_names)   # clear error for unknown names
     if len(pts) < 3:
         raise ShapespaceError(f"{source}: need at least 3 landmarks for an alignment, got {len(pts)}")

@@ -52,11 +52,14 @@ class QualityThresholds:
         face covers about 0.6, a complete face 0.95 to 1.
     max_covered_rms : float
         Largest RMS distance of the covered vertices, as a fraction of tau
-        (0.3: 3 mm at the default tau of 10 mm). Good fits of clouds with
-        4 mm spacing stay under 1.5 mm.
+        (0.4: 4 mm at the default tau of 10 mm). Good fits measured here
+        stay under 3.1 mm (fran's half face, automatic alignment), fits from
+        mirrored or swapped landmarks reach 4.4 to 5.5 mm.
     max_landmark_mm : float
         Largest distance (mm) of a scan landmark from its fitted model
-        landmark. Manual landmarks on good fits are within about 5 mm.
+        landmark. On good fits landmarks stay within 7.5 mm (68 ICT
+        landmarks) and 11 mm (eye corners behind glasses); swapped mouth
+        corners are 50 mm off.
     scale_range : (float, float)
         Plausible scale from model mm to scan mm (the automatic alignment
         searches the same range around its scale bands).
@@ -173,9 +176,11 @@ def _landmark_reasons(names, fitted, scan, mean_landmarks, th) -> tuple[list, di
                  f"{len(moved)} lie on other landmarks' points"]
         offset = _numbering_offset(names, moved)
         if offset is not None:
-            parts.append(f"scan landmark N mostly lies on model landmark N{offset:+d}'s point: "
-                         "numbered from 1 instead of 0, or the other way?")
-        reasons = [f"{many}; {', '.join(parts)}: the file's order or names are another markup's?"]
+            reasons = [f"{many}; scan landmark N mostly lies on model landmark N{offset:+d}'s point: the "
+                       f"file's numbers are off by {offset:+d} (numbered from 1 instead of 0, or the "
+                       "other way?)"]
+        else:
+            reasons = [f"{many}; {', '.join(parts)}: the file's order or names are another markup's?"]
     return reasons, measures
 
 
