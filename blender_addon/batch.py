@@ -115,6 +115,7 @@ def _enable_installed_extension():
         if name.endswith(".shapespace") or name == "shapespace_blender_addon":
             addon_utils.enable(name, default_set=False)
             if hasattr(bpy.types, "SHAPESPACE_OT_fit_model"):
+                print(f"batch.py: using the installed extension {name}", flush=True)
                 return lambda: addon_utils.disable(name, default_set=False)
     return None
 
@@ -126,6 +127,7 @@ def ensure_addon():
     enabled; else the add-on beside this script is registered.
     """
     if hasattr(bpy.types, "SHAPESPACE_OT_fit_model"):
+        print("batch.py: using the enabled shapespace add-on", flush=True)
         return None
     disable = _enable_installed_extension()
     if disable is not None:
@@ -137,6 +139,7 @@ def ensure_addon():
     sys.modules[spec.name] = module
     spec.loader.exec_module(module)
     module.register()
+    print(f"batch.py: using the add-on beside this script ({here})", flush=True)
     return module.unregister
 
 

@@ -120,6 +120,17 @@ def test_addon_in_blender(bpy_python, extension_zip, models, tmp_path):
     print(f"install {f['install_seconds']:.1f} s; fit in Blender {f['fit_seconds_in_blender']:.2f} s, "
           f"the same core fit in that process {f['fit_seconds_core_in_process']:.2f} s")
 
+    # a poor fit says so: on the object, in the panel, as the operator's WARNING
+    pf = f["poor_fit"]
+    assert pf["object"] == "plane_fit" and pf["ok"] in (False, 0) and pf["report_quality"] == "poor"
+    assert pf["quality"].startswith("poor fit: no model vertex is within tau") and pf["panel"] == pf["quality"]
+    assert "Alignment 'None' needs a scan" in pf["quality"]
+    between = proc.stdout.split("POOR FIT START")[1].split("POOR FIT END")[0] + proc.stderr
+    assert "plane_fit: poor fit: no model vertex is within tau" in between
+    # a core hint names what to do in Blender, not a command-line option
+    assert "vertex groups or empties named lmk.<name>" in f["auto_on_plane"]["message"]
+    assert "command line" not in f["auto_on_plane"]["message"] and f["auto_on_plane"]["objects_unchanged"]
+
     # installed and enabled as an extension
     assert f["enabled"] == ["bl_ext.user_default.shapespace"]
     assert f["operators"] == ["fit_model", "read_model", "train_from_selected", "add_sample"]
@@ -233,6 +244,57 @@ def test_batch_script(bpy_python, models, tmp_path):
         if pts is not None:      # the fit overlays the metre scan, in metres
             d = cKDTree(pts).query(verts)[0] * to_mm
             assert abs(np.median(d) - np.median(quality)) < 0.05
+
+
+def test_batch_script_checks_arguments_first(bpy_python, models, tmp_path):
+    """Unwritable --out, a pattern matching nothing, a missing scan: one line, exit 2, before any fit."""
+    scans = tmp_path / "scans"
+    scans.mkdir()
+    (scans / "face.ply").write_bytes((SAMPLES / "synthetic_scan.ply").read_bytes())
+    blocker = tmp_path / "a_file"
+    blocker.write_text("not a folder")
+    cases = {"--out": ([scans / "face.ply"], blocker / "out", "--out", "cannot write into this folder"),
+             "pattern": ([scans / "face.ply", str(tmp_path / "nothing" / "*.ply")], tmp_path / "o1",
+                         "nothing/*.ply", "no PLY or OBJ scan matches this pattern"),
+             "missing": ([scans / "gone.ply"], tmp_path / "o2", "gone.ply", "no such scan file or folder"),
+             "empty folder": ([tmp_path / "o1"], tmp_path / "o3", "o1", "no PLY or OBJ scan in this folder")}
+    (tmp_path / "o1").mkdir()
+    for name, (inputs, out, where, what) in cases.items():
+        proc = run_bpy(bpy_python, [ADDON / "batch.py", "--model", models["pca"], "--out", out, *inputs], tmp_path)
+        err = [ln for ln in proc.stderr.splitlines() if ln.startswith("batch.py")]
+        assert proc.returncode == 2, (name, proc.stderr[-2000:])
+        assert len(err) == 1 and err[0].startswith("batch.py: error: ") and where in err[0] and what in err[0], \
+            (name, proc.stderr[-2000:])
+        assert "Traceback" not in proc.stderr and "median" not in proc.stdout, name
+        assert not (out / "summary.json").exists()
+
+
+def test_batch_script_folder_and_installed_extension(bpy_python, extension_zip, models, tmp_path):
+    """A folder of scans, fitted by an installed (not yet enabled) extension, which batch.py enables itself."""
+    install = tmp_path / "install.py"
+    install.write_text(
+        "import bpy, addon_utils\n"
+        f"bpy.ops.extensions.package_install_files(filepath={str(extension_zip)!r}, repo='user_default', "
+        "enable_on_install=True)\n"
+        "for m in [m.__name__ for m in addon_utils.modules() if m.__name__.endswith('.shapespace')]:\n"
+        "    addon_utils.disable(m)\n")
+    proc = run_bpy(bpy_python, [install], tmp_path)
+    assert proc.returncode == 0, proc.stderr[-2000:]
+    alone = tmp_path / "alone"             # batch.py without the add-on beside it
+    alone.mkdir()
+    (alone / "batch.py").write_bytes((ADDON / "batch.py").read_bytes())
+    scans = tmp_path / "scans"
+    scans.mkdir()
+    (scans / "face.ply").write_bytes((SAMPLES / "synthetic_scan.ply").read_bytes())
+    (scans / "notes.md").write_text("not a scan")
+    out = tmp_path / "out"
+    proc = run_bpy(bpy_python, [alone / "batch.py", "--model", models["pca"], "--out", out, "--alignment", "AUTO",
+                                scans], tmp_path)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    assert "using the installed extension bl_ext.user_default.shapespace" in proc.stdout
+    assert "1 of 1 scans fitted" in proc.stdout
+    summary = json.loads((out / "summary.json").read_text())
+    assert [e["ok"] for e in summary] == [True] and summary[0]["quality"] == "ok"
 
 
 def test_sample_blender_batch(bpy_python, models, tmp_path):

@@ -206,3 +206,24 @@ def test_build_manifest_and_requirements():
     proc = subprocess.run([sys.executable, str(ADDON / "build.py"), "--out", "x", "--platforms", "amiga"],
                           capture_output=True, text=True, timeout=60)
     assert proc.returncode == 2 and "unknown platform 'amiga'" in proc.stderr
+
+
+def test_fit_points_quality_and_panel_wording():
+    """A poor fit's verdict goes into the figures (custom properties); core hints name panel fields."""
+    from shapespace.errors import front_end
+    model = shapespace.PCAModel(n_components=10).fit(shapespace.load_training_set("synthetic:20"))
+    g = np.mgrid[-100:100:2.0, -100:100:2.0].reshape(2, -1).T
+    plane_m = np.c_[g, np.full(len(g), 300.0)] / 1000.0
+    out = convert.fit_points(model, plane_m * 1000.0, alignment="NONE", units="MM", shape_keys=0)
+    f = out.figures
+    assert f["fit_quality_ok"] is False
+    assert f["fit_quality"].startswith("poor fit: no model vertex is within tau")
+    assert "Alignment 'None' needs a scan already in the model's frame" in f["fit_quality"]
+    assert convert.number_text(f["fit_covered_median_mm"]) == "none"
+    assert convert.number_text(1.234) == "1.23 mm"
+    assert out.report["quality"]["verdict"] == "poor"
+    with pytest.raises(shapespace.ShapespaceError) as err:     # automatic alignment finds no face on a plane
+        convert.fit_points(model, plane_m, alignment="AUTO", shape_keys=0)
+    msg = str(err.value)
+    assert "vertex groups or empties named lmk.<name>" in msg and "command line" not in msg
+    assert front_end() == "cli"             # only inside the add-on's fit

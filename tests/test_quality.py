@@ -58,7 +58,7 @@ def test_reason_coverage():
     assert "only 30 % of the model is within tau (10 mm)" in q["reasons"][0]
     q = assess(_result(np.full(50, 90.0), align="none"))
     assert q["reasons"][0].startswith("no model vertex is within tau")
-    assert "align 'none' needs a scan already in the model's frame" in q["reasons"][0]
+    assert "--align none needs a scan already in the model's frame" in q["reasons"][0]
     assert q["measures"]["covered_rms_mm"] is None                 # no value, not NaN
 
 

@@ -24,6 +24,11 @@ _INPUT_NAMES = {
         "blender": "vertex groups or empties named lmk.<name> after the model's landmarks on the scan, "
                    "Alignment 'Landmarks' in the Shape Space panel",
     },
+    "align_none": {
+        "cli": "--align none",
+        "meshlab": "alignment 'none'",
+        "blender": "Alignment 'None'",
+    },
     "model_landmarks": {
         "cli": "--model-landmarks on the command line",
         "meshlab": "the filter's 'model_landmarks' parameter",
@@ -71,5 +76,5 @@ class using_front_end:
 
 
 def input_name(key: str) -> str:
-    """How the current front end names an input (``"landmarks"``, ``"model_landmarks"``)."""
+    """How the current front end names an input (``"landmarks"``, ``"model_landmarks"``, ``"align_none"``)."""
     return _INPUT_NAMES[key][front_end()]

@@ -322,6 +322,23 @@ def main():
     except RuntimeError as exc:
         facts["train_mismatch"] = {"message": str(exc).strip(), "written": (out / "bad.npz").exists()}
 
+    # ---- a poor fit: a plane, no alignment: the verdict on the object, in the panel, as a WARNING ----
+    g = np.mgrid[-100:100:4.0, -100:100:4.0].reshape(2, -1).T
+    plane_mesh = bpy.data.meshes.new("plane")
+    plane_mesh.from_pydata([tuple(p) for p in np.c_[g, np.full(len(g), 300.0)]], [], [])
+    plane = bpy.data.objects.new("plane", plane_mesh)
+    C.scene.collection.objects.link(plane)
+    select_only(plane)
+    print("POOR FIT START", flush=True)
+    bpy.ops.shapespace.fit_model(model_path=cfg["pca"], alignment="NONE", units="MM")
+    print("POOR FIT END", flush=True)
+    pf = C.active_object
+    facts["poor_fit"] = {"object": pf.name, "quality": pf.get("fit_quality"), "ok": pf.get("fit_quality_ok"),
+                         "panel": s.last_quality,
+                         "report_quality": json.loads(pf["fit_report"])["quality"]["verdict"]}
+    select_only(plane)
+    facts["auto_on_plane"] = refused(model_path=cfg["pca"], alignment="AUTO", units="MM")
+
     # ---- saved with the .blend ----------------------------------------------------------
     s.tau, s.alignment = 7.5, "AUTO"
     blend = out / "saved.blend"

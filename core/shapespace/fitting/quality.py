@@ -32,6 +32,8 @@ from dataclasses import asdict, dataclass
 
 import numpy as np
 
+from ..errors import input_name
+
 __all__ = ["QualityThresholds", "assess", "mirror_name", "summary_line"]
 
 #: Multi-PIE 68 numbering: each landmark's mirror image (the subject's right <-> left)
@@ -233,7 +235,7 @@ def assess(result, landmark_names=None, scan_landmarks_mm=None, mean_landmarks_m
                 "scale": scale}
     reasons = []
     if coverage < th.min_coverage:
-        hint = {"none": "; align 'none' needs a scan already in the model's frame and units",
+        hint = {"none": f"; {input_name('align_none')} needs a scan already in the model's frame and units",
                 "auto": "; give scan landmarks",
                 "landmarks": "; check the landmarks"}.get(align, "")
         what = ("no model vertex is" if coverage == 0 else f"only {100 * coverage:.0f} % of the model is")
