@@ -1,6 +1,11 @@
 """The core's layout rules: no host import in the core, and no core module imports the command line."""
 import ast
+import re
+import shutil
+import subprocess
 from pathlib import Path
+
+import pytest
 
 CORE = Path(__file__).resolve().parents[1] / "core" / "shapespace"
 
@@ -44,3 +49,22 @@ def test_no_host_import_in_the_core():
 def test_the_command_line_is_one_package():
     assert (CORE / "cli" / "__init__.py").is_file()
     assert not (CORE / "cli.py").exists() and not (CORE / "fitting" / "cli.py").exists()
+
+
+def test_readme_example_outputs_are_ignored_by_git():
+    """Models, fits and reports the README's commands write at the repository root are git-ignored."""
+    root = CORE.parents[1]
+    if shutil.which("git") is None or not (root / ".git").exists():
+        pytest.skip("not a git checkout")
+    readme = (root / "README.md").read_text()
+    blocks = "\n".join(re.findall(r"```sh\n(.*?)```", readme, re.S))
+    written = set(re.findall(r"(?:-o|--report|--json|--figure) ([\w.]+\.(?:npz|ply|json|png|obj|off|stl|mlp))\b",
+                             blocks))
+    python = "\n".join(re.findall(r"```python\n(.*?)```", readme, re.S))
+    written |= set(re.findall(r"""(?:save|save_ply|save_report|save_current_mesh)\("([\w.]+)"\)""", python))
+    written |= {d + "/" for d in re.findall(r"--out (report_quick|report_full|rep|fits|modes)\b", blocks)}
+    assert {"ict_pca.npz", "ict_wavelet.npz", "demoface_fit.ply", "demoface_fit.json", "fit.ply"} <= written
+    proc = subprocess.run(["git", "check-ignore", "--no-index", *sorted(written)], cwd=root,
+                          capture_output=True, text=True)
+    ignored = set(proc.stdout.split())
+    assert ignored == written, f"not ignored by git: {sorted(written - ignored)}"

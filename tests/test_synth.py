@@ -299,3 +299,17 @@ def test_render_png(tmp_path):
         synth.render_png(v, f, tmp_path / "nope" / "x.png")
     with pytest.raises(ShapespaceError, match="unknown view"):
         synth.render_png(v, f, tmp_path / "x.png", views=("top",))
+
+
+def test_colour_bar_label_is_not_cut_off(tmp_path):
+    """The demo's picture: the colour bar's label is drawn whole, so the PNG's bottom rows stay white."""
+    mi = pytest.importorskip("matplotlib.image")
+    v, f = synth.face()
+    label = "distance to the scan, mm (0 to 5, as the PLY colours)"        # the demo's label
+    synth.render_png(v, f, tmp_path / "one.png", values=np.abs(v[:, 0]) / 20, value_range=(0.0, 5.0),
+                     value_label=label, title="pca fit, distance to scan")
+    synth.render_grid_png([{"vertices": v, "faces": f, "values": np.abs(v[:, 0]) / 20, "title": "a"}] * 2,
+                          tmp_path / "grid.png", value_label=label)
+    for name in ("one.png", "grid.png"):
+        rgb = mi.imread(tmp_path / name)[..., :3]
+        assert rgb[-3:].min() == 1.0, f"{name}: something is drawn on its bottom rows (cut off)"

@@ -1051,7 +1051,7 @@ def render_png(vertices, faces, path, views=("front", "three_quarter"), values=N
     half = 0.52 * max(np.ptp(r[np.unique(faces), :2], axis=0).max() for r in rotated)
     fig = Figure(figsize=(4.2 * len(views), 4.6 if values is None else 5.1), dpi=120)
     FigureCanvasAgg(fig)
-    fig.subplots_adjust(left=0.01, right=0.99, bottom=0.12 if values is not None else 0.01,
+    fig.subplots_adjust(left=0.01, right=0.99, bottom=0.17 if values is not None else 0.01,
                         top=0.9 if title else 0.95, wspace=0.02)
     for k, (view, v) in enumerate(zip(views, rotated)):
         ax = fig.add_subplot(1, len(views), k + 1)
@@ -1066,7 +1066,7 @@ def render_png(vertices, faces, path, views=("front", "three_quarter"), values=N
         ax.set_axis_off()
         ax.set_title(view.replace("_", " "), fontsize=9)
     if values is not None:
-        cax = fig.add_axes([0.3, 0.06, 0.4, 0.025])
+        cax = fig.add_axes([0.3, 0.1, 0.4, 0.025])     # room below for the ticks and the label
         bar = fig.colorbar(mpl.cm.ScalarMappable(norm=norm, cmap=cmap), cax=cax,
                            orientation="horizontal", extend="max" if value_range is not None else "neither")
         if value_label:
