@@ -438,3 +438,34 @@ def test_wavelet_batch_with_params_and_template(inputs, tmp_path):
     rc, stdout = run_cli(argv + ["--resume"])
     assert rc == 0 and read_summary(out)["syn1.ply"]["status"] == "ok"
     assert (out / "syn1_template.ply").is_file()
+
+
+def test_quality_column_and_strict(inputs, tmp_path):
+    """summary.csv says ok or why a fit is poor (swapped mouth corners); --strict fails that scan, writes nothing of it."""
+    root, model, *_ = inputs
+    scans = tmp_path / "scans"
+    scans.mkdir()
+    synthetic_scan(scans, "good", seed=1, landmarks="csv")
+    synthetic_scan(scans, "swapped", seed=2, landmarks="csv")
+    lm = scans / "swapped.csv"
+    rows = lm.read_text().splitlines()
+    names = [r.split(",")[0] for r in rows]
+    i, j = names.index("mouth_right"), names.index("mouth_left")
+    rows[i], rows[j] = names[i] + "," + rows[j].split(",", 1)[1], names[j] + "," + rows[i].split(",", 1)[1]
+    lm.write_text("\n".join(rows) + "\n")
+    rc, stdout = run_cli(["batch", str(model), str(scans), "--out", str(tmp_path / "out"), "--workers", "0"])
+    assert rc == 0
+    summary = read_summary(tmp_path / "out")
+    assert summary["good.ply"]["quality"] == "ok"
+    assert summary["swapped.ply"]["quality"].startswith("poor fit: landmarks mouth_right and mouth_left look swapped")
+    assert "warning: poor fit" in stdout
+    report = json.loads((tmp_path / "out" / "swapped.json").read_text())
+    assert report["quality"]["measures"]["swapped_landmarks"] == [["mouth_right", "mouth_left"]]
+
+    rc, stdout = run_cli(["batch", str(model), str(scans), "--out", str(tmp_path / "strict"), "--workers", "0",
+                          "--strict"])
+    assert rc == 1
+    summary = read_summary(tmp_path / "strict")
+    assert summary["good.ply"]["status"] == "ok" and summary["swapped.ply"]["status"] == "failed"
+    assert "poor fit: landmarks mouth_right and mouth_left look swapped" in summary["swapped.ply"]["error"]
+    assert not (tmp_path / "strict" / "swapped.ply").exists() and not (tmp_path / "strict" / "swapped.json").exists()

@@ -219,3 +219,33 @@ def test_more_bad_fit_arguments(models, tmp_path, capsys):
                  "--template-output", str(tmp_path / "t.ply")]) == 1
     assert "wavelet models only" in _err_line(capsys)
     assert not (tmp_path / "o.ply").exists() and not (tmp_path / "t.ply").exists()
+
+
+@pytest.mark.parametrize("argv", [["info", "{pca}", "--landmarks"], ["info", "{pca}", "--json"], ["fit", "--help"], []])
+def test_closed_pipe_ends_quietly(models, argv):
+    """``shapespace info MODEL --landmarks | head``: the reader goes away; no traceback, the SIGPIPE status."""
+    argv = [a.format(pca=models[0]) for a in argv]
+    proc = subprocess.Popen([sys.executable, "-m", "shapespace", *argv], stdout=subprocess.PIPE,
+                            stderr=subprocess.PIPE)
+    proc.stdout.close()                       # before the command writes anything
+    err = proc.stderr.read().decode()
+    rc = proc.wait(timeout=120)
+    assert err == "", err
+    assert rc in (0, 141)
+
+
+def test_core_hints_name_the_front_ends_input(tmp_path, models):
+    """The same core message names --model-landmarks here, the filter parameter in MeshLab, vertex groups in Blender."""
+    import shapespace
+    from shapespace.errors import using_front_end
+    model = shapespace.load_model(models[0])
+    lm = tmp_path / "nine.txt"
+    np.savetxt(lm, np.random.default_rng(0).normal(size=(9, 3)) * 30)
+    got = {}
+    for front in ("cli", "meshlab", "blender"):
+        with using_front_end(front), pytest.raises(shapespace.ShapespaceError) as err:
+            shapespace.fit(model, np.random.default_rng(1).normal(size=(500, 3)) * 40, landmarks=lm)
+        got[front] = str(err.value)
+    assert "--model-landmarks on the command line" in got["cli"]
+    assert "the filter's 'model_landmarks' parameter" in got["meshlab"] and "command line" not in got["meshlab"]
+    assert "vertex group names on the scan" in got["blender"] and "command line" not in got["blender"]

@@ -672,3 +672,84 @@ def test_scan_from_arrays_mesh_in_metres():
         Scan.from_arrays(verts[:, :2])
     with pytest.raises(ShapespaceError, match="no finite points"):
         Scan.from_arrays(np.full((4, 3), np.nan))
+
+
+# ------------------------------------------------------------------ menpo LJSON
+IBUG68 = [("jaw", 0, 17), ("left_eyebrow", 17, 5), ("right_eyebrow", 22, 5), ("nose", 27, 9),
+          ("left_eye", 36, 6), ("right_eye", 42, 6), ("mouth", 48, 20)]
+
+
+def _ljson_v2(points68, order):
+    """An LJSON v2 document of 68 iBUG points stored in ``order`` (file position k holds point order[k])."""
+    pos = {mp: k for k, mp in enumerate(order)}
+    return {"version": 2, "labels": [{"label": lb, "mask": [pos[a + k] for k in range(n)]} for lb, a, n in IBUG68],
+            "landmarks": {"points": [list(points68[i]) for i in order], "connectivity": [[0, 1]]}}
+
+
+def test_ljson_ibug68_by_labels_not_position(tmp_path):
+    """menpo's LJSON (versions 1, 2, 3): the iBUG 68 labels give the Multi-PIE numbers wherever the points are.
+
+    As in menpo, the k-th point of a label is its k-th point in file order.
+    """
+    pts = np.random.default_rng(0).normal(size=(68, 3)) * 40
+    order = list(range(48, 68)) + list(range(27, 48)) + list(range(0, 27))      # mouth first, then nose, ...
+    v2 = _ljson_v2(pts, order)
+    v1 = {"version": 1, "groups": [{"label": lb, "connectivity": [],
+                                    "landmarks": [{"point": list(pts[a + k])} for k in range(n)]}
+                                   for lb, a, n in IBUG68[::-1]]}
+    v3 = {"version": 3, "groups": {"face_ibug_68": v2}}
+    for name, doc in (("v1", v1), ("v2", v2), ("v3", v3)):
+        path = write_text(tmp_path / f"{name}.ljson", json.dumps(doc))
+        names, got = read_landmarks(path)
+        assert sorted(names, key=int) == [str(i) for i in range(68)], name
+        by_name = dict(zip(names, got))
+        np.testing.assert_allclose([by_name[str(i)] for i in range(68)], pts, err_msg=name)
+
+
+def test_ljson_missing_points_and_named_labels(tmp_path):
+    pts = np.random.default_rng(1).normal(size=(68, 3)) * 40
+    doc = _ljson_v2(pts, list(range(68)))
+    doc["landmarks"]["points"][30] = [None, None, None]             # not annotated: skipped
+    names, got = read_landmarks(write_text(tmp_path / "gap.ljson", json.dumps(doc)))
+    assert len(names) == 67 and "30" not in names
+    named = {"version": 2, "labels": [{"label": "nose_tip", "mask": [1]}, {"label": "chin", "mask": [0]}],
+             "landmarks": {"points": [[0, -60, 5], [0, 0, 30]]}}
+    names, got = read_landmarks(write_text(tmp_path / "named.ljson", json.dumps(named)))
+    assert names == ["chin", "nose_tip"] and got[1].tolist() == [0, 0, 30]
+
+
+def test_ljson_fit_like_multipie(tmp_path, ict_npz):
+    """An ICT face's 68 landmarks as a menpo LJSON file fit as the Multi-PIE CSV does."""
+    import shapespace
+    ts = shapespace.load_training_set(ict_npz, samples=31, seed=0)
+    model = shapespace.PCAModel(n_components=10).fit(ts.subset(np.arange(30)))
+    face = ts.shapes[30]
+    pts = face[[ts.landmarks[str(i)] for i in range(68)]]
+    # the labels' blocks in reverse order (mouth first); within a label, points keep their file order (menpo)
+    order = [a + k for _, a, n in IBUG68[::-1] for k in range(n)]
+    ljson = write_text(tmp_path / "face.ljson", json.dumps(_ljson_v2(pts, order)))
+    result = shapespace.fit(model, face, landmarks=ljson)
+    assert result.quality["verdict"] == "ok", result.quality["reasons"]
+    assert result.settings["alignment"]["landmarks"][:2] == ["48", "49"]
+
+
+@pytest.mark.parametrize("fname, doc, fragment", [
+    ("2d.ljson", {"version": 2, "labels": [{"label": "a", "mask": [0]}], "landmarks": {"points": [[1, 2]]}},
+     "2D point"),
+    ("labels.ljson", {"version": 2, "labels": [{"label": "all", "mask": [0, 1]}],
+                      "landmarks": {"points": [[1, 2, 3], [4, 5, 6]]}}, "cannot tell which landmarks"),
+    ("count.ljson", {"version": 2, "labels": [{"label": "jaw", "mask": [0, 1]}],
+                     "landmarks": {"points": [[1, 2, 3], [4, 5, 6]]}}, "label 'jaw' has 2 points"),
+    ("version.ljson", {"version": 7}, "LJSON version 7 is not 1, 2 or 3"),
+    ("keys.ljson", {"version": 2, "labels": []}, "not LJSON version 2 (missing or bad 'landmarks')"),
+])
+def test_bad_ljson(tmp_path, fname, doc, fragment):
+    path = write_text(tmp_path / fname, json.dumps(doc))
+    expect_error(lambda: read_landmarks(path), path, fragment)
+
+
+def test_unsupported_landmark_suffix(tmp_path):
+    """A suffix no reader knows gets one line listing the supported ones (not a parse error of line 1)."""
+    path = write_text(tmp_path / "lm.xyz", "x y z\n1 2 3\n")
+    expect_error(lambda: read_landmarks(path), path,
+                 "unsupported landmark file type .xyz (supported: .pp, .json, .ljson, .csv, .txt)")

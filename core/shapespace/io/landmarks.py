@@ -12,8 +12,9 @@ Formats, chosen by suffix:
   labels: menpo's iBUG 68 labelling (``jaw``, ``left_eyebrow``,
   ``right_eyebrow``, ``nose``, ``left_eye``, ``right_eye``, ``mouth``) maps
   onto the Multi-PIE numbers ``"0"`` to ``"67"`` the models use (the k-th
-  point of ``mouth`` is ``48 + k``, wherever it is in the file); a label with
-  one point names it (``nose_tip``). Points with ``null`` coordinates (not
+  point of ``mouth``, in file order as menpo counts them, is ``48 + k``,
+  wherever the label's points are in the file); a label with one point names
+  it (``nose_tip``). Points with ``null`` coordinates (not
   annotated) are skipped;
 * ``.csv`` and ``.txt`` -- text, one landmark a line: ``x y z`` or
   ``name x y z``, separated by commas or whitespace (commas win when a line
