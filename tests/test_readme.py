@@ -20,3 +20,21 @@ def test_readme_test_command_is_the_ci_command():
     readme = (ROOT / "README.md").read_text()
     ci = (ROOT / ".ci" / "run").read_text()
     assert "python -m pytest -q" in readme and "python -m pytest -q" in ci
+
+
+def test_apt_commands_work_as_root_and_as_a_user():
+    """No bare 'sudo apt-get' (a root container has no sudo): the README's prefix picks sudo only for a user."""
+    import os
+    import subprocess
+    import sys
+    sys.path.insert(0, str(ROOT / "meshlab_plugin"))
+    from shapespace_meshlab._plugin import APT_COMMAND
+    prefix = '$([ "$(id -u)" = 0 ] || echo sudo) apt-get'
+    for doc in (ROOT / "README.md", ROOT / "meshlab_plugin" / "README.md"):
+        text = doc.read_text()
+        assert not re.search(r"(^|[\s`])sudo apt-get", text), doc
+        assert prefix in text, doc
+    assert APT_COMMAND.startswith(prefix)
+    if os.getuid() == 0:                   # as root the prefix expands to nothing
+        out = subprocess.run(["sh", "-c", prefix.replace("apt-get", "echo ran")], capture_output=True, text=True)
+        assert out.returncode == 0 and out.stdout.strip() == "ran", out.stderr
