@@ -69,6 +69,10 @@ def main(argv=None) -> int:
             d = rep["surface_distance_mm"]
             print(f"wrote {args.output}: median {d['median']:.3f} mm, mean {d['mean']:.3f} mm, "
                   f"max {d['max']:.3f} mm")
+            quality = rep.get("quality") or {}
+            if quality.get("verdict") == "poor":
+                print(f"shapespace_meshlab: warning: poor fit: {'; '.join(quality.get('reasons') or [])}",
+                      file=sys.stderr)
         elif args.command == "path":
             so = find_plugin(args.precision)
             print(so if so else f"{plugin_dir(args.precision)} (not built)")

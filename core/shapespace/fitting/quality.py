@@ -162,28 +162,36 @@ def _landmark_reasons(names, fitted, scan, mean_landmarks, th) -> tuple[list, di
         return [f"the landmarks look mirrored (the subject's left and right exchanged, as in another "
                 f"markup): relabelled as their mirror images they fit {mirrored:.1f} mm RMS after "
                 f"alignment instead of {rms0:.1f} mm", many], measures
+    reasons = _placed_reasons(names, resid, flagged, pairs, moved)
+    if len(reasons) > 4:          # a file in another markup's order: one summary, not 50 lines
+        reasons = [_summary_reason(many, names, pairs, moved)]
+    return reasons, measures
+
+
+def _placed_reasons(names, resid, flagged, pairs, moved) -> list:
+    """One sentence per swapped pair, per landmark on another's point, per other far landmark."""
     reasons = [f"landmarks {names[i]} and {names[j]} look swapped: they are {resid[i]:.0f} and "
                f"{resid[j]:.0f} mm from their own model points after the fit, each near the other's"
                for i, j in pairs]
     reasons += [f"landmark {names[i]} is {resid[i]:.0f} mm from its model point after the fit but "
                 f"{dij:.1f} mm from {names[j]}'s: wrong order or wrong name?" for i, j, dij in moved]
     placed = {i for p in pairs for i in p} | {i for i, _, _ in moved}
-    rest = [int(i) for i in np.flatnonzero(flagged) if int(i) not in placed]
     reasons += [f"landmark {names[i]} is {resid[i]:.0f} mm from its model point after the fit: "
-                "wrong order or wrong name?" for i in rest]
-    if len(reasons) > 4:          # a file in another markup's order: one summary, not 50 lines
-        shown = ", ".join(f"{names[i]}/{names[j]}" for i, j in pairs[:3])
-        parts = [f"{len(pairs)} pair{'s look' if len(pairs) != 1 else ' looks'} swapped"
-                 + (f" ({shown}{', ...' if len(pairs) > 3 else ''})" if pairs else ""),
-                 f"{len(moved)} lie on other landmarks' points"]
-        offset = _numbering_offset(names, moved)
-        if offset is not None:
-            reasons = [f"{many}; scan landmark N mostly lies on model landmark N{offset:+d}'s point: the "
-                       f"file's numbers are off by {offset:+d} (numbered from 1 instead of 0, or the "
-                       "other way?)"]
-        else:
-            reasons = [f"{many}; {', '.join(parts)}: the file's order or names are another markup's?"]
-    return reasons, measures
+                "wrong order or wrong name?" for i in np.flatnonzero(flagged) if int(i) not in placed]
+    return reasons
+
+
+def _summary_reason(many: str, names, pairs, moved) -> str:
+    """One sentence for many far landmarks: a shifted numbering, or how many are swapped or misplaced."""
+    offset = _numbering_offset(names, moved)
+    if offset is not None:
+        return (f"{many}; scan landmark N mostly lies on model landmark N{offset:+d}'s point: the file's "
+                f"numbers are off by {offset:+d} (numbered from 1 instead of 0, or the other way?)")
+    shown = ", ".join(f"{names[i]}/{names[j]}" for i, j in pairs[:3])
+    swapped = (f"{len(pairs)} pair{'s look' if len(pairs) != 1 else ' looks'} swapped"
+               + (f" ({shown}{', ...' if len(pairs) > 3 else ''})" if pairs else ""))
+    return (f"{many}; {swapped}, {len(moved)} lie on other landmarks' points: the file's order or names "
+            "are another markup's?")
 
 
 def _numbering_offset(names, moved):
