@@ -302,14 +302,22 @@ def test_render_png(tmp_path):
 
 
 def test_colour_bar_label_is_not_cut_off(tmp_path):
-    """The demo's picture: the colour bar's label is drawn whole, so the PNG's bottom rows stay white."""
+    """The demo's and the report's pictures: the colour bar's label is drawn, and whole.
+
+    Drawn: the picture differs from the same one without a label (a label
+    entirely below the figure would not). Whole: nothing touches the bottom rows.
+    """
     mi = pytest.importorskip("matplotlib.image")
     v, f = synth.face()
-    label = "distance to the scan, mm (0 to 5, as the PLY colours)"        # the demo's label
-    synth.render_png(v, f, tmp_path / "one.png", values=np.abs(v[:, 0]) / 20, value_range=(0.0, 5.0),
-                     value_label=label, title="pca fit, distance to scan")
-    synth.render_grid_png([{"vertices": v, "faces": f, "values": np.abs(v[:, 0]) / 20, "title": "a"}] * 2,
-                          tmp_path / "grid.png", value_label=label)
-    for name in ("one.png", "grid.png"):
-        rgb = mi.imread(tmp_path / name)[..., :3]
+    values = np.abs(v[:, 0]) / 20
+    for label in ("distance to the scan, mm (0 to 5, as the PLY colours)", " "):     # the demo's, and none
+        tag = "blank" if label == " " else "label"
+        synth.render_png(v, f, tmp_path / f"one_{tag}.png", values=values, value_range=(0.0, 5.0),
+                         value_label=label, title="pca fit, distance to scan")
+        synth.render_grid_png([{"vertices": v, "faces": f, "values": values, "title": "a"}] * 2,
+                              tmp_path / f"grid_{tag}.png", value_label=label)
+    for name in ("one", "grid"):
+        rgb = mi.imread(tmp_path / f"{name}_label.png")[..., :3]
+        blank = mi.imread(tmp_path / f"{name}_blank.png")[..., :3]
         assert rgb[-3:].min() == 1.0, f"{name}: something is drawn on its bottom rows (cut off)"
+        assert np.abs(rgb - blank).max() > 0.5, f"{name}: the label is not in the picture"

@@ -1116,10 +1116,11 @@ def render_grid_png(panels, path, ncols=None, value_range=(0.0, 5.0), value_labe
     cmap = mpl.colormaps["viridis"]
     norm = mcolors.Normalize(float(value_range[0]), float(value_range[1]), clip=True)
     rot = _view_rotation(_VIEWS[view])
-    fig = Figure(figsize=(panel_size * ncols, panel_size * nrows + 0.7), dpi=110)
+    height = panel_size * nrows + 0.95           # inches; the bottom 0.85 hold the colour bar, its ticks and label
+    fig = Figure(figsize=(panel_size * ncols, height), dpi=110)
     FigureCanvasAgg(fig)
-    fig.subplots_adjust(left=0.01, right=0.99, bottom=0.6 / (panel_size * nrows + 0.7) + 0.02,
-                        top=1.0 - (0.55 if title else 0.25) / (panel_size * nrows + 0.7),
+    fig.subplots_adjust(left=0.01, right=0.99, bottom=0.85 / height + 0.02,
+                        top=1.0 - (0.55 if title else 0.25) / height,
                         wspace=0.02, hspace=0.12)
     for k, panel in enumerate(panels):
         verts = np.asarray(panel["vertices"], dtype=np.float64)
@@ -1161,7 +1162,7 @@ def render_grid_png(panels, path, ncols=None, value_range=(0.0, 5.0), value_labe
         ax.set_ylim(-half, half)
         ax.set_aspect("equal")
     if colorbar:
-        cax = fig.add_axes([0.3, 0.25 / (panel_size * nrows + 0.7), 0.4, 0.18 / (panel_size * nrows + 0.7)])
+        cax = fig.add_axes([0.3, 0.5 / height, 0.4, 0.18 / height])
         bar = fig.colorbar(mpl.cm.ScalarMappable(norm=norm, cmap=cmap), cax=cax, orientation="horizontal",
                            extend="max")
         bar.set_label(value_label, fontsize=8)
