@@ -1116,10 +1116,11 @@ def render_grid_png(panels, path, ncols=None, value_range=(0.0, 5.0), value_labe
     cmap = mpl.colormaps["viridis"]
     norm = mcolors.Normalize(float(value_range[0]), float(value_range[1]), clip=True)
     rot = _view_rotation(_VIEWS[view])
-    height = panel_size * nrows + 0.95           # inches; the bottom 0.85 hold the colour bar, its ticks and label
+    bottom = 0.85 if colorbar else 0.25          # inches below the panels: the colour bar, its ticks and label
+    height = panel_size * nrows + bottom + 0.1
     fig = Figure(figsize=(panel_size * ncols, height), dpi=110)
     FigureCanvasAgg(fig)
-    fig.subplots_adjust(left=0.01, right=0.99, bottom=0.85 / height + 0.02,
+    fig.subplots_adjust(left=0.01, right=0.99, bottom=bottom / height + 0.02,
                         top=1.0 - (0.55 if title else 0.25) / height,
                         wspace=0.02, hspace=0.12)
     for k, panel in enumerate(panels):
