@@ -24,11 +24,15 @@ def test_readme_test_command_is_the_ci_command():
 
 def test_apt_commands_work_as_root_and_as_a_user():
     """No bare 'sudo apt-get' (a root container has no sudo): the README's prefix picks sudo only for a user."""
+    import importlib.util
     import os
     import subprocess
-    import sys
-    sys.path.insert(0, str(ROOT / "meshlab_plugin"))
-    from shapespace_meshlab._plugin import APT_COMMAND
+    # the plugin helper's own module, without the package (whose import loads pymeshlab)
+    spec = importlib.util.spec_from_file_location("_shapespace_meshlab_plugin",
+                                                  ROOT / "meshlab_plugin" / "shapespace_meshlab" / "_plugin.py")
+    plugin = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(plugin)
+    APT_COMMAND = plugin.APT_COMMAND
     prefix = '$([ "$(id -u)" = 0 ] || echo sudo) apt-get'
     for doc in (ROOT / "README.md", ROOT / "meshlab_plugin" / "README.md"):
         text = doc.read_text()
