@@ -299,3 +299,25 @@ def test_render_png(tmp_path):
         synth.render_png(v, f, tmp_path / "nope" / "x.png")
     with pytest.raises(ShapespaceError, match="unknown view"):
         synth.render_png(v, f, tmp_path / "x.png", views=("top",))
+
+
+def test_colour_bar_label_is_not_cut_off(tmp_path):
+    """The demo's and the report's pictures: the colour bar's label is drawn, and whole.
+
+    Drawn: the picture differs from the same one without a label (a label
+    entirely below the figure would not). Whole: nothing touches the bottom rows.
+    """
+    mi = pytest.importorskip("matplotlib.image")
+    v, f = synth.face()
+    values = np.abs(v[:, 0]) / 20
+    for label in ("distance to the scan, mm (0 to 5, as the PLY colours)", " "):     # the demo's, and none
+        tag = "blank" if label == " " else "label"
+        synth.render_png(v, f, tmp_path / f"one_{tag}.png", values=values, value_range=(0.0, 5.0),
+                         value_label=label, title="pca fit, distance to scan")
+        synth.render_grid_png([{"vertices": v, "faces": f, "values": values, "title": "a"}] * 2,
+                              tmp_path / f"grid_{tag}.png", value_label=label)
+    for name in ("one", "grid"):
+        rgb = mi.imread(tmp_path / f"{name}_label.png")[..., :3]
+        blank = mi.imread(tmp_path / f"{name}_blank.png")[..., :3]
+        assert rgb[-3:].min() == 1.0, f"{name}: something is drawn on its bottom rows (cut off)"
+        assert np.abs(rgb - blank).max() > 0.5, f"{name}: the label is not in the picture"

@@ -1051,7 +1051,7 @@ def render_png(vertices, faces, path, views=("front", "three_quarter"), values=N
     half = 0.52 * max(np.ptp(r[np.unique(faces), :2], axis=0).max() for r in rotated)
     fig = Figure(figsize=(4.2 * len(views), 4.6 if values is None else 5.1), dpi=120)
     FigureCanvasAgg(fig)
-    fig.subplots_adjust(left=0.01, right=0.99, bottom=0.12 if values is not None else 0.01,
+    fig.subplots_adjust(left=0.01, right=0.99, bottom=0.17 if values is not None else 0.01,
                         top=0.9 if title else 0.95, wspace=0.02)
     for k, (view, v) in enumerate(zip(views, rotated)):
         ax = fig.add_subplot(1, len(views), k + 1)
@@ -1066,7 +1066,7 @@ def render_png(vertices, faces, path, views=("front", "three_quarter"), values=N
         ax.set_axis_off()
         ax.set_title(view.replace("_", " "), fontsize=9)
     if values is not None:
-        cax = fig.add_axes([0.3, 0.06, 0.4, 0.025])
+        cax = fig.add_axes([0.3, 0.1, 0.4, 0.025])     # room below for the ticks and the label
         bar = fig.colorbar(mpl.cm.ScalarMappable(norm=norm, cmap=cmap), cax=cax,
                            orientation="horizontal", extend="max" if value_range is not None else "neither")
         if value_label:
@@ -1116,10 +1116,12 @@ def render_grid_png(panels, path, ncols=None, value_range=(0.0, 5.0), value_labe
     cmap = mpl.colormaps["viridis"]
     norm = mcolors.Normalize(float(value_range[0]), float(value_range[1]), clip=True)
     rot = _view_rotation(_VIEWS[view])
-    fig = Figure(figsize=(panel_size * ncols, panel_size * nrows + 0.7), dpi=110)
+    bottom = 0.85 if colorbar else 0.25          # inches below the panels: the colour bar, its ticks and label
+    height = panel_size * nrows + bottom + 0.1
+    fig = Figure(figsize=(panel_size * ncols, height), dpi=110)
     FigureCanvasAgg(fig)
-    fig.subplots_adjust(left=0.01, right=0.99, bottom=0.6 / (panel_size * nrows + 0.7) + 0.02,
-                        top=1.0 - (0.55 if title else 0.25) / (panel_size * nrows + 0.7),
+    fig.subplots_adjust(left=0.01, right=0.99, bottom=bottom / height + 0.02,
+                        top=1.0 - (0.55 if title else 0.25) / height,
                         wspace=0.02, hspace=0.12)
     for k, panel in enumerate(panels):
         verts = np.asarray(panel["vertices"], dtype=np.float64)
@@ -1161,7 +1163,7 @@ def render_grid_png(panels, path, ncols=None, value_range=(0.0, 5.0), value_labe
         ax.set_ylim(-half, half)
         ax.set_aspect("equal")
     if colorbar:
-        cax = fig.add_axes([0.3, 0.25 / (panel_size * nrows + 0.7), 0.4, 0.18 / (panel_size * nrows + 0.7)])
+        cax = fig.add_axes([0.3, 0.5 / height, 0.4, 0.18 / height])
         bar = fig.colorbar(mpl.cm.ScalarMappable(norm=norm, cmap=cmap), cax=cax, orientation="horizontal",
                            extend="max")
         bar.set_label(value_label, fontsize=8)

@@ -1,7 +1,6 @@
 """The outcome of a fit: fitted mesh, distances, landmarks, parameters, transform, timings."""
 from __future__ import annotations
 
-import json
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -60,6 +59,9 @@ class FitResult:
     head : Head or None
         The fit completed to the model's whole head (``fit(..., head=True)``):
         polygons, UVs, materials, parts and expressions, scan frame and units.
+    quality : dict or None
+        The fit-quality verdict (:func:`shapespace.fitting.quality.assess`):
+        ``verdict`` ``"ok"`` or ``"poor"``, ``reasons`` in words, ``measures``.
     """
 
     kind: str
@@ -82,6 +84,7 @@ class FitResult:
     scale_to_mm: float = 1.0
     coverage_tau_mm: float = 10.0
     head: object = None
+    quality: dict | None = None
 
     @property
     def vertices_mm(self) -> np.ndarray:
@@ -176,12 +179,14 @@ class FitResult:
         return out
 
     def to_report(self) -> dict:
-        """A JSON-serialisable report.
+        """A report that strict JSON can hold (``None`` where there is no value, never NaN).
 
         Coordinates (``transform``, ``landmarks``) are in the scan's units
-        (``units``); distances and energies in mm, as their keys say.
+        (``units``); distances and energies in mm, as their keys say;
+        ``quality`` is the fit-quality verdict.
         """
-        return {
+        from ..io.jsontext import json_ready
+        return json_ready({
             "kind": self.kind,
             "units": self.units,
             "scale_to_mm": float(self.scale_to_mm),
@@ -198,8 +203,9 @@ class FitResult:
             "stats": self.stats,
             "n_params": int(self.params.size),
             "params": [float(x) for x in self.params] if self.params.size <= 200 else None,
+            "quality": self.quality,
             **({"head": self.head.summary()} if self.head is not None else {}),
-        }
+        })
 
     def save_params(self, path) -> None:
         """Write the parameters, the transform (4 x 4) and the fitted vertices as ``.npz``, atomically.
@@ -228,8 +234,9 @@ class FitResult:
 
     def save_report(self, path) -> None:
         """Write :meth:`to_report` as JSON, atomically."""
+        from ..io.jsontext import dumps
         with atomic_file(path, "w") as fh:
-            fh.write(json.dumps(self.to_report(), indent=2))
+            fh.write(dumps(self.to_report(), indent=2))
 
     def save_mesh(self, path, coords: str = "scan", topology: str = "model", vmax: float = 5.0,
                   fmt=None) -> None:
