@@ -28,7 +28,7 @@ APT_COMMAND = f'$([ "$(id -u)" = 0 ] || echo sudo) apt-get install -y cmake g++ 
 FILTERS = {
     "fit_statistical_shape_model": dict(
         model="", alignment="automatic", landmarks="", model_landmarks="", tau=10.0, box=1.0,
-        max_level=-1, samples=50, units="auto", report="", python=""),
+        max_level=-1, samples=50, units="auto", report="", head=False, python=""),
     "generate_statistical_shape_model_sample": dict(model="", seed=0, sigma=1.0, python=""),
     "train_statistical_shape_model": dict(
         output="", kind="global", components=0, base="5x7", levels=6, python=""),
@@ -41,11 +41,14 @@ _DOCS = {
         "frame and units) and makes it current. alignment: 'automatic', 'landmarks' (needs "
         "landmarks: a MeshLab .pp picked-points file with the model's landmark names, or "
         "CSV/JSON/TXT) or 'none'; units: 'auto', 'mm', 'cm' or 'm'; max_level -1 = all levels; "
-        "report: also save the JSON report there. A layer that is itself a fit is refused: "
+        "report: also save the JSON report there. head: also add the layer '<layer> head', the fit "
+        "completed to the model's whole head (per-wedge UVs; the scan's colours as textures). "
+        "A layer that is itself a fit is refused: "
         "select the scan again (ms.set_current_mesh(id)) before the next fit. "
         "Returns {'median_distance_mm', 'mean_distance_mm', 'max_distance_mm', "
         "'std_distance_mm' (NaN: no value), 'coverage', 'energy', 'seconds', 'scale_to_mm', "
-        "'vertices', 'quality' ('ok' or 'poor fit: <reasons>'), 'quality_ok', 'quality_reasons'}."),
+        "'vertices', 'quality' ('ok' or 'poor fit: <reasons>'), 'quality_ok', 'quality_reasons'; with "
+        "head: 'head_vertices', 'head_textures'}."),
     "generate_statistical_shape_model_sample": (
         "Add a layer with a face of the model: the mean face (sigma=0) or a random one "
         "(parameters ~ N(0, (sigma * sigma_i)^2), seed). Returns {'vertices'}."),

@@ -18,6 +18,7 @@
 #include <QFile>
 #include <QFileInfo>
 #include <QJsonArray>
+#include <QImage>
 #include <QJsonDocument>
 #include <QJsonObject>
 #include <QProcess>
@@ -45,6 +46,7 @@ const char* P_COMPONENTS = "components";
 const char* P_BASE = "base";
 const char* P_LEVELS = "levels";
 const char* P_PYTHON = "python";
+const char* P_HEAD = "head";
 const char* P_REPORT = "report";
 
 // marks a layer made by the fit filter (the fit layer becomes current: fitting it again is a mistake)
@@ -107,10 +109,11 @@ QJsonObject parseJsonText(const QByteArray& text)
 // Copies of a layer's vertices, faces, quality and colour are made into a new
 // layer only after everything has been read: a failure leaves md as it was.
 MeshModel* addLayer(MeshDocument& md, const CMeshO& mesh, const QString& label, const Matrix44m& tr,
-                    bool hasQuality, bool hasColor)
+                    bool hasQuality, bool hasColor, bool hasWedgeUV = false)
 {
 	MeshModel* mm = md.addNewMesh(mesh, label, true);
 	int mask = MeshModel::MM_VERTCOORD | MeshModel::MM_VERTNORMAL;
+	if (hasWedgeUV) mask |= MeshModel::MM_WEDGTEXCOORD;
 	if (mesh.fn > 0) mask |= MeshModel::MM_FACENORMAL;
 	if (hasQuality) mask |= MeshModel::MM_VERTQUALITY;
 	if (hasColor) mask |= MeshModel::MM_VERTCOLOR;
@@ -270,6 +273,10 @@ RichParameterList FilterShapespacePlugin::initParameterList(const QAction* a, co
 		p.addParam(RichFileSave(P_REPORT, "", "*.json", "Report file",
 			"Also save the fit's JSON report here (empty: none): distances, transform, landmarks and "
 			"the fit-quality verdict with its reasons."));
+		p.addParam(RichBool(P_HEAD, false, "Whole head",
+			"Also add the layer '<layer> head': the fit completed to the model's whole ICT-FaceKit head "
+			"(models trained from an ICT head source), with per-wedge UVs and, for a coloured scan, the "
+			"scan's colours baked into its textures. Default: off."));
 		pythonParam(p);
 		break;
 	case FP_SAMPLE:
@@ -402,7 +409,8 @@ std::map<std::string, QVariant> FilterShapespacePlugin::fit(
 	const QString fitPly = tmp.filePath("fit.ply");
 	const QString report = tmp.filePath("fit.json");
 	if (cb) cb(5, "shapespace: writing the scan");
-	shapespace_ply::write(src->cm, scanPly);
+	const bool wantHead = par.getBool(P_HEAD);
+	shapespace_ply::write(src->cm, scanPly, wantHead && src->hasDataMask(MeshModel::MM_VERTCOLOR));
 
 	QStringList args = {"fit", model, scanPly, "-o", fitPly, "--report", report,
 	                    "--align", ALIGN_ARGS[align],
@@ -414,6 +422,8 @@ std::map<std::string, QVariant> FilterShapespacePlugin::fit(
 	if (!modelLms.isEmpty()) args << "--model-landmarks" << modelLms;
 	if (par.getInt(P_MAX_LEVEL) >= 0) args << "--max-level" << QString::number(par.getInt(P_MAX_LEVEL));
 	if (units > 0) args << "--units" << UNITS[units];
+	const QString headPly = tmp.filePath("head.ply");
+	if (wantHead) args << "--head" << headPly;
 
 	if (cb) cb(10, "shapespace: fitting");
 	runCore(par.getString(P_PYTHON), args, {{scanPly, QString("layer '%1'").arg(src->label())}});
@@ -422,6 +432,19 @@ std::map<std::string, QVariant> FilterShapespacePlugin::fit(
 	CMeshO fitted;
 	bool hasQ = false, hasC = false;
 	shapespace_ply::read(fitPly, fitted, hasQ, hasC);
+	CMeshO head;
+	shapespace_ply::Wedges headUV;
+	std::map<std::string, QImage> headTextures;
+	if (wantHead) {
+		bool q = false, c = false;
+		shapespace_ply::read(headPly, head, q, c, &headUV);
+		for (const std::string& name : headUV.textures) {      // read now: the folder goes away
+			QImage img(tmp.filePath(QString::fromStdString(name)));
+			if (img.isNull())
+				throw MLException(QString("shapespace wrote no readable head texture %1").arg(QString::fromStdString(name)));
+			headTextures[name] = img;
+		}
+	}
 	const QJsonObject rep = readJson(report);
 	const QJsonObject dist = rep.value("surface_distance_mm").toObject();
 	const QJsonObject scan = rep.value("scan").toObject();
@@ -457,8 +480,24 @@ std::map<std::string, QVariant> FilterShapespacePlugin::fit(
 		}
 	}
 
-	MeshModel* fit = addLayer(md, fitted, src->label() + " fit", src->cm.Tr, hasQ, hasC);
+	const QString srcLabel = src->label();
+	const Matrix44m srcTr = src->cm.Tr;
+	MeshModel* fit = addLayer(md, fitted, srcLabel + " fit", srcTr, hasQ, hasC);
 	vcg::tri::Allocator<CMeshO>::AddPerMeshAttribute<int>(fit->cm, FIT_LAYER_ATTRIBUTE);
+	if (wantHead) {
+		// the whole head, with per-wedge UVs and the baked textures; the fit layer stays current
+		const int fitId = fit->id();
+		MeshModel* hl = addLayer(md, head, srcLabel + " head", srcTr, false, false, headUV.present);
+		for (const auto& t : headTextures)
+			hl->addTexture(t.first, t.second);
+		vcg::tri::Allocator<CMeshO>::AddPerMeshAttribute<int>(hl->cm, FIT_LAYER_ATTRIBUTE);
+		out["head_vertices"] = int(hl->cm.vn);
+		out["head_textures"] = int(headTextures.size());
+		md.setCurrentMesh(fitId);
+		fit = md.getMesh(fitId);
+		log("shapespace fit: head layer '%s': %d vertices, %d textures", qUtf8Printable(hl->label()),
+		    hl->cm.vn, int(headTextures.size()));
+	}
 	log("shapespace fit: median %.3f mm, mean %.3f mm, max %.3f mm, %.0f %% within tau, %.1f s",
 	    out["median_distance_mm"].toDouble(), out["mean_distance_mm"].toDouble(),
 	    out["max_distance_mm"].toDouble(), 100 * out["coverage"].toDouble(), out["seconds"].toDouble());

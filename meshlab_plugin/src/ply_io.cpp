@@ -100,7 +100,7 @@ struct Reader {
 
 }  // namespace
 
-void write(const CMeshO& m, const QString& path)
+void write(const CMeshO& m, const QString& path, bool withColour)
 {
 	std::vector<int> index(m.vert.size(), -1);
 	int nv = 0;
@@ -113,6 +113,7 @@ void write(const CMeshO& m, const QString& path)
 	std::string header = "ply\nformat binary_little_endian 1.0\ncomment written by the shapespace MeshLab plugin\n";
 	header += "element vertex " + std::to_string(nv) + "\n";
 	header += "property double x\nproperty double y\nproperty double z\n";
+	if (withColour) header += "property uchar red\nproperty uchar green\nproperty uchar blue\n";
 	if (nf > 0) {
 		header += "element face " + std::to_string(nf) + "\n";
 		header += "property list uchar int vertex_indices\n";
@@ -126,6 +127,11 @@ void write(const CMeshO& m, const QString& path)
 		const auto& P = m.vert[i].cP();
 		double xyz[3] = {double(P[0]), double(P[1]), double(P[2])};
 		body.append(reinterpret_cast<const char*>(xyz), sizeof(xyz));
+		if (withColour) {
+			const auto& C = m.vert[i].cC();
+			char rgb[3] = {char(C[0]), char(C[1]), char(C[2])};
+			body.append(rgb, 3);
+		}
 	}
 	for (const auto& f : m.face) {
 		if (f.IsD()) continue;
@@ -144,7 +150,7 @@ void write(const CMeshO& m, const QString& path)
 		fail(path, "cannot write: " + file.errorString());
 }
 
-void read(const QString& path, CMeshO& m, bool& hasQuality, bool& hasColor)
+void read(const QString& path, CMeshO& m, bool& hasQuality, bool& hasColor, Wedges* wedges)
 {
 	QFile file(path);
 	if (!file.open(QIODevice::ReadOnly))
@@ -167,7 +173,12 @@ void read(const QString& path, CMeshO& m, bool& hasQuality, bool& hasColor)
 		std::istringstream ls(line);
 		std::string kw;
 		ls >> kw;
-		if (kw == "format") {
+		if (kw == "comment") {
+			std::string what, name;
+			ls >> what;
+			std::getline(ls >> std::ws, name);
+			if (what == "TextureFile" && wedges != nullptr && !name.empty()) wedges->textures.push_back(name);
+		} else if (kw == "format") {
 			ls >> format;
 		} else if (kw == "element") {
 			Element e;
@@ -203,6 +214,8 @@ void read(const QString& path, CMeshO& m, bool& hasQuality, bool& hasColor)
 	m.Clear();
 	hasQuality = hasColor = false;
 	std::vector<std::vector<int>> polys;
+	std::vector<std::vector<float>> cornerUV;   // per polygon, u v per corner ("texcoord")
+	std::vector<int> texNumber;                 // per polygon ("texnumber")
 	for (const Element& e : elements) {
 		if (e.name == "vertex") {
 			int ix = -1, iy = -1, iz = -1, iq = -1, ir = -1, ig = -1, ib = -1, ia = -1;
@@ -243,12 +256,20 @@ void read(const QString& path, CMeshO& m, bool& hasQuality, bool& hasColor)
 			const bool isFace = (e.name == "face");
 			for (size_t i = 0; i < e.count; ++i) {
 				for (const Property& p : e.props) {
-					if (p.isList) {
+					if (p.isList && isFace && p.name == "texcoord") {
+						int n = int(rd.next(p.countType));
+						std::vector<float> uv(size_t(std::max(n, 0)));
+						for (int j = 0; j < n; ++j) uv[size_t(j)] = float(rd.next(p.type));
+						if (wedges != nullptr) cornerUV.push_back(std::move(uv));
+					} else if (p.isList) {
 						int n = int(rd.next(p.countType));
 						std::vector<int> ids(size_t(std::max(n, 0)));
 						for (int j = 0; j < n; ++j) ids[size_t(j)] = int(rd.next(p.type));
 						if (isFace && (p.name == "vertex_indices" || p.name == "vertex_index"))
 							polys.push_back(std::move(ids));
+					} else if (isFace && p.name == "texnumber") {
+						const int t = int(rd.next(p.type));
+						if (wedges != nullptr) texNumber.push_back(t);
 					} else {
 						rd.next(p.type);
 					}
@@ -260,16 +281,35 @@ void read(const QString& path, CMeshO& m, bool& hasQuality, bool& hasColor)
 	for (const auto& poly : polys)
 		if (poly.size() >= 3) nt += poly.size() - 2;
 	if (nt == 0) return;
+	const bool uv = wedges != nullptr && !cornerUV.empty();
+	if (uv) {
+		if (cornerUV.size() != polys.size()) fail(path, "texcoord lists do not match the faces");
+		for (size_t i = 0; i < polys.size(); ++i)
+			if (cornerUV[i].size() != 2 * polys[i].size()) fail(path, "a texcoord list is not 2 per corner");
+		if (!texNumber.empty() && texNumber.size() != polys.size()) fail(path, "texnumber does not match the faces");
+	}
 	auto fi = vcg::tri::Allocator<CMeshO>::AddFaces(m, nt);
+	if (uv) m.face.EnableWedgeTexCoord();
 	const int nv = int(m.vert.size());
-	for (const auto& poly : polys) {
+	for (size_t pi = 0; pi < polys.size(); ++pi) {
+		const auto& poly = polys[pi];
 		for (size_t j = 1; j + 1 < poly.size(); ++j, ++fi) {
-			int ids[3] = {poly[0], poly[j], poly[j + 1]};
+			size_t corner[3] = {0, j, j + 1};
 			for (int k = 0; k < 3; ++k) {
-				if (ids[k] < 0 || ids[k] >= nv) fail(path, "face index out of range");
-				fi->V(k) = &m.vert[size_t(ids[k])];
+				const int id = poly[corner[k]];
+				if (id < 0 || id >= nv) fail(path, "face index out of range");
+				fi->V(k) = &m.vert[size_t(id)];
+				if (uv) {
+					fi->WT(k).U() = cornerUV[pi][2 * corner[k]];
+					fi->WT(k).V() = cornerUV[pi][2 * corner[k] + 1];
+					fi->WT(k).N() = texNumber.empty() ? 0 : short(std::max(texNumber[pi], 0));
+				}
 			}
 		}
+	}
+	if (uv) {
+		wedges->present = true;
+		m.textures = wedges->textures;
 	}
 }
 
