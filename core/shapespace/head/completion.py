@@ -69,8 +69,9 @@ class CompletionSettings:
     iterations : int
         Re-linearisations of the identity solve.
     robust : float
-        Scale (mm) of the Cauchy weights ``1 / (1 + r^2 / robust^2)`` that face vertices
-        get from their distance ``r`` to the identity head (0: all weigh 1).
+        Huber threshold (mm): a face vertex at distance ``r`` from the identity head weighs
+        1 up to it and ``robust / r`` beyond (0: all weigh 1). Only the few stray vertices
+        beyond it change the normal equations, which keeps them cheap.
     """
 
     ridge: float = 30.0
@@ -81,7 +82,7 @@ class CompletionSettings:
     normal_cos: float = 0.5
     sideways: float = 0.2
     iterations: int = 6
-    robust: float = 1.0
+    robust: float = 3.0
 
 
 @dataclass
@@ -238,9 +239,9 @@ class HeadCompleter:
             w = scipy.linalg.solve(gram, rhs, assume_a="pos")
             head_face = nf + (self.mf @ w).reshape(-1, 3)
             # robust: face vertices the identity modes cannot follow (a fit's stray rim) count less
-            if st.robust > 0:
-                r2 = ((to_asset.apply(face) - head_face) ** 2).sum(axis=1)
-                face_weight = 1.0 / (1.0 + r2 / st.robust ** 2)
+            if st.robust > 0:      # Huber: full weight up to `robust` mm, robust / r beyond
+                r = np.sqrt(((to_asset.apply(face) - head_face) ** 2).sum(axis=1))
+                face_weight = np.minimum(1.0, st.robust / np.maximum(r, 1e-12))
             to_asset = fit_similarity(face, head_face, weights=face_weight, scale=False)
             if target is not None:
                 skin_a = self.neutral[self.data] + self.md @ w
