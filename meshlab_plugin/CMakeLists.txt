@@ -1,10 +1,17 @@
 # shapespace MeshLab filter plugin (GPL-3.0-or-later, see LICENSE).
 #
-# Builds libfilter_shapespace.so against the libmeshlab-common.so and Qt 5.15
-# libraries that ship in a MeshLab binary (pymeshlab's wheel: pymeshlab/lib),
-# with MeshLab's and VCGlib's headers from a source tree at the matching
-# commit, and Debian's Qt 5 headers and moc. Normally run by
-# `python -m shapespace_meshlab build`, which fills in the paths:
+# Builds libfilter_shapespace.so against the libmeshlab-common.so of the
+# MeshLab that will load it (the host), with MeshLab's and VCGlib's headers
+# from a source tree at the matching commit, and Qt 5 headers and moc:
+#
+# * double precision, for pymeshlab: MESHLAB_LIB_DIR = pymeshlab/lib, which
+#   also holds pymeshlab's private Qt 5.15.2 (linked instead of the system's);
+# * single precision, for the MeshLab 2025.07 GUI: MESHLAB_LIB_DIR = the GUI's
+#   own folder (build/src/distrib of a GUI built from source), whose
+#   libmeshlab-common is linked with the system's Qt 5, so the plugin links
+#   that Qt too, as MeshLab's own plugins do. Nothing of pymeshlab's.
+#
+# Normally run by `python -m shapespace_meshlab build`, which fills in the paths:
 #
 #   cmake -S meshlab_plugin -B build \
 #     -DMESHLAB_LIB_DIR=.../site-packages/pymeshlab/lib \
@@ -14,12 +21,12 @@
 cmake_minimum_required(VERSION 3.16)
 project(shapespace_meshlab_plugin LANGUAGES CXX)
 
-set(MESHLAB_LIB_DIR "" CACHE PATH "folder with libmeshlab-common.so and libQt5*.so.5 (pymeshlab/lib)")
+set(MESHLAB_LIB_DIR "" CACHE PATH "the host's folder with libmeshlab-common.so (pymeshlab/lib, or a MeshLab GUI's)")
 set(MESHLAB_INCLUDE_DIR "" CACHE PATH "MeshLab's src/ folder (holds common/), at the commit the host was built from")
 set(VCGLIB_DIR "" CACHE PATH "VCGlib (holds vcg/ and wrap/), MeshLab's submodule at that commit")
 set(MESHLAB_VERSION "2025.07d" CACHE STRING "MeshLab version the host reports (2025.07d: double precision)")
 set(MESHLAB_SCALAR "double" CACHE STRING "MeshLab's Scalarm: double (pymeshlab, MeshLab2025.07d) or float")
-option(SHAPESPACE_NO_UNDEFINED "link with --no-undefined (every symbol must be in MESHLAB_LIB_DIR)" ON)
+option(SHAPESPACE_NO_UNDEFINED "link with --no-undefined (every symbol must be in the host's libraries)" ON)
 option(SHAPESPACE_BUILD_LOADER_TEST "build the PluginManager loader test program" ON)
 
 if(NOT MESHLAB_LIB_DIR OR NOT EXISTS "${MESHLAB_LIB_DIR}/libmeshlab-common.so")
@@ -37,17 +44,24 @@ set(CMAKE_CXX_STANDARD_REQUIRED ON)
 set(CMAKE_POSITION_INDEPENDENT_CODE ON)
 set(CMAKE_AUTOMOC ON)
 
-# Qt 5 headers and moc only; the libraries linked are the host's (MESHLAB_LIB_DIR).
+# Qt 5 headers and moc; the Qt libraries linked are the host's: those beside
+# its libmeshlab-common when it ships its own (pymeshlab), else the system's.
 find_package(Qt5 5.15 REQUIRED COMPONENTS Core Gui Widgets OpenGL Xml)
 find_package(Eigen3 3.3 REQUIRED NO_MODULE)
 find_path(GLEW_INCLUDE_DIR GL/glew.h REQUIRED)
 
 set(QT_INCLUDES ${Qt5Core_INCLUDE_DIRS} ${Qt5Gui_INCLUDE_DIRS} ${Qt5Widgets_INCLUDE_DIRS}
                 ${Qt5OpenGL_INCLUDE_DIRS} ${Qt5Xml_INCLUDE_DIRS})
-set(HOST_LIBS "${MESHLAB_LIB_DIR}/libmeshlab-common.so"
-              "${MESHLAB_LIB_DIR}/libQt5Core.so.5" "${MESHLAB_LIB_DIR}/libQt5Gui.so.5"
+if(EXISTS "${MESHLAB_LIB_DIR}/libQt5Core.so.5")
+  set(HOST_QT "${MESHLAB_LIB_DIR}/libQt5Core.so.5" "${MESHLAB_LIB_DIR}/libQt5Gui.so.5"
               "${MESHLAB_LIB_DIR}/libQt5Widgets.so.5" "${MESHLAB_LIB_DIR}/libQt5OpenGL.so.5"
               "${MESHLAB_LIB_DIR}/libQt5Xml.so.5")
+  message(STATUS "shapespace: linking the host's own Qt in ${MESHLAB_LIB_DIR}")
+else()
+  set(HOST_QT Qt5::Core Qt5::Gui Qt5::Widgets Qt5::OpenGL Qt5::Xml)
+  message(STATUS "shapespace: linking the system's Qt ${Qt5Core_VERSION} (the host's)")
+endif()
+set(HOST_LIBS "${MESHLAB_LIB_DIR}/libmeshlab-common.so" ${HOST_QT})
 
 function(shapespace_meshlab_target target)
   target_include_directories(${target} PRIVATE
@@ -68,8 +82,8 @@ add_library(filter_shapespace MODULE
   src/ply_io.cpp src/ply_io.h)
 shapespace_meshlab_target(filter_shapespace)
 # DT_NEEDED on libmeshlab-common.so and Qt by soname: the host (pymeshlab or
-# the GUI) has them loaded already, so no RPATH. The float variant's MeshLab
-# symbols are the single-precision GUI's, not in MESHLAB_LIB_DIR: no --no-undefined.
+# the GUI) has them loaded already, so no RPATH. --no-undefined proves that
+# every symbol the plugin uses is in the host's libraries.
 target_link_libraries(filter_shapespace PRIVATE ${HOST_LIBS})
 if(SHAPESPACE_NO_UNDEFINED)
   target_link_options(filter_shapespace PRIVATE "-Wl,--no-undefined")
@@ -79,7 +93,9 @@ set_target_properties(filter_shapespace PROPERTIES PREFIX "lib" SUFFIX ".so" SKI
 
 if(SHAPESPACE_BUILD_LOADER_TEST)
   # Loads a plugin folder with MeshLab's PluginManager, as the GUI does, and
-  # runs the fit filter (tests/test_meshlab_gui_loader.py runs it).
+  # runs the fit filter (tests/test_meshlab_plugin.py) or only checks that the
+  # plugin loads (--check, before install-gui copies it). Linked like the
+  # host: its libmeshlab-common (found by RPATH) and the same Qt.
   add_executable(shapespace_plugin_loader_test tests/plugin_loader_test.cpp src/ply_io.cpp src/ply_io.h)
   shapespace_meshlab_target(shapespace_plugin_loader_test)
   target_link_libraries(shapespace_plugin_loader_test PRIVATE ${HOST_LIBS})

@@ -96,19 +96,24 @@ def _variant(precision: str) -> tuple[str, str]:
 
 
 def plugin_dir(precision: str = "double") -> Path:
-    """Where the plugin is built for the installed pymeshlab.
+    """Where the plugin of a precision is built.
 
     ``$SHAPESPACE_MESHLAB_PLUGIN_DIR`` if set; else inside the active virtual
-    environment (``<venv>/share/shapespace_meshlab/pymeshlab-<version>-<precision>``),
-    else ``~/.cache/shapespace_meshlab/...``: one build per pymeshlab.
+    environment (``<venv>/share/shapespace_meshlab/<tag>``), else
+    ``~/.cache/shapespace_meshlab/<tag>``. The tag is
+    ``pymeshlab-<version>-double`` for the double build (one per pymeshlab)
+    and ``meshlab-gui-2025.07-float`` for the float build (for the MeshLab GUI).
     """
     env = os.environ.get("SHAPESPACE_MESHLAB_PLUGIN_DIR")
     if env:
         return Path(env).expanduser().resolve()
-    try:
-        tag = f"pymeshlab-{pymeshlab_version()}-{precision}"
-    except PluginError:
-        tag = f"no-pymeshlab-{precision}"
+    if precision == "float":
+        tag = f"meshlab-gui-{_variant(precision)[0]}-float"
+    else:
+        try:
+            tag = f"pymeshlab-{pymeshlab_version()}-{precision}"
+        except PluginError:
+            tag = f"no-pymeshlab-{precision}"
     if sys.prefix != sys.base_prefix:
         return Path(sys.prefix) / "share" / "shapespace_meshlab" / tag
     return Path.home() / ".cache" / "shapespace_meshlab" / tag
@@ -181,43 +186,65 @@ def _run(cmd: list[str], log) -> None:
         raise PluginError(f"{cmd[0]} failed ({proc.returncode}):\n{tail}{hint}")
 
 
+def _host_lib_dir(precision: str, meshlab_lib_dir, meshlab_source, gui_cache, jobs: int,
+                  verbose: bool) -> Path:
+    """The folder with the host's ``libmeshlab-common.so`` that the plugin links."""
+    if meshlab_lib_dir:
+        lib = Path(meshlab_lib_dir).expanduser().resolve()
+    elif precision == "double":
+        lib = pymeshlab_dir() / "lib"
+        if not (lib / "libmeshlab-common.so").is_file():
+            raise PluginError(f"no libmeshlab-common.so in {lib}: is pymeshlab {PYMESHLAB_VERSION} installed?")
+    else:
+        from .gui import build_gui, find_gui, gui_cache_dir
+        if find_gui(gui_cache) is None:
+            print(f"shapespace_meshlab: building MeshLab {_variant(precision)[0]}'s GUI from source into "
+                  f"{gui_cache or gui_cache_dir()} (once; about 5 minutes on 2 cores)", file=sys.stderr)
+        lib = build_gui(meshlab_source, cache=gui_cache, jobs=jobs, verbose=verbose).lib_dir
+    if not (lib / "libmeshlab-common.so").is_file():
+        raise PluginError(f"no libmeshlab-common.so in {lib}: give the folder of the MeshLab that will "
+                          "load the plugin (--meshlab-lib-dir)")
+    return lib
+
+
 def build_plugin(meshlab_source=None, precision: str = "double", jobs: int = 2,
-                 build_dir=None, verbose: bool = False) -> Path:
-    """Configure and build the plugin (and the loader test) against the installed pymeshlab.
+                 build_dir=None, verbose: bool = False, meshlab_lib_dir=None, gui_cache=None) -> Path:
+    """Configure and build the plugin and its loader test for one host.
+
+    ``double`` (the default) links pymeshlab's ``libmeshlab-common`` and Qt;
+    ``float`` links the single-precision MeshLab GUI's own
+    ``libmeshlab-common`` and the system's Qt it was built with (the GUI is
+    built from source first, once, by :func:`shapespace_meshlab.gui.build_gui`
+    into ``gui_cache``), nothing of pymeshlab's. ``meshlab_lib_dir`` links
+    another host's folder instead. Both link with ``--no-undefined``: every
+    symbol the plugin uses is in the host's libraries.
 
     Returns the path of ``libfilter_shapespace.so`` in :func:`plugin_dir`.
-    The float variant (for the default single-precision MeshLab 2025.07 GUI)
-    links without ``--no-undefined`` (its symbols are the GUI's) and has no
-    loader test.
     """
     if shutil.which("cmake") is None:
         raise PluginError(f"cmake not found: {APT_COMMAND}")
     src = source_dir()
-    lib = pymeshlab_dir() / "lib"
-    if not (lib / "libmeshlab-common.so").is_file():
-        raise PluginError(f"no libmeshlab-common.so in {lib}: is pymeshlab {PYMESHLAB_VERSION} installed?")
-    inc, vcg = _meshlab_headers(meshlab_source)
     version, scalar = _variant(precision)
+    inc, vcg = _meshlab_headers(meshlab_source)
+    lib = _host_lib_dir(precision, meshlab_lib_dir, meshlab_source, gui_cache, jobs, verbose)
     out = plugin_dir(precision)
     bdir = Path(build_dir) if build_dir else out / "build"
     bdir.mkdir(parents=True, exist_ok=True)
-    double = precision == "double"
     log = sys.stderr if verbose else None
     t0 = time.perf_counter()
     _run(["cmake", "-S", str(src), "-B", str(bdir), "-DCMAKE_BUILD_TYPE=Release",
           f"-DMESHLAB_LIB_DIR={lib}", f"-DMESHLAB_INCLUDE_DIR={inc}", f"-DVCGLIB_DIR={vcg}",
           f"-DMESHLAB_VERSION={version}", f"-DMESHLAB_SCALAR={scalar}",
-          f"-DSHAPESPACE_NO_UNDEFINED={'ON' if double else 'OFF'}",
-          f"-DSHAPESPACE_BUILD_LOADER_TEST={'ON' if double else 'OFF'}"], log)
+          "-DSHAPESPACE_NO_UNDEFINED=ON", "-DSHAPESPACE_BUILD_LOADER_TEST=ON"], log)
     _run(["cmake", "--build", str(bdir), "-j", str(jobs)], log)
     out.mkdir(parents=True, exist_ok=True)
     so = out / PLUGIN_FILE
     tmp = out / (PLUGIN_FILE + ".tmp")
     shutil.copy2(bdir / PLUGIN_FILE, tmp)
     os.replace(tmp, so)  # never a half-copied plugin
-    if double and (bdir / LOADER_TEST_FILE).is_file():
-        shutil.copy2(bdir / LOADER_TEST_FILE, out / LOADER_TEST_FILE)
+    shutil.copy2(bdir / LOADER_TEST_FILE, out / LOADER_TEST_FILE)
     (out / "sources.sha256").write_text(_sources_hash() + "\n")
+    (out / "host_lib_dir.txt").write_text(f"{lib}\n")
     (out / "build_seconds.txt").write_text(f"{time.perf_counter() - t0:.1f}\n")
     return so
 
@@ -316,18 +343,46 @@ def gui_plugin_dir(precision: str = "double") -> Path:
     return base / "VCG" / flavour / "MeshLabExtraPlugins" / version
 
 
-def install_gui(target=None, precision: str = "double", build: bool = True) -> Path:
-    """Copy the plugin into the GUI's extra plugins folder (or ``target``); returns the copy.
+def install_gui(target=None, precision: str = "float", build: bool = True, plugin=None) -> Path:
+    """Check that the plugin loads in MeshLab, then copy it into the GUI's extra plugins folder.
 
-    Also writes ``shapespace_python.txt`` beside it with this interpreter, which
-    the plugin uses when neither its ``python`` parameter nor
-    ``SHAPESPACE_PYTHON`` is set (a GUI started from the desktop has no venv).
+    Parameters
+    ----------
+    target : path-like, optional
+        The folder (default :func:`gui_plugin_dir` of ``precision``).
+    precision : {'float', 'double'}
+        The MeshLab it is for: ``float`` (the MeshLab 2025.07 download, the
+        default) or ``double`` (MeshLab2025.07d).
+    build : bool
+        Build the plugin when it is missing or out of date.
+    plugin : path-like, optional
+        A plugin file to install instead of the one built here (e.g. from a
+        release archive).
+
+    The plugin is first loaded by MeshLab's PluginManager in a process of its
+    own (:func:`shapespace_meshlab.gui.check_plugin_loads`); one that does not
+    load is not installed (:class:`PluginError`), since MeshLab would not start
+    with it. Also writes ``shapespace_python.txt`` beside it with this
+    interpreter, which the plugin uses when neither its ``python`` parameter
+    nor ``SHAPESPACE_PYTHON`` is set (a GUI started from the desktop has no venv).
+    Returns the installed copy.
     """
-    so = find_plugin(precision)
-    if so is None:
-        if not build:
-            raise PluginError("the plugin is not built: python -m shapespace_meshlab build")
-        so = build_plugin(precision=precision)
+    from .gui import check_plugin_loads
+
+    if plugin is not None:
+        so = Path(plugin).expanduser()
+        if not so.is_file():
+            raise PluginError(f"no plugin file {so}")
+        if loader_test_program(precision) is None and build:
+            build_plugin(precision=precision)  # the loader that checks it
+    else:
+        so = find_plugin(precision)
+        if so is None:
+            if not build:
+                raise PluginError(f"the plugin is not built: python -m shapespace_meshlab build "
+                                  f"--precision {precision}")
+            so = build_plugin(precision=precision)
+    check_plugin_loads(so, precision)
     dest_dir = Path(target).expanduser() if target else gui_plugin_dir(precision)
     dest_dir.mkdir(parents=True, exist_ok=True)
     dest = dest_dir / PLUGIN_FILE

@@ -58,11 +58,12 @@ const char* PYTHON_HELP =
 	"Python interpreter with the shapespace package. Empty: the environment variable "
 	"SHAPESPACE_PYTHON (set by 'import shapespace_meshlab' in pymeshlab), else the interpreter "
 	"in shapespace_python.txt beside the plugin (written by 'python -m shapespace_meshlab "
-	"install-gui'), else the 'shapespace' command on PATH.";
+	"install-gui'), else the 'shapespace' command on PATH. Default: empty.";
 
+// Shown under the dialog's "Show advanced settings": most users never need it.
 RichParameter& pythonParam(RichParameterList& p)
 {
-	return p.addParam(RichString(P_PYTHON, "", "Python interpreter", PYTHON_HELP));
+	return p.addParam(RichString(P_PYTHON, "", "Python interpreter", PYTHON_HELP, true));
 }
 
 QString requireFile(const RichParameterList& par, const char* name, const QString& what)
@@ -232,47 +233,66 @@ RichParameterList FilterShapespacePlugin::initParameterList(const QAction* a, co
 	RichParameterList p;
 	switch (ID(a)) {
 	case FP_FIT:
-		p.addParam(RichFileOpen(P_MODEL, "", {"*.npz"}, "Model file",
-			"A shapespace model (.npz), from 'shapespace train' or the Train filter."));
-		p.addParam(RichEnum(P_ALIGNMENT, 0, ALIGNMENTS, "Alignment",
-			"Initial model -> scan similarity: automatic (spin images + RANSAC + ICP), from "
-			"landmarks (needs the landmarks file), or none (the scan is already in the model's frame)."));
-		p.addParam(RichFileOpen(P_LANDMARKS, "", {"*.pp", "*.csv", "*.json", "*.txt"}, "Landmarks file",
-			"Scan landmarks for 'landmarks' alignment: MeshLab picked points (.pp) with the model's "
-			"landmark names (e.g. right_eye_inner, nose_tip), or CSV/JSON with names, or TXT in the "
-			"order of 'model_landmarks'."));
+		p.addParam(RichFileOpen(P_MODEL, "", {"*.npz"}, "Model file (.npz)",
+			"The statistical shape model to fit: a shapespace .npz file from 'shapespace train' or "
+			"the Train Statistical Shape Model filter (global PCA or local wavelet-PCA). "
+			"Required; no default."));
+		p.addParam(RichEnum(P_ALIGNMENT, 0, ALIGNMENTS, "Initial alignment",
+			"How the model is first placed on the scan (a similarity: rotation, translation, "
+			"scale). automatic: spin images + RANSAC + ICP, no input needed; landmarks: from the "
+			"landmarks file below; none: the scan is already in the model's frame. "
+			"Default: automatic."));
+		p.addParam(RichFileOpen(P_LANDMARKS, "", {"*.pp", "*.csv", "*.json", "*.txt"},
+			"Landmarks file (.pp, .csv, .json, .txt)",
+			"Scan landmarks, in the scan's coordinates and units, for 'landmarks' alignment "
+			"(at least 3): a MeshLab picked-points file (.pp, from Edit > PickPoints) whose point "
+			"names are the model's landmark names (e.g. right_eye_inner, nose_tip), CSV/JSON "
+			"with names, or TXT in the order of 'Model landmark names'. Default: empty (none)."));
 		p.addParam(RichString(P_MODEL_LANDMARKS, "", "Model landmark names",
-			"Comma-separated model landmark names matching the landmarks file (empty: the names in "
-			"the file, or the default eight for a plain TXT file)."));
+			"Comma-separated model landmark names, one per point of the landmarks file, in its "
+			"order. Default: empty (the names in the file, or the default eight for a TXT file)."));
 		p.addParam(RichFloat(P_TAU, 10.0, "Truncation tau (mm)",
-			"Nearest-neighbour distances are truncated at tau (mm of the scan): larger values "
-			"pull harder on outliers."));
-		p.addParam(RichFloat(P_BOX, 1.0, "Hyper-box c",
-			"Every parameter is kept within +/- c standard deviations."));
+			"Distances from the fitted face to the scan are truncated at tau, in millimetres "
+			"whatever the scan's units: scan points farther than tau (hair, shoulders, outliers) "
+			"do not pull on the face. Default: 10 mm."));
+		p.addParam(RichFloat(P_BOX, 1.0, "Hyper-box c (standard deviations)",
+			"Every model parameter is kept within +/- c of its standard deviation: larger values "
+			"follow the scan more closely and allow less likely faces. Default: 1."));
 		p.addParam(RichInt(P_MAX_LEVEL, -1, "Finest wavelet level",
-			"Wavelet models: the finest level to fit (-1: all levels). Ignored for global models."));
+			"Wavelet (local) models only: the finest level of the geometry image to fit, from 0 "
+			"(coarsest). Default: -1 (all levels); keep -1 for global models."));
 		p.addParam(RichInt(P_SAMPLES, 50, "Samples per coefficient",
-			"Wavelet models: values sampled per coefficient component and sweep."));
+			"Wavelet (local) models only: values sampled per coefficient and sweep (more: slower, "
+			"slightly more accurate). Default: 50."));
 		p.addParam(RichEnum(P_UNITS, 0, UNITS, "Scan units",
-			"Units of the scan's coordinates; auto infers them from the scan's size (reported as scale_to_mm)."));
+			"Units of the scan's coordinates (mm, cm or m). auto infers them from the scan's size; "
+			"the fit is added in the scan's units and the figures are reported in mm (scale_to_mm). "
+			"Default: auto."));
 		pythonParam(p);
 		break;
 	case FP_SAMPLE:
-		p.addParam(RichFileOpen(P_MODEL, "", {"*.npz"}, "Model file", "A shapespace model (.npz)."));
-		p.addParam(RichInt(P_SEED, 0, "Random seed", "Seed of the random parameters."));
-		p.addParam(RichFloat(P_SIGMA, 1.0, "Sigma",
-			"Scale of the parameters' standard deviations: 0 gives the mean face."));
+		p.addParam(RichFileOpen(P_MODEL, "", {"*.npz"}, "Model file (.npz)",
+			"A shapespace model (.npz). Required; no default."));
+		p.addParam(RichInt(P_SEED, 0, "Random seed",
+			"Seed of the random parameters: the same seed gives the same face. Default: 0."));
+		p.addParam(RichFloat(P_SIGMA, 1.0, "Sigma (standard deviations)",
+			"The parameters are drawn from N(0, (sigma * sigma_i)^2); 0 gives the mean face. "
+			"Default: 1."));
 		pythonParam(p);
 		break;
 	case FP_TRAIN:
-		p.addParam(RichFileSave(P_OUTPUT, "", "*.npz", "Model file",
-			"Where to write the trained model (.npz)."));
+		p.addParam(RichFileSave(P_OUTPUT, "", "*.npz", "Model file to write (.npz)",
+			"Where to write the trained model (.npz). Required; no default."));
 		p.addParam(RichEnum(P_KIND, 0, KINDS, "Model kind",
-			"global: PCA of the whole face; wavelet: local wavelet-PCA on a geometry image."));
+			"global: PCA of the whole face; wavelet: local wavelet-PCA on a geometry image. "
+			"Default: global."));
 		p.addParam(RichInt(P_COMPONENTS, 0, "Components (global)",
-			"Number of PCA components to keep (0: the core's default, at most shapes - 1)."));
-		p.addParam(RichString(P_BASE, "5x7", "Base grid (wavelet)", "Base grid of the geometry image, WxH."));
-		p.addParam(RichInt(P_LEVELS, 6, "Levels (wavelet)", "Wavelet levels of the geometry image."));
+			"Global models: number of PCA components to keep, at most shapes - 1. "
+			"Default: 0 (the core's default)."));
+		p.addParam(RichString(P_BASE, "5x7", "Base grid (wavelet)",
+			"Wavelet models: base grid of the geometry image, WxH (vertices). Default: 5x7."));
+		p.addParam(RichInt(P_LEVELS, 6, "Levels (wavelet)",
+			"Wavelet models: subdivision levels of the geometry image. Default: 6."));
 		pythonParam(p);
 		break;
 	default: assert(0);

@@ -8,9 +8,15 @@
 //
 //   shapespace_plugin_loader_test PLUGIN_DIR SCAN.ply MODEL.npz OUT.txt
 //       [--alignment automatic|landmarks|none] [--landmarks FILE] [--python PY]
+//   shapespace_plugin_loader_test --check PLUGIN_DIR
 //
 // OUT.txt gets "key value" lines (the filter's returned figures, layer count
 // and current layer) and then one quality value per fitted vertex.
+// --check only loads the folder and builds every shapespace filter's dialog
+// parameters; it prints one line per filter ("filter NAME") and per parameter
+// ("param FILTER_PYTHON_NAME NAME TYPE advanced|basic TOOLTIP"). Run it with
+// LD_BIND_NOW=1 so that a missing symbol fails the load here rather than a
+// call later (python -m shapespace_meshlab install-gui does).
 // Exit status 0 on success, 1 on any error (printed on stderr).
 #include "ply_io.h"
 
@@ -30,12 +36,52 @@
 
 static bool progress(const int, const char*) { return true; }
 
+// Loads DIR as the GUI loads its extra plugins folder and lists the shapespace
+// filters with their dialog parameters; 0 when "Fit Statistical Shape Model" is there.
+static int checkFolder(const QString& dir)
+{
+	PluginManager pm;
+	pm.loadPlugins(QDir(dir));  // throws MLException naming the plugin that fails
+	QTextStream out(stdout);
+	bool fit = false;
+	MeshDocument md;
+	MeshModel* layer = md.addNewMesh("", "empty", true);
+	for (FilterPlugin* fp : pm.filterPluginIterator()) {
+		for (QAction* act : fp->actions()) {
+			out << "filter " << fp->filterName(act) << "\n";
+			fit = fit || fp->filterName(act) == "Fit Statistical Shape Model";
+			const RichParameterList par = fp->initParameterList(act, *layer);
+			for (const RichParameter& p : par)
+				out << "param " << fp->pythonFilterName(act) << " " << p.name() << " " << p.stringType()
+				    << (p.isAdvanced() ? " advanced " : " basic ") << QString(p.toolTip()).replace('\n', ' ')
+				    << "\n";
+		}
+	}
+	out.flush();
+	if (!fit) {
+		std::fprintf(stderr, "no 'Fit Statistical Shape Model' filter among the %u plugins in %s\n", pm.size(),
+		             qUtf8Printable(dir));
+		return 1;
+	}
+	return 0;
+}
+
 int main(int argc, char** argv)
 {
 	QCoreApplication app(argc, argv);
 	QStringList a = app.arguments();
+	if (a.size() == 3 && a[1] == "--check") {
+		try {
+			return checkFolder(a[2]);
+		}
+		catch (const MLException& e) {
+			std::fprintf(stderr, "error: %s\n", e.what());
+			return 1;
+		}
+	}
 	if (a.size() < 5) {
-		std::fprintf(stderr, "usage: %s PLUGIN_DIR SCAN.ply MODEL.npz OUT.txt [--alignment A] [--landmarks F] [--python PY]\n", argv[0]);
+		std::fprintf(stderr, "usage: %s PLUGIN_DIR SCAN.ply MODEL.npz OUT.txt [--alignment A] [--landmarks F] [--python PY]\n"
+		                     "       %s --check PLUGIN_DIR\n", argv[0], argv[0]);
 		return 2;
 	}
 	const QString dir = a[1], scan = a[2], model = a[3], outPath = a[4];
