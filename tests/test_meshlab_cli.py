@@ -89,7 +89,7 @@ def test_build_and_install_gui(pymeshlab, tmp_path):  # noqa: F811
     assert proc.returncode == 0, proc.stderr
     assert "built" in proc.stdout
     env = dict(os.environ, XDG_DATA_HOME=str(tmp_path / "share"))
-    proc = ml("install-gui", env=env)
+    proc = ml("install-gui", "--precision", "double", env=env)
     assert proc.returncode == 0, proc.stderr
     dest = tmp_path / "share" / "VCG" / "MeshLab_64bit_dp" / "MeshLabExtraPlugins" / "2025.07d"
     assert (dest / "libfilter_shapespace.so").is_file()

@@ -162,13 +162,15 @@ def test_float_plugin_links_the_gui_not_pymeshlab(float_plugin):
 
 
 def test_install_refuses_the_other_precision(pymeshlab, float_plugin, tmp_path):  # noqa: F811
-    """MeshLab's own check: the double plugin does not load in the single-precision GUI, nor the reverse."""
+    """The pymeshlab build is refused for the GUI with the very error that took MeshLab down, and the reverse."""
     from shapespace_meshlab import find_plugin
     dest = tmp_path / "extra"
     proc = ml("install-gui", "--precision", "float", "--plugin", find_plugin("double"), "--dir", dest)
+    print(proc.stderr)
     assert proc.returncode == 1 and "does not load in MeshLab 2025.07 " in proc.stderr, proc.stderr
-    assert "floating point precision" in proc.stderr or "different version" in proc.stderr
+    assert "undefined symbol: _ZdlPvm, version Qt_5" in proc.stderr  # linked to pymeshlab's private Qt
     proc = ml("install-gui", "--precision", "double", "--plugin", float_plugin[0], "--dir", dest)
+    print(proc.stderr)
     assert proc.returncode == 1 and "does not load in MeshLab 2025.07d" in proc.stderr, proc.stderr
     assert not dest.exists() or not any(dest.iterdir())
     # the float plugin into a fresh user's folder, the default for install-gui

@@ -262,7 +262,8 @@ def test_loader_like_the_gui(pymeshlab, model, tmp_path):
     if prog is None:
         need("the PluginManager loader test program is not built: python -m shapespace_meshlab build")
     gui_dir = tmp_path / "MeshLabExtraPlugins" / "2025.07d"
-    proc = subprocess.run([sys.executable, "-m", "shapespace_meshlab", "install-gui", "--dir", str(gui_dir)],
+    proc = subprocess.run([sys.executable, "-m", "shapespace_meshlab", "install-gui", "--precision", "double",
+                           "--dir", str(gui_dir)],
                           capture_output=True, text=True)
     assert proc.returncode == 0, proc.stderr
     assert (gui_dir / "libfilter_shapespace.so").is_file()

@@ -96,7 +96,10 @@ def main(argv=None) -> int:
                                   meshlab_lib_dir=args.meshlab_lib_dir, gui_cache=args.gui_cache)
                 print(f"built {so} ({precision}) in {time.perf_counter() - t0:.1f} s")
         elif args.command == "build-gui":
-            from .gui import build_gui
+            from .gui import build_gui, find_gui, gui_cache_dir
+            if find_gui(args.cache) is None:
+                print(f"shapespace_meshlab: building the MeshLab GUI into {args.cache or gui_cache_dir()} "
+                      "(once; about 5 minutes on 2 cores)", file=sys.stderr)
             print(build_gui(args.meshlab_source, cache=args.cache, jobs=args.jobs,
                             verbose=args.verbose).executable)
         elif args.command == "install-gui":

@@ -382,7 +382,10 @@ def install_gui(target=None, precision: str = "float", build: bool = True, plugi
                 raise PluginError(f"the plugin is not built: python -m shapespace_meshlab build "
                                   f"--precision {precision}")
             so = build_plugin(precision=precision)
-    check_plugin_loads(so, precision)
+    try:
+        check_plugin_loads(so, precision)
+    except PluginError as exc:
+        raise PluginError(f"{exc}; not installed (MeshLab would not start with it)") from None
     dest_dir = Path(target).expanduser() if target else gui_plugin_dir(precision)
     dest_dir.mkdir(parents=True, exist_ok=True)
     dest = dest_dir / PLUGIN_FILE

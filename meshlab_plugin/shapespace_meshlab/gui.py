@@ -19,6 +19,7 @@ from __future__ import annotations
 
 import hashlib
 import os
+import re
 import shutil
 import subprocess
 import sys
@@ -195,10 +196,21 @@ def check_plugin_loads(plugin, precision: str, loader=None, timeout: float = 120
             raise PluginError(f"{plugin} does not load in MeshLab {version}: the check took over "
                               f"{timeout:.0f} s") from None
     if proc.returncode != 0:
-        lines = [ln.strip() for ln in proc.stderr.replace(tmp, str(plugin.parent)).splitlines() if ln.strip()]
-        why = " ".join(lines[-3:]) if lines else f"exit status {proc.returncode}"
-        raise PluginError(f"{plugin} does not load in MeshLab {version} ({precision} precision): {why}")
+        raise PluginError(f"{plugin} does not load in MeshLab {version} ({precision} precision): "
+                          f"{_reason(proc.stderr, proc.returncode)}")
     return proc.stdout.splitlines()
+
+
+def _reason(stderr: str, returncode: int) -> str:
+    """MeshLab's reason from the loader's last line, without the temporary paths Qt repeats."""
+    lines = [ln.strip() for ln in stderr.splitlines() if ln.strip()]
+    if not lines:
+        return f"the loader exited with status {returncode}"
+    why = lines[-1]
+    dlopen = re.fullmatch(r"Cannot load library .*?: \((.*)\)", why)  # Qt's dlopen message
+    if dlopen:
+        why = re.sub(r"^/\S*: ", "", dlopen.group(1))
+    return re.sub(r"^(error: )?" + re.escape(PLUGIN_FILE) + ": ", "", why)
 
 
 __all__ = ["GUI_CMAKE_OPTIONS", "MeshLabGui", "build_gui", "check_plugin_loads", "find_gui",

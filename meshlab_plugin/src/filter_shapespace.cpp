@@ -167,17 +167,16 @@ QString FilterShapespacePlugin::filterInfo(ActionIDType f) const
 	switch (f) {
 	case FP_FIT:
 		return QString(
-			"Fits a statistical face shape model (a shapespace <tt>.npz</tt> file: global PCA or "
-			"local wavelet-PCA) to the current layer, a face scan (mesh or point cloud), and adds "
-			"the fitted face as a new layer '&lt;layer&gt; fit' in the scan's frame and units, "
-			"with the per-vertex distance to the scan (mm) as vertex quality and an error colour "
-			"map (blue 0 mm to red 5 mm). The scan layer is not changed.<br>"
-			"Initial alignment: automatic (spin images + RANSAC + ICP), from landmarks (a MeshLab "
-			"picked-points <tt>.pp</tt> file with named points, or a CSV/JSON/TXT file), or none. "
-			"Then the truncated nearest-neighbour energy (truncation <i>tau</i>, mm) is minimised "
-			"with every parameter in the hyper-box |s_i| &le; <i>box</i> &sigma;_i.<br>"
-			"Returns median_distance_mm, mean_distance_mm, max_distance_mm, std_distance_mm, "
-			"energy, seconds, scale_to_mm and vertices.<br>"
+			"Fits a statistical face shape model (a shapespace <tt>.npz</tt> file) to the current "
+			"layer, a face scan (mesh or point cloud, in mm, cm or m), and adds the fitted face as "
+			"the new layer '&lt;layer&gt; fit' in the scan's frame and units: vertex quality = "
+			"distance to the scan (mm), vertex colours = error map (blue 0 mm to red 5 mm). The "
+			"scan is not changed; the median, mean and max distance are written to the log.<br>"
+			"The model is first aligned to the scan (automatic, from landmarks, or none), then the "
+			"truncated nearest-neighbour energy (truncation <i>tau</i>, mm) is minimised with "
+			"every parameter within &plusmn; <i>c</i> standard deviations.<br>"
+			"pymeshlab returns median_distance_mm, mean_distance_mm, max_distance_mm, "
+			"std_distance_mm, energy, seconds, scale_to_mm and vertices. "
 			"Runs the shapespace command line (Python) in a child process.") + CITATION;
 	case FP_SAMPLE:
 		return QString(

@@ -137,33 +137,201 @@ wait_gone() {
   done
   fail "window '$1' still open after $TIMEOUT s"
 }
+re_escape() { printf '%s' "$1" | sed 's/[][\.*^$(){}?+|]/\\&/g'; }
 shot() { sleep 0.7; import -window root "$1"; }
 key() { xdotool key --clearmodifiers --delay 80 "$@"; sleep 0.3; }
 type_text() { xdotool type --clearmodifiers --delay 20 "$1"; sleep 0.3; }
 activate() { xdotool windowactivate --sync "$1" 2>/dev/null || xdotool windowfocus --sync "$1"; sleep 0.3; }
 
-# first run: the usage-statistics question, answered No ("n", its button's mnemonic)
+fail_on_filter_failure() {
+  if xdotool search --onlyvisible --name "^Filter Failure$" >/dev/null 2>&1; then
+    shot "$OUT/failure.png"
+    fail "MeshLab reported a filter failure: $(grep -E '^LOG: .*failed' "$OUT/meshlab.log" | tail -1) (screenshot: $OUT/failure.png)"
+  fi
+}
+
+# first run: the usage-statistics question, answered No (its button's mnemonic, n)
 step "first-run question: usage statistics -> No"
 W=$(wait_window "^Send Anonymous Statistics$")
 activate "$W"
 key n
 wait_gone "^Send Anonymous Statistics$"
 
-MAIN=$(wait_window "^MeshLab 2025\.07")
-wait_log "Opened mesh .*DemoFace_10K\.obj"
+MAIN=$(wait_window "^MeshLab 2025\.07 - ")
+wait_log "^LOG: [0-9]+ Opened mesh .*DemoFace_10K\.obj"
 step "scan opened"
+# no window manager here to maximise it: fill the screen (retried until the X server has it)
+for _ in $(seq 20); do
+  xdotool windowsize "$MAIN" 1600 1000
+  sleep 0.5
+  xdotool getwindowgeometry "$MAIN" | grep -q "Geometry: 1600x1000" && break
+done
 activate "$MAIN"
 
-# Filters (Alt+L) > Remeshing, Simplification and Reconstruction: the 4th submenu after
-# "Apply filter", "Show current filter script" and Selection, Cleaning and Repairing,
-# Create New Mesh Layer (keyboard: disabled entries are skipped)
+# Filters (Alt+L) > Remeshing, Simplification and Reconstruction: keyboard navigation
+# skips the disabled "Apply filter"; from "Show current filter script", 4 down (Selection,
+# Cleaning and Repairing, Create New Mesh Layer, Remeshing...), Right opens the submenu
+# with its first filter highlighted. Return opens the dialog, whose title is the filter's
+# name: waiting for it proves the menu item was the right one.
 step "Filters menu"
 key alt+l
-for _ in $(seq "${GUI_CHECK_MENU_DOWNS:-4}"); do key Down; done
+for _ in 1 2 3 4; do key Down; done
 key Right
 shot "$OUT/filters_menu.png"
 key Return
 D=$(wait_window "^Fit Statistical Shape Model$")
 step "dialog open"
 activate "$D"
+
+# the model, with the dialog's file chooser: from Apply (focused when the dialog opens),
+# Tab 4 times reaches the "..." button of "Model file"; Space opens MeshLab's "Open" chooser
+key Tab Tab Tab Tab
+key space
+O=$(wait_window "^Open$")
+activate "$O"
+type_text "$MODEL"
+key Return
+wait_gone "^Open$"
+activate "$D"
 shot "$OUT/dialog.png"
+# back to Apply (4 x Shift+Tab) and press it
+key shift+Tab shift+Tab shift+Tab shift+Tab
+step "Apply"
+FIT_START=$(date +%s)
+key space
+end=$(( $(date +%s) + TIMEOUT ))
+until grep -qE "^LOG: [0-9]+ Applied filter: Fit Statistical Shape Model" "$OUT/meshlab.log"; do
+  fail_on_filter_failure
+  kill -0 "$ML_PID" 2>/dev/null || fail "MeshLab exited during the fit: $(tail -5 "$OUT/meshlab.log")"
+  [ "$(date +%s)" -lt "$end" ] || { shot "$OUT/timeout.png"; fail "the fit did not finish in $TIMEOUT s"; }
+  sleep 0.5
+done
+FIT_SECONDS=$(( $(date +%s) - FIT_START ))
+step "fitted in $FIT_SECONDS s"
+# Close the dialog (Shift+Tab from Apply is Close) and show the fit over the scan
+activate "$D"
+key shift+Tab
+key space
+wait_gone "^Fit Statistical Shape Model$"
+activate "$MAIN"
+shot "$OUT/fitted.png"
+
+# File > Save Project As (Ctrl+S): the project, then the fit layer (not yet a file) as PLY
+# with its vertex colours and quality (MeshLab's defaults in its saving options)
+step "saving the project"
+key ctrl+s
+W=$(wait_window "^Save Project File$")
+activate "$W"
+type_text "$PROJECT"
+key Return
+W=$(wait_window "^Layer\(s\) not saved$")
+activate "$W"
+key Return
+W=$(wait_window "^Save \"DemoFace_10K\.obj fit\" Layer$")
+activate "$W"
+type_text "$FIT_PLY"
+key Return
+W=$(wait_window "^Choose Saving Options for")
+activate "$W"
+key Return
+wait_window "^MeshLab 2025\.07 - \[$(re_escape "$PROJECT")\]$" >/dev/null
+[ -f "$PROJECT" ] || fail "MeshLab did not write $PROJECT"
+step "project saved"
+kill "$ML_PID" 2>/dev/null || true
+wait "$ML_PID" 2>/dev/null || true
+ML_PID=""
+
+# ---- 4. what MeshLab saved, and its log
+"$PY" - "$OUT" "$PROJECT" "$MODEL" "$MODEL_VERTICES" "$SCAN" "$NET" "$FIT_SECONDS" \
+  "$HOME/.config/VCG/MeshLab_64bit_fp.conf" "$PLUGIN_DIR" "$MESHLAB" <<'PYEOF'
+"""Reads the saved project and fit layer, writes result.json, exits 1 unless all holds."""
+import json
+import re
+import sys
+import xml.etree.ElementTree as ET
+from pathlib import Path
+
+import numpy as np
+
+out, project, model, model_vertices, scan, net, fit_seconds, conf, plugin_dir, meshlab = sys.argv[1:]
+project = Path(project)
+problems = []
+
+
+def read_ply_vertices(path):
+    """(vertex count, per-vertex quality or None, has colour) of a binary little-endian PLY."""
+    data = path.read_bytes()
+    end = data.index(b"end_header\n") + len(b"end_header\n")
+    header = data[:end].decode("ascii").splitlines()
+    if "format binary_little_endian 1.0" not in header:
+        raise ValueError(f"{path}: not a binary little-endian PLY")
+    types = {"float": "<f4", "double": "<f8", "uchar": "u1", "char": "i1", "int": "<i4", "uint": "<u4",
+             "short": "<i2", "ushort": "<u2"}
+    count, fields, element = 0, [], None
+    for line in header:
+        words = line.split()
+        if words[:1] == ["element"]:
+            element = words[1]
+            if element == "vertex":
+                count = int(words[2])
+        elif words[:1] == ["property"] and element == "vertex":
+            fields.append((words[2], types[words[1]]))
+    verts = np.frombuffer(data, dtype=np.dtype(fields), count=count, offset=end)
+    names = verts.dtype.names
+    return count, (verts["quality"].astype(float) if "quality" in names else None), "red" in names
+
+
+layers = [(m.get("label"), (project.parent / m.get("filename")).resolve())
+          for m in ET.parse(project).getroot().iter("MLMesh")]
+fit = [(label, f) for label, f in layers if label.endswith(" fit")]
+result = {"project": str(project), "layers": [label for label, _ in layers], "scan": scan, "model": model,
+          "meshlab": meshlab, "plugin_installed_in": plugin_dir, "network": net,
+          "fit_seconds_wall": int(fit_seconds)}
+if len(fit) != 1:
+    problems.append(f"the saved project has no fit layer: {result['layers']}")
+else:
+    label, path = fit[0]
+    n, quality, colour = read_ply_vertices(path)
+    result.update(fit_layer=label, fit_layer_file=str(path), fit_layer_vertices=n,
+                  fit_layer_has_colour=colour, fit_layer_has_quality=quality is not None)
+    if n != int(model_vertices):
+        problems.append(f"the fit layer has {n} vertices, the model {model_vertices}")
+    if quality is None or not colour:
+        problems.append("the saved fit layer has no vertex quality or colour")
+    else:
+        result["fit_layer_quality_median_mm"] = round(float(np.median(quality)), 4)
+
+log = Path(out, "meshlab.log").read_text(errors="replace").splitlines()
+lines = [ln for ln in log if ln.startswith("LOG: ")
+         and re.search(r"shapespace|Fit Statistical Shape Model", ln)]
+result["log"] = lines
+m = [re.search(r"shapespace fit: median ([0-9.]+) mm, mean ([0-9.]+) mm, max ([0-9.]+) mm", ln) for ln in lines]
+m = [x for x in m if x]
+if not m:
+    problems.append("no 'shapespace fit: median ...' line in MeshLab's log")
+else:
+    result["median_distance_mm"], result["mean_distance_mm"], result["max_distance_mm"] = map(float, m[-1].groups())
+    q = result.get("fit_layer_quality_median_mm")
+    if q is not None and abs(q - result["median_distance_mm"]) > 0.01:
+        problems.append(f"the saved fit layer's median quality {q} mm is not the logged median "
+                        f"{result['median_distance_mm']} mm")
+if not any("Applied filter: Fit Statistical Shape Model" in ln for ln in lines):
+    problems.append("MeshLab did not log the filter as applied")
+settings = Path(conf).read_text()
+stats = re.search(r'sendAnonymousData=.*?value=\\"(\w+)\\"', settings)
+result["usage_statistics"] = stats.group(1) if stats else None
+if result["usage_statistics"] != "false":
+    problems.append(f"MeshLab's usage statistics setting is {result['usage_statistics']}, not false")
+result["ok"] = not problems
+result["problems"] = problems
+Path(out, "result.json").write_text(json.dumps(result, indent=2) + "\n")
+print(json.dumps({k: result[k] for k in ("fit_layer_vertices", "median_distance_mm", "ok")
+                  if k in result}))
+for p in problems:
+    print("gui_check: FAIL:", p, file=sys.stderr)
+sys.exit(0 if not problems else 1)
+PYEOF
+for f in filters_menu.png dialog.png fitted.png result.json; do
+  [ -s "$OUT/$f" ] || fail "no $OUT/$f"
+done
+step "passed: $OUT/{filters_menu,dialog,fitted}.png, result.json"
