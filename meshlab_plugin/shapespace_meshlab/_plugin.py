@@ -98,14 +98,14 @@ def _variant(precision: str) -> tuple[str, str]:
 def plugin_dir(precision: str = "double") -> Path:
     """Where the plugin of a precision is built.
 
-    ``$SHAPESPACE_MESHLAB_PLUGIN_DIR`` if set; else inside the active virtual
-    environment (``<venv>/share/shapespace_meshlab/<tag>``), else
-    ``~/.cache/shapespace_meshlab/<tag>``. The tag is
-    ``pymeshlab-<version>-double`` for the double build (one per pymeshlab)
-    and ``meshlab-gui-2025.07-float`` for the float build (for the MeshLab GUI).
+    Inside the active virtual environment (``<venv>/share/shapespace_meshlab/<tag>``),
+    else ``~/.cache/shapespace_meshlab/<tag>``. The tag is
+    ``pymeshlab-<version>-double`` for the double build (one per pymeshlab;
+    ``$SHAPESPACE_MESHLAB_PLUGIN_DIR`` moves it) and
+    ``meshlab-gui-2025.07-float`` for the float build (for the MeshLab GUI).
     """
     env = os.environ.get("SHAPESPACE_MESHLAB_PLUGIN_DIR")
-    if env:
+    if env and precision == "double":
         return Path(env).expanduser().resolve()
     if precision == "float":
         tag = f"meshlab-gui-{_variant(precision)[0]}-float"

@@ -13,6 +13,8 @@ from __future__ import annotations
 import gzip
 import io
 import os
+import re
+import subprocess
 import tarfile
 from pathlib import Path
 from string import Template
@@ -31,13 +33,37 @@ def archive_name(precision: str) -> str:
     return f"shapespace-meshlab-plugin-{_variant(precision)[0]}-linux.tar.gz"
 
 
+def _qt_of(lib_dir: Path) -> str:
+    """The Qt version the host's libmeshlab-common loads (from ldd: libQt5Core.so.5.15.x), or ''."""
+    try:
+        ldd = subprocess.run(["ldd", str(lib_dir / "libmeshlab-common.so")], capture_output=True,
+                             text=True, env=dict(os.environ, LD_LIBRARY_PATH=str(lib_dir))).stdout
+    except OSError:
+        return ""
+    core = re.search(r"libQt5Core\.so\.5 => (\S+)", ldd)
+    version = re.search(r"\.so\.(5\.\d+\.\d+)$", os.path.realpath(core.group(1))) if core else None
+    return version.group(1) if version else ""
+
+
+def _system() -> str:
+    try:
+        release = Path("/etc/os-release").read_text()
+    except OSError:
+        return "Linux"
+    name = re.search(r'^PRETTY_NAME="?([^"\n]+)"?', release, re.M)
+    return name.group(1) if name else "Linux"
+
+
 def _host(precision: str) -> str:
+    """What the plugin was linked against, in words (no local paths)."""
     recorded = plugin_dir(precision) / "host_lib_dir.txt"
-    lib = recorded.read_text().strip() if recorded.is_file() else "?"
+    lib = Path(recorded.read_text().strip()) if recorded.is_file() else None
+    qt = _qt_of(lib) if lib else ""
+    qt = f"Qt {qt}" if qt else "its Qt"
     if precision == "double":
-        return f"the libraries of pymeshlab {PYMESHLAB_VERSION} (`{lib}`)"
-    return (f"MeshLab {_variant(precision)[0]}'s own `libmeshlab-common.so`, built from MeshLab's "
-            f"sources with the system's Qt 5.15 (`{lib}`), nothing of pymeshlab's")
+        return f"the libraries of pymeshlab {PYMESHLAB_VERSION} ({qt}), on {_system()}"
+    return (f"MeshLab {_variant(precision)[0]}'s own `libmeshlab-common.so`, MeshLab built from its "
+            f"sources on {_system()} with the system's {qt}; nothing of pymeshlab's")
 
 
 def _readme(precision: str) -> str:
