@@ -90,12 +90,17 @@ PROJECT=$PROJECT_DIR/gui_fit.mlp
 FIT_PLY=$PROJECT_DIR/DemoFace_10K_fit.ply
 
 # ---- 3. MeshLab under Xvfb
-DISPLAY_NUM=${GUI_CHECK_DISPLAY:-$(( 90 + RANDOM % 100 ))}
-Xvfb ":$DISPLAY_NUM" -screen 0 1600x1000x24 -nolisten tcp >"$WORK/xvfb.log" 2>&1 &
+# Xvfb picks a free display itself and writes its number to fd 9
+Xvfb -displayfd 9 -screen 0 1600x1000x24 -nolisten tcp 9>"$WORK/display" >"$WORK/xvfb.log" 2>&1 &
 XVFB_PID=$!
-export DISPLAY=:$DISPLAY_NUM
-for _ in $(seq 100); do xdotool getdisplaygeometry >/dev/null 2>&1 && break; sleep 0.1; done
-xdotool getdisplaygeometry >/dev/null 2>&1 || fail "Xvfb did not start on $DISPLAY: $(cat "$WORK/xvfb.log")"
+end=$(( $(date +%s) + TIMEOUT ))
+until [ -s "$WORK/display" ] || [ "$(date +%s)" -ge "$end" ]; do
+  kill -0 "$XVFB_PID" 2>/dev/null || fail "Xvfb exited: $(cat "$WORK/xvfb.log")"
+  sleep 0.2
+done
+[ -s "$WORK/display" ] || fail "Xvfb gave no display in $TIMEOUT s: $(cat "$WORK/xvfb.log")"
+export DISPLAY=:$(tr -dc '0-9' < "$WORK/display")
+xdotool getdisplaygeometry >/dev/null 2>&1 || fail "no X server on $DISPLAY: $(cat "$WORK/xvfb.log")"
 
 NET="none"
 ISOLATE=()
@@ -128,6 +133,16 @@ wait_log() {
   shot "$OUT/timeout.png"
   fail "no log line '$1' after $TIMEOUT s (screenshot: $OUT/timeout.png)"
 }
+# like wait_window, for at most $2 seconds; returns 1 instead of failing
+try_window() {
+  local end=$(( $(date +%s) + $2 )) w
+  while [ "$(date +%s)" -lt "$end" ]; do
+    w=$(xdotool search --onlyvisible --name "$1" 2>/dev/null | tail -1 || true)
+    if [ -n "$w" ]; then echo "$w"; return 0; fi
+    sleep 0.3
+  done
+  return 1
+}
 # waits until no visible window's title matches $1
 wait_gone() {
   local end=$(( $(date +%s) + TIMEOUT ))
@@ -153,8 +168,12 @@ fail_on_filter_failure() {
 # first run: the usage-statistics question, answered No (its button's mnemonic, n)
 step "first-run question: usage statistics -> No"
 W=$(wait_window "^Send Anonymous Statistics$")
-activate "$W"
-key n
+for _ in 1 2 3; do  # a key sent before the box has the keyboard is lost: retried
+  activate "$W"
+  key n
+  try_window "^Send Anonymous Statistics$" 1 >/dev/null || break
+  sleep 3
+done
 wait_gone "^Send Anonymous Statistics$"
 
 MAIN=$(wait_window "^MeshLab 2025\.07 - ")
@@ -174,12 +193,19 @@ activate "$MAIN"
 # with its first filter highlighted. Return opens the dialog, whose title is the filter's
 # name: waiting for it proves the menu item was the right one.
 step "Filters menu"
-key alt+l
-for _ in 1 2 3 4; do key Down; done
-key Right
-shot "$OUT/filters_menu.png"
-key Return
-D=$(wait_window "^Fit Statistical Shape Model$")
+D=""
+for attempt in 1 2 3; do  # retried if the keys went elsewhere (the menus closed with Escape)
+  activate "$MAIN"
+  key alt+l
+  for _ in 1 2 3 4; do key Down; done
+  key Right
+  shot "$OUT/filters_menu.png"
+  key Return
+  D=$(try_window "^Fit Statistical Shape Model$" 20) && break
+  step "no dialog after attempt $attempt: again"
+  key Escape Escape Escape
+done
+[ -n "$D" ] || D=$(wait_window "^Fit Statistical Shape Model$")
 step "dialog open"
 activate "$D"
 
