@@ -12,9 +12,13 @@ filters as ``pymeshlab.MeshSet`` methods::
 It also sets ``SHAPESPACE_PYTHON`` to the running interpreter, which the
 plugin uses to run the shapespace core (``python -m shapespace``).
 
-Command line (``python -m shapespace_meshlab``): ``build``, ``install-gui``,
-``fit SCAN --model MODEL -o RESULT.mlp`` (a MeshLab project, no plugin needed),
-``path``. Running it does not load the plugin.
+Command line (``python -m shapespace_meshlab``): ``build [--precision
+double|float|both]`` (double for pymeshlab, float for the MeshLab 2025.07 GUI,
+built against that GUI's own libraries), ``build-gui`` (that GUI, from
+source), ``install-gui`` (checks that the plugin loads in MeshLab first),
+``package --out DIR`` (the release archives), ``fit SCAN --model MODEL -o
+RESULT.mlp`` (a MeshLab project, no plugin needed), ``path``. Running it does
+not load the plugin.
 
 The plugin's C++ sources (``meshlab_plugin/``) are GPL-3.0-or-later (they
 link MeshLab's GPL library); this Python package is MIT like the rest of
