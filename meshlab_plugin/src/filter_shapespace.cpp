@@ -286,7 +286,7 @@ RichParameterList FilterShapespacePlugin::initParameterList(const QAction* a, co
 			"Default: auto."));
 		p.addParam(RichFileSave(P_REPORT, "", "*.json", "Report file",
 			"Also save the fit's JSON report here (empty: none): distances, transform, landmarks and "
-			"the fit-quality verdict with its reasons."));
+			"the fit-quality verdict with its reasons. Default: empty (no report file)."));
 		p.addParam(RichBool(P_HEAD, false, "Whole head",
 			"Also add the layer '<layer> head': the fit completed to the model's whole ICT-FaceKit head "
 			"(models trained from an ICT head source), with per-wedge UVs and, for a coloured scan, the "
