@@ -75,7 +75,7 @@ def fit(model, scan, landmarks=None, align: str = "landmarks", tau: float = 10.0
         max_level=None, samples: int = 50, model_landmarks=None, units=None, gaussian: float = 0.0,
         refine: bool = False, gauss_newton: int = 30, max_evals: int = 1000,
         n_scan_samples: int = 80000, seed: int = 0,
-        progress=None, name=None) -> FitResult:
+        progress=None, name=None, reduce=True) -> FitResult:
     """Fit a shape model to a scan (paper Sec. 4).
 
     Parameters
@@ -117,7 +117,14 @@ def fit(model, scan, landmarks=None, align: str = "landmarks", tau: float = 10.0
     max_evals : int
         Global model: energy evaluations allowed.
     n_scan_samples : int
-        A mesh scan is represented by this many surface samples plus its vertices.
+        A mesh scan is represented by this many surface samples plus its vertices
+        (unless it is reduced).
+    reduce : bool or float
+        Reduce a scan denser than the fit can use to one point per voxel
+        (:mod:`~shapespace.fitting.reduction`; the spacing follows from the
+        model's vertex spacing and ``tau``, or is this many mm); the report's
+        ``scan.reduction`` says what was done. Distances stay exact to the
+        whole scan. False fits every point.
     seed : int
         Seed of the surface sampling and RANSAC.
     name : str, optional
@@ -150,10 +157,13 @@ def fit(model, scan, landmarks=None, align: str = "landmarks", tau: float = 10.0
     timings = {}
     t0 = time.perf_counter()
     scan_obj = _as_scan(scan, units, name)
-    points, normals = scan_points_for_fit(scan_obj, n_scan_samples, rng=seed)
+    timings["read"] = time.perf_counter() - t0
+    reduced, reduction, points, normals = _fit_points(scan_obj, model, tau, reduce, n_scan_samples, seed)
     if len(points) < 10:
         raise ShapespaceError(f"{scan_obj.path}: only {len(points)} points, too few to fit")
-    timings["read"] = time.perf_counter() - t0
+    # one k-d tree of the fit's points, shared by the alignment's start, the fit and the outputs
+    scan_target = ScanTarget(points, normals, tree=None if reduced is None else reduced.tree)
+    timings["reduce"] = time.perf_counter() - t0 - timings["read"]
 
     # ---- initial alignment (model -> scan) -------------------------------
     if progress is not None:
@@ -180,7 +190,7 @@ def fit(model, scan, landmarks=None, align: str = "landmarks", tau: float = 10.0
         align_info["relative_inlier_fraction"] = float(info.get("relative_inlier_fraction", np.nan))
         if model.kind == "pca" and gauss_newton > 0:
             transform, align_info["start_scale"] = _auto_start_by_energy(
-                model, points, normals, transform, tau, box, weights)
+                model, scan_target, transform, tau, box, weights)
     else:
         transform = Similarity.identity()
     timings["align"] = time.perf_counter() - t1
@@ -202,7 +212,7 @@ def fit(model, scan, landmarks=None, align: str = "landmarks", tau: float = 10.0
         from .global_fit import fit_global, fit_global_gauss_newton
         if progress is not None:
             progress("global fit", 0, 2)
-        target = ScanTarget(points, normals)
+        target = scan_target
         energy["initial"] = target.energy(transform.apply(mean), tau, weights)
         params, transform, gn = fit_global_gauss_newton(
             model, target, transform, tau=tau, box=box, weights=weights,
@@ -219,7 +229,7 @@ def fit(model, scan, landmarks=None, align: str = "landmarks", tau: float = 10.0
         # in the model frame, where distances are scan distances divided by the scale
         from .local_fit import fit_local
         scale = transform.scale
-        target = _target_in_model_frame(transform, points, normals)
+        target = scan_target.in_frame(transform.inverse())
         energy["initial"] = target.energy(mean, tau / scale, weights) * scale ** 2
         cb = None if progress is None else (
             lambda done, total, lv, top: progress(f"level {lv} of 0..{top}", done, total))
@@ -230,7 +240,7 @@ def fit(model, scan, landmarks=None, align: str = "landmarks", tau: float = 10.0
         for lv, e in enumerate(info["energy_per_level"]):
             energy[f"level{lv}"] = e * scale ** 2
         energy["final"] = info["energy"] * scale ** 2
-    stats["nn_queries"] = int(target.n_queries)
+    stats["nn_queries"] = int(scan_target.n_queries + (target.n_queries if target is not scan_target else 0))
     timings["fit"] = time.perf_counter() - t3
 
     # ---- outputs: in the scan's own frame and units (distances stay in mm) ----
@@ -239,9 +249,12 @@ def fit(model, scan, landmarks=None, align: str = "landmarks", tau: float = 10.0
     fitted_mm = transform.apply(fitted_model)
     template_mm = (transform.apply(model.to_template(fitted_model))
                    if hasattr(model, "to_template") else np.empty((0, 3)))
-    # one distance query (one index of the scan) for both topologies
-    from ..evaluate.errors import surface_distance
-    all_distances = surface_distance(np.vstack([fitted_mm, template_mm]), scan_obj.points, scan_obj.faces)
+    # one distance query (one index of the scan) for both topologies, exact to the whole scan
+    if reduced is not None:
+        all_distances = reduced.distance(np.vstack([fitted_mm, template_mm]))
+    else:
+        from ..evaluate.errors import surface_distance
+        all_distances = surface_distance(np.vstack([fitted_mm, template_mm]), scan_obj.points, scan_obj.faces)
     distances = all_distances[:len(fitted_mm)]
     to_units = 1.0 / scan_obj.scale_to_mm
     to_scan = Similarity(to_units, np.eye(3), np.zeros(3)).compose(transform)
@@ -256,7 +269,8 @@ def fit(model, scan, landmarks=None, align: str = "landmarks", tau: float = 10.0
         scan={"path": scan_obj.path, "units": scan_obj.units, "units_inferred": scan_obj.units_inferred,
               "scale_to_mm": scan_obj.scale_to_mm, "points": int(len(scan_obj.points)),
               "dropped_points": int(scan_obj.dropped_points),
-              "triangles": 0 if scan_obj.faces is None else int(len(scan_obj.faces))},
+              "triangles": 0 if scan_obj.faces is None else int(len(scan_obj.faces)),
+              "reduction": reduction},
         units=scan_obj.units, scale_to_mm=scan_obj.scale_to_mm, coverage_tau_mm=tau)
     if hasattr(model, "to_template"):
         template = template_mm * to_units
@@ -270,14 +284,29 @@ def fit(model, scan, landmarks=None, align: str = "landmarks", tau: float = 10.0
     return result
 
 
-def _target_in_model_frame(transform, points, normals):
-    inv = transform.inverse()
-    model_points = inv.apply(points)
-    model_normals = None
-    if normals is not None:
-        model_normals = inv.apply_vectors(normals)
-        model_normals /= np.maximum(np.linalg.norm(model_normals, axis=1, keepdims=True), 1e-300)
-    return ScanTarget(model_points, model_normals)
+def _fit_points(scan, model, tau, reduce, n_scan_samples, seed):
+    """The points (m, 3) mm and normals a fit uses: the reduced scan when it is dense, else as before.
+
+    Returns (ReducedScan or None, the report's reduction entry, points, normals or None).
+    """
+    from .reduction import not_reduced, reduce_scan, reduction_spacing
+    if reduce is False or reduce is None:
+        spacing = None
+    elif reduce is True:
+        spacing = reduction_spacing(model, tau)
+    else:
+        spacing = float(reduce)
+        if not spacing > 0:
+            raise ShapespaceError(f"reduce: the spacing must be > 0 mm, got {reduce}")
+    reduced = None if spacing is None else reduce_scan(scan, spacing)
+    if reduced is not None:
+        return reduced, reduced.report(), reduced.points, reduced.normals
+    points, normals = scan_points_for_fit(scan, n_scan_samples, rng=seed)
+    kind = "cloud" if scan.faces is None else "mesh"
+    n_input = len(scan.points) if scan.faces is None else len(scan.faces)
+    entry = {"reduced": False, "points_used": int(len(points))} if spacing is None else \
+        not_reduced(spacing, n_input, len(points), kind)
+    return None, entry, points, normals
 
 
 def fit_weights(model):
@@ -296,7 +325,7 @@ def _fit_vertices(model):
     return mean if weights is None else mean[weights > 0]
 
 
-def _auto_start_by_energy(model, points, normals, transform, tau, box, weights,
+def _auto_start_by_energy(model, target, transform, tau, box, weights,
                           factors=(1.0, 1.03, 0.97), iterations=3):
     """The automatic alignment's pose, or it rescaled by 3 %, whichever a short fit likes best.
 
@@ -309,7 +338,6 @@ def _auto_start_by_energy(model, points, normals, transform, tau, box, weights,
     """
     from ..align.similarity import Similarity
     from .global_fit import fit_global_gauss_newton
-    target = ScanTarget(points, normals)
     centre = transform.apply(model.mean_.mean(axis=0))
     best = None
     for f in factors:  # three short fits

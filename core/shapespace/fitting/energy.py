@@ -32,6 +32,8 @@ class ScanTarget:
         use them only through products in which it cancels).
     k_normals : int
         Neighbours for normal estimation.
+    tree : cKDTree, optional
+        A k-d tree of ``points`` already built (shared, not rebuilt).
 
     Attributes
     ----------
@@ -39,12 +41,12 @@ class ScanTarget:
         Nearest-neighbour queries answered so far (points queried).
     """
 
-    def __init__(self, points, normals=None, k_normals: int = 12):
+    def __init__(self, points, normals=None, k_normals: int = 12, tree=None):
         points = np.asarray(points, dtype=np.float64)
         if points.ndim != 2 or points.shape[1] != 3 or len(points) == 0:
             raise ShapespaceError(f"scan must be a non-empty (m, 3) point set, got {points.shape}")
         self.points = points
-        self.tree = cKDTree(points)
+        self.tree = cKDTree(points) if tree is None else tree
         self._normals = None if normals is None else np.asarray(normals, dtype=np.float64)
         self.k_normals = k_normals
         self.n_queries = 0
@@ -82,6 +84,15 @@ class ScanTarget:
         self.n_queries += len(x)
         return d * d, i
 
+    def in_frame(self, similarity) -> "ScanTarget":
+        """The same scan mapped by ``similarity`` (e.g. into the model frame), sharing this k-d tree.
+
+        Its points and normals are mapped copies; its queries are mapped back
+        and answered by this target's tree (distances scaled), so no tree is
+        built for the new frame.
+        """
+        return _FramedTarget(self, similarity)
+
     def energy(self, x, tau: float, weights=None) -> float:
         """Truncated energy (Eq. 12) of the shape ``x`` (n, 3); mm^2."""
         d2, _ = self.nearest(x, bound=tau)
@@ -105,6 +116,25 @@ class ScanTarget:
         residual[inside] = x[inside] - self.points[idx[inside]]
         energy = float(np.where(inside, d2, tau * tau).sum())
         return energy, residual, d2, idx
+
+
+class _FramedTarget(ScanTarget):
+    """A :class:`ScanTarget` seen through a similarity, answered by the original's k-d tree."""
+
+    def __init__(self, target: ScanTarget, similarity):
+        normals = similarity.apply_vectors(target.normals)
+        normals /= np.maximum(np.linalg.norm(normals, axis=1, keepdims=True), 1e-300)
+        self.points = similarity.apply(target.points)
+        self._normals = normals
+        self.k_normals = target.k_normals
+        self.tree = target.tree
+        self.n_queries = 0
+        self._back = similarity.inverse()
+        self._scale = float(similarity.scale)
+
+    def nearest(self, x, bound: float = np.inf):
+        d2, i = super().nearest(self._back.apply(np.asarray(x, dtype=np.float64)), bound / self._scale)
+        return d2 * (self._scale * self._scale), i
 
 
 def scan_points_for_fit(scan, n_samples: int = 80000, rng=0):
