@@ -20,55 +20,102 @@ from .evaluate.scans_sim import OCCLUSIONS  # the synthesised conditions of the 
 
 
 def cmd_bench_fit(args) -> int:
-    """Time the fit of each model on a synthetic or given scan; print ratios to one NN pass."""
-    from .io.modelfile import load_model
-    from .fitting.api import fit
-    from .fitting.energy import ScanTarget, scan_points_for_fit
+    """Time the fit of each model on a synthetic or given scan: stages, peak memory, ratios to one NN pass.
+
+    Each model is benchmarked in a fresh process (spawned), so that its peak
+    memory is its own: the scan read, reduced and fitted ``--repeat`` times.
+    """
+    import multiprocessing
+    if args.scan:
+        from .io.scans import read_scan
+        read_scan(args.scan, units=getattr(args, "units", None))   # a bad file: one line, before any work
+    settings = dict(scan=args.scan, points=args.points, seed=args.seed, repeat=args.repeat,
+                    max_level=args.max_level, samples=args.samples, box=args.box,
+                    reduce=not getattr(args, "no_reduce", False), units=getattr(args, "units", None))
+    ctx = multiprocessing.get_context("spawn")
     rows = []
-    for path in args.models:
-        model = load_model(path)
-        if args.scan:
-            from .io.scans import read_scan
-            scan = read_scan(args.scan)
-            truth, lm, align = None, None, "auto"
-            pts = scan_points_for_fit(scan, args.points, rng=args.seed)[0]   # what the fit uses
-        else:
-            scan, truth, lm = _bench_scan(model, args.points, args.seed)
-            align = "landmarks" if lm else "none"
-            pts = scan
-        n_used = len(pts)
-        times, res = [], None
-        for _ in range(args.repeat):
-            t = time.perf_counter()
-            res = fit(model, scan, landmarks=lm, align=align, n_scan_samples=args.points,
-                      max_level=args.max_level if model.kind == "wavelet" else None,
-                      samples=args.samples, seed=args.seed, box=args.box)
-            times.append(time.perf_counter() - t)
-        # one nearest-neighbour pass: all model vertices, placed where the fit put them
-        target = ScanTarget(pts)
-        nn_times = []
-        for _ in range(7):
-            t = time.perf_counter()
-            target.nearest(res.vertices_mm)
-            nn_times.append(time.perf_counter() - t)
-        nn = float(np.median(nn_times))
-        med = float(np.median(times))
-        row = {"model": str(path), "kind": model.kind, "vertices": model.n_vertices,
-               "params": model.n_params, "scan_points": int(n_used), "align": align, "fit_s": med,
-               "fit_s_runs": times, "fit_only_s": res.timings["fit"], "nn_pass_s": nn,
-               "ratio_to_nn_pass": med / nn, "nn_queries": res.stats["nn_queries"],
-               "surface_median_mm": res.distance_stats()["median"]}
-        if truth is not None:
-            row["v2v_mean_mm"] = float(np.linalg.norm(res.vertices_mm - truth, axis=1).mean())
-        rows.append(row)
-        print(f"{model.kind:8s} n={model.n_vertices:6d} d={model.n_params:6d} scan={n_used} ({align}): "
-              f"fit {med:.2f} s (median of {len(times)}) = {med / nn:.0f} x one NN pass "
-              f"({nn * 1000:.1f} ms), {res.stats['nn_queries']} NN queries, "
-              f"surface median {row['surface_median_mm']:.3f} mm"
-              + (f", v2v mean {row['v2v_mean_mm']:.3f} mm" if "v2v_mean_mm" in row else ""))
+    with ctx.Pool(1, maxtasksperchild=1) as pool:
+        for path in args.models:
+            row = pool.apply(_bench_fit_one, (str(path), settings))
+            rows.append(row)
+            st = row["stages_s"]
+            print(f"{row['kind']:8s} n={row['vertices']:6d} d={row['params']:6d} scan={row['scan_points']} "
+                  f"({row['align']}): fit {row['fit_s']:.2f} s (median of {len(row['fit_s_runs'])}) = "
+                  f"{row['ratio_to_nn_pass']:.0f} x one NN pass ({row['nn_pass_s'] * 1000:.1f} ms), "
+                  f"{row['nn_queries']} NN queries, surface median {row['surface_median_mm']:.3f} mm"
+                  + (f", v2v mean {row['v2v_mean_mm']:.3f} mm" if "v2v_mean_mm" in row else ""))
+            print("         stages: " + ", ".join(f"{k} {v:.2f}" for k, v in st.items())
+                  + f" s; peak memory {row['peak_memory_mb']:.0f} MB; " + _reduction_words(row["reduction"]))
     if args.json:
         Path(args.json).write_text(json.dumps(rows, indent=2))
     return 0
+
+
+def _reduction_words(red: dict) -> str:
+    """One phrase on what the fit did with the scan's density."""
+    if not red or "spacing_mm" not in red:
+        return f"all {red.get('points_used', '?')} points used (reduction off)"
+    what = "points" if "input_points" in red else "triangles"
+    n = red.get("input_points", red.get("input_triangles"))
+    if red.get("reduced"):
+        return (f"{n} {what} reduced to {red['points_used']} voxel points at {red['spacing_mm']:.2f} mm")
+    return f"{n} {what} not reduced (not denser than {red['spacing_mm']:.2f} mm): {red['points_used']} points used"
+
+
+def _bench_fit_one(path: str, settings: dict) -> dict:
+    """Benchmark one model in this (fresh) process: a row of ``bench fit``'s output."""
+    import resource
+    from .io.modelfile import load_model
+    from .fitting.api import _fit_points, fit
+    from .fitting.energy import ScanTarget
+    model = load_model(path)
+    read_s = None
+    if settings["scan"]:
+        from .io.scans import read_scan
+        t = time.perf_counter()
+        scan = read_scan(settings["scan"], units=settings["units"])
+        read_s = time.perf_counter() - t
+        truth, lm, align = None, None, "auto"
+    else:
+        scan, truth, lm = _bench_scan(model, settings["points"], settings["seed"])
+        align = "landmarks" if lm else "none"
+    times, stages, res = [], [], None
+    for _ in range(settings["repeat"]):
+        t = time.perf_counter()
+        res = fit(model, scan, landmarks=lm, align=align, n_scan_samples=settings["points"],
+                  max_level=settings["max_level"] if model.kind == "wavelet" else None,
+                  samples=settings["samples"], seed=settings["seed"], box=settings["box"],
+                  reduce=settings["reduce"])
+        times.append(time.perf_counter() - t)
+        stages.append(res.timings)
+    # one nearest-neighbour pass: all model vertices, placed where the fit put them, into the fit's points
+    from .io.scans import Scan
+    scan_obj = scan if isinstance(scan, Scan) else Scan.from_arrays(scan, None, "mm")
+    pts = _fit_points(scan_obj, model, res.settings["tau_mm"], settings["reduce"], settings["points"],
+                      settings["seed"])[2]
+    target = ScanTarget(pts)
+    nn_times = []
+    for _ in range(7):
+        t = time.perf_counter()
+        target.nearest(res.vertices_mm)
+        nn_times.append(time.perf_counter() - t)
+    nn = float(np.median(nn_times))
+    med = float(np.median(times))
+    stage_s = {} if read_s is None else {"read": read_s}
+    for key in ("reduce", "align", "refine", "fit", "outputs"):
+        if key in stages[0]:
+            stage_s[key] = float(np.median([st.get(key, 0.0) for st in stages]))
+    peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0     # Linux: kB
+    row = {"model": path, "kind": model.kind, "vertices": model.n_vertices,
+           "params": model.n_params, "scan_points": int(res.scan.get("points", len(pts))),
+           "fit_points": int(len(pts)), "align": align, "fit_s": med,
+           "fit_s_runs": times, "fit_only_s": res.timings["fit"], "stages_s": stage_s,
+           "peak_memory_mb": peak, "reduction": res.scan.get("reduction", {}), "nn_pass_s": nn,
+           "ratio_to_nn_pass": med / nn, "nn_queries": res.stats["nn_queries"],
+           "surface_median_mm": res.distance_stats()["median"]}
+    if truth is not None:
+        row["v2v_mean_mm"] = float(np.linalg.norm(res.vertices_mm - truth, axis=1).mean())
+    return row
 
 
 def cmd_bench_accuracy(args) -> int:

@@ -10,12 +10,16 @@ def add_commands(sub) -> None:
     b = add_parser(sub, "bench", "benchmarks (timings and accuracy as commands)",
                    "shapespace bench fit ict_pca.npz ict_wavelet.npz --repeat 3")
     bsub = b.add_subparsers(dest="bench", required=True, metavar="BENCHMARK", parser_class=type(b))
-    bf = add_parser(bsub, "fit", "time fits; ratios to one nearest-neighbour pass", "shapespace bench fit ict_pca.npz ict_wavelet.npz --json bench.json")
+    bf = add_parser(bsub, "fit", "time fits: stages, peak memory, ratios to one nearest-neighbour pass",
+                    "shapespace bench fit ict_pca.npz ict_wavelet.npz --scan big_scan.ply --repeat 1")
     bf.add_argument("models", nargs="+", help="model files")
     bf.add_argument("--scan", help="scan file, aligned automatically (default: a noisy sample of each model)")
     bf.add_argument("--points", type=int, default=35000, help="scan points")
     bf.add_argument("--repeat", type=int, default=3, help="fits per model (the median is reported)")
     bf.add_argument("--seed", type=int, default=0, help="seed of the synthetic scan and sampling")
+    bf.add_argument("--units", choices=("mm", "cm", "m"), help="units of --scan (default: inferred)")
+    bf.add_argument("--no-reduce", action="store_true", help="fit every point of a dense scan "
+                    "(default: reduce it to the density the fit can use; see README, Big scans)")
     _add_fit_bench_options(bf)
     bf.set_defaults(func=cmd_bench_fit)
     ba = add_parser(bsub, "accuracy", "held-out ICT face (v2v) and a real scan (surface distance)", "shapespace bench accuracy ict_pca.npz --ict ../shared/data/ict-facekit/ict_narrow_face_mm.npz")

@@ -42,7 +42,7 @@ MIN_POINTS_PER_VOXEL = 2.0
 #: points handled per block (bounds temporary memory to a few tens of MB)
 _BLOCK = 1 << 20
 #: query points per block of the exact distance search
-_QUERY_BLOCK = 2048
+_QUERY_BLOCK = 8192
 
 
 def model_spacing(model) -> float:

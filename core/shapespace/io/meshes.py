@@ -180,9 +180,125 @@ def _read_obj(path: Path) -> tuple[np.ndarray, np.ndarray]:
     """Parse the ``v`` and ``f`` lines of a Wavefront OBJ file.
 
     ``f`` entries may be ``i``, ``i/t``, ``i//n`` or ``i/t/n``; negative
-    (relative) indices are resolved; polygons are fan-split.
+    (relative) indices are resolved; polygons are fan-split. Files are
+    parsed with array operations (no loop over lines); a file that this
+    cannot take as it is (a problem to report by line, line continuations,
+    records after leading blanks) goes through :func:`_read_obj_lines`.
     """
-    text = _read_text(path).replace("\\\n", " ")
+    data = _read_bytes(path)
+    fast = _read_obj_arrays(data)
+    if fast is not None:
+        return fast
+    return _read_obj_lines(path, data.decode("utf-8-sig", errors="replace"))
+
+
+#: byte -> is it a blank (space, tab, carriage return, newline)
+_BLANK = np.zeros(256, dtype=bool)
+_BLANK[[32, 9, 13, 10]] = True
+
+
+def _record_bytes(buf: np.ndarray, starts: np.ndarray, ends: np.ndarray, keep: np.ndarray) -> list:
+    """For each kind of record, the bytes of its lines after the keyword (newlines kept), as one array.
+
+    ``keep`` (lines,) holds 0 for lines to skip and k > 0 for records of kind k.
+    """
+    code = np.repeat(keep.astype(np.uint8), ends - starts + 1)[:len(buf)]
+    code[starts] = 0                             # the keyword character
+    return [buf[code == k] for k in range(1, int(keep.max(initial=0)) + 1)]
+
+
+def _token_starts(b: np.ndarray) -> np.ndarray:
+    """Positions (int64) where a whitespace-separated token starts in ``b`` (which starts with a blank)."""
+    ws = _BLANK[b]
+    return np.flatnonzero(~ws[1:] & ws[:-1]) + 1
+
+
+def _numbers(blob: np.ndarray, dtype, count: int):
+    """``count`` numbers parsed from whitespace-separated text, or None when it is not exactly that."""
+    import warnings
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        try:
+            out = np.fromstring(blob.tobytes(), dtype=dtype, sep=" ")
+        except (ValueError, DeprecationWarning):
+            return None
+    return out if len(out) == count else None
+
+
+def _drop_after_slash(b: np.ndarray) -> np.ndarray:
+    """``b`` with every face corner's ``/t/n`` part blanked (in blocks that end at newlines)."""
+    if not (b == 47).any():
+        return b
+    out = b.copy()
+    nl = np.flatnonzero(b == 10)
+    cuts = np.r_[0, nl[np.searchsorted(nl, np.arange(1 << 23, len(b), 1 << 23))] + 1, len(b)]
+    for a, e in zip(cuts[:-1], cuts[1:]):
+        seg = out[a:e]
+        idx = np.arange(len(seg), dtype=np.int32)
+        last_ws = np.maximum.accumulate(np.where(_BLANK[seg], idx, -1))
+        last_slash = np.maximum.accumulate(np.where(seg == 47, idx, -1))
+        seg[last_slash > last_ws] = 32
+    return out
+
+
+def _read_obj_arrays(data: bytes):
+    """Vertices and triangles of an OBJ file by array operations, or None to use the line parser."""
+    if b"\\\n" in data or b"\\\r\n" in data:
+        return None
+    if data.startswith(b"\xef\xbb\xbf"):
+        data = data[3:]
+    buf = np.frombuffer(data, dtype=np.uint8)
+    n = len(buf)
+    if n == 0:
+        return None
+    nl = np.flatnonzero(buf == 10)
+    starts = np.r_[0, nl + 1]
+    ends = np.r_[nl, n]
+    keep = starts < n
+    starts, ends = starts[keep], ends[keep]
+    first = buf[starts]
+    second = buf[np.minimum(starts + 1, n - 1)]
+    second = np.where(starts + 1 < n, second, 10)
+    if ((first == 32) | (first == 9)).any():
+        return None                              # records may follow leading blanks: the line parser
+    record = (second == 32) | (second == 9)
+    is_v, is_f = record & (first == ord("v")), record & (first == ord("f"))
+    nv_lines, nf_lines = int(is_v.sum()), int(is_f.sum())
+    kinds = _record_bytes(buf, starts, ends, is_v.astype(np.uint8) + 2 * is_f.astype(np.uint8))
+    vb, fb = (kinds + [np.zeros(0, np.uint8)] * 2)[:2]
+    vtok = _token_starts(np.r_[np.uint8(32), vb])
+    if len(vtok) == 3 * nv_lines:
+        vertices = _numbers(vb, np.float64, 3 * nv_lines)
+        if vertices is None:
+            return None
+        vertices = vertices.reshape(-1, 3)
+    else:                                        # extra columns (w, colours): the first three of each
+        import io
+        try:
+            vertices = np.loadtxt(io.BytesIO(vb.tobytes()), usecols=(0, 1, 2), dtype=np.float64, ndmin=2)
+        except ValueError:
+            return None
+        if len(vertices) != nv_lines:
+            return None
+    if nf_lines == 0:
+        return vertices, np.zeros((0, 3), dtype=np.int64)
+    fb = _drop_after_slash(fb)
+    ftok = _token_starts(np.r_[np.uint8(32), fb]) - 1
+    counts = np.bincount(np.searchsorted(np.flatnonzero(fb == 10), ftok), minlength=nf_lines)[:nf_lines]
+    raw = _numbers(fb, np.int64, len(ftok))
+    if raw is None or len(counts) != nf_lines or counts.sum() != len(raw) or (counts < 3).any():
+        return None
+    # relative (negative) indices count back from the vertices defined before the face
+    before = np.searchsorted(starts[is_v], starts[is_f])
+    flat = np.where(raw > 0, raw - 1, np.repeat(before, counts) + raw)
+    if ((raw == 0) | (flat < 0) | (flat >= len(vertices))).any():
+        return None
+    return vertices, _fan_triangles(flat, counts)
+
+
+def _read_obj_lines(path: Path, text: str) -> tuple[np.ndarray, np.ndarray]:
+    """Parse an OBJ file line by line (the reference; names the line of every problem)."""
+    text = text.replace("\\\n", " ")
     vrows, vlines = [], []
     ftoks, fcounts, flines, fnv = [], [], [], []
     for lineno, line in enumerate(text.splitlines(), 1):
