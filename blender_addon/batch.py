@@ -7,7 +7,8 @@ Scans: PLY or OBJ, imported in their own axes (no axis conversion), so each
 output overlays its input file. For each scan ``DIR/<name>_fit.ply`` (the
 fitted mesh in the scan's units and frame, per-vertex distance in mm as PLY
 *quality* and error colours) and ``DIR/<name>_fit.json`` (the core's fit
-report); ``DIR/summary.json`` lists every scan with its outcome. With
+report); ``DIR/summary.json`` lists every scan with its outcome (and the
+seconds of Blender's import and of the fit operator). With
 ``--blend FILE`` the scans and fits are also saved as a .blend. A scan that
 cannot be read or fitted is reported on stderr and skipped; the exit status
 is 0 when every scan was fitted, 1 otherwise, 2 for bad arguments.
@@ -150,7 +151,9 @@ def run(args) -> int:
         bpy.context.scene.collection.children.link(collection)
         try:
             scan = import_scan(path, collection)
+            t1 = time.perf_counter()
             bpy.ops.shapespace.fit_model(**options)
+            entry.update(import_seconds=t1 - t0, operator_seconds=time.perf_counter() - t1)
             fit = bpy.context.view_layer.objects.active
             if fit is None or fit.get("fit_scan") != scan.name:
                 raise RuntimeError("the fit operator created no fitted object")
