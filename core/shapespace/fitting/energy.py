@@ -122,15 +122,22 @@ class _FramedTarget(ScanTarget):
     """A :class:`ScanTarget` seen through a similarity, answered by the original's k-d tree."""
 
     def __init__(self, target: ScanTarget, similarity):
-        normals = similarity.apply_vectors(target.normals)
-        normals /= np.maximum(np.linalg.norm(normals, axis=1, keepdims=True), 1e-300)
         self.points = similarity.apply(target.points)
-        self._normals = normals
+        self._normals = None
+        self._source, self._similarity = target, similarity
         self.k_normals = target.k_normals
         self.tree = target.tree
         self.n_queries = 0
         self._back = similarity.inverse()
         self._scale = float(similarity.scale)
+
+    @property
+    def normals(self) -> np.ndarray:
+        """The original's unit normals (estimated there on first use), rotated into this frame."""
+        if self._normals is None:
+            n = self._similarity.apply_vectors(self._source.normals)
+            self._normals = n / np.maximum(np.linalg.norm(n, axis=1, keepdims=True), 1e-300)
+        return self._normals
 
     def nearest(self, x, bound: float = np.inf):
         d2, i = super().nearest(self._back.apply(np.asarray(x, dtype=np.float64)), bound / self._scale)
