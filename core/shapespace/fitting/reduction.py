@@ -75,8 +75,9 @@ def reduction_spacing(model, tau: float) -> float:
 # ----------------------------------------------------------------------------
 def _voxel_keys(positions: np.ndarray, spacing: float) -> np.ndarray:
     """One int64 key per row of ``positions`` (n, 3): its voxel's index, in blocks."""
-    lo = positions.min(axis=0)
-    dims = np.floor((positions.max(axis=0) - lo) / spacing).astype(np.int64) + 1
+    lo = np.array([positions[:, k].min() for k in range(3)])     # by column: faster than axis=0
+    hi = np.array([positions[:, k].max() for k in range(3)])
+    dims = np.floor((hi - lo) / spacing).astype(np.int64) + 1
     if float(np.prod(dims.astype(np.float64))) >= 2.0 ** 62:
         raise ShapespaceError(f"scan too large for {spacing:g} mm voxels ({dims.tolist()} voxels across)")
     keys = np.empty(len(positions), dtype=np.int64)

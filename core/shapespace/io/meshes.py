@@ -381,8 +381,91 @@ def _trimesh_load(path: Path, kind: str) -> dict:
         raise ShapespaceError(f"{path}: cannot read {kind} file ({_one_line(exc)})") from exc
 
 
+_PLY_TYPES = {"char": "i1", "int8": "i1", "uchar": "u1", "uint8": "u1", "short": "i2", "int16": "i2",
+              "ushort": "u2", "uint16": "u2", "int": "i4", "int32": "i4", "uint": "u4", "uint32": "u4",
+              "float": "f4", "float32": "f4", "double": "f8", "float64": "f8"}
+
+
+def _ply_header(data) -> tuple[str, list, int] | None:
+    """(format, [(element, count, [(property, type or (count type, item type))])], body offset), or None."""
+    end = data.find(b"end_header", 0, 1 << 16)
+    if not data.startswith(b"ply") or end < 0:
+        return None
+    body = data.find(b"\n", end) + 1
+    fmt, elements = None, []
+    for line in bytes(data[:end]).decode("latin-1").splitlines()[1:]:
+        f = line.split()
+        if not f or f[0] in ("comment", "obj_info"):
+            continue
+        if f[0] == "format" and len(f) >= 2:
+            fmt = f[1]
+        elif f[0] == "element" and len(f) == 3 and f[2].isdigit():
+            elements.append((f[1], int(f[2]), []))
+        elif f[0] == "property" and elements and len(f) == 3 and f[1] in _PLY_TYPES:
+            elements[-1][2].append((f[2], _PLY_TYPES[f[1]]))
+        elif (f[0] == "property" and elements and len(f) == 5 and f[1] == "list"
+              and f[2] in _PLY_TYPES and f[3] in _PLY_TYPES):
+            elements[-1][2].append((f[4], (_PLY_TYPES[f[2]], _PLY_TYPES[f[3]])))
+        else:
+            return None
+    return (fmt, elements, body) if body > 0 else None
+
+
+def _read_ply_binary(path: Path):
+    """Vertices and triangles of a binary PLY by whole-block array reads, or None to use trimesh.
+
+    Takes the common layout: scalar vertex properties with ``x y z``, and
+    triangles as one ``vertex_indices`` list of count 3 (plus scalar
+    properties) per face; other elements with scalar properties are skipped.
+    """
+    with open(path, "rb") as fh:
+        head = fh.read(1 << 16)
+    parsed = _ply_header(head)
+    if parsed is None or parsed[0] not in ("binary_little_endian", "binary_big_endian"):
+        return None
+    fmt, elements, offset = parsed
+    order = "<" if fmt == "binary_little_endian" else ">"
+    data = np.memmap(path, dtype=np.uint8, mode="r")
+    vertices, faces = None, np.zeros((0, 3), dtype=np.int64)
+    for name, count, props in elements:
+        fields = []
+        for prop, kind in props:
+            if isinstance(kind, tuple):
+                if name != "face" or prop not in ("vertex_indices", "vertex_index"):
+                    return None
+                fields += [("__n", order + kind[0]), ("__i", order + kind[1], (3,))]
+            else:
+                fields.append((prop, order + kind))
+        dtype = np.dtype(fields)
+        size = count * dtype.itemsize
+        if offset + size > len(data):
+            return None
+        block = np.frombuffer(data, dtype=dtype, count=count, offset=offset)
+        offset += size
+        if name == "vertex":
+            if not {"x", "y", "z"} <= set(dtype.names):
+                return None
+            vertices = np.empty((count, 3), dtype=np.float64)
+            for k, axis in enumerate("xyz"):
+                vertices[:, k] = block[axis]
+        elif name == "face" and "__i" in dtype.names:
+            if count and not (block["__n"] == 3).all():
+                return None                          # polygons or a variable layout: trimesh
+            faces = block["__i"].astype(np.int64)
+    if vertices is None or offset != len(data):
+        return None
+    return vertices, faces
+
+
 def _read_with_trimesh(path: Path, kind: str) -> tuple[np.ndarray, np.ndarray | None]:
-    """Vertices (file order) and faces of a PLY, OFF or STL file."""
+    """Vertices (file order) and faces of a PLY, OFF or STL file (binary PLY read by array reads)."""
+    if kind == "PLY":
+        try:
+            fast = _read_ply_binary(path)
+        except (OSError, ValueError):
+            fast = None
+        if fast is not None:
+            return fast
     v, f = _kwargs_arrays(_trimesh_load(path, kind))
     if f is not None and np.asarray(f).size:
         f = np.asarray(f)

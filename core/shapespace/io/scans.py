@@ -431,7 +431,8 @@ def _read_point_text(path: Path) -> np.ndarray:
 # units and cleaning
 # ----------------------------------------------------------------------------
 def _diagonal(points: np.ndarray) -> float:
-    return float(np.linalg.norm(points.max(axis=0) - points.min(axis=0)))
+    # column by column: a reduction over axis 0 of an (n, 3) array is several times slower
+    return float(np.linalg.norm([np.ptp(points[:, k]) for k in range(3)]))
 
 
 def _plausible_units(diag: float) -> list:
@@ -475,9 +476,9 @@ _UNIT_WORDS = {"mm": "millimetres", "cm": "centimetres", "m": "metres"}
 
 def _drop_nonfinite(path: Path, points: np.ndarray, faces: np.ndarray | None):
     """Remove NaN/inf points and the faces that use them."""
-    ok = np.isfinite(points).all(axis=1)
-    if ok.all():
+    if np.isfinite(points).all():
         return points, faces
+    ok = np.isfinite(points).all(axis=1)
     if not ok.any():
         raise ShapespaceError(f"{path}: all {len(points)} points are NaN or infinite")
     if faces is not None and len(faces):
