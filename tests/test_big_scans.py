@@ -73,8 +73,8 @@ def test_spacing_follows_the_model_and_tau(cli_models):
     model = load_model(cli_models[0])
     v, f = model.mean_, model.faces_
     edge = float(np.median(np.linalg.norm(v[f[:, [1, 2, 0]]] - v[f], axis=2)))
-    assert reduction_spacing(model, 10.0) == pytest.approx(min(edge, 2.0))
-    assert reduction_spacing(model, 1.0) == pytest.approx(min(edge, 0.2))
+    assert reduction_spacing(model, 10.0) == pytest.approx(min(0.75 * edge, 2.0))
+    assert reduction_spacing(model, 1.0) == pytest.approx(min(0.75 * edge, 0.2))
 
 
 def heightfield(n=240, step=0.6):

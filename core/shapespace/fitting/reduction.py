@@ -4,8 +4,8 @@ A face model has vertices about 2 mm apart and truncates its energy at tau
 (10 mm); a photogrammetry cloud of 2 million points has them 0.3 mm apart. The
 fit gains nothing from points much closer than the model's vertices, but every
 one of them costs time and memory (normals, k-d trees, queries). So a dense scan
-is reduced to one point per cubic voxel of edge :func:`reduction_spacing` (the
-model's median edge, at most tau / 5): the centroid of the voxel's points
+is reduced to one point per cubic voxel of edge :func:`reduction_spacing` (three
+quarters of the model's median edge, at most tau / 5): the centroid of the voxel's points
 (a cloud) or the area-weighted centroid of the triangles whose centres lie in it
 (a mesh; large triangles are sampled first), with the mean normal of the voxel's
 triangles. Averaging also lowers the scan's noise.
@@ -34,7 +34,7 @@ __all__ = ["reduction_spacing", "reduce_scan", "ReducedScan", "VoxelIndex",
            "SPACING_FRACTION", "TAU_FRACTION", "MIN_POINTS_PER_VOXEL"]
 
 #: the voxel edge is at most this fraction of the model's median edge length ...
-SPACING_FRACTION = 1.0
+SPACING_FRACTION = 0.75
 #: ... and at most this fraction of tau
 TAU_FRACTION = 0.2
 #: a scan is reduced only when it has at least this many points (or triangles) per voxel on average
@@ -59,13 +59,14 @@ def reduction_spacing(model, tau: float) -> float:
     """Voxel edge (mm) to which a dense scan is reduced for fitting ``model`` with truncation ``tau``.
 
     ``min(SPACING_FRACTION * median model edge, TAU_FRACTION * tau)``: the scan
-    keeps about as many points as the model has vertices where it covers the
-    model (each the mean of all the points in its voxel, so less noisy than
-    any of them), and many points within tau of every vertex. For
-    ICT-trained models and tau = 10 mm: 2.0 mm (global model, 6,706 vertices
-    2.5 mm apart: tau / 5) and 1.94 mm (the local model's 24,897-point grid). Fits to a
-    2-million-point cloud reduced this way are as accurate on the dense
-    truth as fits to all its points (README, "Big scans").
+    keeps somewhat more points than the model has vertices where it covers
+    the model (each the mean of all the points in its voxel, so less noisy
+    than any of them), and many points within tau of every vertex. For
+    ICT-trained models and tau = 10 mm: 1.90 mm (global model, 6,706
+    vertices 2.5 mm apart) and 1.46 mm (the local model's 24,897-point grid,
+    1.94 mm apart). At the full model spacing a noise-free dense mesh fitted
+    by the local model lost 5 % of its median accuracy; at three quarters of
+    it no fit measured lost more than 1 % (README, "Big scans").
     """
     return float(min(SPACING_FRACTION * model_spacing(model), TAU_FRACTION * float(tau)))
 
