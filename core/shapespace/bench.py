@@ -42,6 +42,7 @@ def cmd_bench_fit(args) -> int:
             print(f"{row['kind']:8s} n={row['vertices']:6d} d={row['params']:6d} scan={row['scan_points']} "
                   f"({row['align']}): fit {row['fit_s']:.2f} s (median of {len(row['fit_s_runs'])}) = "
                   f"{row['ratio_to_nn_pass']:.0f} x one NN pass ({row['nn_pass_s'] * 1000:.1f} ms), "
+                  f"CPU {row['cpu_s']:.2f} s, "
                   f"{row['nn_queries']} NN queries, surface median {row['surface_median_mm']:.3f} mm"
                   + (f", v2v mean {row['v2v_mean_mm']:.3f} mm" if "v2v_mean_mm" in row else ""))
             print("         stages: " + ", ".join(f"{k} {v:.2f}" for k, v in st.items())
@@ -79,14 +80,15 @@ def _bench_fit_one(path: str, settings: dict) -> dict:
     else:
         scan, truth, lm = _bench_scan(model, settings["points"], settings["seed"])
         align = "landmarks" if lm else "none"
-    times, stages, res = [], [], None
+    times, cpu, stages, res = [], [], [], None
     for _ in range(settings["repeat"]):
-        t = time.perf_counter()
+        t, c = time.perf_counter(), time.process_time()
         res = fit(model, scan, landmarks=lm, align=align, n_scan_samples=settings["points"],
                   max_level=settings["max_level"] if model.kind == "wavelet" else None,
                   samples=settings["samples"], seed=settings["seed"], box=settings["box"],
                   reduce=settings["reduce"])
         times.append(time.perf_counter() - t)
+        cpu.append(time.process_time() - c)
         stages.append(res.timings)
     # one nearest-neighbour pass: all model vertices, placed where the fit put them, into the fit's points
     from .io.scans import Scan
@@ -109,7 +111,8 @@ def _bench_fit_one(path: str, settings: dict) -> dict:
     row = {"model": path, "kind": model.kind, "vertices": model.n_vertices,
            "params": model.n_params, "scan_points": int(res.scan.get("points", len(pts))),
            "fit_points": int(len(pts)), "align": align, "fit_s": med,
-           "fit_s_runs": times, "fit_only_s": res.timings["fit"], "stages_s": stage_s,
+           "fit_s_runs": times, "cpu_s": float(np.median(cpu)), "fit_only_s": res.timings["fit"],
+           "stages_s": stage_s,
            "peak_memory_mb": peak, "reduction": res.scan.get("reduction", {}), "nn_pass_s": nn,
            "ratio_to_nn_pass": med / nn, "nn_queries": res.stats["nn_queries"],
            "surface_median_mm": res.distance_stats()["median"]}
