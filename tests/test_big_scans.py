@@ -96,7 +96,8 @@ def test_voxel_distances_are_exact(demoface):
     q = hv[rng.choice(len(hv), 3000)] + rng.normal(scale=1.0, size=(3000, 3))
     q[:100] += rng.normal(scale=60.0, size=(100, 3))                  # far from the scan
     q[100] = np.nan
-    grid = reduce_scan(Scan(hv, hf, "mm", 1.0, "grid", False), 2.0)
+    assert reduce_scan(Scan(hv, hf, "mm", 1.0, "grid", False), 2.0) is None     # dense but small
+    grid = reduce_scan(Scan(hv, hf, "mm", 1.0, "grid", False), 2.0, force=True)
     assert grid.kind == "mesh" and grid.large_triangles == 0 and grid.tree is grid.index.tree
     exact = TriangleDistance(hv, hf).distance(q)
     got = grid.distance(q)
@@ -111,7 +112,7 @@ def test_voxel_distances_are_exact(demoface):
         assert mesh.large_triangles > 0
         assert np.allclose(mesh.distance(queries), TriangleDistance(vs, fs).distance(queries), atol=1e-9)
     # a cloud
-    pts = sample_triangles(v, f, 200_000, rng)[0]
+    pts = sample_triangles(v, f, 250_000, rng)[0]
     cloud = reduce_scan(Scan(pts, None, "mm", 1.0, "cloud", False), 1.5)
     assert cloud.kind == "cloud" and len(cloud.points) < len(pts) / 2
     assert np.allclose(cloud.distance(queries), cKDTree(pts).query(queries)[0], atol=1e-9)

@@ -17,7 +17,8 @@ triangle) is found among the few voxels that can hold it (a k-d tree over the
 voxel centroids, the tree the fit uses), not by a search of all of them.
 
 A scan that is not denser than the spacing (fewer than two input points per
-voxel) is not reduced: its fit is exactly what it was.
+voxel), or small (fewer than 200,000 points or triangles), is not reduced: its
+fit is exactly what it was.
 """
 from __future__ import annotations
 
@@ -31,14 +32,16 @@ from ..errors import ShapespaceError
 from ..threads import kdtree_workers
 
 __all__ = ["reduction_spacing", "reduce_scan", "ReducedScan", "VoxelIndex",
-           "SPACING_FRACTION", "TAU_FRACTION", "MIN_POINTS_PER_VOXEL"]
+           "SPACING_FRACTION", "TAU_FRACTION", "MIN_POINTS_PER_VOXEL", "MIN_SCAN_SIZE"]
 
 #: the voxel edge is at most this fraction of the model's median edge length ...
 SPACING_FRACTION = 0.75
 #: ... and at most this fraction of tau
 TAU_FRACTION = 0.2
-#: a scan is reduced only when it has at least this many points (or triangles) per voxel on average
+#: a scan is reduced only when it has at least this many points (or triangles) per voxel on average ...
 MIN_POINTS_PER_VOXEL = 2.0
+#: ... and at least this many points (or triangles) in all: smaller scans cost little as they are
+MIN_SCAN_SIZE = 200_000
 #: points handled per block (bounds temporary memory to a few tens of MB)
 _BLOCK = 1 << 20
 #: query points per block of the exact distance search
@@ -348,17 +351,19 @@ def reduce_scan(scan, spacing_mm: float, force: bool = False) -> ReducedScan | N
     spacing_mm : float
         Voxel edge (mm), e.g. :func:`reduction_spacing`.
     force : bool
-        Reduce even a scan with fewer than ``MIN_POINTS_PER_VOXEL`` input
-        points per voxel.
+        Reduce even a scan with fewer than ``MIN_SCAN_SIZE`` input points
+        (or triangles), or fewer than ``MIN_POINTS_PER_VOXEL`` per voxel.
 
     Returns
     -------
     ReducedScan or None
-        None when the scan is not denser than the spacing (and not ``force``):
-        then fit it as it is.
+        None when the scan is small or not denser than the spacing (and not
+        ``force``): then fit it as it is.
     """
     if not spacing_mm > 0:
         raise ShapespaceError(f"reduction spacing must be > 0 mm, got {spacing_mm}")
+    if not force and len(scan.points if scan.faces is None else scan.faces) < MIN_SCAN_SIZE:
+        return None
     if scan.faces is None:
         return _reduce_cloud(scan.points, spacing_mm, force)
     return _reduce_mesh(scan.points, scan.faces, spacing_mm, force)
