@@ -180,9 +180,125 @@ def _read_obj(path: Path) -> tuple[np.ndarray, np.ndarray]:
     """Parse the ``v`` and ``f`` lines of a Wavefront OBJ file.
 
     ``f`` entries may be ``i``, ``i/t``, ``i//n`` or ``i/t/n``; negative
-    (relative) indices are resolved; polygons are fan-split.
+    (relative) indices are resolved; polygons are fan-split. Files are
+    parsed with array operations (no loop over lines); a file that this
+    cannot take as it is (a problem to report by line, line continuations,
+    records after leading blanks) goes through :func:`_read_obj_lines`.
     """
-    text = _read_text(path).replace("\\\n", " ")
+    data = _read_bytes(path)
+    fast = _read_obj_arrays(data)
+    if fast is not None:
+        return fast
+    return _read_obj_lines(path, data.decode("utf-8-sig", errors="replace"))
+
+
+#: byte -> is it a blank (space, tab, carriage return, newline)
+_BLANK = np.zeros(256, dtype=bool)
+_BLANK[[32, 9, 13, 10]] = True
+
+
+def _record_bytes(buf: np.ndarray, starts: np.ndarray, ends: np.ndarray, keep: np.ndarray) -> list:
+    """For each kind of record, the bytes of its lines after the keyword (newlines kept), as one array.
+
+    ``keep`` (lines,) holds 0 for lines to skip and k > 0 for records of kind k.
+    """
+    code = np.repeat(keep.astype(np.uint8), ends - starts + 1)[:len(buf)]
+    code[starts] = 0                             # the keyword character
+    return [buf[code == k] for k in range(1, int(keep.max(initial=0)) + 1)]
+
+
+def _token_starts(b: np.ndarray) -> np.ndarray:
+    """Positions (int64) where a whitespace-separated token starts in ``b`` (which starts with a blank)."""
+    ws = _BLANK[b]
+    return np.flatnonzero(~ws[1:] & ws[:-1]) + 1
+
+
+def _numbers(blob: np.ndarray, dtype, count: int):
+    """``count`` numbers parsed from whitespace-separated text, or None when it is not exactly that."""
+    import warnings
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        try:
+            out = np.fromstring(blob.tobytes(), dtype=dtype, sep=" ")
+        except (ValueError, DeprecationWarning):
+            return None
+    return out if len(out) == count else None
+
+
+def _drop_after_slash(b: np.ndarray) -> np.ndarray:
+    """``b`` with every face corner's ``/t/n`` part blanked (in blocks that end at newlines)."""
+    if not (b == 47).any():
+        return b
+    out = b.copy()
+    nl = np.flatnonzero(b == 10)
+    cuts = np.r_[0, nl[np.searchsorted(nl, np.arange(1 << 23, len(b), 1 << 23))] + 1, len(b)]
+    for a, e in zip(cuts[:-1], cuts[1:]):
+        seg = out[a:e]
+        idx = np.arange(len(seg), dtype=np.int32)
+        last_ws = np.maximum.accumulate(np.where(_BLANK[seg], idx, -1))
+        last_slash = np.maximum.accumulate(np.where(seg == 47, idx, -1))
+        seg[last_slash > last_ws] = 32
+    return out
+
+
+def _read_obj_arrays(data: bytes):
+    """Vertices and triangles of an OBJ file by array operations, or None to use the line parser."""
+    if b"\\\n" in data or b"\\\r\n" in data:
+        return None
+    if data.startswith(b"\xef\xbb\xbf"):
+        data = data[3:]
+    buf = np.frombuffer(data, dtype=np.uint8)
+    n = len(buf)
+    if n == 0:
+        return None
+    nl = np.flatnonzero(buf == 10)
+    starts = np.r_[0, nl + 1]
+    ends = np.r_[nl, n]
+    keep = starts < n
+    starts, ends = starts[keep], ends[keep]
+    first = buf[starts]
+    second = buf[np.minimum(starts + 1, n - 1)]
+    second = np.where(starts + 1 < n, second, 10)
+    if ((first == 32) | (first == 9)).any():
+        return None                              # records may follow leading blanks: the line parser
+    record = (second == 32) | (second == 9)
+    is_v, is_f = record & (first == ord("v")), record & (first == ord("f"))
+    nv_lines, nf_lines = int(is_v.sum()), int(is_f.sum())
+    kinds = _record_bytes(buf, starts, ends, is_v.astype(np.uint8) + 2 * is_f.astype(np.uint8))
+    vb, fb = (kinds + [np.zeros(0, np.uint8)] * 2)[:2]
+    vtok = _token_starts(np.r_[np.uint8(32), vb])
+    if len(vtok) == 3 * nv_lines:
+        vertices = _numbers(vb, np.float64, 3 * nv_lines)
+        if vertices is None:
+            return None
+        vertices = vertices.reshape(-1, 3)
+    else:                                        # extra columns (w, colours): the first three of each
+        import io
+        try:
+            vertices = np.loadtxt(io.BytesIO(vb.tobytes()), usecols=(0, 1, 2), dtype=np.float64, ndmin=2)
+        except ValueError:
+            return None
+        if len(vertices) != nv_lines:
+            return None
+    if nf_lines == 0:
+        return vertices, np.zeros((0, 3), dtype=np.int64)
+    fb = _drop_after_slash(fb)
+    ftok = _token_starts(np.r_[np.uint8(32), fb]) - 1
+    counts = np.bincount(np.searchsorted(np.flatnonzero(fb == 10), ftok), minlength=nf_lines)[:nf_lines]
+    raw = _numbers(fb, np.int64, len(ftok))
+    if raw is None or len(counts) != nf_lines or counts.sum() != len(raw) or (counts < 3).any():
+        return None
+    # relative (negative) indices count back from the vertices defined before the face
+    before = np.searchsorted(starts[is_v], starts[is_f])
+    flat = np.where(raw > 0, raw - 1, np.repeat(before, counts) + raw)
+    if ((raw == 0) | (flat < 0) | (flat >= len(vertices))).any():
+        return None
+    return vertices, _fan_triangles(flat, counts)
+
+
+def _read_obj_lines(path: Path, text: str) -> tuple[np.ndarray, np.ndarray]:
+    """Parse an OBJ file line by line (the reference; names the line of every problem)."""
+    text = text.replace("\\\n", " ")
     vrows, vlines = [], []
     ftoks, fcounts, flines, fnv = [], [], [], []
     for lineno, line in enumerate(text.splitlines(), 1):
@@ -265,8 +381,91 @@ def _trimesh_load(path: Path, kind: str) -> dict:
         raise ShapespaceError(f"{path}: cannot read {kind} file ({_one_line(exc)})") from exc
 
 
+_PLY_TYPES = {"char": "i1", "int8": "i1", "uchar": "u1", "uint8": "u1", "short": "i2", "int16": "i2",
+              "ushort": "u2", "uint16": "u2", "int": "i4", "int32": "i4", "uint": "u4", "uint32": "u4",
+              "float": "f4", "float32": "f4", "double": "f8", "float64": "f8"}
+
+
+def _ply_header(data) -> tuple[str, list, int] | None:
+    """(format, [(element, count, [(property, type or (count type, item type))])], body offset), or None."""
+    end = data.find(b"end_header", 0, 1 << 16)
+    if not data.startswith(b"ply") or end < 0:
+        return None
+    body = data.find(b"\n", end) + 1
+    fmt, elements = None, []
+    for line in bytes(data[:end]).decode("latin-1").splitlines()[1:]:
+        f = line.split()
+        if not f or f[0] in ("comment", "obj_info"):
+            continue
+        if f[0] == "format" and len(f) >= 2:
+            fmt = f[1]
+        elif f[0] == "element" and len(f) == 3 and f[2].isdigit():
+            elements.append((f[1], int(f[2]), []))
+        elif f[0] == "property" and elements and len(f) == 3 and f[1] in _PLY_TYPES:
+            elements[-1][2].append((f[2], _PLY_TYPES[f[1]]))
+        elif (f[0] == "property" and elements and len(f) == 5 and f[1] == "list"
+              and f[2] in _PLY_TYPES and f[3] in _PLY_TYPES):
+            elements[-1][2].append((f[4], (_PLY_TYPES[f[2]], _PLY_TYPES[f[3]])))
+        else:
+            return None
+    return (fmt, elements, body) if body > 0 else None
+
+
+def _read_ply_binary(path: Path):
+    """Vertices and triangles of a binary PLY by whole-block array reads, or None to use trimesh.
+
+    Takes the common layout: scalar vertex properties with ``x y z``, and
+    triangles as one ``vertex_indices`` list of count 3 (plus scalar
+    properties) per face; other elements with scalar properties are skipped.
+    """
+    with open(path, "rb") as fh:
+        head = fh.read(1 << 16)
+    parsed = _ply_header(head)
+    if parsed is None or parsed[0] not in ("binary_little_endian", "binary_big_endian"):
+        return None
+    fmt, elements, offset = parsed
+    order = "<" if fmt == "binary_little_endian" else ">"
+    data = np.memmap(path, dtype=np.uint8, mode="r")
+    vertices, faces = None, np.zeros((0, 3), dtype=np.int64)
+    for name, count, props in elements:
+        fields = []
+        for prop, kind in props:
+            if isinstance(kind, tuple):
+                if name != "face" or prop not in ("vertex_indices", "vertex_index"):
+                    return None
+                fields += [("__n", order + kind[0]), ("__i", order + kind[1], (3,))]
+            else:
+                fields.append((prop, order + kind))
+        dtype = np.dtype(fields)
+        size = count * dtype.itemsize
+        if offset + size > len(data):
+            return None
+        block = np.frombuffer(data, dtype=dtype, count=count, offset=offset)
+        offset += size
+        if name == "vertex":
+            if not {"x", "y", "z"} <= set(dtype.names):
+                return None
+            vertices = np.empty((count, 3), dtype=np.float64)
+            for k, axis in enumerate("xyz"):
+                vertices[:, k] = block[axis]
+        elif name == "face" and "__i" in dtype.names:
+            if count and not (block["__n"] == 3).all():
+                return None                          # polygons or a variable layout: trimesh
+            faces = block["__i"].astype(np.int64)
+    if vertices is None or offset != len(data):
+        return None
+    return vertices, faces
+
+
 def _read_with_trimesh(path: Path, kind: str) -> tuple[np.ndarray, np.ndarray | None]:
-    """Vertices (file order) and faces of a PLY, OFF or STL file."""
+    """Vertices (file order) and faces of a PLY, OFF or STL file (binary PLY read by array reads)."""
+    if kind == "PLY":
+        try:
+            fast = _read_ply_binary(path)
+        except (OSError, ValueError):
+            fast = None
+        if fast is not None:
+            return fast
     v, f = _kwargs_arrays(_trimesh_load(path, kind))
     if f is not None and np.asarray(f).size:
         f = np.asarray(f)
