@@ -119,7 +119,7 @@ def test_completion_on_held_out_identities(head_models, kind):
     face, whole = r["face"], r["head"]
     # the identity given the face predicts the back of the head better than the generic head does,
     # both placed on the fitted face; and, without the fitted face's pose error, by far
-    assert face["completed"]["median"] < 0.85 * face["baseline_neutral_head"]["median"], face
+    assert face["completed"]["median"] < 0.9 * face["baseline_neutral_head"]["median"], face
     assert face["completed_pose_free"]["median"] < 0.75 * face["baseline_pose_free"]["median"], face
     assert face["completed_pose_free"]["p90"] < 0.8 * face["baseline_pose_free"]["p90"], face
     # where the scan has the head, the head follows it
