@@ -2,7 +2,8 @@
 
 One module per command family: :mod:`~shapespace.cli.models` (train, info,
 sample, export, stats, demo), :mod:`~shapespace.cli.fit`,
-:mod:`~shapespace.cli.batch` and :mod:`~shapespace.cli.bench`. No module of
+:mod:`~shapespace.cli.batch` and :mod:`~shapespace.cli.bench`, :mod:`~shapespace.cli.store` (models build, list,
+download). No module of
 the core imports this package.
 
 Every error exits with status 1 and one line on stderr (``--debug`` shows
@@ -37,8 +38,9 @@ def build_parser() -> _Parser:
     p.add_argument("--version", action="version", version=f"shapespace {__version__}")
     sub = p.add_subparsers(dest="command", metavar="COMMAND", parser_class=_Parser)
 
-    from . import batch, bench, fit, models
+    from . import batch, bench, fit, models, store
     models.add_commands(sub)
+    store.add_commands(sub)
     fit.add_commands(sub)
     batch.add_commands(sub)
     bench.add_commands(sub)

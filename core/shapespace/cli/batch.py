@@ -19,7 +19,7 @@ EXAMPLE = ("shapespace batch ict_pca.npz scans/ '../more/*.obj' --out fits --wor
 def add_commands(sub) -> None:
     """Register ``shapespace batch``."""
     b = add_parser(sub, "batch", "fit a model to many scans (all cores, or a Dask cluster), resumable", EXAMPLE)
-    b.add_argument("model", help="model file (.npz)")
+    b.add_argument("model", help="model file (.npz) or stored model name (shapespace models list)")
     b.add_argument("scans", nargs="+", metavar="SCAN",
                    help="scan files, folders (their scan files) and quoted glob patterns")
     b.add_argument("--out", required=True, help="output folder: <stem>.ply, <stem>.json, summary.csv/.json")
@@ -166,7 +166,9 @@ def cmd_batch(args) -> int:
     from ..io.modelfile import load_model
     from ..batch import plan
     from ..batch.run import default_workers, fit_many
+    from ..store.catalog import resolve_model
     t0 = time.perf_counter()
+    args.model = str(resolve_model(args.model))       # a store name -> its file, for the workers and the stamp
     model = load_model(args.model)
     _check_options(args, model)
     scans = plan.find_scans(args.scans)

@@ -148,7 +148,7 @@ def add_commands(sub) -> None:
     f = add_parser(sub, "fit", "fit a model to a scan",
                    "shapespace fit ict_pca.npz ../shared/data/scans/fran/fran_cut.vtk -o fran_fit.ply "
                    "--report fran_fit.json")
-    f.add_argument("model", help="model file (.npz)")
+    f.add_argument("model", help="model file (.npz) or stored model name (shapespace models list)")
     f.add_argument("scan", help="scan: PLY, OBJ, OFF, STL, XYZ/TXT/PTS/CSV or VTK legacy")
     f.add_argument("-o", "--output", required=True,
                    help="fitted mesh: .ply (with per-vertex distance as quality and error colours), "

@@ -34,7 +34,8 @@ def save_model(model, path) -> None:
 
 
 def load_model(path):
-    """Load a model file written by :func:`save_model`.
+    """Load a model file written by :func:`save_model`, or a stored model by name (``"ict-local"``,
+    see :mod:`shapespace.store`).
 
     Returns the right model class (:class:`~shapespace.models.pca.PCAModel`
     or :class:`~shapespace.models.wavelet.WaveletModel`). Any problem (not a
@@ -42,9 +43,10 @@ def load_model(path):
     :class:`ShapespaceError` naming the file and the problem.
     """
     from ..models.base import FORMAT_VERSION
+    if not Path(path).is_file():
+        from ..store.catalog import resolve_model      # a store name, e.g. "ict-local"
+        path = resolve_model(path)
     path = Path(path)
-    if not path.is_file():
-        raise ShapespaceError(f"{path}: no such model file")
     if not zipfile.is_zipfile(path):
         raise ShapespaceError(f"{path}: not a shapespace model file (not an .npz archive)")
     try:

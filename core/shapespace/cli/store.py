@@ -1,0 +1,85 @@
+"""``shapespace models build | list | download``: the per-user model store (:mod:`shapespace.store`)."""
+from __future__ import annotations
+
+import time
+
+from .common import _Parser, add_parser
+
+
+def _size(n: int) -> str:
+    return f"{n / 1e6:.1f} MB" if n >= 1e5 else f"{n / 1e3:.0f} kB"
+
+
+def _build(source, out=None) -> int:
+    from ..progress import ProgressBar
+    from ..store import build_models, ict_source
+    src = ict_source(source)
+    bar = ProgressBar()
+    t0 = time.perf_counter()
+    try:
+        paths = build_models(src, out=out, progress=bar)
+    finally:
+        bar.close()
+    seconds = time.perf_counter() - t0
+    for p in paths:
+        print(f"built {p.stem} -> {p} ({_size(p.stat().st_size)})")
+    print(f"built {len(paths)} models from {src} in {seconds:.1f} s")
+    return 0
+
+
+def cmd_build(args) -> int:
+    return _build(args.source, args.out)
+
+
+def cmd_list(args) -> int:
+    from ..store import list_models, models_folder
+    models = list_models()
+    folder = models_folder()
+    if not models:
+        print(f"no models in {folder}: run 'shapespace models build --from SOURCE' or 'shapespace models download'")
+        return 0
+    rows = [(m.name, m.kind + (" + head" if m.head else ""), _size(m.size), m.source, m.date) for m in models]
+    head = ("name", "kind", "size", "source", "date")
+    widths = [max(len(r[i]) for r in rows + [head]) for i in range(4)]
+    print(f"models in {folder}:")
+    for r in [head] + rows:
+        print("  " + "  ".join(c.ljust(w) for c, w in zip(r[:4], widths)) + "  " + r[4])
+    return 0
+
+
+def cmd_download(args) -> int:
+    from ..progress import ProgressBar
+    from ..store.download import COMMIT, FILES, download_source
+    bar = ProgressBar()
+    t0 = time.perf_counter()
+    try:
+        folder = download_source(args.url, progress=bar)
+    finally:
+        bar.close()
+    total = sum(size for _, size, _ in FILES)
+    print(f"downloaded and verified {len(FILES)} ICT-FaceKit files ({_size(total)}, commit {COMMIT}) -> {folder} "
+          f"in {time.perf_counter() - t0:.1f} s")
+    if args.no_build:
+        return 0
+    return _build(folder)
+
+
+def add_commands(sub) -> None:
+    """Register ``models`` and its subcommands."""
+    m = add_parser(sub, "models", "manage the per-user model store (SHAPESPACE_HOME, else the user data folder)",
+                   "shapespace models build --from ../shared/data/ict-facekit")
+    msub = m.add_subparsers(dest="models_command", metavar="COMMAND", parser_class=_Parser, required=True)
+    b = add_parser(msub, "build", "train the default models ict-global and ict-local (with the whole head) "
+                   "into the store", "shapespace models build --from ICT-FaceKit/FaceXModel")
+    b.add_argument("--from", dest="source", help="an ICT-FaceKit FaceXModel folder or clone, or ict_head_mm.npz "
+                   "(default: what 'shapespace models download' fetched)")
+    b.add_argument("--out", help="model folder (default: the store's models folder)")
+    b.set_defaults(func=cmd_build)
+    ls = add_parser(msub, "list", "show the stored models: name, kind, size, source, date", "shapespace models list")
+    ls.set_defaults(func=cmd_list)
+    d = add_parser(msub, "download", "fetch the ICT-FaceKit files the build needs (pinned commit, SHA-256 "
+                   "checked, resumable), then build", "shapespace models download --url http://127.0.0.1:8000")
+    d.add_argument("--url", help="base URL holding upstream's layout (default: upstream's raw files at the "
+                   "pinned commit)")
+    d.add_argument("--no-build", action="store_true", help="only download")
+    d.set_defaults(func=cmd_download)
