@@ -11,7 +11,12 @@ Options: ``--platforms linux-x64,windows-x64,macos-arm64,macos-x64`` (default
 all), ``--cache DIR`` (default ``$SHAPESPACE_WHEEL_CACHE`` or
 ``~/.cache/shapespace-blender-wheels``), ``--validate`` (check each zip with
 the extension validator bundled with the ``bpy`` module, when it is
-installed in this interpreter).
+installed in this interpreter), ``--models-from SOURCE`` (an ICT-FaceKit
+``FaceXModel`` folder or clone, or ``ict_head_mm.npz``: the default models
+``ict-global`` and ``ict-local`` are built from it, as ``shapespace models
+build`` does, and go into the zip's ``models/`` folder with ICT-FaceKit's
+licence notice, so that the panel offers them right after installing;
+Blender's extension rules ask for no functional downloads).
 """
 from __future__ import annotations
 
@@ -41,7 +46,7 @@ BLENDER_SHIPS = {"numpy", "pygltflib"}
 #: versions known to work with Blender's numpy 1.26 (the ones the bpy tests use, .ci/blender.sh)
 PINS = {"scipy": "scipy>=1.11,<1.14"}
 #: add-on files that stay out of the zip
-EXCLUDE_DIRS = {"__pycache__", "dist", ".wheels"}
+EXCLUDE_DIRS = {"__pycache__", "dist", ".wheels", "models"}
 EXCLUDE_FILES = {"build.py"}
 
 
@@ -136,7 +141,23 @@ def addon_files() -> list[Path]:
     return files
 
 
-def write_zip(path: Path, platform: str, wheels: list[Path]) -> None:
+def build_models(source: Path, dest: Path, python: str) -> list[Path]:
+    """``shapespace models build --from SOURCE --out DEST`` with this repository's core; the files written."""
+    env = dict(os.environ, PYTHONPATH=os.pathsep.join([str(ROOT / "core"), os.environ.get("PYTHONPATH", "")]))
+    cmd = [python, "-m", "shapespace", "models", "build", "--from", str(source), "--out", str(dest)]
+    proc = subprocess.run(cmd, capture_output=True, text=True, env=env)
+    if proc.returncode != 0:
+        raise RuntimeError(f"building the models failed: {proc.stderr.strip()[-500:]}")
+    log(proc.stdout.strip())
+    files = sorted(dest.glob("*.npz"))
+    notice = dest / "ICT-FaceKit-LICENSE.txt"
+    if not notice.is_file():
+        raise RuntimeError(f"{source}: no ICT-FaceKit licence notice (LICENSE or UPSTREAM_LICENSE) beside the "
+                           "source; its MIT licence asks for the notice to go with the models")
+    return files + [notice]
+
+
+def write_zip(path: Path, platform: str, wheels: list[Path], models: list[Path] = ()) -> None:
     tmp = path.with_suffix(".zip.tmp")
     with zipfile.ZipFile(tmp, "w", compression=zipfile.ZIP_DEFLATED) as zf:
         zf.writestr("blender_manifest.toml", manifest_for(platform, [w.name for w in wheels]))
@@ -144,6 +165,8 @@ def write_zip(path: Path, platform: str, wheels: list[Path]) -> None:
             zf.write(f, f.relative_to(HERE).as_posix())
         for w in wheels:
             zf.write(w, f"wheels/{w.name}", compress_type=zipfile.ZIP_STORED)
+        for m in models:             # the .npz files are compressed already
+            zf.write(m, f"models/{m.name}", compress_type=zipfile.ZIP_STORED if m.suffix == ".npz" else None)
     os.replace(tmp, path)
 
 
@@ -177,6 +200,9 @@ def main(argv=None) -> int:
         help="downloaded wheels are kept here")
     ap.add_argument("--python", default=sys.executable, help="interpreter whose pip is used")
     ap.add_argument("--validate", action="store_true", help="validate each zip with bpy's extension tool")
+    ap.add_argument("--models-from", type=Path, metavar="SOURCE",
+                    help="bundle the default models built from this ICT-FaceKit source (FaceXModel folder or "
+                    "clone, or ict_head_mm.npz) with ICT-FaceKit's licence notice")
     args = ap.parse_args(argv)
     platforms = [p.strip() for p in args.platforms.split(",") if p.strip()]
     unknown = [p for p in platforms if p not in PLATFORM_TAGS]
@@ -190,10 +216,14 @@ def main(argv=None) -> int:
         requirements = core_requirements()
         with tempfile.TemporaryDirectory() as tmp:
             core = build_core_wheel(Path(tmp), args.python)
+            models = []
+            if args.models_from is not None:
+                (Path(tmp) / "models").mkdir()
+                models = build_models(args.models_from, Path(tmp) / "models", args.python)
             for platform in platforms:
                 wheels = [core] + download_wheels(platform, requirements, args.cache, args.python)
                 path = args.out / f"shapespace-{version}-{platform.replace('-', '_')}.zip"
-                write_zip(path, platform, wheels)
+                write_zip(path, platform, wheels, models)
                 log(f"{path}: {', '.join(w.name for w in wheels)}")
                 if args.validate:
                     validate(path)

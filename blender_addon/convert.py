@@ -73,6 +73,34 @@ def load_model(path: str):
     return model
 
 
+#: models bundled with the extension zip (build.py --models-from), found before the user's store
+BUNDLED_MODELS = os.path.join(os.path.dirname(os.path.abspath(__file__)), "models")
+_STORE_CACHE: dict = {}
+
+
+def stored_models() -> list:
+    """The bundled and stored models (:class:`shapespace.store.StoredModel`), cached until a folder changes."""
+    from shapespace import store
+    folders = [BUNDLED_MODELS, str(store.models_folder())]
+    key = tuple((f, os.stat(f).st_mtime_ns if os.path.isdir(f) else 0) for f in folders)
+    if key not in _STORE_CACHE:
+        _STORE_CACHE.clear()
+        _STORE_CACHE[key] = store.list_models([BUNDLED_MODELS])
+    return _STORE_CACHE[key]
+
+
+def is_model_name(text: str) -> bool:
+    """Whether the panel's model text is a stored model's name (``ict-local``), not a file path."""
+    from shapespace.store import is_model_name as core_is_name
+    return bool(text) and core_is_name(text) and not os.path.isfile(text)
+
+
+def stored_model_file(name: str) -> str:
+    """The file of a bundled or stored model; one-line error listing them when there is none."""
+    from shapespace.store import resolve_model
+    return os.path.abspath(resolve_model(name, folders=[BUNDLED_MODELS]))
+
+
 def model_info(path: str) -> dict:
     """What the panel shows about a model: its :meth:`~shapespace.models.base.ShapeModel.summary`."""
     return load_model(path).summary()

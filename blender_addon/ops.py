@@ -38,6 +38,13 @@ def _abspath(path: str) -> str:
     return os.path.abspath(bpy.path.abspath(path))
 
 
+def _model_file(text: str) -> str:
+    """The panel's model (a file, or a bundled or stored model's name such as ict-local) -> its file."""
+    if convert.is_model_name(text) and not os.path.isfile(bpy.path.abspath(text)):
+        return convert.stored_model_file(text)
+    return _abspath(text)
+
+
 def _matrix(obj) -> np.ndarray:
     return np.array(obj.matrix_world, dtype=np.float64)
 
@@ -297,7 +304,7 @@ def remember_fit(settings, obj, out: convert.FitOutput) -> None:
 def refresh_model_info(settings, path: str) -> None:
     """Fill the panel's model description (or the reason it cannot be read)."""
     try:
-        settings.model_info = convert.model_info_line(convert.model_info(_abspath(path)))
+        settings.model_info = convert.model_info_line(convert.model_info(_model_file(path)))
     except Exception as exc:        # shown in the panel, never raised from a draw or update
         settings.model_info = f"cannot read: {_one_line(exc)}"
     settings.model_info_path = path
@@ -367,7 +374,7 @@ class SHAPESPACE_OT_fit_model(bpy.types.Operator):
         if not s["model_path"]:
             raise convert.AddonError("no model file: choose one in the Shape Space panel "
                                      "(or pass model_path)")
-        model_path = _abspath(s["model_path"])
+        model_path = _model_file(s["model_path"])
         model = convert.load_model(model_path)
         depsgraph = context.evaluated_depsgraph_get()
         if obj.type == "MESH" and len(obj.data.polygons):
@@ -405,7 +412,7 @@ class SHAPESPACE_OT_fit_model(bpy.types.Operator):
             obj["fit_head_object"] = head_obj.name
         settings = context.scene.shapespace
         remember_fit(settings, obj, out)
-        if settings.model_path and _abspath(settings.model_path) == model_path:
+        if settings.model_path and _model_file(settings.model_path) == model_path:
             refresh_model_info(settings, settings.model_path)      # cached: the model was just used
         f = out.figures
         self.report({"INFO"}, f"{obj.name}: median {f['fit_median_mm']:.2f} mm, max {f['fit_max_mm']:.2f} mm, "
@@ -604,7 +611,7 @@ class SHAPESPACE_OT_add_sample(bpy.types.Operator):
         seed = self.seed if self.properties.is_property_set("seed") else s.sample_seed
         sigma = self.sigma if self.properties.is_property_set("sigma") else s.sample_sigma
         try:
-            path = _abspath(self.model_path or s.model_path)
+            path = _model_file(self.model_path or s.model_path)
             if not path:
                 raise convert.AddonError("no model file: choose one in the Shape Space panel")
             model = convert.load_model(path)

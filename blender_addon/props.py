@@ -7,6 +7,7 @@ import bpy
 from bpy.props import (BoolProperty, EnumProperty, FloatProperty, FloatVectorProperty, IntProperty,
                        StringProperty)
 
+from . import convert
 from .convert import ALIGNMENT_ITEMS, DEFAULT_ERROR_RANGE_MM, UNIT_ITEMS
 
 #: settings shared by the scene and the fit operator, in panel order
@@ -19,7 +20,8 @@ def fit_annotations(operator: bool) -> dict:
     opts = {"options": {"SKIP_SAVE"}} if operator else {}
     return {
         "model_path": StringProperty(
-            name="Model", description="Shape model file (.npz) from 'shapespace train' or 'Train from selected'",
+            name="Model", description="Shape model file (.npz) from 'shapespace train' or 'Train from selected', "
+            "or the name of a stored model (e.g. ict-local, from the drop-down)",
             subtype="FILE_PATH", default="", **opts),
         "alignment": EnumProperty(
             name="Alignment", description="Initial alignment of the model onto the scan",
@@ -58,6 +60,34 @@ def fit_annotations(operator: bool) -> dict:
     }
 
 
+_STORED_ITEMS = []          # Blender needs the enum item strings kept alive
+
+
+def _stored_items(self, context):
+    """Drop-down of the bundled and stored models (the first entry: the model file of the field)."""
+    try:
+        models = convert.stored_models()
+    except Exception:          # no core, unreadable store: only the file entry
+        models = []
+    _STORED_ITEMS[:] = [("FILE", "Model file", "The model file chosen in the field", "FILE", 0)] + [
+        (m.name, m.label, f"{m.kind} model{' with head' if m.head else ''} ({m.path})", "MESH_DATA", i + 1)
+        for i, m in enumerate(models)]
+    return _STORED_ITEMS
+
+
+def _stored_get(self):
+    for item in _stored_items(self, None):
+        if item[0] == self.model_path:
+            return item[4]
+    return 0
+
+
+def _stored_set(self, value):
+    for item in _stored_items(self, None):
+        if item[4] == value and item[0] != "FILE":
+            self.model_path = item[0]
+
+
 def _legend_color(i):
     return FloatVectorProperty(name=f"Legend {i}", subtype="COLOR_GAMMA", size=3, min=0.0, max=1.0,
                                default=(0.5, 0.5, 0.5))
@@ -68,6 +98,9 @@ class ShapespaceSettings(bpy.types.PropertyGroup):
 
     __annotations__ = dict(
         fit_annotations(operator=False),
+        stored_model=EnumProperty(name="Stored model", description="A model bundled with the extension or "
+                                  "in the shapespace store ('shapespace models build'): sets the model to its name",
+                                  items=_stored_items, get=_stored_get, set=_stored_set),
         # training and samples
         train_kind=EnumProperty(name="Kind", description="Model to train from the selected meshes",
                                 items=(("PCA", "Global PCA", "One PCA of all vertices"),

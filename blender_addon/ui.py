@@ -16,6 +16,7 @@ class VIEW3D_PT_shapespace(bpy.types.Panel):
         layout.use_property_decorate = False
         row = layout.row(align=True)
         row.prop(s, "model_path")
+        row.prop(s, "stored_model", text="")
         row.operator("shapespace.read_model", text="", icon="FILE_REFRESH")
         box = layout.box()
         if not s.model_path:

@@ -75,6 +75,15 @@ QString requireFile(const RichParameterList& par, const char* name, const QStrin
 	return QFileInfo(path).absoluteFilePath();
 }
 
+// the model parameter: a file, or a stored model's name (ict-local: no folder part, no such file) that the core resolves
+QString requireModel(const RichParameterList& par)
+{
+	const QString text = par.getString(P_MODEL).trimmed();
+	if (!text.isEmpty() && !QFileInfo(text).exists() && !text.contains('/') && !text.contains('\\'))
+		return text;
+	return requireFile(par, P_MODEL, "a shapespace model file (.npz) or a stored model's name");
+}
+
 QJsonObject readJson(const QString& path)
 {
 	QFile f(path);
@@ -351,7 +360,7 @@ std::map<std::string, QVariant> FilterShapespacePlugin::fit(
 	MeshModel* src = md.mm();
 	if (src == nullptr || src->cm.vn == 0)
 		throw MLException("the current layer is empty: load a scan first");
-	const QString model = requireFile(par, P_MODEL, "a shapespace model file (.npz)");
+	const QString model = requireModel(par);
 	const int align = par.getEnum(P_ALIGNMENT);
 	if (align < 0 || align >= ALIGN_ARGS.size())
 		throw MLException("parameter 'alignment': must be automatic, landmarks or none");
@@ -420,7 +429,7 @@ std::map<std::string, QVariant> FilterShapespacePlugin::fit(
 std::map<std::string, QVariant> FilterShapespacePlugin::sample(
 	const RichParameterList& par, MeshDocument& md, vcg::CallBackPos* cb)
 {
-	const QString model = requireFile(par, P_MODEL, "a shapespace model file (.npz)");
+	const QString model = requireModel(par);
 	const double sigma = double(par.getFloat(P_SIGMA));
 	if (!(sigma >= 0))
 		throw MLException("parameter 'sigma': must be >= 0");

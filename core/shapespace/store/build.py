@@ -27,6 +27,8 @@ SAMPLES, SEED = 100, 0
 #: folder of ``sources/`` that ``shapespace models download`` fills
 DOWNLOADED = "ict-facekit"
 LICENCE_NAMES = ("LICENSE", "UPSTREAM_LICENSE", "LICENSE.txt", "LICENSE.md")
+#: ICT-FaceKit's licence notice, written beside the models built from it (MIT: the notice goes with them)
+LICENCE_FILE = "ICT-FaceKit-LICENSE.txt"
 
 
 def ict_source(source=None) -> Path:
@@ -116,7 +118,8 @@ def build_models(source=None, out=None, progress=None) -> list[Path]:
     Returns
     -------
     list of Path
-        The model files written (``ict-global.npz``, ``ict-local.npz``).
+        The model files written (``ict-global.npz``, ``ict-local.npz``); ICT-FaceKit's licence
+        notice, when found beside the source, is written with them (:data:`LICENCE_FILE`).
     """
     from ..data import load_training_set
     from ..io.atomic import OutputSet
@@ -127,7 +130,8 @@ def build_models(source=None, out=None, progress=None) -> list[Path]:
     except OSError as exc:
         raise ShapespaceError(f"{folder}: cannot create the model folder ({exc.strerror})") from None
     targets = [folder / f"{name}.npz" for name in DEFAULT_MODELS]
-    outputs = OutputSet(targets)
+    notice = licence_text(src)
+    outputs = OutputSet(targets + ([folder / LICENCE_FILE] if notice else []))
     total = len(DEFAULT_MODELS) + 2
     step = (lambda stage, done: progress(stage, done, total)) if progress else (lambda *_: None)
     step("reading source", 0)
@@ -145,6 +149,8 @@ def build_models(source=None, out=None, progress=None) -> list[Path]:
                                "train_seconds": round(time.perf_counter() - t0, 2)}
             model.save(outputs.staging(target))
         step("writing", total - 1)
+        if notice:
+            outputs.staging(folder / LICENCE_FILE).write_text(notice, encoding="utf-8")
         outputs.commit()
     step("done", total)
     return targets

@@ -158,7 +158,7 @@ def resolve_model(spec, folders=None) -> Path:
                 return m.path
     where = models_folder()
     if models:
-        have = f"the store ({where}) has: {', '.join(m.name for m in models)}"
+        have = f"stored models: {', '.join(m.name for m in models)} (store {where})"
     else:
-        have = f"the store ({where}) is empty: run 'shapespace models build --from SOURCE' or 'models download'"
+        have = f"the store {where} is empty: run 'shapespace models build --from SOURCE' or 'models download'"
     raise ShapespaceError(f"{text}: no such model file, and no stored model of that name; {have}")
