@@ -60,7 +60,10 @@ def test_build_writes_both_default_models_with_the_head(in_store, capsys):
     ts = shapespace.load_training_set(shared_data("ict-facekit", "ict_head_mm.npz"), samples=100, seed=0)
     ref = shapespace.PCAModel(n_components=30).fit(ts)
     np.testing.assert_allclose(global_model.std_, ref.std_, rtol=1e-9)
-    assert sorted(p.name for p in (in_store / "models").iterdir()) == ["ict-global.npz", "ict-local.npz"]
+    assert sorted(p.name for p in (in_store / "models").iterdir()) == [
+        "ICT-FaceKit-LICENSE.txt", "ict-global.npz", "ict-local.npz"]           # no temporary file left
+    notice = (in_store / "models" / "ICT-FaceKit-LICENSE.txt").read_text()
+    assert notice == shared_data("ict-facekit", "UPSTREAM_LICENSE").read_text()
 
     assert main(["models", "list"]) == 0
     out = capsys.readouterr().out
