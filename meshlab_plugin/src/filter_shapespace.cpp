@@ -86,6 +86,15 @@ QString requireFile(const RichParameterList& par, const char* name, const QStrin
 	return QFileInfo(path).absoluteFilePath();
 }
 
+// the model parameter: a file, or a stored model's name (ict-local: no folder part, no such file) that the core resolves
+QString requireModel(const RichParameterList& par)
+{
+	const QString text = par.getString(P_MODEL).trimmed();
+	if (!text.isEmpty() && !QFileInfo(text).exists() && !text.contains('/') && !text.contains('\\'))
+		return text;
+	return requireFile(par, P_MODEL, "a shapespace model file (.npz) or a stored model's name");
+}
+
 QJsonObject readJson(const QString& path)
 {
 	QFile f(path);
@@ -403,7 +412,7 @@ std::map<std::string, QVariant> FilterShapespacePlugin::fit(
 			"the current layer '%1' is a shapespace fit (the fit filter makes its layer current): "
 			"select the scan layer first (pymeshlab: ms.set_current_mesh(<scan id>); MeshLab: click "
 			"the scan in the Layer Dialog)").arg(src->label()));
-	const QString model = requireFile(par, P_MODEL, "a shapespace model file (.npz)");
+	const QString model = requireModel(par);
 	const int align = par.getEnum(P_ALIGNMENT);
 	if (align < 0 || align >= ALIGN_ARGS.size())
 		throw MLException("parameter 'alignment': must be automatic, landmarks or none");
@@ -531,7 +540,7 @@ std::map<std::string, QVariant> FilterShapespacePlugin::fit(
 std::map<std::string, QVariant> FilterShapespacePlugin::sample(
 	const RichParameterList& par, MeshDocument& md, vcg::CallBackPos* cb)
 {
-	const QString model = requireFile(par, P_MODEL, "a shapespace model file (.npz)");
+	const QString model = requireModel(par);
 	const double sigma = double(par.getFloat(P_SIGMA));
 	if (!(sigma >= 0))
 		throw MLException("parameter 'sigma': must be >= 0");
