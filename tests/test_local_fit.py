@@ -132,9 +132,13 @@ def test_real_scan_demoface_wavelet(ict_wavelet):
     assert st["median"] <= 0.5
 
 
-@pytest.mark.parametrize("lam", [1.0, 0.1, 0.0])
+@pytest.mark.parametrize("lam", [1.0, 0.1, 0.0, "per vertex"])
 def test_grouped_quadratic_is_the_local_energy_model(lam):
-    """g and H reproduce sum vw [(o'.n)^2 + lam (|o'|^2 - (o'.n)^2)] for any step t of each coefficient."""
+    """g and H reproduce sum vw [(o'.n)^2 + lam (|o'|^2 - (o'.n)^2)] for any step t of each coefficient.
+
+    ``lam`` is one value for all vertices or one per vertex (the plane trusted at some, point-to-point
+    at the others); the function gets the normals scaled by sqrt(1 - lam).
+    """
     from types import SimpleNamespace
     from shapespace.fitting.local_fit import _Support, _grouped_quadratic
     rng = np.random.default_rng(7)
@@ -148,9 +152,11 @@ def test_grouped_quadratic_is_the_local_energy_model(lam):
     normal /= np.linalg.norm(normal, axis=1, keepdims=True)
     rot_b = np.linalg.qr(rng.normal(size=(nb, 3, 3)))[0]         # orthonormal columns
     grouped = rng.random(p) < 0.8
-    st = SimpleNamespace(tangential=lam)
+    lam = np.where(rng.random(p) < 0.5, 0.1, 1.0) if lam == "per vertex" else np.full(p, lam)
+    st = SimpleNamespace(tangential=None)
+    scaled = normal * np.sqrt(1.0 - lam)[:, None]
     g, h = _grouped_quadratic(st, grouped, vw, wts, _Support(np.arange(p), wts, owner, nb), offset,
-                              normal, rot_b)
+                              None if np.all(lam == 1.0) else scaled, rot_b, lam)
 
     def energy(t):                                                 # t: (nb, 3) steps
         moved = offset + wts[:, None] * np.einsum("pjc,pc->pj", rot_b[owner], t[owner])

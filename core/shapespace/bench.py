@@ -148,7 +148,7 @@ def cmd_bench_occlusion(args) -> int:
             pts = occluded_scan(truth, faces, {n: truth[i] for n, i in lms.items()}, cond, rng,
                                 n_points=args.points, noise_mm=args.noise).points
             for model in models:
-                res = fit(model, pts, landmarks=lm, samples=args.samples, box=args.box,
+                res = fit(model, pts, landmarks=lm, samples=args.samples, box=args.box, detail=args.detail,
                           max_level=args.max_level if model.kind == "wavelet" else None)
                 fitted = res.template_vertices_mm if res.template_vertices is not None else res.vertices_mm
                 v2v[(model.kind, cond)].append(np.linalg.norm(fitted - truth, axis=1))
@@ -228,7 +228,8 @@ def cmd_bench_clean(args) -> int:
     inputs = cs.clean_inputs(data_dir, spacing_mm=args.spacing)
     t0 = time.perf_counter()
     rows = cs.compare(models, inputs, samples=args.samples, max_level=args.max_level,
-                      nricp=not args.no_nricp, nricp_iter=args.nricp_iter, boxes=boxes)
+                      nricp=not args.no_nricp, nricp_iter=args.nricp_iter, boxes=boxes,
+                      detail=args.detail)
     wall = time.perf_counter() - t0
     print(f"clean scans from {data_dir} (landmark alignment; errors in mm on the template vertices "
           f"(ICT: 6706) within {cs.COVER_MM:g} mm of the truth mesh; passes = fit seconds / one "
@@ -245,7 +246,7 @@ def cmd_bench_clean(args) -> int:
         doc = {"command": "shapespace bench clean " + " ".join(str(p) for p in args.models)
                + f" --data-dir {data_dir} --spacing {args.spacing:g} --samples {args.samples} "
                f"--max-level {args.max_level} --box {','.join(f'{b:g}' for b in boxes)}"
-               + (" --no-nricp" if args.no_nricp else "")
+               + (" --no-nricp" if args.no_nricp else "") + ("" if args.detail else " --no-detail")
                + (f" --nricp-iter {args.nricp_iter}" if args.nricp_iter else ""),
                "data_dir": str(data_dir), "models": {m.kind: p for p, m in loaded},
                "spacing_mm": args.spacing, "samples": args.samples, "max_level": args.max_level,

@@ -47,7 +47,7 @@ def _fit_options(args) -> dict:
     return {"align": args.align, "tau": args.tau, "box": args.box, "max_level": args.max_level,
             "samples": args.samples, "units": args.units, "gaussian": args.gaussian,
             "refine": args.refine, "gauss_newton": args.gauss_newton, "seed": args.seed,
-            "model_landmarks": names}
+            "model_landmarks": names, "detail": args.detail}
 
 
 def _check_options(args, model) -> None:

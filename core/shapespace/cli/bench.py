@@ -76,6 +76,8 @@ def _add_report(bsub) -> None:
                    "(default: ../shared ICT data when present, else synthetic)")
     r.add_argument("--data-dir", help="shared data folder with the real scans (default ../shared/data when present)")
     r.add_argument("--no-real-scans", action="store_true", help="skip the shared real scans")
+    r.add_argument("--no-detail", dest="detail", action="store_false",
+                   help="fit without the detail stage (the paper's plain model fit)")
     r.add_argument("--seed", type=int, default=0, help="seed of identities, folds and simulated scans")
     r.set_defaults(func=cmd_bench_report)
 
@@ -87,3 +89,5 @@ def _add_fit_bench_options(parser, box: bool = True) -> None:
     parser.add_argument("--samples", type=int, default=50, help="wavelet: values sampled per coefficient")
     parser.add_argument("--max-level", type=int, default=5, help="wavelet: finest level fitted")
     parser.add_argument("--json", help="write the rows as JSON")
+    parser.add_argument("--no-detail", dest="detail", action="store_false",
+                        help="fit without the detail stage (the paper's plain model fit)")

@@ -1,6 +1,7 @@
 """``shapespace fit``: one scan, one model, the outputs written together."""
 from __future__ import annotations
 
+import argparse
 import sys
 
 from ..errors import ShapespaceError
@@ -46,7 +47,8 @@ def cmd_fit(args) -> int:
         result = fit(model, args.scan, landmarks=args.landmarks, align=args.align, tau=args.tau,
                      box=args.box, max_level=args.max_level, samples=args.samples,
                      model_landmarks=names, units=args.units, gaussian=args.gaussian,
-                     refine=args.refine, gauss_newton=args.gauss_newton, seed=args.seed, progress=bar)
+                     refine=args.refine, gauss_newton=args.gauss_newton, seed=args.seed,
+                     detail=args.detail, progress=bar)
     finally:
         bar.close()
     dropped = result.scan.get("dropped_points", 0)
@@ -115,6 +117,10 @@ def add_fit_options(f) -> None:
     f.add_argument("--refine", action="store_true", help="ICP of the mean after landmark alignment")
     f.add_argument("--gauss-newton", type=int, default=30,
                    help="PCA: Gauss-Newton iterations before L-BFGS-B, 0 = off")
+    f.add_argument("--detail", action=argparse.BooleanOptionalAction, default=True,
+                   help="the detail stage after the model fit: a small, smooth displacement along the "
+                        "normal where the scan is close and normal-compatible (--no-detail: the "
+                        "paper's plain model fit)")
     f.add_argument("--coords", choices=("scan", "model"), default="scan",
                    help="output coordinates: the scan's own frame and units, or the model frame (mm)")
     f.add_argument("--seed", type=int, default=0, help="seed of the surface sampling and RANSAC")

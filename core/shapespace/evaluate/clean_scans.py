@@ -279,7 +279,7 @@ def _as_models(models) -> dict:
 
 
 def compare(models, inputs, samples: int = 50, max_level: int = 5, nricp: bool = True,
-            nricp_iter=None, log=None, seed: int = 0, boxes=(1.0,)) -> list:
+            nricp_iter=None, log=None, seed: int = 0, boxes=(1.0,), detail: bool = True) -> list:
     """Fit every model (and nricp) to every input; errors on the template and speed.
 
     Parameters
@@ -303,6 +303,9 @@ def compare(models, inputs, samples: int = 50, max_level: int = 5, nricp: bool =
     boxes : sequence of float
         Hyper-box sizes c (Eq. 14) to fit each model with (a row per value;
         the paper's c = 1 first).
+    detail : bool
+        The shape models' detail stage (:mod:`~shapespace.fitting.detail`);
+        False: the paper's plain fits.
 
     Returns
     -------
@@ -333,7 +336,8 @@ def compare(models, inputs, samples: int = 50, max_level: int = 5, nricp: bool =
             if kind not in models:
                 continue
             for box in boxes:
-                rows.append(_model_row(models[kind], inp, pts, base, float(box), samples, max_level, seed))
+                rows.append(_model_row(models[kind], inp, pts, base, float(box), samples, max_level, seed,
+                                       detail))
                 log(f"{inp.name}: {kind} (box {box:g}) median {rows[-1]['median_mm']:.3f} mm "
                     f"({rows[-1]['seconds']:.1f} s)")
         if nricp:
@@ -350,7 +354,7 @@ def compare(models, inputs, samples: int = 50, max_level: int = 5, nricp: bool =
     return rows
 
 
-def _model_row(model, inp, pts, base, box, samples, max_level, seed) -> dict:
+def _model_row(model, inp, pts, base, box, samples, max_level, seed, detail=True) -> dict:
     """One shape model's fit of one input: errors on the template and on its own mesh, speed."""
     from ..fitting.api import fit, fit_weights
     from .report import _nn_pass
@@ -358,7 +362,7 @@ def _model_row(model, inp, pts, base, box, samples, max_level, seed) -> dict:
     if model.kind == "wavelet":
         level = min(int(max_level), int(np.max(model.levels_of_coef_)))
     res = fit(model, inp.scan, landmarks=inp.landmarks, align="landmarks", units="mm",
-              max_level=level, samples=samples, seed=seed, box=box)
+              max_level=level, samples=samples, seed=seed, box=box, detail=detail)
     nn = _nn_pass(pts, res.vertices_mm)
     tv = res.template_vertices_mm if res.template_vertices is not None else res.vertices_mm
     own = res.vertices_mm
@@ -367,7 +371,7 @@ def _model_row(model, inp, pts, base, box, samples, max_level, seed) -> dict:
         own = own[w > 0]
     own_err = template_errors(own, inp.truth_vertices, inp.truth_faces)
     seconds = float(res.timings["total"])
-    row = {**base, "method": model.kind, "box": box,
+    row = {**base, "method": model.kind, "box": box, "detail": bool(detail),
            **template_errors(tv, inp.truth_vertices, inp.truth_faces),
            "output_median_mm": own_err["median_mm"], "output_p90_mm": own_err["p90_mm"],
            "output_vertices": int(len(own)),

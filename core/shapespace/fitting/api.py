@@ -73,8 +73,8 @@ def _scan_landmarks(landmarks, model, model_landmarks, scale_to_mm):
 
 def fit(model, scan, landmarks=None, align: str = "landmarks", tau: float = 10.0, box: float = 1.0,
         max_level=None, samples: int = 50, model_landmarks=None, units=None, gaussian: float = 0.0,
-        refine: bool = False, gauss_newton: int = 30, max_evals: int = 1000,
-        n_scan_samples: int = 80000, seed: int = 0,
+        refine: bool = False, gauss_newton: int = 30, max_evals: int = 30,
+        n_scan_samples: int = 80000, seed: int = 0, detail: bool = True,
         progress=None, name=None) -> FitResult:
     """Fit a shape model to a scan (paper Sec. 4).
 
@@ -115,11 +115,18 @@ def fit(model, scan, landmarks=None, align: str = "landmarks", tau: float = 10.0
         :func:`~shapespace.fitting.global_fit.fit_global_gauss_newton`) before
         L-BFGS-B minimises Eq. 12 itself; 0 skips it.
     max_evals : int
-        Global model: energy evaluations allowed.
+        Global model: energy evaluations allowed to L-BFGS-B (the authors
+        allow 1000; after the Gauss-Newton stage, which minimises the same
+        model of the distance, a few dozen polish the shape).
     n_scan_samples : int
         A mesh scan is represented by this many surface samples plus its vertices.
     seed : int
         Seed of the surface sampling and RANSAC.
+    detail : bool
+        Add the detail stage after the model fit: a small, regularised
+        displacement along the normal where the scan is close and
+        normal-compatible (:mod:`~shapespace.fitting.detail`); False gives the
+        paper's plain fit (the model's shape, ``params`` reconstructed).
     name : str, optional
         What error messages and the report call an array scan (default
         ``"<array>"``; a file is named by its path).
@@ -232,13 +239,22 @@ def fit(model, scan, landmarks=None, align: str = "landmarks", tau: float = 10.0
         energy["final"] = info["energy"] * scale ** 2
     stats["nn_queries"] = int(target.n_queries)
     timings["fit"] = time.perf_counter() - t3
+    fitted_model = model.reconstruct(params)
+    template_model = model.to_template(fitted_model) if hasattr(model, "to_template") else None
+    if detail:
+        t5 = time.perf_counter()
+        if progress is not None:
+            progress("detail", 0, 1)
+        fitted_model, template_model = _detail_stage(model, fitted_model, target, transform, weights, tau,
+                                                     stats, energy)
+        if progress is not None:
+            progress("detail", 1, 1)
+        timings["detail"] = time.perf_counter() - t5
 
     # ---- outputs: in the scan's own frame and units (distances stay in mm) ----
     t4 = time.perf_counter()
-    fitted_model = model.reconstruct(params)
     fitted_mm = transform.apply(fitted_model)
-    template_mm = (transform.apply(model.to_template(fitted_model))
-                   if hasattr(model, "to_template") else np.empty((0, 3)))
+    template_mm = transform.apply(template_model) if template_model is not None else np.empty((0, 3))
     # one distance query (one index of the scan) for both topologies
     from ..evaluate.errors import surface_distance
     all_distances = surface_distance(np.vstack([fitted_mm, template_mm]), scan_obj.points, scan_obj.faces)
@@ -247,7 +263,7 @@ def fit(model, scan, landmarks=None, align: str = "landmarks", tau: float = 10.0
     to_scan = Similarity(to_units, np.eye(3), np.zeros(3)).compose(transform)
     fitted = fitted_mm * to_units
     settings = {"align": align, "tau_mm": tau, "box": box, "max_level": max_level,
-                "samples": int(samples), "gaussian": gaussian, "refine": refine, "alignment": align_info}
+                "samples": int(samples), "gaussian": gaussian, "detail": bool(detail), "refine": refine, "alignment": align_info}
     result = FitResult(
         kind=model.kind, vertices=fitted, vertices_model=fitted_model, faces=model.faces_,
         params=np.asarray(params), transform=to_scan, distances=distances,
@@ -268,6 +284,39 @@ def fit(model, scan, landmarks=None, align: str = "landmarks", tau: float = 10.0
     timings["outputs"] = time.perf_counter() - t4
     timings["total"] = time.perf_counter() - t0
     return result
+
+
+def _detail_stage(model, fitted_model, target, transform, weights, tau, stats, energy):
+    """The model fit (n, 3) and, for the wavelet model, its template (model frame) with the detail stage.
+
+    The global model's target is in the scan frame, the wavelet model's in
+    the model frame (distances there are scan distances over the scale). The
+    wavelet model's grid gets the stage first; its template (the grid mapped
+    back) gets a second pass on its own triangles, whose eye and mouth
+    openings are real holes (the grid's hole fill is not pulled by the data,
+    and interpolating across it blurs the rims). Updates ``stats["detail"]``
+    and ``energy["detail"]`` (Eq. 12 after the stage, scan mm^2).
+    """
+    from .detail import DETAIL_NOISE_MM, DETAIL_SMOOTHING, DETAIL_TAU, detail_displacement
+    if model.kind == "pca":
+        placed = transform.apply(fitted_model)
+        moved, info = detail_displacement(placed, model.faces_, target, tau=DETAIL_TAU, weights=weights)
+        energy["detail"] = target.energy(placed + moved, tau, weights)
+        stats["detail"] = info
+        return transform.inverse().apply(placed + moved), None
+    s = transform.scale
+    kw = {"tau": DETAIL_TAU / s, "smoothing": DETAIL_SMOOTHING / s, "noise_mm": DETAIL_NOISE_MM / s}
+    moved, info = detail_displacement(fitted_model, model.geometry_image_.grid_faces(), target,
+                                      weights=weights, **kw)
+    out = fitted_model + moved
+    energy["detail"] = target.energy(out, tau / s, weights) * s ** 2
+    template = model.to_template(out)
+    moved_t, info_t = detail_displacement(template, model.template_faces_, target, **kw)
+    info["template"] = info_t
+    info["nn_queries"] += info_t["nn_queries"]
+    info["seconds"] += info_t["seconds"]
+    stats["detail"] = info
+    return out, template + moved_t
 
 
 def _target_in_model_frame(transform, points, normals):

@@ -17,6 +17,8 @@ from ..surface import face_cross, sample_triangles
 
 #: queries of fewer points than this run on one thread
 _THREADED_QUERY = 2048
+#: at most this many neighbours for an estimated normal (see ScanTarget.normal_neighbours)
+MAX_NORMAL_NEIGHBOURS = 96
 
 
 class ScanTarget:
@@ -51,11 +53,71 @@ class ScanTarget:
 
     @property
     def normals(self) -> np.ndarray:
-        """Unit normals (m, 3), estimated on first use when not given."""
+        """Unit normals (m, 3), estimated on first use when not given.
+
+        From the ``k_normals`` nearest points, or from more on a noisy cloud
+        (:meth:`normal_neighbours`): a plane through a few noisy points
+        tilts with the noise.
+        """
         if self._normals is None:
             self._normals = unoriented_normals(self.points, np.arange(len(self.points)),
-                                               k=self.k_normals, tree=self.tree)
+                                               k=self.normal_neighbours(), tree=self.tree)
         return self._normals
+
+    def normal_neighbours(self) -> int:
+        """Neighbours for estimated normals: ``k_normals``, more where the noise exceeds half the spacing.
+
+        The neighbourhood grows until its radius is about four noise levels
+        (:meth:`noise`, :meth:`spacing`), at most ``MAX_NORMAL_NEIGHBOURS``
+        points: with 1.5 mm noise on a 1 mm cloud, 12 neighbours span 2 mm
+        and their plane is mostly noise.
+        """
+        k = int(self.k_normals)
+        spacing = self.spacing()
+        if spacing <= 0 or len(self.points) <= k:
+            return k
+        ratio = self.noise() / (0.5 * spacing)
+        return int(min(max(k, round(k * ratio * ratio)), MAX_NORMAL_NEIGHBOURS, len(self.points)))
+
+    def spacing(self, sample: int = 2000) -> float:
+        """Median distance (mm) from a scan point to its nearest other scan point (cached).
+
+        Measured on up to ``sample`` evenly spread points; not counted as queries.
+        """
+        if getattr(self, "_spacing", None) is None:
+            pick = np.linspace(0, len(self.points) - 1, min(int(sample), len(self.points))).astype(np.int64)
+            d, _ = self.tree.query(self.points[pick], k=2)
+            self._spacing = float(np.median(d[:, 1])) if len(self.points) > 1 else 0.0
+        return self._spacing
+
+    def noise(self, sample: int = 2000, k: int = 24) -> float:
+        """Robust noise level (mm) of the scan: residual of local quadric fits (cached).
+
+        For up to ``sample`` evenly spread points, the ``k`` nearest scan
+        points are put in their principal frame and fitted by a quadric
+        height field (6 parameters), so that curvature is not taken for
+        noise; the median residual RMS over the points is returned (0 for a
+        scan sampled from its triangles up to rounding).
+        """
+        if getattr(self, "_noise", None) is None:
+            m = len(self.points)
+            if m <= k:
+                self._noise = 0.0
+                return self._noise
+            pick = np.linspace(0, m - 1, min(int(sample), m)).astype(np.int64)
+            _, nb = self.tree.query(self.points[pick], k=k)
+            p = self.points[nb]
+            p = p - p.mean(axis=1, keepdims=True)
+            _, _, vt = np.linalg.svd(p, full_matrices=False)
+            local = np.einsum("pkj,pij->pki", p, vt)                    # principal frame: z = normal
+            x, y, z = local[..., 0], local[..., 1], local[..., 2]
+            a = np.stack([x * x, x * y, y * y, x, y, np.ones_like(x)], axis=2)
+            ata = np.einsum("pki,pkj->pij", a, a) + 1e-9 * np.eye(6)
+            coef = np.linalg.solve(ata, np.einsum("pki,pk->pi", a, z)[..., None])[..., 0]
+            resid = z - np.einsum("pki,pi->pk", a, coef)
+            rms = np.sqrt((resid ** 2).sum(axis=1) / (k - 6))
+            self._noise = float(np.median(rms))
+        return self._noise
 
     def nearest(self, x, bound: float = np.inf):
         """Nearest scan point of every row of ``x`` (n, 3).

@@ -1,12 +1,24 @@
-"""Fitting the global PCA model: L-BFGS-B on Eq. 12 with the hyper-box prior as bounds (Sec. 4.3)."""
+"""Fitting the global PCA model: bounded Gauss-Newton, then L-BFGS-B with the hyper-box prior as bounds (Sec. 4.3).
+
+Both stages minimise one model of the distance of a vertex ``f`` to the scan:
+``lam |f - p|^2 + (1 - lam) ((f - p).n)^2`` to its nearest scan point ``p``
+with the scan normal ``n`` there (mostly point-to-plane; ``lam =
+tangential``, 0.1 by default), truncated at tau^2 as in Eq. 12. With
+``tangential=1`` both minimise Eq. 12 itself (the paper's point-to-point
+energy); the reported energies are always Eq. 12's.
+"""
 from __future__ import annotations
 
 import numpy as np
 from scipy.optimize import minimize
 
 
+#: weight of the tangential part of the distance model of both stages
+TANGENTIAL = 0.1
+
+
 def fit_global(model, target, tau: float = 10.0, box: float = 1.0, gaussian: float = 0.0,
-               max_evals: int = 1000, init=None, weights=None, pose=None):
+               max_evals: int = 1000, init=None, weights=None, pose=None, tangential: float = TANGENTIAL):
     """Minimise the truncated energy over the PCA parameters.
 
     Parameters
@@ -31,13 +43,16 @@ def fit_global(model, target, tau: float = 10.0, box: float = 1.0, gaussian: flo
         Per-vertex weights of the data term (e.g. 0 to ignore vertices).
     pose : Similarity, optional
         Fixed model -> target transform (identity when None).
+    tangential : float
+        Weight of the tangential part of the distance (see the module
+        docstring); 1 minimises Eq. 12 itself.
 
     Returns
     -------
     params : ndarray (d,)
     info : dict
-        ``energy`` (data term, mm^2), ``evaluations``, ``iterations``,
-        ``message``.
+        ``energy`` (Eq. 12, mm^2), ``model_energy`` (the minimised model of
+        it), ``evaluations``, ``iterations``, ``message``.
     """
     d = model.n_params
     phi = model.components_.reshape(d, -1)          # (d, 3n)
@@ -50,12 +65,23 @@ def fit_global(model, target, tau: float = 10.0, box: float = 1.0, gaussian: flo
     def place(shape):
         return shape if pose is None else pose.apply(shape)
 
+    lam = float(tangential)
+
     def fun(s):
         evals["n"] += 1
         shape = (mean + s @ phi).reshape(-1, 3)
-        energy, residual, d2, _ = target.residuals(place(shape), tau)
+        energy, residual, d2, idx = target.residuals(place(shape), tau)
+        if lam != 1.0:                     # the same distance model as the Gauss-Newton stage
+            inside = d2 < tau * tau
+            nrm = np.zeros_like(residual)
+            nrm[inside] = target.normals[idx[inside]]
+            rn = np.einsum("ij,ij->i", residual, nrm)
+            d2 = np.where(inside, lam * np.einsum("ij,ij->i", residual, residual) + (1.0 - lam) * rn * rn,
+                          np.inf)
+            residual = lam * residual + (1.0 - lam) * rn[:, None] * nrm
+        t = np.minimum(d2, tau * tau)
+        energy = float(t.sum() if w is None else (w * t).sum())
         if w is not None:
-            energy = float((w * np.minimum(d2, tau * tau)).sum())
             residual = residual * w[:, None]
         if pose is not None:       # back to the model frame: s R^T g for each row g
             residual = pose.scale * (residual @ pose.rotation)
@@ -74,8 +100,8 @@ def fit_global(model, target, tau: float = 10.0, box: float = 1.0, gaussian: flo
                             "gtol": 1e-8, "maxcor": 20})
     params = res.x
     final = target.energy(place(model.reconstruct(params)), tau, w)
-    return params, {"energy": final, "evaluations": evals["n"], "iterations": int(res.nit),
-                    "message": str(res.message)}
+    return params, {"energy": final, "model_energy": float(res.fun), "evaluations": evals["n"],
+                    "iterations": int(res.nit), "message": str(res.message)}
 
 
 def _bounded_least_squares(a, b, lo, hi):
@@ -86,8 +112,8 @@ def _bounded_least_squares(a, b, lo, hi):
     bounded-variable least squares there.
     """
     from scipy.optimize import lsq_linear
-    h = a.T @ a
-    g = a.T @ b
+    h = np.dot(a.T, a)              # (np.dot takes the symmetric product path; a.T @ a is 10x slower)
+    g = np.dot(a.T, b)
     h[np.diag_indices_from(h)] += 1e-9 * max(float(np.trace(h)) / len(h), 1e-300)
     chol = np.linalg.cholesky(h)
     rhs = np.linalg.solve(chol, g)
@@ -102,7 +128,7 @@ def _skew_rows(y):
 
 
 def fit_global_gauss_newton(model, target, pose, tau: float = 10.0, box: float = 1.0,
-                            iterations: int = 30, tangential: float = 0.1, init=None,
+                            iterations: int = 30, tangential: float = TANGENTIAL, init=None,
                             weights=None, tol: float = 1e-3, rel_tol: float = 1e-3,
                             fit_pose: bool = True):
     """Shape and pose by bounded Gauss-Newton steps on re-linearised correspondences.

@@ -103,16 +103,26 @@ def sample_values(std_kc: np.ndarray, box: float, samples: int) -> np.ndarray:
 
 #: default weight of the tangential part of the local energy model (see :func:`fit_local`)
 TANGENTIAL = 0.1
+#: with ``plane_cos > 0`` the plane is trusted (``tangential``) only where |cos| of the scan and fit
+#: normals is at least ``plane_cos`` (0: everywhere, the default; see :func:`fit_local`)
+PLANE_COS = 0.0
+#: ... and the vertex is within this distance (mm, model frame) of its nearest scan point, at least
+PLANE_MM = 2.0
+#: ... or within this many point spacings of the scan
+PLANE_SPACINGS = 1.5
 
 
 # ------------------------------------------------------------- the state
 class _State:
     """Current parameters, shape, nearest neighbours of the fit."""
 
-    def __init__(self, model, target, tau, weights, init, tangential=1.0):
+    def __init__(self, model, target, tau, weights, init, tangential=1.0, plane_cos=PLANE_COS,
+                 plane_mm=np.inf):
         self.model = model
         self.tangential = float(tangential)
         self.use_normals = self.tangential != 1.0      # point-to-point needs no scan normals
+        self.plane_cos = float(plane_cos)
+        self.plane_mm2 = float(plane_mm) ** 2
         self.target = target
         self.tau2 = tau * tau
         n = model.n_vertices
@@ -121,8 +131,23 @@ class _State:
         self.w = np.ones(n) if weights is None else np.asarray(weights, float)
         self.offset = np.empty((n, 3))
         self.normal = np.empty((n, 3)) if self.use_normals else None
+        # per vertex: the weight of the tangential part (``tangential`` where the plane is reliable,
+        # 1 elsewhere), and the scan normal scaled by sqrt(1 - lam) (zero where point-to-point)
+        self.lam = np.ones(n)
+        self.model_normal = None
         self.anchor = np.empty((n, 3))          # where each vertex was at its last refresh
+        self.update_model_normals()
         self.refresh(np.arange(n))
+
+    def update_model_normals(self):
+        """Unit normals (n, 3) of the current fit (the grid's triangles), for the plane's reliability test."""
+        if not self.use_normals or self.plane_cos <= 0:
+            return
+        from ..surface import vertex_normals
+        faces = self.model.geometry_image_.grid_faces() if hasattr(self.model, "geometry_image_") else None
+        if faces is None:
+            return
+        self.model_normal = vertex_normals(self.shape, faces)
 
     def refresh(self, rows):
         """Exact nearest neighbours (and their normals) of the vertices ``rows``.
@@ -140,8 +165,20 @@ class _State:
         miss = rows[~found]
         self.offset[miss] = (0.0, 0.0, far)
         if self.use_normals:
-            self.normal[hit] = self.target.normals[idx[found]]
-            self.normal[miss] = (0.0, 0.0, 1.0)
+            nrm = self.target.normals[idx[found]]
+            lam = np.full(len(hit), self.tangential)
+            if self.model_normal is not None:
+                # the plane is trusted where the scan's normal agrees with the fit's and the
+                # vertex is close to the scan point; elsewhere (an occluder's edge, noisy normals of
+                # a cloud, the wrong surface) the distance is point-to-point, as in Eq. 12
+                cos = np.abs(np.einsum("ij,ij->i", nrm, self.model_normal[hit]))
+                o = self.offset[hit]
+                close = np.einsum("ij,ij->i", o, o) <= self.plane_mm2
+                lam[~((cos >= self.plane_cos) & close)] = 1.0
+            self.lam[hit] = lam
+            self.normal[hit] = nrm * np.sqrt(1.0 - lam)[:, None]
+            self.lam[miss] = 1.0
+            self.normal[miss] = 0.0
 
     def refresh_moved(self, rows, min_move: float, positions=None):
         """Refresh the vertices among ``rows`` that moved more than ``min_move`` (mm) since their last refresh.
@@ -168,7 +205,7 @@ class _State:
 def fit_local(model, target, tau: float = 10.0, box: float = 1.0, samples: int = 50,
               max_level=None, weights=None, init=None, progress=None, sweeps: int = 4,
               coarse_levels: int = 3, tangential: float = TANGENTIAL, refresh_mm: float = 0.2,
-              support_points: int = 200):
+              support_points: int = 200, plane_cos: float = PLANE_COS, plane_mm=None):
     """Coarse-to-fine sampling of the wavelet model's parameters (fast sampler).
 
     Parameters
@@ -208,6 +245,25 @@ def fit_local(model, target, tau: float = 10.0, box: float = 1.0, samples: int =
         sliding off the scan's border. 1 = point-to-point to the current
         nearest neighbour, the model of Eq. 12 itself. Either way the
         energies reported are Eq. 12's (point-to-point, truncated at tau).
+        A cloud's normals come from a neighbourhood that grows with its
+        noise (:meth:`~shapespace.fitting.energy.ScanTarget.normal_neighbours`):
+        normals of 12 neighbours of a 1.5 mm-noise cloud are mostly noise,
+        and their planes pulled the face towards wrong surfaces next to an
+        occluder (``tests/test_occluders.py``).
+    plane_cos : float
+        With ``plane_cos > 0`` the plane is used only where the scan normal
+        at the vertex's nearest point agrees with the fit's normal
+        (``|cos| >= plane_cos``; the fit's normals are taken at the start of
+        every level) and the vertex is within ``plane_mm`` of that point,
+        point-to-point elsewhere. Off by default: measured on held-out ICT
+        faces with a hand over the eye, it drags the vertices in the
+        occluded region towards the edge of the data (v2v mean 1.81 to
+        1.96 mm with ``plane_cos=0.9``).
+    plane_mm : float, optional
+        See ``tangential`` (mm, model frame); default ``PLANE_SPACINGS``
+        times the scan's point spacing (:meth:`ScanTarget.spacing`), at
+        least ``PLANE_MM``: a tangent plane is trusted about as far as the
+        next scan point, not across a hole or an occluded region.
     refresh_mm : float
         After a batch, nearest neighbours are recomputed only for vertices
         that moved more than this (mm, model frame) since their last
@@ -230,7 +286,9 @@ def fit_local(model, target, tau: float = 10.0, box: float = 1.0, samples: int =
         ``sampled_values`` (coefficient components x samples),
         ``nn_queries``, ``seconds_per_level``.
     """
-    st = _State(model, target, tau, weights, init, tangential)
+    if plane_mm is None:
+        plane_mm = max(PLANE_MM, PLANE_SPACINGS * target.spacing()) if plane_cos > 0 else np.inf
+    st = _State(model, target, tau, weights, init, tangential, plane_cos, plane_mm)
     csc = synthesis_csc(model)
     levels = model.levels_of_coef_
     top = int(levels.max()) if max_level is None else min(int(max_level), int(levels.max()))
@@ -245,6 +303,8 @@ def fit_local(model, target, tau: float = 10.0, box: float = 1.0, samples: int =
     fresh = np.ones(model.n_vertices, bool)        # vertices whose neighbours are up to date
     for lv, batches in plan:
         t0 = time.perf_counter()
+        if lv:
+            st.update_model_normals()
         active = _scored_vertices(model, csc, lv, support_points)
         need = ~fresh if active is None else active & ~fresh
         if need.any():
@@ -341,8 +401,9 @@ def _sample_batch(st, cols, support, rot, std, box, samples, refresh_mm=0.0):
     single = scored & (reach * reach > st.tau2)
     rot_b = rot[cols]                                           # (B, 3, 3): columns are the directions
     normal = st.normal[rows] if st.use_normals else None
-    g, h = _grouped_quadratic(st, scored & ~single, vw, wts, support, offset, normal, rot_b)
-    one = _RowScorer(st, np.flatnonzero(single), rows, wts, owner, offset, e2, rot_b, nb, normal)
+    lam = st.lam[rows]
+    g, h = _grouped_quadratic(st, scored & ~single, vw, wts, support, offset, normal, rot_b, lam)
+    one = _RowScorer(st, np.flatnonzero(single), rows, wts, owner, offset, e2, rot_b, nb, normal, lam)
     ar = np.arange(nb)
     steps = np.zeros((nb, 3))
     for c in range(3):
@@ -380,47 +441,52 @@ class _Support:
         return out
 
 
-def _grouped_quadratic(st, grouped, vw, wts, support, offset, normal, rot_b):
+def _grouped_quadratic(st, grouped, vw, wts, support, offset, normal, rot_b, lam=None):
     """The energy of a batch's vertices within tau as a quadratic in each coefficient's step.
 
     For the vertices ``grouped`` (never truncated over the sampled range),
-    the local energy model summed over a coefficient's support is
-    ``const + 2 g.t + t.H t`` in the coefficient's step ``t`` (3,), with
-    ``a_c = w R_c`` the move of a vertex per unit of component c:
-    ``g_c = sum vw [(1 - lam) (o.n)(a_c.n) + lam a_c.o]`` and
-    ``H_cd = sum vw [(1 - lam) (a_c.n)(a_d.n) + lam a_c.a_d]``
+    the local energy model ``lam |o|^2 + (o.n~)^2`` (``n~ = sqrt(1 - lam) n``,
+    the scan normal scaled by the vertex's plane weight) summed over a
+    coefficient's support is ``const + 2 g.t + t.H t`` in the coefficient's
+    step ``t`` (3,), with ``a_c = w R_c`` the move of a vertex per unit of
+    component c:
+    ``g_c = sum vw [(o.n~)(a_c.n~) + lam a_c.o]`` and
+    ``H_cd = sum vw [(a_c.n~)(a_d.n~) + lam a_c.a_d]``
     (``a_c.a_d = w^2 delta_cd``: orthonormal rotations). Only per-coefficient
     sums of the vertices' offsets and normals are needed, all taken in one
     segmented reduction.
+
+    Parameters
+    ----------
+    lam : ndarray (P,), optional
+        Per-row weight of the tangential part (default ``st.tangential``
+        for every row); ``normal`` (P, 3) holds the scaled normals ``n~``.
 
     Returns
     -------
     g : ndarray (B, 3)
     h : ndarray (B, 3, 3)
     """
-    lam = st.tangential
     nb = len(rot_b)
     wg = np.where(grouped, vw * wts, 0.0)
     w2 = wg * wts
-    if lam == 1.0:
-        cols = np.empty((len(wg), 4))
-        np.multiply(wg[:, None], offset, out=cols[:, :3])
-        cols[:, 3] = w2
-    else:
+    planar = normal is not None
+    lam = np.full(len(wg), float(st.tangential)) if lam is None else lam
+    cols = np.empty((len(wg), 13 if planar else 4))
+    np.multiply((wg * lam)[:, None], offset, out=cols[:, :3])
+    cols[:, 3] = w2 * lam
+    if planar:
         en = np.einsum("pj,pj->p", offset, normal)
-        cols = np.empty((len(wg), 13))
-        np.multiply(wg[:, None], offset, out=cols[:, :3])
-        cols[:, 3] = w2
         np.multiply((wg * en)[:, None], normal, out=cols[:, 4:7])
         np.multiply(normal[:, _UPPER[0]] * normal[:, _UPPER[1]], w2[:, None], out=cols[:, 7:])
     sums = support.sums(cols)
-    g = lam * np.einsum("bjc,bj->bc", rot_b, sums[:, :3])
+    g = np.einsum("bjc,bj->bc", rot_b, sums[:, :3])
     h = np.zeros((nb, 3, 3))
-    h[:, [0, 1, 2], [0, 1, 2]] = (lam * sums[:, 3])[:, None]
-    if lam != 1.0:
-        g += (1.0 - lam) * np.einsum("bjc,bj->bc", rot_b, sums[:, 4:7])
-        nn = sums[:, 7:][:, _SYMMETRIC]                             # (B, 3, 3): sum w^2 n n^T
-        h += (1.0 - lam) * np.einsum("bjc,bjk,bkd->bcd", rot_b, nn, rot_b)
+    h[:, [0, 1, 2], [0, 1, 2]] = sums[:, 3][:, None]
+    if planar:
+        g += np.einsum("bjc,bj->bc", rot_b, sums[:, 4:7])
+        nn = sums[:, 7:][:, _SYMMETRIC]                             # (B, 3, 3): sum w^2 n~ n~^T
+        h += np.einsum("bjc,bjk,bkd->bcd", rot_b, nn, rot_b)
     return g, h
 
 
@@ -440,10 +506,12 @@ class _RowScorer:
     otherwise), truncated at tau^2 (Eq. 12).
     """
 
-    def __init__(self, st, idx, rows, wts, owner, offset, e2, rot_b, nb, normal=None):
-        self.idx, self.nb, self.tau2, self.lam = idx, nb, st.tau2, st.tangential
+    def __init__(self, st, idx, rows, wts, owner, offset, e2, rot_b, nb, normal=None, lam=None):
+        self.idx, self.nb, self.tau2 = idx, nb, st.tau2
+        self.planar = normal is not None
         if not len(idx):
             return
+        self.lam = np.full(len(idx), float(st.tangential)) if lam is None else lam[idx]
         self.owner = owner[idx]
         self.vw = st.w[rows[idx]]
         self.wts = wts[idx]
@@ -451,7 +519,7 @@ class _RowScorer:
         o = offset[idx]
         self.ro = np.einsum("pjc,pj->pc", r_rows, o)
         self.e2 = e2[idx].copy()
-        if self.lam != 1.0:
+        if self.planar:
             n = normal[idx]
             self.rn = np.einsum("pjc,pj->pc", r_rows, n)
             self.en = np.einsum("pj,pj->p", o, n)
@@ -462,13 +530,13 @@ class _RowScorer:
             return
         w, aa = self.wts, self.wts * self.wts
         ao = w * self.ro[:, c]
-        if self.lam == 1.0:
+        if not self.planar:
             self.an = None
-            lin, quad = ao, aa
-        else:
+            lin, quad = self.lam * ao, self.lam * aa
+        else:                                   # n~ = sqrt(1 - lam) n: q = lam |o|^2 + (o.n~)^2
             an = self.an = w * self.rn[:, c]
-            lin = an * self.en + self.lam * (ao - an * self.en)
-            quad = an * an + self.lam * (aa - an * an)
+            lin = an * self.en + self.lam * ao
+            quad = an * an + self.lam * aa
         self.ao = ao
         o, e2 = self.owner, self.e2
         lo, hi = delta.min(axis=1)[o], delta.max(axis=1)[o]

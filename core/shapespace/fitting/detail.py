@@ -1,0 +1,160 @@
+"""The detail stage: a small, regularised free-form displacement along the normal after the model fit.
+
+A shape model fitted with the hyper-box prior (Eq. 14, c = 1) keeps a real
+face's fine shape within one standard deviation of the training faces; where
+the scan is clean and close, the data could say more. This stage moves every
+fitted vertex ``v_i`` along its model normal ``N_i`` by a scalar ``u_i``
+(mm), minimising
+
+``E(u) = sum_i A_i c_i w_i (a_i u_i + b_i)^2 + l^2 sum_(i,j) A_ij ((u_i - u_j) / |e_ij|)^2
++ beta sum_i A_i u_i^2``
+
+with ``a_i = N_i . m_i`` and ``b_i = (v_i - p_i) . m_i`` (the distance to the
+scan's tangent plane at the nearest scan point ``p_i``, scan normal
+``m_i``), ``A_i`` vertex areas (``A_ij`` edge areas), a membrane of length
+``l = smoothing`` mm and a pull ``beta`` towards the model's shape. A vertex
+counts (``w_i = 1``) only where the scan is **close and compatible**: its
+nearest scan point is within ``tau`` (a few mm, the truncation of Eq. 12
+made local) and the normals agree (``|a_i| >= min_cos``); elsewhere
+(occluders, holes, outliers, the border of a partial scan) ``w_i = 0`` and
+the model's shape is kept, up to the membrane's smooth continuation of the
+neighbouring displacements that ``beta`` makes decay within a few
+millimetres. ``c_i`` is the data's confidence, ``s0^2 / (s0^2 + sigma^2)``
+with the noise ``sigma`` estimated from the residuals themselves (their
+high-frequency part): on a clean scan the stage follows the data, on a noisy
+one it barely moves. A few passes re-take the nearest points; each is one
+sparse symmetric solve.
+"""
+from __future__ import annotations
+
+import time
+
+import numpy as np
+import scipy.sparse as sp
+from scipy.sparse.linalg import cg
+
+from ..surface import face_cross, vertex_normals
+
+#: default truncation of the detail stage, mm: scan points farther than this from a vertex do not move it
+DETAIL_TAU = 3.0
+#: default membrane length, mm
+DETAIL_SMOOTHING = 1.5
+#: default pull towards the model's shape (per unit area, relative to a data weight of 1)
+DETAIL_BETA = 0.05
+#: default minimum |cos| between the model normal and the scan normal
+DETAIL_MIN_COS = 0.8
+#: default reach of a scan point's tangent plane, in point spacings of the scan
+DETAIL_SPACINGS = 1.5
+#: noise level (mm) at which the data's confidence halves
+DETAIL_NOISE_MM = 0.35
+
+
+def _mesh_operators(vertices, faces):
+    """Vertex areas (n,) and the membrane matrix (n, n) ``sum_e A_e / |e|^2 (u_i - u_j)^2`` of a mesh."""
+    n = len(vertices)
+    area_f = 0.5 * np.linalg.norm(face_cross(vertices, faces), axis=1)
+    area_v = np.bincount(faces.ravel(), np.repeat(area_f / 3.0, 3), minlength=n)
+    i = np.concatenate([faces[:, 0], faces[:, 1], faces[:, 2]])
+    j = np.concatenate([faces[:, 1], faces[:, 2], faces[:, 0]])
+    a = np.tile(area_f / 3.0, 3)                  # each triangle lends a third of its area to each edge
+    length2 = np.maximum(((vertices[i] - vertices[j]) ** 2).sum(axis=1), 1e-12)
+    w = a / length2
+    off = sp.coo_matrix((np.r_[-w, -w], (np.r_[i, j], np.r_[j, i])), shape=(n, n)).tocsr()
+    lap = off - sp.diags(np.asarray(off.sum(axis=1)).ravel())
+    return area_v, lap.tocsr()
+
+
+def detail_displacement(vertices, faces, target, tau: float = DETAIL_TAU,
+                        smoothing: float = DETAIL_SMOOTHING, beta: float = DETAIL_BETA,
+                        min_cos: float = DETAIL_MIN_COS, noise_mm: float = DETAIL_NOISE_MM,
+                        weights=None, iterations: int = 3, reach=None):
+    """Per-vertex displacements (n, 3) of a fitted mesh towards a close, compatible scan.
+
+    Parameters
+    ----------
+    vertices : ndarray (n, 3)
+        The model fit, in the target's frame (mm).
+    faces : ndarray (F, 3)
+        Its triangles (they give the normals, vertex areas and neighbours).
+    target : ScanTarget
+        Scan points and normals in the same frame.
+    tau : float
+        Truncation, mm: a vertex whose nearest scan point is farther, or
+        whose plane distance would need a larger move, is not pulled.
+    smoothing : float
+        Membrane length, mm (larger: smoother displacements).
+    beta : float
+        Pull towards the model's shape; the displacement fades over about
+        ``smoothing / sqrt(beta)`` mm away from the data that moves it.
+    min_cos : float
+        Minimum |cos| of the angle between model and scan normal.
+    noise_mm : float
+        ``s0`` of the data confidence ``s0^2 / (s0^2 + sigma^2)``.
+    weights : ndarray (n,), optional
+        Per-vertex weights (0: never pulled by the data, e.g. the wavelet
+        grid's hole fill).
+    iterations : int
+        Passes (each re-takes the nearest scan points).
+    reach : float, optional
+        Nearest scan points farther than this (mm) are not used at all;
+        default ``DETAIL_SPACINGS`` point spacings of the scan
+        (:meth:`~shapespace.fitting.energy.ScanTarget.spacing`), at least
+        ``tau``: a sparse cloud's nearest point may be a few mm away while
+        its tangent plane passes close to the vertex, but a plane is not
+        trusted across a hole or an occluded region.
+
+    Returns
+    -------
+    displacement : ndarray (n, 3)
+    info : dict
+        ``pulled`` (fraction of vertices pulled by the data in the last
+        pass), ``noise_mm`` (estimated), ``confidence``, ``median_mm`` and
+        ``max_mm`` of |u|, ``nn_queries``, ``seconds``.
+    """
+    t0 = time.perf_counter()
+    v = np.asarray(vertices, dtype=np.float64)
+    f = np.asarray(faces, dtype=np.int64)
+    q0 = target.n_queries
+    if reach is None:
+        reach = max(tau, DETAIL_SPACINGS * target.spacing())
+    normal = vertex_normals(v, f)
+    area, lap = _mesh_operators(v, f)
+    reg = (smoothing * smoothing) * lap + beta * sp.diags(area)
+    w_fit = np.ones(len(v)) if weights is None else np.asarray(weights, dtype=np.float64)
+    w_fit = w_fit * (np.linalg.norm(normal, axis=1) > 0)
+    u = np.zeros(len(v))
+    info = {"pulled": 0.0, "noise_mm": 0.0, "confidence": 1.0}
+    confidence = None
+    for _ in range(int(iterations)):
+        x = v + u[:, None] * normal
+        d2, idx = target.nearest(x, bound=reach)
+        hit = idx < len(target.points)
+        m = np.zeros_like(v)
+        m[hit] = target.normals[idx[hit]]
+        a = np.einsum("ij,ij->i", normal, m)
+        p = np.where(hit[:, None], target.points[np.minimum(idx, len(target.points) - 1)], v)
+        b = np.einsum("ij,ij->i", v - p, m)                  # plane distance at u = 0
+        need = -b / np.where(np.abs(a) > 1e-12, a, 1.0)       # the move that reaches the plane
+        ok = hit & (np.abs(a) >= min_cos) & (np.abs(need) <= tau) & (w_fit > 0)
+        if confidence is None:
+            sigma = target.noise()
+            confidence = noise_mm ** 2 / (noise_mm ** 2 + sigma ** 2)
+            info["noise_mm"], info["confidence"] = float(sigma), float(confidence)
+        wd = np.where(ok, area * w_fit * confidence, 0.0)
+        system = (reg + sp.diags(wd * a * a)).tocsr()
+        diag = system.diagonal()
+        jacobi = sp.diags(1.0 / np.where(diag > 0, diag, 1.0))
+        u, _ = _cg(system, -wd * a * b, u, jacobi)
+        u = np.clip(u, -tau, tau)
+        info["pulled"] = float(ok.mean())
+    info.update(median_mm=float(np.median(np.abs(u))), max_mm=float(np.abs(u).max()) if len(u) else 0.0,
+                nn_queries=int(target.n_queries - q0), seconds=time.perf_counter() - t0)
+    return u[:, None] * normal, info
+
+
+def _cg(system, rhs, x0, preconditioner):
+    """Conjugate gradients (Jacobi-preconditioned, warm-started) to 1e-4 relative residual."""
+    try:
+        return cg(system, rhs, x0=x0, rtol=1e-4, maxiter=300, M=preconditioner)
+    except TypeError:                                  # scipy < 1.12 names it tol
+        return cg(system, rhs, x0=x0, tol=1e-4, maxiter=300, M=preconditioner)
