@@ -150,3 +150,65 @@ def test_hand_in_front_of_an_eye_hole_on_a_sparse_real_scan(tmp_path):
     print(f"DemoFace, {len(clean)} points at 4 mm: the hand moves the fit in the hole by max "
           f"{diff[inside].max():.4f} mm ({inside.sum()} vertices)")
     assert inside.sum() > 50 and diff.max() < 0.1
+
+
+def _crop_to(verts, faces, near):
+    """The sub-mesh of the triangles whose three vertices are in ``near``, re-indexed."""
+    keep = near[faces].all(axis=1)
+    used = np.unique(faces[keep])
+    index = -np.ones(len(verts), np.int64)
+    index[used] = np.arange(len(used))
+    return verts[used], index[faces[keep]]
+
+
+def test_hand_over_the_eye_of_a_noisy_real_scan_keeps_the_face_behind_it(monkeypatch):
+    """The report's ``hand_eye`` condition on a real face with 1.5 mm noise and 10 % outliers.
+
+    The local fit's mostly point-to-plane model took a cloud's normals from 12 neighbours; with
+    1.5 mm noise those planes are mostly noise, and next to the hand they pulled the face behind it
+    towards wrong surfaces. Normals from a neighbourhood that grows with the measured noise fix it:
+    the default (with its detail stage) must beat the plain fit with 12-neighbour normals (the fit
+    before this test) and the plain point-to-point fit (Eq. 12 itself) inside the occluded region,
+    and both by 10 % on the whole face. (Measured when it was written: inside 1.70 against 1.78 and
+    1.93 mm, whole face 0.89 against 1.09 and 1.14 mm.)
+    """
+    import functools
+    from scipy.spatial import cKDTree
+    from shapespace.data import load_training_set
+    from shapespace.evaluate import clean_scans as cs
+    from shapespace.evaluate.scans_sim import occluded_scan
+    from shapespace.fitting import local_fit
+    from shapespace.fitting.energy import ScanTarget
+    model = shapespace.WaveletModel().fit(load_training_set(
+        shared_data("ict-facekit", "ict_narrow_face_mm.npz"), samples=100, seed=0))
+    inp = cs.demoface_scan(shared_data())
+    # the simulator's landmarks (eye corners, chin) and the face's extent from a plain fit of the clean scan
+    plain = shapespace.fit(model, inp.scan, landmarks=inp.landmarks, units="mm", max_level=3, detail=False)
+    near = surface_distance(inp.truth_vertices, plain.template_vertices_mm, model.template_faces_) < 15.0
+    verts, faces = _crop_to(inp.truth_vertices, inp.truth_faces, near)
+    lm = plain.landmarks_mm()
+    rng = np.random.default_rng(1)
+    sim = occluded_scan(verts, faces, {n: lm[n] for n in DEFAULT_LANDMARKS}, "hand_eye", rng,
+                        n_points=35000, noise_mm=1.5)
+    lo, hi = verts.min(0) - 20.0, verts.max(0) + 20.0
+    pts = np.vstack([sim.points, lo + (hi - lo) * rng.random((len(sim.points) // 10, 3))])
+
+    def errors(**kw):
+        res = shapespace.fit(model, pts, landmarks=inp.landmarks, units="mm", max_level=5, **kw)
+        t = res.template_vertices_mm
+        d = surface_distance(t, verts, faces)
+        inside = sim.unseen[cKDTree(verts).query(t)[1]] & (d < TAU)
+        return float(np.median(d[inside])), float(np.median(d[d < TAU]))
+
+    default = errors()
+    with monkeypatch.context() as m:
+        m.setattr(ScanTarget, "normal_neighbours", lambda self: self.k_normals)
+        twelve = errors(detail=False)                      # the fit before this test was written
+    with monkeypatch.context() as m:
+        m.setattr(local_fit, "fit_local", functools.partial(local_fit.fit_local, tangential=1.0))
+        point = errors(detail=False)                       # the paper's Eq. 12, sampled
+    print(f"hand over the eye, 1.5 mm noise, 10 % outliers, median inside the occluded region / whole "
+          f"face: default {default[0]:.3f} / {default[1]:.3f} mm, 12-neighbour normals {twelve[0]:.3f} / "
+          f"{twelve[1]:.3f} mm, point-to-point {point[0]:.3f} / {point[1]:.3f} mm")
+    assert default[0] < min(twelve[0], point[0])
+    assert default[1] < 0.9 * min(twelve[1], point[1])

@@ -31,7 +31,6 @@ import time
 
 import numpy as np
 import scipy.sparse as sp
-from scipy.sparse.linalg import cg
 
 from ..surface import face_cross, vertex_normals
 
@@ -143,8 +142,7 @@ def detail_displacement(vertices, faces, target, tau: float = DETAIL_TAU,
         wd = np.where(ok, area * w_fit * confidence, 0.0)
         system = (reg + sp.diags(wd * a * a)).tocsr()
         diag = system.diagonal()
-        jacobi = sp.diags(1.0 / np.where(diag > 0, diag, 1.0))
-        u, _ = _cg(system, -wd * a * b, u, jacobi)
+        u = _cg(system, -wd * a * b, u, 1.0 / np.where(diag > 0, diag, 1.0))
         u = np.clip(u, -tau, tau)
         info["pulled"] = float(ok.mean())
     info.update(median_mm=float(np.median(np.abs(u))), max_mm=float(np.abs(u).max()) if len(u) else 0.0,
@@ -152,9 +150,29 @@ def detail_displacement(vertices, faces, target, tau: float = DETAIL_TAU,
     return u[:, None] * normal, info
 
 
-def _cg(system, rhs, x0, preconditioner):
-    """Conjugate gradients (Jacobi-preconditioned, warm-started) to 1e-4 relative residual."""
-    try:
-        return cg(system, rhs, x0=x0, rtol=1e-4, maxiter=300, M=preconditioner)
-    except TypeError:                                  # scipy < 1.12 names it tol
-        return cg(system, rhs, x0=x0, tol=1e-4, maxiter=300, M=preconditioner)
+def _cg(system, rhs, x0, inv_diag, rtol: float = 1e-4, maxiter: int = 300):
+    """Jacobi-preconditioned conjugate gradients from ``x0``, to ``rtol`` relative residual.
+
+    Written out because the inner products are of vectors of tens of
+    thousands of entries, where a threaded BLAS ``dot`` costs more in
+    thread hand-offs than it computes (einsum's loop does not thread).
+    """
+    def inner(a, b):
+        return float(np.einsum("i,i->", a, b))
+    x = x0.copy()
+    r = rhs - system @ x
+    stop = rtol * np.sqrt(inner(rhs, rhs))
+    z = inv_diag * r
+    p = z.copy()
+    rz = inner(r, z)
+    for _ in range(int(maxiter)):
+        if np.sqrt(inner(r, r)) <= stop:
+            break
+        ap = system @ p
+        alpha = rz / inner(p, ap)
+        x += alpha * p
+        r -= alpha * ap
+        z = inv_diag * r
+        rz, rz_old = inner(r, z), rz
+        p = z + (rz / rz_old) * p
+    return x
