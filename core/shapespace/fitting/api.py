@@ -300,12 +300,14 @@ def _detail_stage(model, fitted_model, target, transform, weights, tau, stats, e
     from .detail import DETAIL_NOISE_MM, DETAIL_SMOOTHING, DETAIL_TAU, detail_displacement
     if model.kind == "pca":
         placed = transform.apply(fitted_model)
-        moved, info = detail_displacement(placed, model.faces_, target, tau=DETAIL_TAU, weights=weights)
+        moved, info = detail_displacement(placed, model.faces_, target, tau=DETAIL_TAU,
+                                          weights=weights, bound=tau)
         energy["detail"] = target.energy(placed + moved, tau, weights)
         stats["detail"] = info
         return transform.inverse().apply(placed + moved), None
     s = transform.scale
-    kw = {"tau": DETAIL_TAU / s, "smoothing": DETAIL_SMOOTHING / s, "noise_mm": DETAIL_NOISE_MM / s}
+    kw = {"tau": DETAIL_TAU / s, "smoothing": DETAIL_SMOOTHING / s, "noise_mm": DETAIL_NOISE_MM / s,
+          "bound": tau / s}
     moved, info = detail_displacement(fitted_model, model.geometry_image_.grid_faces(), target,
                                       weights=weights, **kw)
     out = fitted_model + moved

@@ -66,7 +66,7 @@ def _mesh_operators(vertices, faces):
 def detail_displacement(vertices, faces, target, tau: float = DETAIL_TAU,
                         smoothing: float = DETAIL_SMOOTHING, beta: float = DETAIL_BETA,
                         min_cos: float = DETAIL_MIN_COS, noise_mm: float = DETAIL_NOISE_MM,
-                        weights=None, iterations: int = 3, reach=None):
+                        weights=None, iterations: int = 3, reach=None, bound: float = 10.0):
     """Per-vertex displacements (n, 3) of a fitted mesh towards a close, compatible scan.
 
     Parameters
@@ -101,6 +101,11 @@ def detail_displacement(vertices, faces, target, tau: float = DETAIL_TAU,
         ``tau``: a sparse cloud's nearest point may be a few mm away while
         its tangent plane passes close to the vertex, but a plane is not
         trusted across a hole or an occluded region.
+    bound : float
+        Scan points farther than this from every vertex (the fit's tau, mm)
+        take no part, not even in the scan's spacing and noise, which are
+        measured on the points nearest to the vertices: an occluder beyond
+        it changes nothing.
 
     Returns
     -------
@@ -114,8 +119,10 @@ def detail_displacement(vertices, faces, target, tau: float = DETAIL_TAU,
     v = np.asarray(vertices, dtype=np.float64)
     f = np.asarray(faces, dtype=np.int64)
     q0 = target.n_queries
+    d2, idx = target.nearest(v, bound=bound)
+    among = np.unique(idx[idx < len(target.points)])
     if reach is None:
-        reach = max(tau, DETAIL_SPACINGS * target.spacing())
+        reach = max(tau, DETAIL_SPACINGS * target.spacing(among=among))
     normal = vertex_normals(v, f)
     area, lap = _mesh_operators(v, f)
     reg = (smoothing * smoothing) * lap + beta * sp.diags(area)
@@ -136,7 +143,7 @@ def detail_displacement(vertices, faces, target, tau: float = DETAIL_TAU,
         need = -b / np.where(np.abs(a) > 1e-12, a, 1.0)       # the move that reaches the plane
         ok = hit & (np.abs(a) >= min_cos) & (np.abs(need) <= tau) & (w_fit > 0)
         if confidence is None:
-            sigma = target.noise()
+            sigma = target.noise(among=among)
             confidence = noise_mm ** 2 / (noise_mm ** 2 + sigma ** 2)
             info["noise_mm"], info["confidence"] = float(sigma), float(confidence)
         wd = np.where(ok, area * w_fit * confidence, 0.0)
@@ -176,3 +183,4 @@ def _cg(system, rhs, x0, inv_diag, rtol: float = 1e-4, maxiter: int = 300):
         rz, rz_old = inner(r, z), rz
         p = z + (rz / rz_old) * p
     return x
+

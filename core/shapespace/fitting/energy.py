@@ -18,7 +18,7 @@ from ..surface import face_cross, sample_triangles
 #: queries of fewer points than this run on one thread
 _THREADED_QUERY = 2048
 #: at most this many neighbours for an estimated normal (see ScanTarget.normal_neighbours)
-MAX_NORMAL_NEIGHBOURS = 96
+MAX_NORMAL_NEIGHBOURS = 24
 
 
 class ScanTarget:
@@ -79,32 +79,42 @@ class ScanTarget:
         ratio = self.noise() / (0.5 * spacing)
         return int(min(max(k, round(k * ratio * ratio)), MAX_NORMAL_NEIGHBOURS, len(self.points)))
 
-    def spacing(self, sample: int = 2000) -> float:
-        """Median distance (mm) from a scan point to its nearest other scan point (cached).
+    def spacing(self, sample: int = 2000, among=None) -> float:
+        """Median distance (mm) from a scan point to its nearest other scan point.
 
-        Measured on up to ``sample`` evenly spread points; not counted as queries.
+        Measured on up to ``sample`` evenly spread points (of ``among``, an
+        index array of scan points, when given: e.g. those nearest to a fit,
+        so that an occluder far from it changes nothing); not counted as
+        queries. Cached for ``among=None``.
         """
-        if getattr(self, "_spacing", None) is None:
-            pick = np.linspace(0, len(self.points) - 1, min(int(sample), len(self.points))).astype(np.int64)
+        if among is None and getattr(self, "_spacing", None) is not None:
+            return self._spacing
+        pick = self._spread(sample, among)
+        if len(self.points) < 2 or not len(pick):
+            value = 0.0
+        else:
             d, _ = self.tree.query(self.points[pick], k=2)
-            self._spacing = float(np.median(d[:, 1])) if len(self.points) > 1 else 0.0
-        return self._spacing
+            value = float(np.median(d[:, 1]))
+        if among is None:
+            self._spacing = value
+        return value
 
-    def noise(self, sample: int = 2000, k: int = 24) -> float:
-        """Robust noise level (mm) of the scan: residual of local quadric fits (cached).
+    def noise(self, sample: int = 2000, k: int = 24, among=None) -> float:
+        """Robust noise level (mm) of the scan: residual of local quadric fits.
 
-        For up to ``sample`` evenly spread points, the ``k`` nearest scan
-        points are put in their principal frame and fitted by a quadric
-        height field (6 parameters), so that curvature is not taken for
-        noise; the median residual RMS over the points is returned (0 for a
-        scan sampled from its triangles up to rounding).
+        For up to ``sample`` evenly spread points (of ``among`` when given,
+        as :meth:`spacing`), the ``k`` nearest scan points are put in their
+        principal frame and fitted by a quadric height field (6 parameters),
+        so that curvature is not taken for noise; the median residual RMS
+        over the points is returned (about 0 for a scan sampled from its
+        triangles). Cached for ``among=None``.
         """
-        if getattr(self, "_noise", None) is None:
-            m = len(self.points)
-            if m <= k:
-                self._noise = 0.0
-                return self._noise
-            pick = np.linspace(0, m - 1, min(int(sample), m)).astype(np.int64)
+        if among is None and getattr(self, "_noise", None) is not None:
+            return self._noise
+        pick = self._spread(sample, among)
+        if len(self.points) <= k or not len(pick):
+            value = 0.0
+        else:
             _, nb = self.tree.query(self.points[pick], k=k)
             p = self.points[nb]
             p = p - p.mean(axis=1, keepdims=True)
@@ -115,9 +125,17 @@ class ScanTarget:
             ata = np.einsum("pki,pkj->pij", a, a) + 1e-9 * np.eye(6)
             coef = np.linalg.solve(ata, np.einsum("pki,pk->pi", a, z)[..., None])[..., 0]
             resid = z - np.einsum("pki,pi->pk", a, coef)
-            rms = np.sqrt((resid ** 2).sum(axis=1) / (k - 6))
-            self._noise = float(np.median(rms))
-        return self._noise
+            value = float(np.median(np.sqrt((resid ** 2).sum(axis=1) / (k - 6))))
+        if among is None:
+            self._noise = value
+        return value
+
+    def _spread(self, sample, among) -> np.ndarray:
+        """Up to ``sample`` evenly spread indices of scan points (of ``among`` when given)."""
+        pool = np.arange(len(self.points)) if among is None else np.asarray(among, dtype=np.int64)
+        if not len(pool):
+            return pool
+        return pool[np.linspace(0, len(pool) - 1, min(int(sample), len(pool))).astype(np.int64)]
 
     def nearest(self, x, bound: float = np.inf):
         """Nearest scan point of every row of ``x`` (n, 3).
