@@ -143,8 +143,9 @@ def fit_global_gauss_newton(model, target, pose, tau: float = 10.0, box: float =
     ``tangential`` (a point-to-plane ICP that also fits the shape). Vertices
     farther than ``tau`` are left out, as the truncation of Eq. 12 does. It
     converges in a few iterations where sliding along the surface makes
-    plain nearest-neighbour descent slow; the caller then polishes Eq. 12
-    itself with :func:`fit_global`.
+    plain nearest-neighbour descent slow; the caller then polishes the shape
+    with :func:`fit_global`, which minimises the same model of the distance
+    (same ``tangential``).
 
     Parameters
     ----------
