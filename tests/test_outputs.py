@@ -82,7 +82,9 @@ def test_fit_of_a_metre_scan_overlays_it_in_metres(models, metre_scan, tmp_path,
         assert str(z["units"]) == "m"
         recon = shapespace.load_model(model).reconstruct(z["params"])
         t = z["transform"]
-        np.testing.assert_allclose(recon @ t[:3, :3].T + t[:3, 3], v, atol=1e-7)
+        np.testing.assert_allclose(z["vertices_model"] @ t[:3, :3].T + t[:3, 3], v, atol=1e-7)
+        # the params give the model's shape; the detail stage moves it by at most its 3 mm truncation
+        assert np.abs(np.linalg.norm(z["vertices_model"] - recon, axis=1)).max() <= 3.0 + 1e-9
         np.testing.assert_allclose(np.array(report["transform_matrix"]), t)
     if kind == 1:
         tv = trimesh.load(tmp_path / "t.ply", process=False).vertices
