@@ -115,8 +115,9 @@ def test_fit_points_world_units_shape_keys(pca, scan):
     # shape keys: +1 sd of each leading component, in world coordinates
     assert [k for k, _ in out.shape_keys] == ["PC01", "PC02", "PC03"]
     p1 = out.params + np.eye(pca.n_params)[1] * pca.std_[1]
-    model_world = pca.reconstruct(p1) @ out.transform_world[:3, :3].T + out.transform_world[:3, 3]
-    np.testing.assert_allclose(out.shape_keys[1][1], model_world, atol=1e-7)
+    # a key moves the fitted mesh (the model's shape plus the detail stage) by the component's +1 sd
+    step = (pca.reconstruct(p1) - pca.reconstruct(out.params)) @ out.transform_world[:3, :3].T
+    np.testing.assert_allclose(out.shape_keys[1][1], out.vertices + step, atol=1e-7)
     np.testing.assert_allclose(pca.mean_ @ out.transform_world[:3, :3].T + out.transform_world[:3, 3],
                                convert.world_points(ref.transform.apply(pca.mean_) / 1000.0, m), atol=1e-7)
     with pytest.raises(shapespace.ShapespaceError):
