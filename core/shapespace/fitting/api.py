@@ -113,7 +113,7 @@ def fit(model, scan, landmarks=None, align: str = "landmarks", tau: float = 10.0
         Global model: iterations of the bounded Gauss-Newton stage (shape and,
         unless ``align="none"``, a pose correction; see
         :func:`~shapespace.fitting.global_fit.fit_global_gauss_newton`) before
-        L-BFGS-B minimises Eq. 12 itself; 0 skips it.
+        L-BFGS-B polishes the shape on the same distance model; 0 skips it.
     max_evals : int
         Global model: energy evaluations allowed to L-BFGS-B (the authors
         allow 1000; after the Gauss-Newton stage, which minimises the same
@@ -205,7 +205,7 @@ def fit(model, scan, landmarks=None, align: str = "landmarks", tau: float = 10.0
     t3 = time.perf_counter()
     if model.kind == "pca":
         # in the scan frame: shape and pose by bounded Gauss-Newton on re-linearised
-        # correspondences, then L-BFGS-B on Eq. 12 at that pose
+        # correspondences, then L-BFGS-B on the same distance model at that pose
         from .global_fit import fit_global, fit_global_gauss_newton
         if progress is not None:
             progress("global fit", 0, 2)
