@@ -298,16 +298,20 @@ def _detail_stage(model, fitted_model, target, transform, weights, tau, stats, e
     and ``energy["detail"]`` (Eq. 12 after the stage, scan mm^2).
     """
     from .detail import DETAIL_NOISE_MM, DETAIL_SMOOTHING, DETAIL_TAU, detail_displacement
+    # the stage's lengths are given for the paper's tau of 10 mm and scale with tau, so that a scan
+    # scaled with its tau (another unit, a smaller face) gets the same stage
+    f = tau / 10.0
     if model.kind == "pca":
         placed = transform.apply(fitted_model)
-        moved, info = detail_displacement(placed, model.faces_, target, tau=DETAIL_TAU,
+        moved, info = detail_displacement(placed, model.faces_, target, tau=DETAIL_TAU * f,
+                                          smoothing=DETAIL_SMOOTHING * f, noise_mm=DETAIL_NOISE_MM * f,
                                           weights=weights, bound=tau)
         energy["detail"] = target.energy(placed + moved, tau, weights)
         stats["detail"] = info
         return transform.inverse().apply(placed + moved), None
     s = transform.scale
-    kw = {"tau": DETAIL_TAU / s, "smoothing": DETAIL_SMOOTHING / s, "noise_mm": DETAIL_NOISE_MM / s,
-          "bound": tau / s}
+    kw = {"tau": DETAIL_TAU * f / s, "smoothing": DETAIL_SMOOTHING * f / s,
+          "noise_mm": DETAIL_NOISE_MM * f / s, "bound": tau / s}
     moved, info = detail_displacement(fitted_model, model.geometry_image_.grid_faces(), target,
                                       weights=weights, **kw)
     out = fitted_model + moved
