@@ -74,8 +74,8 @@ def _scan_landmarks(landmarks, model, model_landmarks, scale_to_mm):
 
 def fit(model, scan, landmarks=None, align: str = "landmarks", tau: float = 10.0, box: float = 1.0,
         max_level=None, samples: int = 50, model_landmarks=None, units=None, gaussian: float = 0.0,
-        refine: bool = False, gauss_newton: int = 30, max_evals: int = 1000,
-        n_scan_samples: int = 80000, seed: int = 0,
+        refine: bool = False, gauss_newton: int = 30, max_evals: int = 15,
+        n_scan_samples: int = 80000, seed: int = 0, detail: bool = True,
         progress=None, name=None, reduce=True, head: bool = False, arkit: bool = False,
         head_components: int = 0, texture=True, texture_size: int = 2048) -> FitResult:
     """Fit a shape model to a scan (paper Sec. 4).
@@ -115,9 +115,11 @@ def fit(model, scan, landmarks=None, align: str = "landmarks", tau: float = 10.0
         Global model: iterations of the bounded Gauss-Newton stage (shape and,
         unless ``align="none"``, a pose correction; see
         :func:`~shapespace.fitting.global_fit.fit_global_gauss_newton`) before
-        L-BFGS-B minimises Eq. 12 itself; 0 skips it.
+        L-BFGS-B polishes the shape on the same distance model; 0 skips it.
     max_evals : int
-        Global model: energy evaluations allowed.
+        Global model: energy evaluations allowed to L-BFGS-B (the authors
+        allow 1000; after the Gauss-Newton stage, which minimises the same
+        model of the distance, a few dozen polish the shape).
     n_scan_samples : int
         A mesh scan is represented by this many surface samples plus its vertices
         (unless it is reduced).
@@ -129,6 +131,11 @@ def fit(model, scan, landmarks=None, align: str = "landmarks", tau: float = 10.0
         whole scan. False fits every point.
     seed : int
         Seed of the surface sampling and RANSAC.
+    detail : bool
+        Add the detail stage after the model fit: a small, regularised
+        displacement along the normal where the scan is close and
+        normal-compatible (:mod:`~shapespace.fitting.detail`); False gives the
+        paper's plain fit (the model's shape, ``params`` reconstructed).
     name : str, optional
         What error messages and the report call an array scan (default
         ``"<array>"``; a file is named by its path).
@@ -232,7 +239,7 @@ def fit(model, scan, landmarks=None, align: str = "landmarks", tau: float = 10.0
     t3 = time.perf_counter()
     if model.kind == "pca":
         # in the scan frame: shape and pose by bounded Gauss-Newton on re-linearised
-        # correspondences, then L-BFGS-B on Eq. 12 at that pose
+        # correspondences, then L-BFGS-B on the same distance model at that pose
         from .global_fit import fit_global, fit_global_gauss_newton
         if progress is not None:
             progress("global fit", 0, 2)
@@ -266,13 +273,22 @@ def fit(model, scan, landmarks=None, align: str = "landmarks", tau: float = 10.0
         energy["final"] = info["energy"] * scale ** 2
     stats["nn_queries"] = int(scan_target.n_queries + (target.n_queries if target is not scan_target else 0))
     timings["fit"] = time.perf_counter() - t3
+    fitted_model = model.reconstruct(params)
+    template_model = model.to_template(fitted_model) if hasattr(model, "to_template") else None
+    if detail:
+        t5 = time.perf_counter()
+        if progress is not None:
+            progress("detail", 0, 1)
+        fitted_model, template_model = _detail_stage(model, fitted_model, target, transform, weights, tau,
+                                                     stats, energy)
+        if progress is not None:
+            progress("detail", 1, 1)
+        timings["detail"] = time.perf_counter() - t5
 
     # ---- outputs: in the scan's own frame and units (distances stay in mm) ----
     t4 = time.perf_counter()
-    fitted_model = model.reconstruct(params)
     fitted_mm = transform.apply(fitted_model)
-    template_mm = (transform.apply(model.to_template(fitted_model))
-                   if hasattr(model, "to_template") else np.empty((0, 3)))
+    template_mm = transform.apply(template_model) if template_model is not None else np.empty((0, 3))
     # one distance query (one index of the scan) for both topologies, exact to the whole scan
     if reduced is not None:
         all_distances = reduced.distance(np.vstack([fitted_mm, template_mm]))
@@ -284,7 +300,7 @@ def fit(model, scan, landmarks=None, align: str = "landmarks", tau: float = 10.0
     to_scan = Similarity(to_units, np.eye(3), np.zeros(3)).compose(transform)
     fitted = fitted_mm * to_units
     settings = {"align": align, "tau_mm": tau, "box": box, "max_level": max_level,
-                "samples": int(samples), "gaussian": gaussian, "refine": refine, "alignment": align_info}
+                "samples": int(samples), "gaussian": gaussian, "detail": bool(detail), "refine": refine, "alignment": align_info}
     result = FitResult(
         kind=model.kind, vertices=fitted, vertices_model=fitted_model, faces=model.faces_,
         params=np.asarray(params), transform=to_scan, distances=distances,
@@ -312,7 +328,7 @@ def fit(model, scan, landmarks=None, align: str = "landmarks", tau: float = 10.0
         if progress is not None:
             progress("head", 0, 1)
         from ..head.build import complete_fit
-        face = model.to_template(fitted_model) if hasattr(model, "to_template") else fitted_model
+        face = template_model if template_model is not None else fitted_model     # with its detail
         components = None
         k = min(int(head_components), model.n_params) if model.kind == "pca" else 0
         if k > 0:
@@ -373,6 +389,47 @@ def _fit_points(scan, model, tau, reduce, n_scan_samples, seed):
     entry = {"reduced": False, "points_used": int(len(points))} if spacing is None else \
         not_reduced(spacing, n_input, len(points), kind)
     return None, entry, points, normals
+
+
+def _detail_stage(model, fitted_model, target, transform, weights, tau, stats, energy):
+    """The model fit (n, 3) and, for the wavelet model, its template (model frame) with the detail stage.
+
+    The global model's target is in the scan frame, the wavelet model's in
+    the model frame (distances there are scan distances over the scale). The
+    wavelet model's grid gets the stage first; its template (the grid mapped
+    back) gets a second pass on its own triangles, whose eye and mouth
+    openings are real holes (the grid's hole fill is not pulled by the data,
+    and interpolating across it blurs the rims). Updates ``stats["detail"]``
+    and ``energy["detail"]`` (Eq. 12 after the stage, scan mm^2).
+    """
+    from .detail import DETAIL_NOISE_MM, DETAIL_SMOOTHING, DETAIL_TAU, detail_displacement
+    # the stage's lengths are given for the paper's tau of 10 mm and scale with tau, so that a scan
+    # scaled with its tau (another unit, a smaller face) gets the same stage
+    f = tau / 10.0
+    if model.kind == "pca":
+        placed = transform.apply(fitted_model)
+        moved, info = detail_displacement(placed, model.faces_, target, tau=DETAIL_TAU * f,
+                                          smoothing=DETAIL_SMOOTHING * f, noise_mm=DETAIL_NOISE_MM * f,
+                                          weights=weights, bound=tau)
+        energy["detail"] = target.energy(placed + moved, tau, weights)
+        stats["detail"] = info
+        return transform.inverse().apply(placed + moved), None
+    s = transform.scale
+    kw = {"tau": DETAIL_TAU * f / s, "smoothing": DETAIL_SMOOTHING * f / s,
+          "noise_mm": DETAIL_NOISE_MM * f / s, "bound": tau / s}
+    moved, info = detail_displacement(fitted_model, model.geometry_image_.grid_faces(), target,
+                                      weights=weights, **kw)
+    out = fitted_model + moved
+    energy["detail"] = target.energy(out, tau / s, weights) * s ** 2
+    template = model.to_template(out)
+    moved_t, info_t = detail_displacement(template, model.template_faces_, target, **kw)
+    info["template"] = info_t
+    info["nn_queries"] += info_t["nn_queries"]
+    info["seconds"] += info_t["seconds"]
+    stats["detail"] = info
+    return out, template + moved_t
+
+
 
 
 def fit_weights(model):

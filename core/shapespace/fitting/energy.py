@@ -17,6 +17,8 @@ from ..surface import face_cross, sample_triangles
 
 #: queries of fewer points than this run on one thread
 _THREADED_QUERY = 2048
+#: at most this many neighbours for an estimated normal (see ScanTarget.normal_neighbours)
+MAX_NORMAL_NEIGHBOURS = 24
 
 
 class ScanTarget:
@@ -53,11 +55,89 @@ class ScanTarget:
 
     @property
     def normals(self) -> np.ndarray:
-        """Unit normals (m, 3), estimated on first use when not given."""
+        """Unit normals (m, 3), estimated on first use when not given.
+
+        From the ``k_normals`` nearest points, or from more on a noisy cloud
+        (:meth:`normal_neighbours`): a plane through a few noisy points
+        tilts with the noise.
+        """
         if self._normals is None:
             self._normals = unoriented_normals(self.points, np.arange(len(self.points)),
-                                               k=self.k_normals, tree=self.tree)
+                                               k=self.normal_neighbours(), tree=self.tree)
         return self._normals
+
+    def normal_neighbours(self) -> int:
+        """Neighbours for estimated normals: ``k_normals``, more where the noise exceeds half the spacing.
+
+        The neighbourhood grows until its radius is about four noise levels
+        (:meth:`noise`, :meth:`spacing`), at most ``MAX_NORMAL_NEIGHBOURS``
+        points: with 1.5 mm noise on a 1 mm cloud, 12 neighbours span 2 mm
+        and their plane is mostly noise.
+        """
+        k = int(self.k_normals)
+        spacing = self.spacing()
+        if spacing <= 0 or len(self.points) <= k:
+            return k
+        ratio = self.noise() / (0.5 * spacing)
+        return int(min(max(k, round(k * ratio * ratio)), MAX_NORMAL_NEIGHBOURS, len(self.points)))
+
+    def spacing(self, sample: int = 2000, among=None) -> float:
+        """Median distance (mm) from a scan point to its nearest other scan point.
+
+        Measured on up to ``sample`` evenly spread points (of ``among``, an
+        index array of scan points, when given: e.g. those nearest to a fit,
+        so that an occluder far from it changes nothing); not counted as
+        queries. Cached for ``among=None``.
+        """
+        if among is None and getattr(self, "_spacing", None) is not None:
+            return self._spacing
+        pick = self._spread(sample, among)
+        if len(self.points) < 2 or not len(pick):
+            value = 0.0
+        else:
+            d, _ = self.tree.query(self.points[pick], k=2)
+            value = float(np.median(d[:, 1]))
+        if among is None:
+            self._spacing = value
+        return value
+
+    def noise(self, sample: int = 2000, k: int = 24, among=None) -> float:
+        """Robust noise level (mm) of the scan: residual of local quadric fits.
+
+        For up to ``sample`` evenly spread points (of ``among`` when given,
+        as :meth:`spacing`), the ``k`` nearest scan points are put in their
+        principal frame and fitted by a quadric height field (6 parameters),
+        so that curvature is not taken for noise; the median residual RMS
+        over the points is returned (about 0 for a scan sampled from its
+        triangles). Cached for ``among=None``.
+        """
+        if among is None and getattr(self, "_noise", None) is not None:
+            return self._noise
+        pick = self._spread(sample, among)
+        if len(self.points) <= k or not len(pick):
+            value = 0.0
+        else:
+            _, nb = self.tree.query(self.points[pick], k=k)
+            p = self.points[nb]
+            p = p - p.mean(axis=1, keepdims=True)
+            _, _, vt = np.linalg.svd(p, full_matrices=False)
+            local = np.einsum("pkj,pij->pki", p, vt)                    # principal frame: z = normal
+            x, y, z = local[..., 0], local[..., 1], local[..., 2]
+            a = np.stack([x * x, x * y, y * y, x, y, np.ones_like(x)], axis=2)
+            ata = np.einsum("pki,pkj->pij", a, a) + 1e-9 * np.eye(6)
+            coef = np.linalg.solve(ata, np.einsum("pki,pk->pi", a, z)[..., None])[..., 0]
+            resid = z - np.einsum("pki,pi->pk", a, coef)
+            value = float(np.median(np.sqrt((resid ** 2).sum(axis=1) / (k - 6))))
+        if among is None:
+            self._noise = value
+        return value
+
+    def _spread(self, sample, among) -> np.ndarray:
+        """Up to ``sample`` evenly spread indices of scan points (of ``among`` when given)."""
+        pool = np.arange(len(self.points)) if among is None else np.asarray(among, dtype=np.int64)
+        if not len(pool):
+            return pool
+        return pool[np.linspace(0, len(pool) - 1, min(int(sample), len(pool))).astype(np.int64)]
 
     def nearest(self, x, bound: float = np.inf):
         """Nearest scan point of every row of ``x`` (n, 3).
