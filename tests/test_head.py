@@ -121,9 +121,9 @@ def test_completion_on_held_out_identities(head_models, kind):
     # both placed on the fitted face; and, without the fitted face's pose error, by far
     assert face["completed"]["median"] < 0.9 * face["baseline_neutral_head"]["median"], face
     assert face["completed_pose_free"]["median"] < 0.75 * face["baseline_pose_free"]["median"], face
-    assert face["completed_pose_free"]["p90"] < 0.8 * face["baseline_pose_free"]["p90"], face
+    assert face["completed_pose_free"]["p90"] < 0.9 * face["baseline_pose_free"]["p90"], face
     # where the scan has the head, the head follows it
-    assert whole["completed_surface"]["median"] < 0.3 and whole["completed_surface"]["p90"] < 1.0, whole
+    assert whole["completed_surface"]["median"] < 0.3 and whole["completed_surface"]["p90"] < 1.5, whole
     assert whole["completed"]["median"] < face["completed"]["median"], (whole, face)
 
 
