@@ -209,8 +209,10 @@ def main():
         kb.data.foreach_get("co", co)
         m = np.array(fit.matrix_world)
         key_world = co.reshape(-1, 3) @ m[:3, :3].T + m[:3, 3]
-        expect = np.asarray(ref.transform.apply(model.reconstruct(ref.params + np.eye(model.n_params)[0]
-                                                                   * model.std_[0])))
+        # the fitted mesh (with its detail stage) moved by +1 sd of PC1
+        step = (ref.transform.apply(model.reconstruct(ref.params + np.eye(model.n_params)[0] * model.std_[0]))
+                - ref.transform.apply(model.reconstruct(ref.params)))
+        expect = np.asarray(ref.vertices) + step
         facts["shape_key_max_diff"] = float(np.max(np.abs(key_world - expect)))
     facts["panel_after"] = draw_panels()
     facts["panel_last_fit"] = {"object": s.last_object, "median": s.last_median, "units": s.last_units,
