@@ -214,16 +214,25 @@ def error_material() -> bpy.types.Material:
     mat = bpy.data.materials.get(MATERIAL_NAME)
     if mat is not None:
         return mat
-    mat = bpy.data.materials.new(MATERIAL_NAME)
+    mat, attr, _ = colour_node_material(MATERIAL_NAME, "ShaderNodeVertexColor")
+    attr.layer_name = COLOR_ATTRIBUTE
+    return mat
+
+
+def colour_node_material(name: str, node_type: str):
+    """A new material whose Principled BSDF takes its base colour from a new node of ``node_type``.
+
+    Returns the material, the node and the BSDF (None if the default tree has none).
+    """
+    mat = bpy.data.materials.new(name)
     mat.use_nodes = True
     nodes = mat.node_tree.nodes
     bsdf = next((n for n in nodes if n.type == "BSDF_PRINCIPLED"), None)
-    attr = nodes.new("ShaderNodeVertexColor")
-    attr.layer_name = COLOR_ATTRIBUTE
-    attr.location = (-300, 300)
+    node = nodes.new(node_type)
+    node.location = (-300, 300)
     if bsdf is not None:
-        mat.node_tree.links.new(attr.outputs["Color"], bsdf.inputs["Base Color"])
-    return mat
+        mat.node_tree.links.new(node.outputs["Color"], bsdf.inputs["Base Color"])
+    return mat, node, bsdf
 
 
 def show_attribute_colors(context) -> None:
@@ -313,15 +322,9 @@ def textured_material(name: str, pixels) -> bpy.types.Material:
     rgba[:, :, :3] = pixels[::-1].astype(np.float32) / 255.0          # Blender's rows start at the bottom
     img.pixels.foreach_set(rgba.ravel())
     img.pack()
-    mat = bpy.data.materials.new(name)
-    mat.use_nodes = True
-    nodes = mat.node_tree.nodes
-    bsdf = next((n for n in nodes if n.type == "BSDF_PRINCIPLED"), None)
-    tex = nodes.new("ShaderNodeTexImage")
+    mat, tex, bsdf = colour_node_material(name, "ShaderNodeTexImage")
     tex.image = img
-    tex.location = (-300, 300)
     if bsdf is not None:
-        mat.node_tree.links.new(tex.outputs["Color"], bsdf.inputs["Base Color"])
         bsdf.inputs["Roughness"].default_value = 0.6
     return mat
 

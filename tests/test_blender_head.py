@@ -36,7 +36,7 @@ def _coloured_scan(tmp, asset):
     """The ICT head's face and scalp with vertex colours (a colour that varies with position)."""
     import numpy as np
     from shapespace.io.meshes import write_ply
-    tri = asset.polygon_vertices[asset.triangles()]
+    tri = asset.triangles()
     mask = asset.part_mask(("face", "head_and_neck"))
     tri = tri[mask[tri].all(axis=1)]
     used = np.unique(tri)

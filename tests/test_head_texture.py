@@ -28,7 +28,7 @@ def setup(tmp_path_factory):
 
 
 def _skin_mesh(asset, truth, parts):
-    tri = asset.polygon_vertices[asset.triangles()]
+    tri = asset.triangles()
     mask = asset.part_mask(parts)
     tri = tri[mask[tri].all(axis=1)]
     used = np.unique(tri)

@@ -57,12 +57,8 @@ def _narrow_face_triangles(sizes, corners, n=NARROW_FACE_VERTICES) -> np.ndarray
     poly = np.repeat(np.arange(len(sizes)), sizes)
     outside = np.zeros(len(sizes), dtype=bool)
     np.logical_or.at(outside, poly, corners >= n)
-    offsets = np.concatenate([[0], np.cumsum(sizes[:-1])])
-    keep = np.flatnonzero(~outside)
-    fans = sizes[keep] - 2
-    first = np.repeat(offsets[keep], fans)
-    k = np.arange(int(fans.sum())) - np.repeat(np.cumsum(fans) - fans, fans)
-    return np.stack([corners[first], corners[first + k + 1], corners[first + k + 2]], axis=1)
+    from ..io.meshes import _fan_triangles
+    return _fan_triangles(corners[~outside[poly]], sizes[~outside])
 
 
 def load_ict_npz(path):

@@ -42,7 +42,7 @@ def synthetic_scan(asset, head, kind: str = "face", n_points: int = 30000, noise
     if kind not in SCAN_PARTS:
         raise ShapespaceError(f"scan kind must be one of {', '.join(SCAN_PARTS)}, got {kind!r}")
     rng = np.random.default_rng(rng)
-    corners = asset.polygon_vertices[asset.triangles()]
+    corners = asset.triangles()
     if SCAN_PARTS[kind] is None:
         is_face = np.zeros(asset.n_vertices, bool)
         is_face[asset.face_vertices] = True
@@ -101,7 +101,7 @@ def completion_errors(model, n_faces: int = 3, kinds=("face", "head"), part: str
            "noise_mm": noise}
     weights = held_out_identities(asset, n_faces, samples, seed)
     skin = asset.part_mask(("face", "head_and_neck"))
-    skin_tri = asset.polygon_vertices[asset.triangles()]
+    skin_tri = asset.triangles()
     skin_tri = skin_tri[skin[skin_tri].all(axis=1)]
     for kind in kinds:
         comp, surf, base, face_err, head_s, fit_s = [], [], [], [], [], []

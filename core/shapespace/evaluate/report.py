@@ -121,21 +121,6 @@ class _Log:
         return time.perf_counter() - self.t0
 
 
-def _clean(x):
-    """JSON-ready: numpy to Python, NaN/inf to None."""
-    if isinstance(x, dict):
-        return {str(k): _clean(v) for k, v in x.items()}
-    if isinstance(x, (list, tuple)):
-        return [_clean(v) for v in x]
-    if isinstance(x, np.ndarray):
-        return _clean(x.tolist())
-    if isinstance(x, (np.integer,)):
-        return int(x)
-    if isinstance(x, (float, np.floating)):
-        return float(x) if np.isfinite(x) else None
-    return x
-
-
 def _stats(values) -> dict:
     from .errors import error_stats
     v = np.asarray(values, dtype=np.float64).ravel()
@@ -942,7 +927,8 @@ def run_report(cfg: Config, out, models=None, scans_dir=None, source=None, data_
     report["meta"]["section_seconds"] = seconds
     report["meta"]["wall_s"] = log.elapsed
     report["meta"]["load_average_end"] = list(os.getloadavg()) if hasattr(os, "getloadavg") else None
-    report = _clean(report)
+    from ..io.jsontext import json_ready
+    report = json_ready(report)
     (out / "report.json").write_text(json.dumps(report, indent=2, allow_nan=False))
     (out / "report.md").write_text(render_markdown(report))
     log(f"wrote {out / 'report.md'} and report.json ({log.elapsed:.0f} s)")

@@ -17,6 +17,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from ..errors import ShapespaceError
+from ..io.meshes import _fan_triangles
 
 #: parts of the head that form the connected skin surface (face, scalp, neck and the
 #: sockets behind the lips and eyelids); the rest are separate meshes placed on it
@@ -41,13 +42,38 @@ ARKIT_EXTRAS = ("cheekRaiser_L", "cheekRaiser_R", "PupilDilate_L", "PupilDilate_
 ARKIT_MERGED = {"browInnerUp": ("browInnerUp_L", "browInnerUp_R"),
                 "cheekPuff": ("cheekPuff_L", "cheekPuff_R")}
 
+class PolygonLayout:
+    """Polygons stored flattened (``polygon_sizes`` corners each, ``polygon_vertices`` listing
+    them polygon after polygon): their offsets, fan triangles and edges. Shared by the asset and
+    the fitted :class:`~shapespace.head.mesh.Head`."""
+
+    def polygon_offsets(self) -> np.ndarray:
+        """Start of each polygon in the corner arrays, shape (P,)."""
+        return np.concatenate([[0], np.cumsum(self.polygon_sizes[:-1], dtype=np.int64)])
+
+    def triangle_corners(self) -> np.ndarray:
+        """Corner indices (T, 3) (into the corner arrays) of a fan split of the polygons."""
+        return _fan_triangles(np.arange(int(self.polygon_sizes.sum())), self.polygon_sizes)
+
+    def triangles(self) -> np.ndarray:
+        """Vertex indices (T, 3) of the fan-split polygons."""
+        return self.polygon_vertices[self.triangle_corners()]
+
+    def polygon_edges(self) -> tuple[np.ndarray, np.ndarray]:
+        """Each polygon's edges as vertex pairs (corner, next corner around the polygon), (C,) each."""
+        offsets = self.polygon_offsets()
+        nxt = np.arange(self.polygon_vertices.size) + 1
+        nxt[offsets + self.polygon_sizes - 1] = offsets
+        return self.polygon_vertices.astype(np.int64), self.polygon_vertices[nxt].astype(np.int64)
+
+
 _KEYS = ("neutral", "identity_modes", "polygon_sizes", "polygon_vertices", "uvs", "polygon_uvs",
          "polygon_material", "material_names", "part_names", "part_ranges", "expression_names",
          "expression_deltas", "face_vertices", "source")
 
 
 @dataclass
-class HeadAsset:
+class HeadAsset(PolygonLayout):
     """A head mesh in correspondence with a model's face, with its identity and expression spaces.
 
     Attributes
@@ -156,27 +182,6 @@ class HeadAsset:
             if name in self.part_names:
                 mask[self.part_slice(name)] = True
         return mask
-
-    def polygon_offsets(self) -> np.ndarray:
-        """Start of each polygon's corners in the flattened corner arrays, shape (P,)."""
-        return np.concatenate([[0], np.cumsum(self.polygon_sizes[:-1], dtype=np.int64)])
-
-    def triangles(self, polygons=None) -> np.ndarray:
-        """Corner indices (into the flattened corner arrays) of a fan split of the polygons, (T, 3).
-
-        Parameters
-        ----------
-        polygons : ndarray of int, optional
-            Polygons to split (default: all).
-        """
-        sizes = self.polygon_sizes.astype(np.int64)
-        offsets = self.polygon_offsets()
-        if polygons is not None:
-            sizes, offsets = sizes[polygons], offsets[polygons]
-        fans = sizes - 2
-        first = np.repeat(offsets, fans)
-        k = np.arange(int(fans.sum())) - np.repeat(np.cumsum(fans) - fans, fans)
-        return np.stack([first, first + k + 1, first + k + 2], axis=1)
 
     def summary(self) -> dict:
         """Facts for ``shapespace info``: vertices, polygons, parts, materials, expressions, modes."""

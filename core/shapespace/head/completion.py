@@ -146,12 +146,7 @@ class HeadCompleter:
     # -- precomputation -------------------------------------------------
     def _laplacian(self, n: int) -> None:
         """Uniform graph Laplacian of the skin, split into free rows x (free, face) columns."""
-        a = self.asset
-        offsets = a.polygon_offsets()
-        nxt = np.arange(a.polygon_vertices.size) + 1
-        ends = offsets + a.polygon_sizes - 1
-        nxt[ends] = offsets
-        i, j = a.polygon_vertices.astype(np.int64), a.polygon_vertices[nxt].astype(np.int64)
+        i, j = self.asset.polygon_edges()
         keep = np.isin(i, self.skin) & np.isin(j, self.skin)
         i, j = i[keep], j[keep]
         adj = sp.coo_matrix((np.ones(len(i)), (i, j)), shape=(n, n)).tocsr()
@@ -414,7 +409,7 @@ def completer_for(asset: HeadAsset) -> HeadCompleter:
 
 def vertex_normals(vertices, asset: HeadAsset) -> np.ndarray:
     """Area-weighted unit vertex normals (N, 3) of the head's polygons (fan-split)."""
-    tri = asset.polygon_vertices[asset.triangles()]
+    tri = asset.triangles()
     v = np.asarray(vertices, dtype=np.float64)
     cross = np.cross(v[tri[:, 1]] - v[tri[:, 0]], v[tri[:, 2]] - v[tri[:, 0]])
     normals = np.zeros_like(v)
@@ -425,10 +420,7 @@ def vertex_normals(vertices, asset: HeadAsset) -> np.ndarray:
 
 def boundary_edges(asset: HeadAsset) -> np.ndarray:
     """Edges (E, 2) from a face vertex to a skin vertex outside the face: the face's rim."""
-    offsets = asset.polygon_offsets()
-    nxt = np.arange(asset.polygon_vertices.size) + 1
-    nxt[offsets + asset.polygon_sizes - 1] = offsets
-    i, j = asset.polygon_vertices.astype(np.int64), asset.polygon_vertices[nxt].astype(np.int64)
+    i, j = asset.polygon_edges()
     is_face = np.zeros(asset.n_vertices, bool)
     is_face[asset.face_vertices] = True
     skin = asset.part_mask(SKIN_PARTS)
@@ -454,7 +446,7 @@ def seam_measure(asset: HeadAsset, head, reference) -> dict:
     head = np.asarray(head, dtype=np.float64)
     reference = np.asarray(reference, dtype=np.float64)
     rim = boundary_edges(asset)
-    tri = asset.polygon_vertices[asset.triangles()]
+    tri = asset.triangles()
     fe = np.concatenate([tri[:, [0, 1]], tri[:, [1, 2]], tri[:, [2, 0]]])
     is_face = np.zeros(asset.n_vertices, bool)
     is_face[asset.face_vertices] = True

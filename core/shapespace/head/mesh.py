@@ -7,13 +7,14 @@ from pathlib import Path
 import numpy as np
 
 from ..errors import ShapespaceError
+from .asset import PolygonLayout
 
 #: what ``Head.save`` writes, by suffix
 HEAD_FORMATS = (".glb", ".obj", ".ply")
 
 
 @dataclass
-class Head:
+class Head(PolygonLayout):
     """A completed head in the scan's frame and units (like every fit output).
 
     Attributes
@@ -67,25 +68,6 @@ class Head:
     def n_vertices(self) -> int:
         """Vertices N."""
         return int(self.vertices.shape[0])
-
-    def polygon_offsets(self) -> np.ndarray:
-        """Start of each polygon in the corner arrays, shape (P,)."""
-        return np.concatenate([[0], np.cumsum(self.polygon_sizes[:-1], dtype=np.int64)])
-
-    def triangle_corners(self, polygons=None) -> np.ndarray:
-        """Corner indices (T, 3) of a fan split of the polygons (all, or those given)."""
-        sizes = self.polygon_sizes.astype(np.int64)
-        offsets = self.polygon_offsets()
-        if polygons is not None:
-            sizes, offsets = sizes[polygons], offsets[polygons]
-        fans = sizes - 2
-        first = np.repeat(offsets, fans)
-        k = np.arange(int(fans.sum())) - np.repeat(np.cumsum(fans) - fans, fans)
-        return np.stack([first, first + k + 1, first + k + 2], axis=1)
-
-    def triangles(self) -> np.ndarray:
-        """Vertex indices (T, 3) of the fan-split polygons."""
-        return self.polygon_vertices[self.triangle_corners()]
 
     def part(self, name: str) -> np.ndarray:
         """Vertices (n, 3) of part ``name``."""
