@@ -9,13 +9,13 @@
 """
 from __future__ import annotations
 
-import json
 import time
 from pathlib import Path
 
 import numpy as np
 
 from .errors import ShapespaceError
+from .io.jsontext import dumps
 from .evaluate.scans_sim import OCCLUSIONS  # the synthesised conditions of the paper's Sec. 5.4
 
 
@@ -48,7 +48,7 @@ def cmd_bench_fit(args) -> int:
             print("         stages: " + ", ".join(f"{k} {v:.2f}" for k, v in st.items())
                   + f" s; peak memory {row['peak_memory_mb']:.0f} MB; " + _reduction_words(row["reduction"]))
     if args.json:
-        Path(args.json).write_text(json.dumps(rows, indent=2))
+        Path(args.json).write_text(dumps(rows, indent=2))
     return 0
 
 
@@ -168,7 +168,7 @@ def cmd_bench_accuracy(args) -> int:
                 print(line)
         rows.append(row)
     if args.json:
-        Path(args.json).write_text(json.dumps(rows, indent=2))
+        Path(args.json).write_text(dumps(rows, indent=2))
     return 0
 
 
@@ -221,7 +221,7 @@ def cmd_bench_occlusion(args) -> int:
                           max_mm=8.0)
         print(f"cumulative error curves -> {args.figure}")
     if args.json:
-        Path(args.json).write_text(json.dumps(rows, indent=2))
+        Path(args.json).write_text(dumps(rows, indent=2))
     return 0
 
 
@@ -248,7 +248,7 @@ def cmd_bench_clean(args) -> int:
     """Both models and nricp on the clean inputs (DemoFace mesh and cloud, a FaceXModel head)."""
     import os
     from .evaluate import clean_scans as cs
-    from .evaluate.report import _clean, _shared_data_dir
+    from .evaluate.report import _shared_data_dir
     from .io.atomic import atomic_file, check_writable
     from .io.modelfile import load_model
     if args.data_dir:
@@ -308,5 +308,5 @@ def cmd_bench_clean(args) -> int:
                "machine": {"cpus": os.cpu_count(),
                            "load_average": list(os.getloadavg()) if hasattr(os, "getloadavg") else None}}
         with atomic_file(args.json, "w") as fh:
-            fh.write(json.dumps(_clean(doc), indent=2, allow_nan=False))
+            fh.write(dumps(doc, indent=2))
     return 0

@@ -75,7 +75,7 @@ def add_commands(sub) -> None:
 
 def cmd_bench_head(args) -> int:
     """Print the completion table of :func:`shapespace.evaluate.head_completion.completion_errors`."""
-    import json
+    from ..io.jsontext import dumps
     from ..evaluate.head_completion import completion_errors
     from ..io.atomic import atomic_file, check_writable
     from ..io.modelfile import load_model
@@ -102,7 +102,7 @@ def cmd_bench_head(args) -> int:
           "head rigidly placed on the true face; 'pose-free': each head aligned on the true face first")
     if args.json:
         with atomic_file(args.json, "w") as fh:
-            fh.write(json.dumps(rows, indent=2))
+            fh.write(dumps(rows, indent=2))
     return 0
 
 
