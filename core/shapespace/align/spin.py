@@ -131,15 +131,32 @@ def estimate_normals(points, k: int = 16, orient: str = "propagate", viewpoint=N
     return normals
 
 
-def _pca_normals(pts, nbr) -> np.ndarray:
-    """Unoriented unit normals (p, 3): least-variance direction of each neighbour set nbr (p, k)."""
-    local = pts[nbr] - pts[nbr].mean(axis=1, keepdims=True)
-    cov = np.einsum("nki,nkj->nij", local, local)
+def _pca_normals(pts, nbr, weights=None) -> np.ndarray:
+    """Unoriented unit normals (p, 3): least-variance direction of each neighbour set nbr (p, k).
+
+    ``weights`` (p, k), optional, weigh the neighbours (weighted mean and covariance).
+    """
+    p = pts[nbr]
+    if weights is None:
+        local = p - p.mean(axis=1, keepdims=True)
+        cov = np.einsum("nki,nkj->nij", local, local)
+    else:
+        w = weights / weights.sum(axis=1, keepdims=True)
+        local = p - np.einsum("nk,nki->ni", w, p)[:, None, :]
+        cov = np.einsum("nk,nki,nkj->nij", w, local, local)
     return np.linalg.eigh(cov)[1][:, :, 0]
 
 
-def unoriented_normals(points, idx, k: int = 12, tree=None) -> np.ndarray:
+def unoriented_normals(points, idx, k: int = 12, tree=None, width: float = np.inf) -> np.ndarray:
     """PCA normals of selected points, sign arbitrary (enough for point-to-plane distances).
+
+    With a finite ``width`` the neighbours are weighted by
+    ``exp(-(d / (width h))^2)``, ``h`` the median distance of each point's
+    three nearest neighbours (its local spacing): where a sparse cloud folds
+    (an eyelid, the lips), the far neighbours of a plain k-neighbour plane
+    lie across the fold and tilt it, the near ones do not. Meant for clean
+    clouds (``width`` about 1): on a noisy one the near neighbours' plane is
+    mostly noise, and a large ``width`` weighs all ``k`` alike.
 
     Parameters
     ----------
@@ -151,6 +168,9 @@ def unoriented_normals(points, idx, k: int = 12, tree=None) -> np.ndarray:
         Neighbourhood size (clipped to n).
     tree : cKDTree, optional
         Prebuilt tree of ``points``.
+    width : float
+        Width of the neighbours' Gaussian weights, in local spacings (inf:
+        plain PCA, every neighbour alike).
 
     Returns
     -------
@@ -160,8 +180,12 @@ def unoriented_normals(points, idx, k: int = 12, tree=None) -> np.ndarray:
     idx = np.asarray(idx, dtype=np.int64).reshape(-1)
     tree = cKDTree(pts) if tree is None else tree
     k = int(min(k, len(pts)))
-    _, nbr = tree.query(pts[idx], k=k, workers=kdtree_workers())
-    return _pca_normals(pts, nbr.reshape(len(idx), k))
+    d, nbr = tree.query(pts[idx], k=k, workers=kdtree_workers())
+    nbr, d = nbr.reshape(len(idx), k), d.reshape(len(idx), k)
+    if not np.isfinite(width) or k < 4:
+        return _pca_normals(pts, nbr)
+    h = float(width) * np.median(d[:, 1:4], axis=1, keepdims=True)
+    return _pca_normals(pts, nbr, np.exp(-(d / np.maximum(h, 1e-12)) ** 2))
 
 
 def _propagated_flips(normals, nbr, outward) -> np.ndarray:

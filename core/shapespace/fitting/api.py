@@ -192,7 +192,10 @@ def fit(model, scan, landmarks=None, align: str = "landmarks", tau: float = 10.0
     if len(points) < 10:
         raise ShapespaceError(f"{scan_obj.path}: only {len(points)} points, too few to fit")
     # one k-d tree of the fit's points, shared by the alignment's start, the fit and the outputs
-    scan_target = ScanTarget(points, normals, tree=None if reduced is None else reduced.tree)
+    # a cloud sparser than the model's vertices gets distance-weighted normals (ScanTarget.normals)
+    from .reduction import reduction_spacing
+    scan_target = ScanTarget(points, normals, tree=None if reduced is None else reduced.tree,
+                             sparse_mm=reduction_spacing(model, tau))
     timings["reduce"] = time.perf_counter() - t0 - timings["read"]
 
     # ---- initial alignment (model -> scan) -------------------------------

@@ -19,6 +19,8 @@ from ..surface import face_cross, sample_triangles
 _THREADED_QUERY = 2048
 #: at most this many neighbours for an estimated normal (see ScanTarget.normal_neighbours)
 MAX_NORMAL_NEIGHBOURS = 24
+#: noise / (spacing / 2) below which a sparse cloud's estimated normals weigh their neighbours by distance
+NORMAL_WIDTH_RATIO = 0.35
 
 
 class ScanTarget:
@@ -36,6 +38,12 @@ class ScanTarget:
         Neighbours for normal estimation.
     tree : cKDTree, optional
         A k-d tree of ``points`` already built (shared, not rebuilt).
+    sparse_mm : float
+        A cloud whose point spacing exceeds this (mm) is sparse: its
+        estimated normals weigh their neighbours by distance (see
+        :meth:`normal_neighbours`). The fit passes the model's vertex
+        spacing (:func:`~shapespace.fitting.reduction.reduction_spacing`);
+        the default, inf, never weighs.
 
     Attributes
     ----------
@@ -43,7 +51,7 @@ class ScanTarget:
         Nearest-neighbour queries answered so far (points queried).
     """
 
-    def __init__(self, points, normals=None, k_normals: int = 12, tree=None):
+    def __init__(self, points, normals=None, k_normals: int = 12, tree=None, sparse_mm: float = np.inf):
         points = np.asarray(points, dtype=np.float64)
         if points.ndim != 2 or points.shape[1] != 3 or len(points) == 0:
             raise ShapespaceError(f"scan must be a non-empty (m, 3) point set, got {points.shape}")
@@ -51,6 +59,7 @@ class ScanTarget:
         self.tree = cKDTree(points) if tree is None else tree
         self._normals = None if normals is None else np.asarray(normals, dtype=np.float64)
         self.k_normals = k_normals
+        self.sparse_mm = float(sparse_mm)
         self.n_queries = 0
 
     @property
@@ -62,8 +71,9 @@ class ScanTarget:
         tilts with the noise.
         """
         if self._normals is None:
-            self._normals = unoriented_normals(self.points, np.arange(len(self.points)),
-                                               k=self.normal_neighbours(), tree=self.tree)
+            k, width = self._normal_estimate()
+            self._normals = unoriented_normals(self.points, np.arange(len(self.points)), k=k,
+                                               tree=self.tree, width=width)
         return self._normals
 
     def normal_neighbours(self) -> int:
@@ -74,12 +84,32 @@ class ScanTarget:
         points: with 1.5 mm noise on a 1 mm cloud, 12 neighbours span 2 mm
         and their plane is mostly noise.
         """
+        return self._normal_estimate()[0]
+
+    def _normal_estimate(self):
+        """``(k, width)``: the neighbours of an estimated normal and the width of their weights.
+
+        A clean, sparse cloud (spacing above ``sparse_mm``, sparser than the
+        model's vertices; noise under ``NORMAL_WIDTH_RATIO`` half-spacings)
+        weighs its neighbours by distance within about one point spacing
+        (``unoriented_normals(width=1)``): where a sparse cloud folds, an
+        eyelid or the lips, the far neighbours of a plain plane lie across
+        the fold and tilt it. On the 4 mm FaceXModel head cloud of
+        ``shapespace bench clean`` the template p90 goes from 0.369 to
+        0.321 mm (local model) and from 0.269 to 0.216 mm (global model).
+        Any other cloud weighs its (on a noisy cloud larger) neighbourhood
+        all alike. The width is a switch, not a function of the measured
+        noise, and the weights use each point's own spacing: an occluder
+        beyond tau that shifts the scan's statistics changes no normal.
+        """
         k = int(self.k_normals)
         spacing = self.spacing()
         if spacing <= 0 or len(self.points) <= k:
-            return k
+            return k, np.inf
         ratio = self.noise() / (0.5 * spacing)
-        return int(min(max(k, round(k * ratio * ratio)), MAX_NORMAL_NEIGHBOURS, len(self.points)))
+        k = int(min(max(k, round(k * ratio * ratio)), MAX_NORMAL_NEIGHBOURS, len(self.points)))
+        sparse_and_clean = ratio < NORMAL_WIDTH_RATIO and spacing > self.sparse_mm
+        return k, 1.0 if sparse_and_clean else np.inf
 
     def spacing(self, sample: int = 2000, among=None) -> float:
         """Median distance (mm) from a scan point to its nearest other scan point.
@@ -206,6 +236,7 @@ class _FramedTarget(ScanTarget):
         self._normals = None
         self._source, self._similarity = target, similarity
         self.k_normals = target.k_normals
+        self.sparse_mm = target.sparse_mm
         self.tree = target.tree
         self.n_queries = 0
         self._back = similarity.inverse()
