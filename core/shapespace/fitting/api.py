@@ -74,7 +74,7 @@ def _scan_landmarks(landmarks, model, model_landmarks, scale_to_mm):
 
 def fit(model, scan, landmarks=None, align: str = "landmarks", tau: float = 10.0, box: float = 1.0,
         max_level=None, samples: int = 50, model_landmarks=None, units=None, gaussian: float = 0.0,
-        refine: bool = False, gauss_newton: int = 30, max_evals: int = 15,
+        refine: bool = False, gauss_newton: int = 30, max_evals: int = 5,
         n_scan_samples: int = 80000, seed: int = 0, detail: bool = True,
         progress=None, name=None, reduce=True, head: bool = False, arkit: bool = False,
         head_components: int = 0, texture=True, texture_size: int = 2048) -> FitResult:

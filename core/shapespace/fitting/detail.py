@@ -136,7 +136,7 @@ def detail_displacement(vertices, faces, target, tau: float = DETAIL_TAU,
         d2, idx = target.nearest(x, bound=reach)
         hit = idx < len(target.points)
         m = np.zeros_like(v)
-        m[hit] = target.normals[idx[hit]]
+        m[hit] = target.normals_at(idx[hit])
         a = np.einsum("ij,ij->i", normal, m)
         p = np.where(hit[:, None], target.points[np.minimum(idx, len(target.points) - 1)], v)
         b = np.einsum("ij,ij->i", v - p, m)                  # plane distance at u = 0

@@ -58,6 +58,7 @@ class ScanTarget:
         self.points = points
         self.tree = cKDTree(points) if tree is None else tree
         self._normals = None if normals is None else np.asarray(normals, dtype=np.float64)
+        self._estimate_buffer = self._estimated = None     # normals estimated so far (normals_at)
         self.k_normals = k_normals
         self.sparse_mm = float(sparse_mm)
         self.n_queries = 0
@@ -68,13 +69,35 @@ class ScanTarget:
 
         From the ``k_normals`` nearest points, or from more on a noisy cloud
         (:meth:`normal_neighbours`): a plane through a few noisy points
-        tilts with the noise.
+        tilts with the noise. The fits ask :meth:`normals_at` for the points
+        they use only.
         """
         if self._normals is None:
-            k, width = self._normal_estimate()
-            self._normals = unoriented_normals(self.points, np.arange(len(self.points)), k=k,
-                                               tree=self.tree, width=width)
+            missing = np.arange(len(self.points)) if self._estimated is None else np.flatnonzero(~self._estimated)
+            self.normals_at(missing)
+            self._normals = self._estimate_buffer
         return self._normals
+
+    def normals_at(self, idx) -> np.ndarray:
+        """Unit normals (p, 3) of the scan points ``idx`` (p,), estimated on first use of each.
+
+        A fit touches only the scan points nearest to its vertices (on a
+        whole-head cloud about a third of them): estimating the normals of
+        those alone, once each, saves most of the estimation.
+        """
+        idx = np.asarray(idx, dtype=np.int64)
+        if self._normals is not None:
+            return self._normals[idx]
+        if self._estimate_buffer is None:
+            self._estimate_buffer = np.zeros((len(self.points), 3))
+            self._estimated = np.zeros(len(self.points), dtype=bool)
+            self._estimate_params = self._normal_estimate()
+        new = np.unique(idx[~self._estimated[idx]])
+        if len(new):
+            k, width = self._estimate_params
+            self._estimate_buffer[new] = unoriented_normals(self.points, new, k=k, tree=self.tree, width=width)
+            self._estimated[new] = True
+        return self._estimate_buffer[idx]
 
     def normal_neighbours(self) -> int:
         """Neighbours for estimated normals: ``k_normals``, more where the noise exceeds half the spacing.
@@ -150,13 +173,15 @@ class ScanTarget:
             _, nb = self.tree.query(self.points[pick], k=k)
             p = self.points[nb]
             p = p - p.mean(axis=1, keepdims=True)
-            _, _, vt = np.linalg.svd(p, full_matrices=False)
-            local = np.einsum("pkj,pij->pki", p, vt)                    # principal frame: z = normal
-            x, y, z = local[..., 0], local[..., 1], local[..., 2]
+            # principal frame (batched matmul and 3 x 3 eigh: several times faster than an SVD of
+            # the (k, 3) blocks): the least-variance axis is the normal
+            _, axes = np.linalg.eigh(np.matmul(p.transpose(0, 2, 1), p))
+            local = np.matmul(p, axes)
+            z, y, x = local[..., 0], local[..., 1], local[..., 2]
             a = np.stack([x * x, x * y, y * y, x, y, np.ones_like(x)], axis=2)
-            ata = np.einsum("pki,pkj->pij", a, a) + 1e-9 * np.eye(6)
-            coef = np.linalg.solve(ata, np.einsum("pki,pk->pi", a, z)[..., None])[..., 0]
-            resid = z - np.einsum("pki,pi->pk", a, coef)
+            at = a.transpose(0, 2, 1)
+            coef = np.linalg.solve(np.matmul(at, a) + 1e-9 * np.eye(6), np.matmul(at, z[..., None]))
+            resid = z - np.matmul(a, coef)[..., 0]
             value = float(np.median(np.sqrt((resid ** 2).sum(axis=1) / (k - 6))))
         if among is None:
             self._noise = value
@@ -246,9 +271,18 @@ class _FramedTarget(ScanTarget):
     def normals(self) -> np.ndarray:
         """The original's unit normals (estimated there on first use), rotated into this frame."""
         if self._normals is None:
-            n = self._similarity.apply_vectors(self._source.normals)
-            self._normals = n / np.maximum(np.linalg.norm(n, axis=1, keepdims=True), 1e-300)
+            self._normals = self._rotate(self._source.normals)
         return self._normals
+
+    def normals_at(self, idx) -> np.ndarray:
+        """The original's normals of the points ``idx`` (estimated there on first use), rotated."""
+        if self._normals is not None:
+            return self._normals[np.asarray(idx, dtype=np.int64)]
+        return self._rotate(self._source.normals_at(idx))
+
+    def _rotate(self, n):
+        n = self._similarity.apply_vectors(n)
+        return n / np.maximum(np.linalg.norm(n, axis=1, keepdims=True), 1e-300)
 
     def nearest(self, x, bound: float = np.inf):
         d2, i = super().nearest(self._back.apply(np.asarray(x, dtype=np.float64)), bound / self._scale)

@@ -76,7 +76,7 @@ def fit_global(model, target, tau: float = 10.0, box: float = 1.0, gaussian: flo
         if lam != 1.0:                     # the same distance model as the Gauss-Newton stage
             inside = d2 < tau * tau
             nrm = np.zeros_like(residual)
-            nrm[inside] = target.normals[idx[inside]]
+            nrm[inside] = target.normals_at(idx[inside])
             rn = np.einsum("ij,ij->i", residual, nrm)
             d2 = np.where(inside, lam * np.einsum("ij,ij->i", residual, residual) + (1.0 - lam) * rn * rn,
                           np.inf)
@@ -181,7 +181,6 @@ def fit_global_gauss_newton(model, target, pose, tau: float = 10.0, box: float =
     std = model.std_
     s = np.zeros(d) if init is None else np.clip(np.asarray(init, float), -box * std, box * std)
     w = np.ones(model.n_vertices) if weights is None else np.asarray(weights, float)
-    normals = target.normals
     sq = np.sqrt(tangential)
     it = 0
     last = np.inf
@@ -192,18 +191,19 @@ def fit_global_gauss_newton(model, target, pose, tau: float = 10.0, box: float =
         keep = (d2 < tau * tau) & (w > 0)
         if keep.sum() < d + 7:
             break
-        nrm = normals[idx[keep]]
+        nrm = target.normals_at(idx[keep])
         m = sq * np.eye(3)[None] + (1.0 - sq) * nrm[:, :, None] * nrm[:, None, :]   # M, M^2 = W
         r = f[keep] - target.points[idx[keep]]
         centre = f[keep].mean(axis=0)
         y = f[keep] - centre
+        # (k, 3, d+7) by batched matmul (several times faster than einsum for these small blocks)
         jac = np.concatenate([
-            pose.scale * np.einsum("ij,njk->nik", pose.rotation, phi[keep]),     # shape
+            np.matmul(pose.scale * pose.rotation, phi[keep]),                  # shape
             _skew_rows(y), np.broadcast_to(np.eye(3), (len(y), 3, 3)), y[:, :, None],
-        ], axis=2)                                                               # (k, 3, d+7)
+        ], axis=2)
         sw = np.sqrt(w[keep])[:, None, None]
-        a = (np.einsum("nij,njk->nik", m, jac) * sw).reshape(-1, d + 7)
-        b = (np.einsum("nij,nj->ni", m, r) * sw[:, :, 0]).ravel()
+        a = (np.matmul(m, jac) * sw).reshape(-1, d + 7)
+        b = (np.matmul(m, r[:, :, None]) * sw).ravel()
         lo = np.r_[-box * std - s, np.full(7, -np.inf)]
         hi = np.r_[box * std - s, np.full(7, np.inf)]
         lo[d:d + 3], hi[d:d + 3] = -0.2, 0.2

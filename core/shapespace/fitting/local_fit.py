@@ -165,7 +165,7 @@ class _State:
         miss = rows[~found]
         self.offset[miss] = (0.0, 0.0, far)
         if self.use_normals:
-            nrm = self.target.normals[idx[found]]
+            nrm = self.target.normals_at(idx[found])
             lam = np.full(len(hit), self.tangential)
             if self.model_normal is not None:
                 # the plane is trusted where the scan's normal agrees with the fit's and the

@@ -287,7 +287,7 @@ class HeadCompleter:
         inside = np.isfinite(d2) & (d2 < tau * tau)
         idx = idx[inside]
         normals_t = from_asset.apply_vectors(self.neutral_normals[rows[inside]])
-        scan_n = target.normals[idx]
+        scan_n = target.normals_at(idx)
         ok = np.abs(np.einsum("ij,ij->i", normals_t, scan_n)) >= self.settings.normal_cos
         # the scan must lie under the vertex, not beside it: a nearest point on the scan's
         # border (a face-only scan seen from the scalp) is offset sideways, and is no data
