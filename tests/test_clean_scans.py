@@ -135,3 +135,49 @@ def test_cli_errors(tmp_path, monkeypatch, capsys):
     assert "not a folder" in err_line(capsys)
     assert main(["bench", "clean", "model.npz", "--data-dir", str(tmp_path)]) == 1
     assert "DemoFace_10K.obj: not found" in err_line(capsys)
+
+
+def _truth_normals(inp, points):
+    """Unit normals (m, 3) of the truth mesh at its vertex nearest to each point, and that vertex."""
+    from shapespace.surface import vertex_normals
+    _, nearest = cKDTree(inp.truth_vertices).query(points)
+    return vertex_normals(inp.truth_vertices, inp.truth_faces)[nearest], nearest
+
+
+def test_sparse_cloud_normals_weigh_near_neighbours(inputs):
+    """On the 4 mm head cloud, distance-weighted normals are closer to the truth on the face than plain planes."""
+    from shapespace.align.spin import unoriented_normals
+    from shapespace.data.ict import NARROW_FACE_VERTICES
+    head = inputs[2]
+    pts = np.asarray(head.scan)
+    truth, nearest = _truth_normals(head, pts)
+    face = nearest < NARROW_FACE_VERTICES
+    tree = cKDTree(pts)
+    errors = {}
+    for name, width in (("plain", np.inf), ("weighted", 1.0)):
+        n = unoriented_normals(pts, np.flatnonzero(face), k=12, tree=tree, width=width)
+        errors[name] = np.degrees(np.arccos(np.clip(np.abs((n * truth[face]).sum(axis=1)), 0, 1)))
+    q = {k: float(np.quantile(v, 0.9)) for k, v in errors.items()}
+    print(f"face normals, angle to the truth, p90: plain {q['plain']:.1f}, weighted {q['weighted']:.1f} deg")
+    assert q["weighted"] < 0.9 * q["plain"]
+
+
+def test_sparse_clean_cloud_fit_uses_weighted_normals(inputs, monkeypatch):
+    """The global fit of the 4 mm head cloud: the weighted normals lower the template p90 (0.269 -> 0.216 mm measured)."""
+    import shapespace
+    from shapespace.data import ict
+    from shapespace.fitting import energy
+    from shapespace.models.pca import PCAModel
+    head = inputs[2]
+    ts = ict.sample_ict(*ict.load_ict_npz(shared_data("ict-facekit", "ict_narrow_face_mm.npz")),
+                        samples=100, seed=0)
+    model = PCAModel(n_components=30).fit(ts)
+    p90 = {}
+    for name, ratio in (("weighted", energy.NORMAL_WIDTH_RATIO), ("plain", 0.0)):
+        monkeypatch.setattr(energy, "NORMAL_WIDTH_RATIO", ratio)
+        res = shapespace.fit(model, np.asarray(head.scan), landmarks=head.landmarks, align="landmarks",
+                             units="mm", seed=0)
+        p90[name] = cs.template_errors(res.vertices_mm, head.truth_vertices, head.truth_faces)["p90_mm"]
+    print(f"head cloud, global model, template p90: plain normals {p90['plain']:.3f}, "
+          f"weighted {p90['weighted']:.3f} mm")
+    assert p90["weighted"] < 0.9 * p90["plain"]

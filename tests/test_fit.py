@@ -264,3 +264,19 @@ def test_array_scans_get_their_units_inferred(synth_model):
     assert given.scan["units"] == "mm" and not given.scan["units_inferred"]
     with pytest.raises(ShapespaceError, match="unknown units 'inch'"):
         shapespace.fit(synth_model, cloud, align="none", units="inch")
+
+
+def test_normals_are_estimated_for_the_points_a_fit_uses_only():
+    """ScanTarget.normals_at: the same normals as estimating them all, for a fraction of the cost."""
+    from shapespace.fitting.energy import ScanTarget
+    rng = np.random.default_rng(3)
+    xy = rng.uniform(-50, 50, size=(6000, 2))
+    pts = np.column_stack([xy, 0.002 * (xy ** 2).sum(axis=1)])      # a bowl
+    lazy, full = ScanTarget(pts), ScanTarget(pts)
+    some = rng.choice(len(pts), 500, replace=False)
+    part = lazy.normals_at(some)
+    assert lazy._estimated.sum() == 500                             # only those were estimated
+    assert np.array_equal(part, full.normals[some])
+    assert np.array_equal(lazy.normals, full.normals)               # the rest on demand, identical
+    with pytest.raises(IndexError):
+        lazy.normals_at(np.array([len(pts)]))                       # an index out of range is an error
