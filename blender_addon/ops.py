@@ -106,8 +106,14 @@ def scan_landmarks(context, obj, points_world, model_names) -> dict:
     return {}
 
 
-def mesh_arrays(obj, depsgraph):
-    """World vertices (n, 3) and triangles (F, 3) of a mesh object (after modifiers)."""
+def mesh_arrays(obj, depsgraph, colours: bool = False):
+    """World vertices (n, 3) and triangles (F, 3) of a mesh object (after modifiers).
+
+    With ``colours`` also the scan's colour, from the same evaluated mesh (one
+    conversion): a third item, (vertices, triangles, vertex colours or None,
+    corner UVs or None, image or None), or None when the mesh has neither a
+    colour attribute nor an image texture through a UV map.
+    """
     ev = obj.evaluated_get(depsgraph)
     me = ev.to_mesh()
     try:
@@ -116,57 +122,50 @@ def mesh_arrays(obj, depsgraph):
         me.calc_loop_triangles()
         tris = np.empty(len(me.loop_triangles) * 3, dtype=np.int64)
         me.loop_triangles.foreach_get("vertices", tris)
+        found = _mesh_colours(obj, me) if colours else None
     finally:
         ev.to_mesh_clear()
-    return convert.world_points(verts.reshape(-1, 3), _matrix(obj)), tris.reshape(-1, 3)
+    points, tris = convert.world_points(verts.reshape(-1, 3), _matrix(obj)), tris.reshape(-1, 3)
+    if not colours:
+        return points, tris
+    return points, tris, None if found is None else (points, tris, *found)
 
 
-def scan_colours(obj, depsgraph):
-    """The scan's colour as arrays (world coordinates): (vertices, triangles, vertex colours or None,
-    corner UVs or None, image or None), or None when the mesh has neither a colour attribute nor an
-    image texture through a UV map."""
-    if obj.type != "MESH" or not len(obj.data.polygons):
+def _mesh_colours(obj, me):
+    """(vertex colours (n, 3) or None, corner UVs (F, 3, 2) or None, image (h, w, 3) or None) of an
+    evaluated mesh with its loop triangles, or None when it has no colour."""
+    if not len(me.polygons):
         return None
-    ev = obj.evaluated_get(depsgraph)
-    me = ev.to_mesh()
-    try:
-        n = len(me.vertices)
-        verts = np.empty(n * 3, dtype=np.float32)
-        me.vertices.foreach_get("co", verts)
-        me.calc_loop_triangles()
-        tris = np.empty(len(me.loop_triangles) * 3, dtype=np.int64)
-        me.loop_triangles.foreach_get("vertices", tris)
-        loops = np.empty(len(me.loop_triangles) * 3, dtype=np.int64)
-        me.loop_triangles.foreach_get("loops", loops)
-        vcol = None
-        attr = me.color_attributes.active_color
-        if attr is not None and attr.domain in ("POINT", "CORNER"):
-            c = np.empty(len(attr.data) * 4, dtype=np.float32)
-            attr.data.foreach_get("color_srgb", c)
-            c = c.reshape(-1, 4)[:, :3].astype(np.float64)
-            if attr.domain == "CORNER":        # average the corners of each vertex
-                lv = np.empty(len(me.loops), dtype=np.int64)
-                me.loops.foreach_get("vertex_index", lv)
-                acc = np.zeros((n, 3))
-                np.add.at(acc, lv, c)
-                cnt = np.bincount(lv, minlength=n)[:, None]
-                c = acc / np.maximum(cnt, 1)
-            vcol = c
-        uvs = image = None
-        if me.uv_layers.active is not None:
-            img = _first_image(obj)
-            if img is not None and img.size[0] > 0 and img.size[1] > 0:
-                luv = np.empty(len(me.loops) * 2, dtype=np.float32)
-                me.uv_layers.active.data.foreach_get("uv", luv)
-                uvs = luv.reshape(-1, 2)[loops].reshape(-1, 3, 2).astype(np.float64)
-                px = np.empty(img.size[0] * img.size[1] * img.channels, dtype=np.float32)
-                img.pixels.foreach_get(px)
-                image = px.reshape(img.size[1], img.size[0], img.channels)[::-1, :, :3].astype(np.float64)
-    finally:
-        ev.to_mesh_clear()
+    n = len(me.vertices)
+    loops = np.empty(len(me.loop_triangles) * 3, dtype=np.int64)
+    me.loop_triangles.foreach_get("loops", loops)
+    vcol = None
+    attr = me.color_attributes.active_color
+    if attr is not None and attr.domain in ("POINT", "CORNER"):
+        c = np.empty(len(attr.data) * 4, dtype=np.float32)
+        attr.data.foreach_get("color_srgb", c)
+        c = c.reshape(-1, 4)[:, :3].astype(np.float64)
+        if attr.domain == "CORNER":        # average the corners of each vertex
+            lv = np.empty(len(me.loops), dtype=np.int64)
+            me.loops.foreach_get("vertex_index", lv)
+            acc = np.zeros((n, 3))
+            np.add.at(acc, lv, c)
+            cnt = np.bincount(lv, minlength=n)[:, None]
+            c = acc / np.maximum(cnt, 1)
+        vcol = c
+    uvs = image = None
+    if me.uv_layers.active is not None:
+        img = _first_image(obj)
+        if img is not None and img.size[0] > 0 and img.size[1] > 0:
+            luv = np.empty(len(me.loops) * 2, dtype=np.float32)
+            me.uv_layers.active.data.foreach_get("uv", luv)
+            uvs = luv.reshape(-1, 2)[loops].reshape(-1, 3, 2).astype(np.float64)
+            px = np.empty(img.size[0] * img.size[1] * img.channels, dtype=np.float32)
+            img.pixels.foreach_get(px)
+            image = px.reshape(img.size[1], img.size[0], img.channels)[::-1, :, :3].astype(np.float64)
     if vcol is None and image is None:
         return None
-    return (convert.world_points(verts.reshape(-1, 3), _matrix(obj)), tris.reshape(-1, 3), vcol, uvs, image)
+    return vcol, uvs, image
 
 
 def _first_image(obj):
@@ -466,16 +465,20 @@ class SHAPESPACE_OT_fit_model(bpy.types.Operator):
         model_path = _model_file(s["model_path"])
         model = convert.load_model(model_path)
         depsgraph = context.evaluated_depsgraph_get()
+        head = bool(s["head"]) and model.head_ is not None
+        colours = None
         if obj.type == "MESH" and len(obj.data.polygons):
-            # a mesh is fitted as a surface (its triangles sampled), like a mesh file on the command line
-            points, triangles = mesh_arrays(obj, depsgraph)
+            # a mesh is fitted as a surface (its triangles sampled), like a mesh file on the command
+            # line; its colours for the head's texture come from the same evaluated mesh
+            if head:
+                points, triangles, colours = mesh_arrays(obj, depsgraph, colours=True)
+            else:
+                points, triangles = mesh_arrays(obj, depsgraph)
         else:
             points, triangles = object_points(obj, depsgraph), None
         landmarks = {}
         if s["alignment"] in ("LANDMARKS_OR_AUTO", "LANDMARKS"):
             landmarks = scan_landmarks(context, obj, points, model.landmarks_)
-        head = bool(s["head"]) and model.head_ is not None
-        colours = scan_colours(obj, depsgraph) if head else None
         if self.properties.is_property_set("head") and self.head and model.head_ is None:
             raise convert.AddonError(f"head: {os.path.basename(model_path)} has no head asset (train it from an "
                                      "ICT-FaceKit head source) - untick 'Whole head'")
