@@ -119,8 +119,8 @@ def detail_displacement(vertices, faces, target, tau: float = DETAIL_TAU,
     v = np.asarray(vertices, dtype=np.float64)
     f = np.asarray(faces, dtype=np.int64)
     q0 = target.n_queries
-    d2, idx = target.nearest(v, bound=bound)
-    among = np.unique(idx[idx < len(target.points)])
+    d2_0, idx_0 = target.nearest(v, bound=bound)
+    among = np.unique(idx_0[idx_0 < len(target.points)])
     if reach is None:
         reach = max(tau, DETAIL_SPACINGS * target.spacing(among=among))
     normal = vertex_normals(v, f)
@@ -131,9 +131,13 @@ def detail_displacement(vertices, faces, target, tau: float = DETAIL_TAU,
     u = np.zeros(len(v))
     info = {"pulled": 0.0, "noise_mm": 0.0, "confidence": 1.0}
     confidence = None
-    for _ in range(int(iterations)):
+    for it in range(int(iterations)):
         x = v + u[:, None] * normal
-        d2, idx = target.nearest(x, bound=reach)
+        if it == 0 and reach <= bound:
+            # u = 0: the first query's nearest points, those within reach (the same answer)
+            d2, idx = d2_0, np.where(d2_0 < reach * reach, idx_0, len(target.points))
+        else:
+            d2, idx = target.nearest(x, bound=reach)
         hit = idx < len(target.points)
         m = np.zeros_like(v)
         m[hit] = target.normals_at(idx[hit])

@@ -73,6 +73,8 @@ def fit_global(model, target, tau: float = 10.0, box: float = 1.0, gaussian: flo
         # hand-offs than it computes on a busy machine (40 ms against 0.3 ms measured)
         shape = (mean + np.einsum("i,ij->j", s, phi)).reshape(-1, 3)
         energy, residual, d2, idx = target.residuals(place(shape), tau)
+        t12 = np.minimum(d2, tau * tau)                 # Eq. 12 at s, kept for the final report
+        evals["last"] = (s.copy(), float(t12.sum() if w is None else (w * t12).sum()))
         if lam != 1.0:                     # the same distance model as the Gauss-Newton stage
             inside = d2 < tau * tau
             nrm = np.zeros_like(residual)
@@ -101,7 +103,11 @@ def fit_global(model, target, tau: float = 10.0, box: float = 1.0, gaussian: flo
                    options={"maxfun": int(max_evals), "maxiter": int(max_evals), "ftol": 1e-10,
                             "gtol": 1e-8, "maxcor": 20})
     params = res.x
-    final = target.energy(place(model.reconstruct(params)), tau, w)
+    last = evals.get("last")
+    if last is not None and np.array_equal(last[0], params):
+        final = last[1]                                  # the last evaluation was at the answer
+    else:
+        final = target.energy(place(model.reconstruct(params)), tau, w)
     return params, {"energy": final, "model_energy": float(res.fun), "evaluations": evals["n"],
                     "iterations": int(res.nit), "message": str(res.message)}
 
