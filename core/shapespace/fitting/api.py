@@ -117,9 +117,12 @@ def fit(model, scan, landmarks=None, align: str = "landmarks", tau: float = 10.0
         :func:`~shapespace.fitting.global_fit.fit_global_gauss_newton`) before
         L-BFGS-B polishes the shape on the same distance model; 0 skips it.
     max_evals : int
-        Global model: energy evaluations allowed to L-BFGS-B (the authors
-        allow 1000; after the Gauss-Newton stage, which minimises the same
-        model of the distance, a few dozen polish the shape).
+        Global model: energy evaluations allowed to L-BFGS-B (its line
+        search may exceed them by one or two; the authors allow 1000). After
+        the Gauss-Newton stage, which minimises the same model of the
+        distance, 5 polish the shape as well as the 22 to 54 that a cap of
+        15 let through (``shapespace bench
+        clean``).
     n_scan_samples : int
         A mesh scan is represented by this many surface samples plus its vertices
         (unless it is reduced).
