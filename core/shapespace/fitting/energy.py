@@ -154,7 +154,7 @@ class ScanTarget:
             self._spacing = value
         return value
 
-    def noise(self, sample: int = 2000, k: int = 24, among=None) -> float:
+    def noise(self, sample: int = 800, k: int = 24, among=None) -> float:
         """Robust noise level (mm) of the scan: residual of local quadric fits.
 
         For up to ``sample`` evenly spread points (of ``among`` when given,

@@ -112,16 +112,15 @@ def fit_global(model, target, tau: float = 10.0, box: float = 1.0, gaussian: flo
                     "iterations": int(res.nit), "message": str(res.message)}
 
 
-def _bounded_least_squares(a, b, lo, hi):
-    """argmin ||a x - b|| subject to lo <= x <= hi, through the normal equations.
+def _bounded_normal_solve(h, g, lo, hi):
+    """argmin x^T h x - 2 g^T x subject to lo <= x <= hi (h symmetric positive definite).
 
-    ``a`` is tall (thousands of rows, tens of columns): the problem is reduced
-    to its Cholesky factor (a square system of the column count) and solved by
-    bounded-variable least squares there.
+    The least-squares problem ``||a x - b||`` with ``h = a^T a``, ``g = a^T b``,
+    solved through the Cholesky factor of ``h`` (a square system of the
+    column count) by bounded-variable least squares.
     """
     from scipy.optimize import lsq_linear
-    h = np.dot(a.T, a)              # (np.dot takes the symmetric product path; a.T @ a is 10x slower)
-    g = np.dot(a.T, b)
+    h = h.copy()
     h[np.diag_indices_from(h)] += 1e-9 * max(float(np.trace(h)) / len(h), 1e-300)
     chol = np.linalg.cholesky(h)
     rhs = np.linalg.solve(chol, g)
@@ -187,7 +186,6 @@ def fit_global_gauss_newton(model, target, pose, tau: float = 10.0, box: float =
     std = model.std_
     s = np.zeros(d) if init is None else np.clip(np.asarray(init, float), -box * std, box * std)
     w = np.ones(model.n_vertices) if weights is None else np.asarray(weights, float)
-    sq = np.sqrt(tangential)
     it = 0
     last = np.inf
     for it in range(1, iterations + 1):
@@ -198,29 +196,34 @@ def fit_global_gauss_newton(model, target, pose, tau: float = 10.0, box: float =
         if keep.sum() < d + 7:
             break
         nrm = target.normals_at(idx[keep])
-        m = sq * np.eye(3)[None] + (1.0 - sq) * nrm[:, :, None] * nrm[:, None, :]   # M, M^2 = W
         r = f[keep] - target.points[idx[keep]]
         centre = f[keep].mean(axis=0)
         y = f[keep] - centre
         # (k, 3, d+7) by batched matmul (several times faster than einsum for these small blocks)
+        sw = np.sqrt(w[keep])
         jac = np.concatenate([
             np.matmul(pose.scale * pose.rotation, phi[keep]),                  # shape
             _skew_rows(y), np.broadcast_to(np.eye(3), (len(y), 3, 3)), y[:, :, None],
-        ], axis=2)
-        sw = np.sqrt(w[keep])[:, None, None]
-        a = (np.matmul(m, jac) * sw).reshape(-1, d + 7)
-        b = (np.matmul(m, r[:, :, None]) * sw).ravel()
+        ], axis=2) * sw[:, None, None]
+        rw = r * sw[:, None]
+        # the residual's metric W = t I + (1 - t) n n^T (t = tangential): the normal equations
+        # J^T W J = t J^T J + (1 - t) (n^T J)^T (n^T J), without a per-vertex 3 x 3 product
+        jn = np.einsum("ni,nij->nj", nrm, jac)                                 # (k, d+7)
+        rn = np.einsum("ni,ni->n", nrm, rw)
+        flat = jac.reshape(-1, d + 7)
+        h = tangential * np.dot(flat.T, flat) + (1.0 - tangential) * np.dot(jn.T, jn)
+        g = tangential * np.dot(flat.T, rw.ravel()) + (1.0 - tangential) * np.dot(jn.T, rn)
         lo = np.r_[-box * std - s, np.full(7, -np.inf)]
         hi = np.r_[box * std - s, np.full(7, np.inf)]
         lo[d:d + 3], hi[d:d + 3] = -0.2, 0.2
         lo[d + 6], hi[d + 6] = -0.2, 0.2
         if not fit_pose:
             lo[d:], hi[d:] = -1e-12, 1e-12
-        objective = float(b @ b)
+        objective = float(tangential * np.einsum("ij,ij->", rw, rw) + (1.0 - tangential) * rn @ rn)
         if it > 1 and objective > (1.0 - rel_tol) * last:
             break
         last = objective
-        step = _bounded_least_squares(a, -b, lo, hi)
+        step = _bounded_normal_solve(h, -g, lo, hi)
         s = np.clip(s + step[:d], -box * std, box * std)
         omega, t, sig = step[d:d + 3], step[d + 3:d + 6], step[d + 6]
         angle = float(np.linalg.norm(omega))
