@@ -89,6 +89,8 @@ def test_compare_rows(rows, small_models):
         assert 0.5 < r["coverage"] <= 1.0
         assert 0 <= r["median_mm"] <= r["p90_mm"] <= r["max_mm"] <= cs.COVER_MM
         assert r["passes"] > 1 and r["points"] == r["fit_points"]
+        if r["method"] != "nricp":            # the fit stage is part of the whole fit
+            assert 0 < r["fit_passes"] < r["passes"] and 0 < r["fit_seconds"] < r["seconds"]
     n = {r["method"]: r["nn_vertices"] for r in rows}
     assert n == {"pca": 6706, "wavelet": small_models["wavelet"].n_vertices, "nricp": 6706}
     assert rows[1]["max_level"] == 1

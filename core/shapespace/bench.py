@@ -282,8 +282,8 @@ def cmd_bench_clean(args) -> int:
                       detail=args.detail)
     wall = time.perf_counter() - t0
     print(f"clean scans from {data_dir} (landmark alignment; errors in mm on the template vertices "
-          f"(ICT: 6706) within {cs.COVER_MM:g} mm of the truth mesh; passes = fit seconds / one "
-          f"nearest-neighbour pass)")
+          f"(ICT: 6706) within {cs.COVER_MM:g} mm of the truth mesh; passes = the whole fit's seconds "
+          f"(reading to outputs) / one nearest-neighbour pass; fit p = the fit stage's)")
     print(cs.format_table(rows))
     verdicts = cs.verdicts(rows)
     for v in verdicts:

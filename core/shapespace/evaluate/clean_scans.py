@@ -376,7 +376,8 @@ def _model_row(model, inp, pts, base, box, samples, max_level, seed, detail=True
            "output_median_mm": own_err["median_mm"], "output_p90_mm": own_err["p90_mm"],
            "output_vertices": int(len(own)),
            "seconds": seconds, "nn_vertices": int(len(res.vertices_mm)), "nn_pass_s": nn,
-           "passes": seconds / nn, "nn_queries": int(res.stats.get("nn_queries", 0))}
+           "passes": seconds / nn, "nn_queries": int(res.stats.get("nn_queries", 0)),
+           "fit_seconds": float(res.timings["fit"]), "fit_passes": float(res.timings["fit"]) / nn}
     if level is not None:
         row["max_level"] = level
         row["samples"] = int(samples)
@@ -412,7 +413,7 @@ def verdicts(rows) -> list:
 def format_table(rows) -> str:
     """The rows as a fixed-width text table (one line per input and method)."""
     head = f"{'input':32s} {'method':8s} {'box':>4s} {'points':>7s} {'median':>7s} {'p90':>7s} " \
-           f"{'own med':>7s} {'own p90':>7s} {'cover%':>7s} {'seconds':>8s} {'passes':>7s}"
+           f"{'own med':>7s} {'own p90':>7s} {'cover%':>7s} {'seconds':>8s} {'passes':>7s} {'fit p':>6s}"
     lines = [head, "-" * len(head)]
     for r in rows:
         box = f"{r['box']:4g}" if r.get("box") is not None else f"{'':4s}"
@@ -420,6 +421,6 @@ def format_table(rows) -> str:
                else f"{'':7s} {'':7s}")
         lines.append(f"{r['input'][:32]:32s} {r['method']:8s} {box} {r['points']:7d} {r['median_mm']:7.3f} "
                      f"{r['p90_mm']:7.3f} {own} {100 * r['coverage']:7.1f} {r['seconds']:8.2f} "
-                     f"{r['passes']:7.0f}")
+                     f"{r['passes']:7.0f} " + (f"{r['fit_passes']:6.0f}" if "fit_passes" in r else f"{'':6s}"))
     return "\n".join(lines)
 
