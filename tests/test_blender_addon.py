@@ -58,6 +58,15 @@ def run_bpy(python, args, tmp, timeout=240):
                     f"{(exc.stderr or b'')[-2000:]!r}")
 
 
+def read_facts(proc, path) -> dict:
+    """The facts a bpy check script wrote to ``path``; fails naming the crash or the exit status."""
+    assert path.is_file(), f"rc {proc.returncode}: {proc.stderr[-3000:]}"
+    facts = json.loads(path.read_text())
+    assert "crash" not in facts, facts["crash"]
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    return facts
+
+
 @pytest.fixture(scope="module")
 def models(tmp_path_factory):
     """A synthetic global PCA and a small wavelet model, trained by the CLI."""
@@ -111,11 +120,7 @@ def test_addon_in_blender(bpy_python, extension_zip, models, tmp_path):
                                "wavelet": str(models["wavelet"]), "scan": str(SAMPLES / "synthetic_scan.ply"),
                                "landmarks": str(SAMPLES / "synthetic_scan_landmarks.pp"), "out": str(tmp_path)}))
     proc = run_bpy(bpy_python, [CHECK, cfg], tmp_path)
-    facts_file = tmp_path / "facts.json"
-    assert facts_file.is_file(), f"rc {proc.returncode}: {proc.stderr[-3000:]}"
-    f = json.loads(facts_file.read_text())
-    assert "crash" not in f, f["crash"]
-    assert proc.returncode == 0, proc.stderr[-3000:]
+    f = read_facts(proc, tmp_path / "facts.json")
     print(f"core imported from {f['core_from']}")
     print(f"install {f['install_seconds']:.1f} s; fit in Blender {f['fit_seconds_in_blender']:.2f} s, "
           f"the same core fit in that process {f['fit_seconds_core_in_process']:.2f} s")

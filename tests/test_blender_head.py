@@ -7,7 +7,7 @@ import json
 import pytest
 
 from conftest import shared_data
-from test_blender_addon import bpy_python, run_bpy  # noqa: F401  (fixture and helper)
+from test_blender_addon import bpy_python, read_facts, run_bpy  # noqa: F401  (fixture and helpers)
 
 import shapespace
 
@@ -53,11 +53,7 @@ def test_head_in_blender(bpy_python, head_inputs, tmp_path):  # noqa: F811
     cfg = tmp_path / "cfg.json"
     cfg.write_text(json.dumps(dict(head_inputs, out=str(tmp_path))))
     proc = run_bpy(bpy_python, [CHECK_HEAD, cfg], tmp_path, timeout=400)
-    facts_file = tmp_path / "head_facts.json"
-    assert facts_file.is_file(), f"rc {proc.returncode}: {proc.stderr[-3000:]}"
-    f = json.loads(facts_file.read_text())
-    assert "crash" not in f, f["crash"]
-    assert proc.returncode == 0, proc.stderr[-3000:]
+    f = read_facts(proc, tmp_path / "head_facts.json")
 
     h = f["wavelet_head"]
     assert f["wavelet_objects"] == ["scan", "scan_fit", "scan_head"]

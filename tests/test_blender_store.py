@@ -9,7 +9,7 @@ from pathlib import Path
 import pytest
 
 from conftest import shared_data
-from test_blender_addon import ADDON, bpy_python, run_bpy  # noqa: F401  (fixture)
+from test_blender_addon import ADDON, bpy_python, read_facts, run_bpy  # noqa: F401  (fixture)
 
 CHECK = Path(__file__).resolve().parent / "blender" / "check_bundled.py"
 
@@ -62,11 +62,7 @@ def test_zip_with_models_fits_without_a_file_chooser(bpy_python, zip_with_models
         proc = run_bpy(bpy_python, [CHECK, cfg], tmp_path, timeout=600)
     finally:
         os.environ.pop("SHAPESPACE_HOME")
-    facts_file = tmp_path / "facts.json"
-    assert facts_file.is_file(), f"rc {proc.returncode}: {proc.stderr[-3000:]}"
-    f = json.loads(facts_file.read_text())
-    assert "crash" not in f, f["crash"]
-    assert proc.returncode == 0, proc.stderr[-3000:]
+    f = read_facts(proc, tmp_path / "facts.json")
     print(f"fit with the bundled ict-local in Blender: {f['fit_seconds']:.1f} s, median {f['fit_median_mm']:.2f} mm")
 
     assert f["store_models"] == []                                          # nothing in the user's store

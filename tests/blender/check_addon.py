@@ -358,7 +358,5 @@ try:
 except Exception:
     facts["crash"] = traceback.format_exc()
 finally:
-    import addon_utils
-    for mod in [m.__name__ for m in addon_utils.modules() if m.__name__.endswith(".shapespace")]:
-        addon_utils.disable(mod)
-    (out / "facts.json").write_text(json.dumps(facts, indent=1, default=str))
+    from bpy_facts import finish
+    finish(facts, out)
