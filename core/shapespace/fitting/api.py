@@ -121,8 +121,7 @@ def fit(model, scan, landmarks=None, align: str = "landmarks", tau: float = 10.0
         search may exceed them by one or two; the authors allow 1000). After
         the Gauss-Newton stage, which minimises the same model of the
         distance, 5 polish the shape as well as the 22 to 54 that a cap of
-        15 let through (``shapespace bench
-        clean``).
+        15 let through (``shapespace bench clean``).
     n_scan_samples : int
         A mesh scan is represented by this many surface samples plus its vertices
         (unless it is reduced).
