@@ -395,3 +395,27 @@ def test_ict_variability_decreases_with_level(ict_model):
     """Paper Fig. 3: finer levels vary less (ICT: max 8.8, 3.0, 2.2, 1.4, 0.8, 0.5 mm)."""
     var = ws.variability_by_level(ict_model[0])
     assert np.all(np.diff(var.max(axis=1)) < 0) and np.all(np.diff(var.mean(axis=1)) < 0)
+
+
+@pytest.mark.data
+def test_to_template_keeps_the_templates_fine_shape():
+    """Grid -> template interpolates the difference from the mean grid, not the grid itself.
+
+    ICT-FaceKit's eyelids and lip line are finer than the 193 x 129 grid:
+    interpolating the grid itself loses them. Measured on two held-out ICT
+    faces mapped to the grid and back (model of 30 identities): vertex error
+    p90 0.09 mm this way, 0.29 mm by plain bilinear interpolation of the grid.
+    """
+    npz = shared_data("ict-facekit", "ict_narrow_face_mm.npz")
+    m = WaveletModel().fit(load_training_set(npz, samples=30, seed=0))
+    for face in load_training_set(npz, samples=2, seed=7).shapes:
+        face = _onto(face, m.template_mean_)
+        grid = m.resample(face)
+        ours = np.linalg.norm(m.to_template(grid) - face, axis=1)
+        plain = np.linalg.norm(m.geometry_image_.to_template(grid) - face, axis=1)
+        p90, p90_plain = np.quantile(ours, 0.9), np.quantile(plain, 0.9)
+        print(f"ICT round trip, vertex error p90: {p90:.3f} mm (plain bilinear {p90_plain:.3f} mm)")
+        assert p90 < 0.15 and p90 < 0.5 * p90_plain, (p90, p90_plain)
+    assert np.allclose(m.to_template(m.mean_), m.template_mean_)
+    with pytest.raises(ShapespaceError, match="grid shape"):
+        m.to_template(np.zeros((10, 3)))

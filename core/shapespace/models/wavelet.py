@@ -334,9 +334,22 @@ class WaveletModel(ShapeModel):
         return self.geometry_image_.resample(vertices)
 
     def to_template(self, grid_shape) -> np.ndarray:
-        """Template vertices (n, 3) or (T, n, 3) of grid shape(s) (bilinear, via G)."""
+        """Template vertices (n, 3) or (T, n, 3) of grid shape(s) (N, 3) or (T, N, 3), mm.
+
+        The grid's displacement from the mean grid is interpolated
+        (bilinear, via G) and added to the template mean,
+        ``template_mean_ + G (grid - mean_)``: the template's fine shape
+        (eyelids, lip line), finer than the grid's spacing, comes from the
+        mean and only the smoother difference is interpolated. Interpolating
+        the grid itself loses that shape: for ICT-FaceKit's identity001
+        mapped to the grid and back, the surface error is 0.172 mm at p90
+        (0.19 mm around the eyes and mouth) that way and 0.020 mm this way.
+        """
         self._check_fitted()
-        return self.geometry_image_.to_template(grid_shape)
+        g = np.asarray(grid_shape, dtype=np.float64)
+        if g.shape[-2:] != self.mean_.shape:
+            raise ShapespaceError(f"grid shape must be {self.mean_.shape} or (T, *{self.mean_.shape}), got {g.shape}")
+        return self.template_mean_ + self.geometry_image_.to_template(g - self.mean_)
 
     def _summary_extra(self) -> dict:
         return self.describe()
