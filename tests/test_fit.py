@@ -280,3 +280,25 @@ def test_normals_are_estimated_for_the_points_a_fit_uses_only():
     assert np.array_equal(lazy.normals, full.normals)               # the rest on demand, identical
     with pytest.raises(IndexError):
         lazy.normals_at(np.array([len(pts)]))                       # an index out of range is an error
+
+
+def test_a_target_seen_through_a_similarity_measures_the_scan_in_its_frame():
+    """The local fit's target (the scan in the model frame) reports the scan's spacing and noise there.
+
+    It shares the original's k-d tree, so measuring with its own moved points found the wrong
+    neighbours: on DemoFace (model frame 27 mm from the scan's) the detail stage saw a spacing of
+    7.3 mm instead of 0.69 mm and trusted tangent planes over 10 mm instead of 2.7 mm.
+    """
+    from shapespace.align.similarity import axis_angle_matrix
+    from shapespace.fitting.energy import ScanTarget
+    rng = np.random.default_rng(5)
+    xy = rng.uniform(-50, 50, size=(5000, 2))
+    pts = np.column_stack([xy, 0.002 * (xy ** 2).sum(axis=1) + rng.normal(scale=0.2, size=5000)])
+    target = ScanTarget(pts)
+    framed = target.in_frame(Similarity(1.5, axis_angle_matrix(np.array([0.0, 0.0, 1.0]), 0.4),
+                                        np.array([30.0, -10.0, 5.0])))
+    among = np.arange(0, 5000, 7)
+    assert np.isclose(framed.spacing(), 1.5 * target.spacing())
+    assert np.isclose(framed.spacing(among=among), 1.5 * target.spacing(among=among))
+    assert np.isclose(framed.noise(among=among), 1.5 * target.noise(among=among))
+    assert 0.1 < target.noise() < 0.4

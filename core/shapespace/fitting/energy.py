@@ -280,6 +280,14 @@ class _FramedTarget(ScanTarget):
             return self._normals[np.asarray(idx, dtype=np.int64)]
         return self._rotate(self._source.normals_at(idx))
 
+    def spacing(self, sample: int = 2000, among=None) -> float:
+        """The original's point spacing (:meth:`ScanTarget.spacing`) in this frame's units, mm."""
+        return self._source.spacing(sample, among) * self._scale
+
+    def noise(self, sample: int = 800, k: int = 24, among=None) -> float:
+        """The original's noise level (:meth:`ScanTarget.noise`) in this frame's units, mm."""
+        return self._source.noise(sample, k, among) * self._scale
+
     def _rotate(self, n):
         n = self._similarity.apply_vectors(n)
         return n / np.maximum(np.linalg.norm(n, axis=1, keepdims=True), 1e-300)
