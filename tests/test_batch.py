@@ -363,8 +363,8 @@ def test_fit_many_in_this_process(inputs, first_run):
     # the batch's worker processes fitted syn1 as this process does
     report = json.loads((first_run[0] / "syn1.json").read_text())
     single = items[0].result
-    # the global fit's L-BFGS-B polish stops after 15 evaluations, before rounding differences of
-    # one-thread (worker) and threaded (this process) BLAS have died out: equal to 1e-3 of the largest
+    # the global fit's Gauss-Newton stage stops at a relative tolerance, before rounding differences
+    # of one-thread (worker) and threaded (this process) BLAS have died out: equal to 1e-3 of the largest
     assert np.allclose(report["params"], single.params, atol=1e-3 * np.abs(single.params).max())
     assert np.isclose(report["surface_distance_mm"]["median"], single.distance_stats()["median"], rtol=1e-3)
     assert items[1].status == "failed" and "broken.ply" in items[1].error

@@ -5,6 +5,7 @@ import sys
 
 import numpy as np
 import pytest
+import shapespace
 
 from conftest import err_line
 from shapespace.cli import main
@@ -120,7 +121,22 @@ def test_fit_errors(models, tmp_path, capsys):
     assert "2 scan landmarks for 3 model landmarks" in _err_line(capsys)
     assert main(["fit", pca, str(pts), "-o", str(out), "--align", "none", "--max-level", "2"]) == 1
     assert "wavelet models only" in _err_line(capsys)
+    assert main(["fit", pca, str(pts), "-o", str(out), "--align", "none", "--max-evals", "-1"]) == 1
+    assert "--max-evals must be >= 0, got -1" in _err_line(capsys)
     assert not out.exists()
+
+
+def test_global_fit_optimisers(models):
+    """Gauss-Newton alone by default; --gauss-newton 0 is the paper's L-BFGS-B; --max-evals adds a polish."""
+    model = shapespace.load_model(models[0])
+    truth = model.sample(rng=3, sigma=0.5)
+    runs = {"default": {}, "paper": {"gauss_newton": 0}, "polish": {"max_evals": 4}}
+    res = {k: shapespace.fit(model, truth, align="none", units="mm", detail=False, **kw) for k, kw in runs.items()}
+    assert res["default"].stats["evaluations"] == 0 and res["default"].stats["gauss_newton_iterations"] >= 2
+    assert res["paper"].stats["gauss_newton_iterations"] == 0 and res["paper"].stats["evaluations"] > 5
+    assert 1 <= res["polish"].stats["evaluations"] <= 6
+    medians = [r.distance_stats()["median"] for r in res.values()]        # measured: 0.337 mm for all three
+    assert max(medians) < 0.5 and max(medians) < 1.01 * min(medians), medians
 
 
 def test_console_script_and_debug(tmp_path):

@@ -90,3 +90,33 @@ def test_mode_is_the_reconstruction_step_of_one_component():
     np.testing.assert_allclose(model.reconstruct(params) - model.mean_, model.mode(2, -2.0), atol=1e-9)
     with pytest.raises(shapespace.ShapespaceError, match="component must be in 0..4"):
         model.mode(5)
+
+
+def test_gauss_newton_normal_equations_match_the_explicit_jacobian():
+    """The global fit's J^T W J and J^T W r, formed without J, equal those of the stacked Jacobian."""
+    from shapespace.align.similarity import Similarity, axis_angle_matrix
+    from shapespace.fitting.global_fit import _normal_equations, _skew_rows
+    rng = np.random.default_rng(4)
+    n, d, t = 200, 6, 0.1
+    phi = rng.normal(size=(n, 3, d))
+    w = rng.random(n)
+    w[:10] = 0.0
+    keep = (rng.random(n) > 0.2) & (w > 0)
+    wk = np.where(keep, w, 0.0)
+    r, y = rng.normal(size=(n, 3)), rng.normal(size=(n, 3)) * 30.0
+    nrm = rng.normal(size=(n, 3))
+    nrm /= np.linalg.norm(nrm, axis=1, keepdims=True)
+    rn = np.einsum("ni,ni->n", nrm, r)
+    pose = Similarity(1.3, axis_angle_matrix(np.array([1.0, 2.0, 3.0]) / np.sqrt(14.0), 0.7), np.zeros(3))
+    flat_phi = phi.reshape(-1, d)
+    gram_all = np.dot(flat_phi.T, flat_phi * np.repeat(w, 3)[:, None])
+    h, g = _normal_equations(phi, flat_phi, gram_all, w, wk, keep, r, nrm, rn, y, pose, t)
+    # the explicit Jacobian of the kept vertices, (k, 3, d+7), and the metric t I + (1 - t) n n^T
+    k = keep
+    jac = np.concatenate([np.matmul(pose.scale * pose.rotation, phi[k]), _skew_rows(y[k]),
+                          np.broadcast_to(np.eye(3), (k.sum(), 3, 3)), y[k][:, :, None]], axis=2)
+    metric = t * np.eye(3) + (1.0 - t) * np.einsum("ni,nj->nij", nrm[k], nrm[k])
+    h_ref = np.einsum("n,nci,ncd,ndj->ij", w[k], jac, metric, jac)
+    g_ref = np.einsum("n,nci,ncd,nd->i", w[k], jac, metric, r[k])
+    assert np.allclose(h, h_ref, rtol=1e-10, atol=1e-8 * np.abs(h_ref).max())
+    assert np.allclose(g, g_ref, rtol=1e-10, atol=1e-8 * np.abs(g_ref).max())

@@ -49,7 +49,8 @@ def _fit_options(args) -> dict:
     names = args.model_landmarks.split(",") if args.model_landmarks else None
     return {"align": args.align, "tau": args.tau, "box": args.box, "max_level": args.max_level,
             "samples": args.samples, "units": args.units, "gaussian": args.gaussian,
-            "refine": args.refine, "gauss_newton": args.gauss_newton, "seed": args.seed,
+            "refine": args.refine, "gauss_newton": args.gauss_newton, "max_evals": args.max_evals,
+            "seed": args.seed,
             "model_landmarks": names, "detail": args.detail,
             **({"head": True, "arkit": args.arkit, "texture": not args.no_texture,
                 "texture_size": args.texture_size} if args.head else {})}
@@ -65,6 +66,8 @@ def _check_options(args, model) -> None:
         raise ShapespaceError(f"--samples must be >= 2, got {args.samples}")
     if args.gauss_newton < 0:
         raise ShapespaceError(f"--gauss-newton must be >= 0, got {args.gauss_newton}")
+    if args.max_evals is not None and args.max_evals < 0:
+        raise ShapespaceError(f"--max-evals must be >= 0, got {args.max_evals}")
     if args.workers is not None and args.workers < 0:
         raise ShapespaceError(f"--workers must be >= 0, got {args.workers}")
     if args.threads_per_worker < 1:

@@ -61,13 +61,15 @@ def cmd_fit(args) -> int:
     if args.head:
         model.require_head()
     evaluation = _evaluation_landmarks(args) if args.eval_landmarks else None
+    if args.max_evals is not None and args.max_evals < 0:
+        raise ShapespaceError(f"--max-evals must be >= 0, got {args.max_evals}")
     bar = ProgressBar()
     try:
         result = fit(model, args.scan, landmarks=args.landmarks, align=args.align, tau=args.tau,
                      box=args.box, max_level=args.max_level, samples=args.samples,
                      model_landmarks=names, units=args.units, gaussian=args.gaussian,
-                     refine=args.refine, gauss_newton=args.gauss_newton, seed=args.seed,
-                     detail=args.detail, progress=bar,
+                     refine=args.refine, gauss_newton=args.gauss_newton, max_evals=args.max_evals,
+                     seed=args.seed, detail=args.detail, progress=bar,
                      head=bool(args.head), arkit=args.arkit, texture=colours if colours is not None else False,
                      texture_size=args.texture_size)
     finally:
@@ -159,7 +161,10 @@ def add_fit_options(f) -> None:
     f.add_argument("--gaussian", type=float, default=0.0, help="PCA: Gaussian prior weight, 0 = off")
     f.add_argument("--refine", action="store_true", help="ICP of the mean after landmark alignment")
     f.add_argument("--gauss-newton", type=int, default=30,
-                   help="PCA: Gauss-Newton iterations before L-BFGS-B, 0 = off")
+                   help="PCA: Gauss-Newton iterations, 0 = off (L-BFGS-B alone: the paper's fit)")
+    f.add_argument("--max-evals", type=int, default=None,
+                   help="PCA: L-BFGS-B energy evaluations (default: 1000 with --gauss-newton 0, "
+                        "else none after the Gauss-Newton stage)")
     f.add_argument("--detail", action=argparse.BooleanOptionalAction, default=True,
                    help="the detail stage after the model fit: a small, smooth displacement along the "
                         "normal where the scan is close and normal-compatible (--no-detail: the "

@@ -74,7 +74,7 @@ def _scan_landmarks(landmarks, model, model_landmarks, scale_to_mm):
 
 def fit(model, scan, landmarks=None, align: str = "landmarks", tau: float = 10.0, box: float = 1.0,
         max_level=None, samples: int = 50, model_landmarks=None, units=None, gaussian: float = 0.0,
-        refine: bool = False, gauss_newton: int = 30, max_evals: int = 5,
+        refine: bool = False, gauss_newton: int = 30, max_evals=None,
         n_scan_samples: int = 80000, seed: int = 0, detail: bool = True,
         progress=None, name=None, reduce=True, head: bool = False, arkit: bool = False,
         head_components: int = 0, texture=True, texture_size: int = 2048) -> FitResult:
@@ -114,14 +114,18 @@ def fit(model, scan, landmarks=None, align: str = "landmarks", tau: float = 10.0
     gauss_newton : int
         Global model: iterations of the bounded Gauss-Newton stage (shape and,
         unless ``align="none"``, a pose correction; see
-        :func:`~shapespace.fitting.global_fit.fit_global_gauss_newton`) before
-        L-BFGS-B polishes the shape on the same distance model; 0 skips it.
-    max_evals : int
+        :func:`~shapespace.fitting.global_fit.fit_global_gauss_newton`); 0 skips
+        it, and L-BFGS-B alone then fits the shape (the paper's fit).
+    max_evals : int, optional
         Global model: energy evaluations allowed to L-BFGS-B (its line
-        search may exceed them by one or two; the authors allow 1000). After
-        the Gauss-Newton stage, which minimises the same model of the
-        distance, 5 polish the shape as well as the 22 to 54 that a cap of
-        15 let through (``shapespace bench clean``).
+        search may exceed them by one or two). Default: 1000 (the authors'
+        budget) when ``gauss_newton`` is 0, the paper's fit by L-BFGS-B
+        alone; none after the Gauss-Newton stage, which minimises the same
+        model of the distance, bounded by the same box (a polish of 5
+        evaluations changed the errors of ``shapespace bench clean`` by
+        1.5 % at most, either way, at 6 to 10 nearest-neighbour passes);
+        5 when a ``gaussian`` prior is asked for, which only L-BFGS-B
+        minimises.
     n_scan_samples : int
         A mesh scan is represented by this many surface samples plus its vertices
         (unless it is reduced).
@@ -244,7 +248,7 @@ def fit(model, scan, landmarks=None, align: str = "landmarks", tau: float = 10.0
     t3 = time.perf_counter()
     if model.kind == "pca":
         # in the scan frame: shape and pose by bounded Gauss-Newton on re-linearised
-        # correspondences, then L-BFGS-B on the same distance model at that pose
+        # correspondences; L-BFGS-B on the same distance model at that pose when asked for
         from .global_fit import fit_global, fit_global_gauss_newton
         if progress is not None:
             progress("global fit", 0, 2)
@@ -255,10 +259,17 @@ def fit(model, scan, landmarks=None, align: str = "landmarks", tau: float = 10.0
             iterations=gauss_newton, fit_pose=align != "none")
         if progress is not None:
             progress("global fit", 1, 2)
-        params, info = fit_global(model, target, tau=tau, box=box, gaussian=gaussian,
-                                  max_evals=max_evals, weights=weights, init=params, pose=transform)
+        evals = _lbfgsb_evaluations(max_evals, gauss_newton, gaussian)
+        if evals > 0:
+            params, info = fit_global(model, target, tau=tau, box=box, gaussian=gaussian,
+                                      max_evals=evals, weights=weights, init=params, pose=transform)
+            energy["lbfgsb"] = energy["final"] = info["energy"]
+        else:
+            info = {"evaluations": 0}
+            e = gn["energy"]
+            energy["gauss_newton"] = energy["final"] = (
+                e if e is not None else target.energy(transform.apply(model.reconstruct(params)), tau, weights))
         stats.update(gauss_newton_iterations=gn["iterations"], evaluations=info["evaluations"])
-        energy["lbfgsb"] = energy["final"] = info["energy"]
         if progress is not None:
             progress("global fit", 2, 2)
     else:
@@ -394,6 +405,15 @@ def _fit_points(scan, model, tau, reduce, n_scan_samples, seed):
     entry = {"reduced": False, "points_used": int(len(points))} if spacing is None else \
         not_reduced(spacing, n_input, len(points), kind)
     return None, entry, points, normals
+
+
+def _lbfgsb_evaluations(max_evals, gauss_newton: int, gaussian: float) -> int:
+    """L-BFGS-B's evaluations for the global fit (see :func:`fit`'s ``max_evals``)."""
+    if max_evals is None:
+        return 1000 if gauss_newton <= 0 else (5 if gaussian else 0)
+    if int(max_evals) < 0:
+        raise ShapespaceError(f"max_evals must be >= 0, got {max_evals}")
+    return int(max_evals)
 
 
 def _detail_stage(model, fitted_model, target, transform, weights, tau, stats, energy):

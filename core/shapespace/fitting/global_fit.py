@@ -1,4 +1,4 @@
-"""Fitting the global PCA model: bounded Gauss-Newton, then L-BFGS-B with the hyper-box prior as bounds (Sec. 4.3).
+"""Fitting the global PCA model: bounded Gauss-Newton, or L-BFGS-B with the hyper-box prior as bounds (Sec. 4.3).
 
 Both stages minimise one model of the distance of a vertex ``f`` to the scan:
 ``lam |f - p|^2 + (1 - lam) ((f - p).n)^2`` to its nearest scan point ``p``
@@ -127,6 +127,52 @@ def _bounded_normal_solve(h, g, lo, hi):
     return lsq_linear(chol.T, rhs, bounds=(lo, hi), method="bvls").x
 
 
+def _normal_equations(phi, flat_phi, gram_all, w, wk, keep, r, nrm, rn, y, pose, tangential):
+    """Gauss-Newton's ``h = J^T W J`` (d+7, d+7) and ``g = J^T W r`` (d+7,) without forming J.
+
+    A vertex's Jacobian is ``J_i = [s R phi_i, P_i]``: the shape columns
+    (``phi_i`` (3, d), pose scale s and rotation R) and the pose columns
+    ``P_i = [-[y_i]x, I, y_i]`` (3, 7: rotation about the centroid,
+    translation, scale; ``y_i`` the vertex about the centroid). With the
+    metric ``W = t I + (1 - t) n n^T`` (``t = tangential``) and weights
+    ``wk`` (0 for vertices left out),
+    ``J^T W J = t sum wk J_i^T J_i + (1 - t) sum wk (n_i^T J_i)^T (n_i^T J_i)``,
+    where ``sum wk J_i^T J_i`` has the shape block ``s^2 sum wk phi_i^T phi_i``
+    (the full sum ``gram_all`` over the weights ``w``, less the vertices left
+    out) and needs only products with the 7 pose columns otherwise; the
+    normal parts need the rows ``n_i^T J_i`` (d+7,). Building the (k, 3, d+7)
+    Jacobian itself cost most of an iteration (gathers and copies).
+    """
+    d = phi.shape[2]
+    sc, rot = float(pose.scale), pose.rotation
+    pose_cols = np.concatenate([_skew_rows(y), np.broadcast_to(np.eye(3), (len(y), 3, 3)), y[:, :, None]],
+                               axis=2)                                   # (n, 3, 7)
+    # products over the vertices as matrix products of (3n, .) blocks (einsum's loops are slower)
+    pose_w = (pose_cols * wk[:, None, None]).reshape(-1, 7)               # wk P_i, stacked
+    dropped = ~keep & (w > 0)
+    if dropped.any():
+        out_phi = phi[dropped].reshape(-1, d)
+        left_out = np.dot(out_phi.T, out_phi * np.repeat(w[dropped], 3)[:, None])
+    else:
+        left_out = 0.0
+    jtj = np.empty((d + 7, d + 7))
+    jtj[:d, :d] = (sc * sc) * (gram_all - left_out)
+    jtj[:d, d:] = sc * np.dot(flat_phi.T, np.matmul(rot.T, pose_w.reshape(-1, 3, 7)).reshape(-1, 7))
+    jtj[d:, :d] = jtj[:d, d:].T
+    jtj[d:, d:] = np.dot(pose_cols.reshape(-1, 7).T, pose_w)
+    jtr = np.empty(d + 7)
+    jtr[:d] = sc * np.dot(flat_phi.T, ((r @ rot) * wk[:, None]).ravel())
+    jtr[d:] = np.dot(pose_w.T, r.ravel())
+    # the normal rows n_i^T J_i, scaled by sqrt(wk)
+    sw = np.sqrt(wk)
+    jn = np.empty((len(y), d + 7))
+    jn[:, :d] = sc * np.einsum("nc,ncd->nd", (nrm @ rot) * sw[:, None], phi)
+    jn[:, d:] = np.einsum("nc,nci->ni", nrm * sw[:, None], pose_cols)
+    h = tangential * jtj + (1.0 - tangential) * np.dot(jn.T, jn)
+    g = tangential * jtr + (1.0 - tangential) * np.dot(jn.T, rn * sw)
+    return h, g
+
+
 def _skew_rows(y):
     """Jacobian (n, 3, 3) of ``omega x y`` with respect to omega: ``-[y]x``."""
     z = np.zeros(len(y))
@@ -148,9 +194,13 @@ def fit_global_gauss_newton(model, target, pose, tau: float = 10.0, box: float =
     ``tangential`` (a point-to-plane ICP that also fits the shape). Vertices
     farther than ``tau`` are left out, as the truncation of Eq. 12 does. It
     converges in a few iterations where sliding along the surface makes
-    plain nearest-neighbour descent slow; the caller then polishes the shape
-    with :func:`fit_global`, which minimises the same model of the distance
-    (same ``tangential``).
+    plain nearest-neighbour descent slow. A caller may polish the shape with
+    :func:`fit_global`, which minimises the same model of the distance (same
+    ``tangential``); :func:`shapespace.fit` does not by default. The normal
+    equations are formed without the (k, 3, d+7) Jacobian
+    (:func:`_normal_equations`), and the last iteration, which only finds
+    that the objective stopped falling, builds none; a last step that made
+    it worse is undone.
 
     Parameters
     ----------
@@ -179,50 +229,57 @@ def fit_global_gauss_newton(model, target, pose, tau: float = 10.0, box: float =
     params : ndarray (d,)
     pose : Similarity
     info : dict
+        ``iterations``, and ``energy``: Eq. 12 (mm^2, weighted) at the
+        returned parameters and pose when the last iteration measured it
+        there, else None.
     """
     from ..align.similarity import Similarity, axis_angle_matrix
     d = model.n_params
-    phi = model.components_.transpose(1, 2, 0)          # (n, 3, d)
+    n = model.n_vertices
+    phi = np.ascontiguousarray(model.components_.transpose(1, 2, 0))   # (n, 3, d)
+    flat_phi = phi.reshape(-1, d)                                        # (3n, d), a view
     std = model.std_
     s = np.zeros(d) if init is None else np.clip(np.asarray(init, float), -box * std, box * std)
-    w = np.ones(model.n_vertices) if weights is None else np.asarray(weights, float)
+    w = np.ones(n) if weights is None else np.asarray(weights, float)
+    # sum_i w_i phi_i^T phi_i (d, d) over every vertex, once: the shape block of J^T J is
+    # scale^2 times it (the rotation cancels), less the vertices an iteration leaves out
+    gram_all = np.dot(flat_phi.T, flat_phi * np.repeat(w, 3)[:, None])
     it = 0
     last = np.inf
+    previous = None              # (s, pose, Eq. 12 energy) before the last step
+    energy = None                # Eq. 12 at the returned (s, pose), when measured
     for it in range(1, iterations + 1):
         x = model.mean_ + np.einsum("i,inj->nj", s, model.components_)     # reconstruct, without BLAS
         f = pose.apply(x)
         d2, idx = target.nearest(f, bound=tau)
+        energy = float((w * np.minimum(d2, tau * tau)).sum())
         keep = (d2 < tau * tau) & (w > 0)
         if keep.sum() < d + 7:
             break
-        nrm = target.normals_at(idx[keep])
-        r = f[keep] - target.points[idx[keep]]
-        centre = f[keep].mean(axis=0)
-        y = f[keep] - centre
-        # (k, 3, d+7) by batched matmul (several times faster than einsum for these small blocks)
-        sw = np.sqrt(w[keep])
-        jac = np.concatenate([
-            np.matmul(pose.scale * pose.rotation, phi[keep]),                  # shape
-            _skew_rows(y), np.broadcast_to(np.eye(3), (len(y), 3, 3)), y[:, :, None],
-        ], axis=2) * sw[:, None, None]
-        rw = r * sw[:, None]
-        # the residual's metric W = t I + (1 - t) n n^T (t = tangential): the normal equations
-        # J^T W J = t J^T J + (1 - t) (n^T J)^T (n^T J), without a per-vertex 3 x 3 product
-        jn = np.einsum("ni,nij->nj", nrm, jac)                                 # (k, d+7)
-        rn = np.einsum("ni,ni->n", nrm, rw)
-        flat = jac.reshape(-1, d + 7)
-        h = tangential * np.dot(flat.T, flat) + (1.0 - tangential) * np.dot(jn.T, jn)
-        g = tangential * np.dot(flat.T, rw.ravel()) + (1.0 - tangential) * np.dot(jn.T, rn)
+        # per vertex, zero where left out: weight, residual to the nearest scan point, its normal
+        wk = np.where(keep, w, 0.0)
+        r = np.zeros((n, 3))
+        r[keep] = f[keep] - target.points[idx[keep]]
+        nrm = np.zeros((n, 3))
+        nrm[keep] = target.normals_at(idx[keep])
+        rn = np.einsum("ni,ni->n", nrm, r)
+        # the stop test first: the last iteration only measures, it builds no normal equations
+        objective = float(tangential * np.einsum("n,ni,ni->", wk, r, r) + (1.0 - tangential) * np.einsum("n,n,n->", wk, rn, rn))
+        if it > 1 and objective > (1.0 - rel_tol) * last:
+            if objective > last:                   # the last step made it worse: undo it
+                s, pose, energy = previous
+            break
+        last = objective
+        previous = (s.copy(), pose, energy)
+        centre = (wk[:, None] * f).sum(axis=0) / wk.sum()
+        y = f - centre
+        h, g = _normal_equations(phi, flat_phi, gram_all, w, wk, keep, r, nrm, rn, y, pose, tangential)
         lo = np.r_[-box * std - s, np.full(7, -np.inf)]
         hi = np.r_[box * std - s, np.full(7, np.inf)]
         lo[d:d + 3], hi[d:d + 3] = -0.2, 0.2
         lo[d + 6], hi[d + 6] = -0.2, 0.2
         if not fit_pose:
             lo[d:], hi[d:] = -1e-12, 1e-12
-        objective = float(tangential * np.einsum("ij,ij->", rw, rw) + (1.0 - tangential) * rn @ rn)
-        if it > 1 and objective > (1.0 - rel_tol) * last:
-            break
-        last = objective
         step = _bounded_normal_solve(h, -g, lo, hi)
         s = np.clip(s + step[:d], -box * std, box * std)
         omega, t, sig = step[d:d + 3], step[d + 3:d + 6], step[d + 6]
@@ -230,8 +287,9 @@ def fit_global_gauss_newton(model, target, pose, tau: float = 10.0, box: float =
         rot = axis_angle_matrix(omega / angle, angle) if angle > 0 else np.eye(3)
         delta = Similarity(1.0 + sig, rot, centre + t - (1.0 + sig) * rot @ centre)
         pose = delta.compose(pose)
-        radius = float(np.sqrt((y ** 2).sum(1).max()))
+        radius = float(np.sqrt((y[keep] ** 2).sum(1).max()))
         moved = np.abs(step[:d]).sum() + radius * (angle + abs(sig)) + np.linalg.norm(t)
+        energy = None                              # (s, pose) moved since it was measured
         if moved < tol:
             break
-    return s, pose, {"iterations": it}
+    return s, pose, {"iterations": it, "energy": energy}
