@@ -137,6 +137,10 @@ def test_global_fit_optimisers(models):
     assert 1 <= res["polish"].stats["evaluations"] <= 6
     medians = [r.distance_stats()["median"] for r in res.values()]        # measured: 0.337 mm for all three
     assert max(medians) < 0.5 and max(medians) < 1.01 * min(medians), medians
+    stages = []                                   # a bad max_evals is refused before any stage runs
+    with pytest.raises(shapespace.ShapespaceError, match="max_evals must be >= 0, got -1"):
+        shapespace.fit(model, truth, align="none", units="mm", max_evals=-1, progress=lambda *a: stages.append(a))
+    assert not stages
 
 
 def test_console_script_and_debug(tmp_path):

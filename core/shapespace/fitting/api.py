@@ -182,6 +182,8 @@ def fit(model, scan, landmarks=None, align: str = "landmarks", tau: float = 10.0
         raise ShapespaceError(f"box must be > 0, got {box}")
     if int(samples) < 2:
         raise ShapespaceError(f"samples must be >= 2, got {samples}")
+    if max_evals is not None and int(max_evals) < 0:
+        raise ShapespaceError(f"max_evals must be >= 0, got {max_evals}")
     if head:
         model.require_head()
     if max_level is not None:
@@ -411,8 +413,6 @@ def _lbfgsb_evaluations(max_evals, gauss_newton: int, gaussian: float) -> int:
     """L-BFGS-B's evaluations for the global fit (see :func:`fit`'s ``max_evals``)."""
     if max_evals is None:
         return 1000 if gauss_newton <= 0 else (5 if gaussian else 0)
-    if int(max_evals) < 0:
-        raise ShapespaceError(f"max_evals must be >= 0, got {max_evals}")
     return int(max_evals)
 
 
