@@ -126,6 +126,9 @@ def test_cli_runs_and_writes_json(small_models, inputs, tmp_path, monkeypatch, c
     assert "DemoFace_10K at 4 mm" in out and "passes" in out
     doc = json.loads(js.read_text())
     assert [r["method"] for r in doc["rows"]] == ["pca", "wavelet"] and doc["spacing_mm"] == 4.0
+    # the rows follow one fit per model that paid the imports and the model's caches, reported apart
+    assert set(doc["first_fit_s"]) == {"pca", "wavelet"} and all(v > 0 for v in doc["first_fit_s"].values())
+    assert "not in the table" in out and f"wavelet {doc['first_fit_s']['wavelet']:.2f} s" in out
 
 
 def test_cli_errors(tmp_path, monkeypatch, capsys):

@@ -277,13 +277,18 @@ def cmd_bench_clean(args) -> int:
     models = cs._as_models([m for _, m in loaded])
     inputs = cs.clean_inputs(data_dir, spacing_mm=args.spacing)
     t0 = time.perf_counter()
+    first = cs.first_fits(models, inputs[0], samples=args.samples, max_level=args.max_level,
+                          box=boxes[0], detail=args.detail)
     rows = cs.compare(models, inputs, samples=args.samples, max_level=args.max_level,
                       nricp=not args.no_nricp, nricp_iter=args.nricp_iter, boxes=boxes,
                       detail=args.detail)
     wall = time.perf_counter() - t0
     print(f"clean scans from {data_dir} (landmark alignment; errors in mm on the template vertices "
           f"(ICT: 6706) within {cs.COVER_MM:g} mm of the truth mesh; passes = the whole fit's seconds "
-          f"(reading to outputs) / one nearest-neighbour pass; fit p = the fit stage's)")
+          f"(reading to outputs) / one nearest-neighbour pass; fit p = the fit stage's; every row "
+          f"follows one fit per model of {inputs[0].name}, not in the table: "
+          + ", ".join(f"{k} {v:.2f} s" for k, v in first.items())
+          + ", which paid the imports and the model's caches)")
     print(cs.format_table(rows))
     verdicts = cs.verdicts(rows)
     for v in verdicts:
@@ -304,7 +309,7 @@ def cmd_bench_clean(args) -> int:
                "nricp_iter": args.nricp_iter, "cover_mm": cs.COVER_MM,
                "inputs": [{"name": i.name, "points": i.n_points, "description": i.description}
                           for i in inputs],
-               "rows": rows, "verdicts": verdicts, "wall_s": wall,
+               "rows": rows, "verdicts": verdicts, "wall_s": wall, "first_fit_s": first,
                "machine": {"cpus": os.cpu_count(),
                            "load_average": list(os.getloadavg()) if hasattr(os, "getloadavg") else None}}
         with atomic_file(args.json, "w") as fh:

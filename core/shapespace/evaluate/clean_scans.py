@@ -278,6 +278,31 @@ def _as_models(models) -> dict:
     return out
 
 
+def first_fits(models, inp: CleanInput, samples: int = 50, max_level: int = 5, seed: int = 0,
+               box: float = 1.0, detail: bool = True) -> dict:
+    """One untimed-by-the-table fit per model of ``inp``, before :func:`compare`'s rows.
+
+    The first fit in a process pays once for what later fits reuse: module
+    imports (scipy.optimize for the bounded solves) and the model's own
+    caches (the wavelet model's synthesis matrix and coefficient batches).
+    ``compare`` after this measures every row alike, as a batch of fits
+    does; the cost of the first fit is returned to be reported beside it.
+
+    Returns
+    -------
+    dict
+        kind -> seconds of that first fit (its ``timings["total"]``).
+    """
+    from ..fitting.api import fit
+    out = {}
+    for kind, model in _as_models(models).items():
+        level = min(int(max_level), int(np.max(model.levels_of_coef_))) if kind == "wavelet" else None
+        res = fit(model, inp.scan, landmarks=inp.landmarks, align="landmarks", units="mm",
+                  max_level=level, samples=samples, seed=seed, box=box, detail=detail)
+        out[kind] = float(res.timings["total"])
+    return out
+
+
 def compare(models, inputs, samples: int = 50, max_level: int = 5, nricp: bool = True,
             nricp_iter=None, log=None, seed: int = 0, boxes=(1.0,), detail: bool = True) -> list:
     """Fit every model (and nricp) to every input; errors on the template and speed.

@@ -220,6 +220,11 @@ def _segment_sq(ap, ab, inv_len2: np.ndarray) -> np.ndarray:
     return rx * rx + ry * ry + rz * rz
 
 
+def _cross_rows(u: np.ndarray, v: np.ndarray) -> np.ndarray:
+    """Cross products (3, F) of coordinate rows ``u``, ``v`` (3, F)."""
+    return np.stack([u[1] * v[2] - u[2] * v[1], u[2] * v[0] - u[0] * v[2], u[0] * v[1] - u[1] * v[0]])
+
+
 class _Triangles:
     """Per-triangle data for exact distance queries, packed in one array.
 
@@ -233,19 +238,28 @@ class _Triangles:
     """
 
     def __init__(self, corners: np.ndarray):
-        a, b, c = corners[:, 0], corners[:, 1], corners[:, 2]
-        e0, e1, e2 = b - a, c - b, a - c
-        len2 = np.stack([(e * e).sum(axis=1) for e in (e0, e1, e2)], axis=1)
-        inv = np.divide(1.0, len2, out=np.zeros_like(len2), where=len2 > 0)
-        normal = np.cross(e0, -e2)
-        nlen = np.sqrt((normal * normal).sum(axis=1))
+        # built row by row in the packed (28, F) layout: no (F, 3) temporaries, no transpose
+        data = self.data = np.empty((28, len(corners)))
+        data[0:3] = corners[:, 0].T
+        np.subtract(corners[:, 1].T, data[0:3], out=data[3:6])        # e0 = b - a
+        np.subtract(corners[:, 2].T, corners[:, 1].T, out=data[6:9])  # e1 = c - b
+        np.subtract(data[0:3], corners[:, 2].T, out=data[9:12])       # e2 = a - c
+        e0, e1, e2 = data[3:6], data[6:9], data[9:12]
+        len2 = np.stack([np.einsum("ij,ij->j", e, e) for e in (e0, e1, e2)])
+        data[12:15] = 0.0
+        np.divide(1.0, len2, out=data[12:15], where=len2 > 0)
+        longest2 = len2.max(axis=0)
+        normal = _cross_rows(e0, -e2)
+        nlen = np.sqrt(np.einsum("ij,ij->j", normal, normal))
         # smallest height = |n| / longest edge, relative to the longest edge
-        flat = nlen > _DEGENERATE_HEIGHT * len2.max(axis=1)
-        unit = np.zeros_like(normal)
-        unit[flat] = normal[flat] / nlen[flat, None]
-        self.data = np.ascontiguousarray(np.concatenate(
-            [a, e0, e1, e2, inv, unit, np.cross(unit, e0), np.cross(unit, e1),
-             np.cross(unit, e2), flat[:, None].astype(np.float64)], axis=1).T)
+        flat = nlen > _DEGENERATE_HEIGHT * longest2
+        unit = data[15:18]
+        unit[:] = 0.0
+        np.divide(normal, nlen, out=unit, where=flat)
+        data[18:21] = _cross_rows(unit, e0)
+        data[21:24] = _cross_rows(unit, e1)
+        data[24:27] = _cross_rows(unit, e2)
+        data[27] = flat
 
     def distance(self, p: np.ndarray, tri: np.ndarray) -> np.ndarray:
         """Exact distance of points ``p`` (q, 3) to triangles ``tri`` (q,), mm.
@@ -287,22 +301,27 @@ def _enclosing_balls(corners: np.ndarray):
     radius : ndarray (F,)
         Largest distance from the centre to a corner, mm.
     """
-    a, b, c = corners[:, 0], corners[:, 1], corners[:, 2]
-    # squared lengths of the sides opposite a, b, c
-    s2 = np.stack([((c - b) ** 2).sum(axis=1), ((a - c) ** 2).sum(axis=1),
-                   ((b - a) ** 2).sum(axis=1)], axis=1)
-    w = s2 * (s2.sum(axis=1, keepdims=True) - 2.0 * s2)
-    total = w.sum(axis=1, keepdims=True)
-    acute = (w > 0).all(axis=1) & (total[:, 0] > 0)
+    # coordinate rows (3, F) of the corners, and the squared lengths (3, F) of the sides
+    # opposite a, b, c
+    a, b, c = corners[:, 0].T, corners[:, 1].T, corners[:, 2].T
+    s2 = np.stack([np.einsum("ij,ij->j", d, d) for d in (c - b, a - c, b - a)])
+    w = s2 * (s2.sum(axis=0) - 2.0 * s2)
+    total = w.sum(axis=0)
+    acute = (w > 0).all(axis=0) & (total > 0)
     beta = np.full(w.shape, 1.0 / 3.0)
-    beta[acute] = w[acute] / total[acute]
-    mid = np.full(w.shape, 0.5)
-    mid[np.arange(len(w)), np.argmax(s2, axis=1)] = 0.0   # corner opposite the longest side
-    blunt = ~acute & (s2.max(axis=1) > 0)
-    beta[blunt] = mid[blunt]
-    centre = np.einsum("tk,tkx->tx", beta, corners)
-    radius = np.sqrt(((corners - centre[:, None]) ** 2).sum(axis=2)).max(axis=1)
-    return beta, radius
+    np.divide(w, total, out=beta, where=acute)
+    longest = np.argmax(s2, axis=0)
+    blunt = ~acute & (s2.max(axis=0) > 0)
+    beta[:, blunt] = 0.5
+    beta[longest[blunt], np.flatnonzero(blunt)] = 0.0     # corner opposite the longest side
+    centre = beta[0] * a + beta[1] * b + beta[2] * c
+    r2 = np.maximum(np.maximum(_sq_rows(a - centre), _sq_rows(b - centre)), _sq_rows(c - centre))
+    return np.ascontiguousarray(beta.T), np.sqrt(r2)
+
+
+def _sq_rows(d: np.ndarray) -> np.ndarray:
+    """Squared lengths (F,) of coordinate rows ``d`` (3, F)."""
+    return np.einsum("ij,ij->j", d, d)
 
 
 def _subdivision_samples(corners, beta, radius, m):
@@ -415,7 +434,8 @@ class TriangleDistance:
             corners, beta, radius, _cover_plan(radius))
         # rounding: every triangle point is within rho of a sample
         self.sample_radius = rho * (1 + 1e-12)
-        self.tree = cKDTree(samples)
+        # sliding-midpoint splits: a third faster to build, the same answers (queried once or twice)
+        self.tree = cKDTree(samples, balanced_tree=False)
         self._leaf_rank = np.empty(self.tree.n, dtype=np.int64)
         self._leaf_rank[self.tree.indices] = np.arange(self.tree.n)
         self.cover = float(self.sample_radius.max())
