@@ -121,13 +121,14 @@ def test_cli_runs_and_writes_json(small_models, inputs, tmp_path, monkeypatch, c
     monkeypatch.setattr(cs, "clean_inputs", lambda *a, **kw: [inputs[1]])
     js = tmp_path / "clean.json"
     assert main(["bench", "clean", *map(str, paths), "--data-dir", str(shared_data()), "--no-nricp",
-                 "--samples", "6", "--max-level", "1", "--json", str(js)]) == 0
+                 "--samples", "6", "--max-level", "1", "--repeat", "2", "--json", str(js)]) == 0
     out = capsys.readouterr().out
     assert "DemoFace_10K at 4 mm" in out and "passes" in out
     doc = json.loads(js.read_text())
     assert [r["method"] for r in doc["rows"]] == ["pca", "wavelet"] and doc["spacing_mm"] == 4.0
     # the rows follow one fit per model that paid the imports and the model's caches, reported apart
     assert set(doc["first_fit_s"]) == {"pca", "wavelet"} and all(v > 0 for v in doc["first_fit_s"].values())
+    assert all(r["repeats"] == 2 for r in doc["rows"]) and "--repeat 2" in doc["command"]
     assert "not in the table" in out and f"wavelet {doc['first_fit_s']['wavelet']:.2f} s" in out
 
 
@@ -140,6 +141,8 @@ def test_cli_errors(tmp_path, monkeypatch, capsys):
     assert "not a folder" in err_line(capsys)
     assert main(["bench", "clean", "model.npz", "--data-dir", str(tmp_path)]) == 1
     assert "DemoFace_10K.obj: not found" in err_line(capsys)
+    assert main(["bench", "clean", "model.npz", "--data-dir", str(tmp_path), "--repeat", "0"]) == 1
+    assert "--repeat must be >= 1, got 0" in err_line(capsys)
 
 
 def _truth_normals(inp, points):

@@ -264,6 +264,8 @@ def cmd_bench_clean(args) -> int:
         raise ShapespaceError(f"--spacing must be > 0 mm, got {args.spacing}")
     if args.nricp_iter is not None and args.nricp_iter < 1:
         raise ShapespaceError(f"--nricp-iter must be >= 1, got {args.nricp_iter}")
+    if args.repeat < 1:
+        raise ShapespaceError(f"--repeat must be >= 1, got {args.repeat}")
     try:
         boxes = [float(b) for b in str(args.box).split(",") if b.strip()]
     except ValueError:
@@ -281,12 +283,12 @@ def cmd_bench_clean(args) -> int:
                           box=boxes[0], detail=args.detail)
     rows = cs.compare(models, inputs, samples=args.samples, max_level=args.max_level,
                       nricp=not args.no_nricp, nricp_iter=args.nricp_iter, boxes=boxes,
-                      detail=args.detail)
+                      detail=args.detail, repeat=args.repeat)
     wall = time.perf_counter() - t0
     print(f"clean scans from {data_dir} (landmark alignment; errors in mm on the template vertices "
           f"(ICT: 6706) within {cs.COVER_MM:g} mm of the truth mesh; passes = the whole fit's seconds "
-          f"(reading to outputs) / one nearest-neighbour pass; fit p = the fit stage's; every row "
-          f"follows one fit per model of {inputs[0].name}, not in the table: "
+          f"(reading to outputs) / one nearest-neighbour pass, medians of {args.repeat} fit(s) and passes; "
+          f"fit p = the fit stage's; every row follows one fit per model of {inputs[0].name}, not in the table: "
           + ", ".join(f"{k} {v:.2f} s" for k, v in first.items())
           + ", which paid the imports and the model's caches)")
     print(cs.format_table(rows))
@@ -300,7 +302,7 @@ def cmd_bench_clean(args) -> int:
     if args.json:
         doc = {"command": "shapespace bench clean " + " ".join(str(p) for p in args.models)
                + f" --data-dir {data_dir} --spacing {args.spacing:g} --samples {args.samples} "
-               f"--max-level {args.max_level} --box {','.join(f'{b:g}' for b in boxes)}"
+               f"--max-level {args.max_level} --box {','.join(f'{b:g}' for b in boxes)} --repeat {args.repeat}"
                + (" --no-nricp" if args.no_nricp else "") + ("" if args.detail else " --no-detail")
                + (f" --nricp-iter {args.nricp_iter}" if args.nricp_iter else ""),
                "data_dir": str(data_dir), "models": {m.kind: p for p, m in loaded},

@@ -57,6 +57,8 @@ def add_commands(sub) -> None:
                     "models with, one row each (the paper's c = 1; e.g. 1,3)")
     bc.add_argument("--no-nricp", action="store_true", help="skip trimesh's nricp_amberg")
     bc.add_argument("--nricp-iter", type=int, help="cap on the iterations of each of nricp's 4 stages (None: trimesh's 10)")
+    bc.add_argument("--repeat", type=int, default=3, help="fits per shape-model row; seconds and passes are "
+                    "medians over them (errors: the fits are deterministic)")
     _add_fit_bench_options(bc, box=False)
     bc.set_defaults(func=cmd_bench_clean)
     bh = add_parser(bsub, "head", "whole-head completion on held-out ICT identities: face-only and "

@@ -304,7 +304,8 @@ def first_fits(models, inp: CleanInput, samples: int = 50, max_level: int = 5, s
 
 
 def compare(models, inputs, samples: int = 50, max_level: int = 5, nricp: bool = True,
-            nricp_iter=None, log=None, seed: int = 0, boxes=(1.0,), detail: bool = True) -> list:
+            nricp_iter=None, log=None, seed: int = 0, boxes=(1.0,), detail: bool = True,
+            repeat: int = 1) -> list:
     """Fit every model (and nricp) to every input; errors on the template and speed.
 
     Parameters
@@ -331,6 +332,11 @@ def compare(models, inputs, samples: int = 50, max_level: int = 5, nricp: bool =
     detail : bool
         The shape models' detail stage (:mod:`~shapespace.fitting.detail`);
         False: the paper's plain fits.
+    repeat : int
+        Fits per shape-model row: the errors are the first fit's (the fits
+        are deterministic), the seconds and the nearest-neighbour pass are
+        medians over the repeats (a pass on a shared machine varies by a
+        factor of two from one measurement to the next).
 
     Returns
     -------
@@ -362,7 +368,7 @@ def compare(models, inputs, samples: int = 50, max_level: int = 5, nricp: bool =
                 continue
             for box in boxes:
                 rows.append(_model_row(models[kind], inp, pts, base, float(box), samples, max_level, seed,
-                                       detail))
+                                       detail, repeat))
                 log(f"{inp.name}: {kind} (box {box:g}) median {rows[-1]['median_mm']:.3f} mm "
                     f"({rows[-1]['seconds']:.1f} s)")
         if nricp:
@@ -379,30 +385,38 @@ def compare(models, inputs, samples: int = 50, max_level: int = 5, nricp: bool =
     return rows
 
 
-def _model_row(model, inp, pts, base, box, samples, max_level, seed, detail=True) -> dict:
+def _model_row(model, inp, pts, base, box, samples, max_level, seed, detail=True, repeat=1) -> dict:
     """One shape model's fit of one input: errors on the template and on its own mesh, speed."""
     from ..fitting.api import fit, fit_weights
     from .report import _nn_pass
     level = None
     if model.kind == "wavelet":
         level = min(int(max_level), int(np.max(model.levels_of_coef_)))
-    res = fit(model, inp.scan, landmarks=inp.landmarks, align="landmarks", units="mm",
-              max_level=level, samples=samples, seed=seed, box=box, detail=detail)
-    nn = _nn_pass(pts, res.vertices_mm)
+    totals, fits, passes = [], [], []
+    for _ in range(max(1, int(repeat))):
+        r = fit(model, inp.scan, landmarks=inp.landmarks, align="landmarks", units="mm",
+                max_level=level, samples=samples, seed=seed, box=box, detail=detail)
+        totals.append(float(r.timings["total"]))
+        fits.append(float(r.timings["fit"]))
+        passes.append(_nn_pass(pts, r.vertices_mm))
+        if len(totals) == 1:
+            res = r                          # the errors: the fits are deterministic
+    nn = float(np.median(passes))
     tv = res.template_vertices_mm if res.template_vertices is not None else res.vertices_mm
     own = res.vertices_mm
     w = fit_weights(model)
     if w is not None:
         own = own[w > 0]
     own_err = template_errors(own, inp.truth_vertices, inp.truth_faces)
-    seconds = float(res.timings["total"])
+    seconds = float(np.median(totals))
     row = {**base, "method": model.kind, "box": box, "detail": bool(detail),
            **template_errors(tv, inp.truth_vertices, inp.truth_faces),
            "output_median_mm": own_err["median_mm"], "output_p90_mm": own_err["p90_mm"],
            "output_vertices": int(len(own)),
            "seconds": seconds, "nn_vertices": int(len(res.vertices_mm)), "nn_pass_s": nn,
            "passes": seconds / nn, "nn_queries": int(res.stats.get("nn_queries", 0)),
-           "fit_seconds": float(res.timings["fit"]), "fit_passes": float(res.timings["fit"]) / nn}
+           "fit_seconds": float(np.median(fits)), "fit_passes": float(np.median(fits)) / nn,
+           "repeats": len(totals)}
     if level is not None:
         row["max_level"] = level
         row["samples"] = int(samples)

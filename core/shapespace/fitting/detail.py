@@ -48,19 +48,69 @@ DETAIL_SPACINGS = 1.5
 DETAIL_NOISE_MM = 0.35
 
 
+class _MembranePattern:
+    """The sparsity of a mesh's membrane system (n, n): its edges and diagonal, in CSR order.
+
+    Built once per topology (:func:`_membrane_pattern`); a system on it is
+    then one ``bincount`` of the edge weights into the CSR data, instead of
+    a COO assembly, a duplicate sum and two sparse additions per solve.
+    """
+
+    def __init__(self, faces: np.ndarray, n: int):
+        i = np.concatenate([faces[:, 0], faces[:, 1], faces[:, 2]])
+        j = np.concatenate([faces[:, 1], faces[:, 2], faces[:, 0]])
+        self.i, self.j, self.n = i, j, n
+        # the pattern: both directions of every edge, and the whole diagonal
+        rows = np.concatenate([i, j, np.arange(n)])
+        cols = np.concatenate([j, i, np.arange(n)])
+        key = rows * n + cols
+        unique, where = np.unique(key, return_inverse=True)
+        self.indices = (unique % n).astype(np.int32 if n < 2 ** 31 else np.int64)
+        self.indptr = np.searchsorted(unique // n, np.arange(n + 1)).astype(self.indices.dtype)
+        m = len(i)
+        self.off_ij, self.off_ji = where[:m], where[m:2 * m]     # data slots of (i, j) and (j, i)
+        self.diag = where[2 * m:]                                # data slot of (k, k)
+        self.nnz = len(unique)
+
+    def system(self, edge_weight: np.ndarray, diagonal: np.ndarray) -> sp.csr_matrix:
+        """``sum_e w_e (u_i - u_j)^2`` plus ``diag(diagonal)`` as a CSR matrix (n, n)."""
+        data = np.bincount(self.off_ij, -edge_weight, self.nnz)
+        data += np.bincount(self.off_ji, -edge_weight, self.nnz)
+        rowsum = np.bincount(self.i, edge_weight, self.n) + np.bincount(self.j, edge_weight, self.n)
+        data[self.diag] += rowsum + diagonal
+        return sp.csr_matrix((data, self.indices, self.indptr), shape=(self.n, self.n))
+
+
+_PATTERNS: dict = {}
+
+
+def _membrane_pattern(faces: np.ndarray, n: int) -> _MembranePattern:
+    """The cached :class:`_MembranePattern` of ``faces`` over ``n`` vertices (keyed by their contents)."""
+    key = (n, faces.shape, hash(faces.tobytes()))
+    pattern = _PATTERNS.get(key)
+    if pattern is None:
+        if len(_PATTERNS) >= 8:                 # a few topologies per process: the models in use
+            _PATTERNS.pop(next(iter(_PATTERNS)))
+        pattern = _PATTERNS[key] = _MembranePattern(faces, n)
+    return pattern
+
+
 def _mesh_operators(vertices, faces):
-    """Vertex areas (n,) and the membrane matrix (n, n) ``sum_e A_e / |e|^2 (u_i - u_j)^2`` of a mesh."""
+    """Vertex areas (n,), and the membrane's pattern and edge weights ``A_e / |e|^2``.
+
+    The membrane is ``sum_e A_e / |e|^2 (u_i - u_j)^2`` (``A_e`` a third of
+    each adjacent triangle's area); ``pattern.system(weights, d)`` gives it
+    plus a diagonal.
+    """
     n = len(vertices)
+    faces = np.ascontiguousarray(faces, dtype=np.int64)
+    pattern = _membrane_pattern(faces, n)
     area_f = 0.5 * np.linalg.norm(face_cross(vertices, faces), axis=1)
     area_v = np.bincount(faces.ravel(), np.repeat(area_f / 3.0, 3), minlength=n)
-    i = np.concatenate([faces[:, 0], faces[:, 1], faces[:, 2]])
-    j = np.concatenate([faces[:, 1], faces[:, 2], faces[:, 0]])
     a = np.tile(area_f / 3.0, 3)                  # each triangle lends a third of its area to each edge
-    length2 = np.maximum(((vertices[i] - vertices[j]) ** 2).sum(axis=1), 1e-12)
-    w = a / length2
-    off = sp.coo_matrix((np.r_[-w, -w], (np.r_[i, j], np.r_[j, i])), shape=(n, n)).tocsr()
-    lap = off - sp.diags(np.asarray(off.sum(axis=1)).ravel())
-    return area_v, lap.tocsr()
+    d = vertices[pattern.i] - vertices[pattern.j]
+    length2 = np.maximum(np.einsum("ij,ij->i", d, d), 1e-12)
+    return area_v, pattern, a / length2
 
 
 def detail_displacement(vertices, faces, target, tau: float = DETAIL_TAU,
@@ -124,8 +174,8 @@ def detail_displacement(vertices, faces, target, tau: float = DETAIL_TAU,
     if reach is None:
         reach = max(tau, DETAIL_SPACINGS * target.spacing(among=among))
     normal = vertex_normals(v, f)
-    area, lap = _mesh_operators(v, f)
-    reg = (smoothing * smoothing) * lap + beta * sp.diags(area)
+    area, pattern, edge_w = _mesh_operators(v, f)
+    edge_w = (smoothing * smoothing) * edge_w
     w_fit = np.ones(len(v)) if weights is None else np.asarray(weights, dtype=np.float64)
     w_fit = w_fit * (np.linalg.norm(normal, axis=1) > 0)
     u = np.zeros(len(v))
@@ -151,7 +201,7 @@ def detail_displacement(vertices, faces, target, tau: float = DETAIL_TAU,
             confidence = noise_mm ** 2 / (noise_mm ** 2 + sigma ** 2)
             info["noise_mm"], info["confidence"] = float(sigma), float(confidence)
         wd = np.where(ok, area * w_fit * confidence, 0.0)
-        system = (reg + sp.diags(wd * a * a)).tocsr()
+        system = pattern.system(edge_w, beta * area + wd * a * a)
         diag = system.diagonal()
         u = _cg(system, -wd * a * b, u, 1.0 / np.where(diag > 0, diag, 1.0))
         u = np.clip(u, -tau, tau)
