@@ -137,13 +137,14 @@ def _pca_normals(pts, nbr, weights=None) -> np.ndarray:
     ``weights`` (p, k), optional, weigh the neighbours (weighted mean and covariance).
     """
     p = pts[nbr]
+    # covariances as batched (3, k) @ (k, 3) products (faster than the equivalent einsum)
     if weights is None:
         local = p - p.mean(axis=1, keepdims=True)
-        cov = np.einsum("nki,nkj->nij", local, local)
+        cov = np.matmul(local.transpose(0, 2, 1), local)
     else:
         w = weights / weights.sum(axis=1, keepdims=True)
         local = p - np.einsum("nk,nki->ni", w, p)[:, None, :]
-        cov = np.einsum("nk,nki,nkj->nij", w, local, local)
+        cov = np.matmul((local * w[..., None]).transpose(0, 2, 1), local)
     return np.linalg.eigh(cov)[1][:, :, 0]
 
 
@@ -184,7 +185,7 @@ def unoriented_normals(points, idx, k: int = 12, tree=None, width: float = np.in
     nbr, d = nbr.reshape(len(idx), k), d.reshape(len(idx), k)
     if not np.isfinite(width) or k < 4:
         return _pca_normals(pts, nbr)
-    h = float(width) * np.median(d[:, 1:4], axis=1, keepdims=True)
+    h = float(width) * d[:, 2:3]          # median of the 3 nearest others (distances come sorted)
     return _pca_normals(pts, nbr, np.exp(-(d / np.maximum(h, 1e-12)) ** 2))
 
 
