@@ -171,9 +171,9 @@ def test_hand_over_the_eye_of_a_noisy_real_scan_keeps_the_face_behind_it(monkeyp
     default (normals from a neighbourhood that grows with the noise, then the detail stage) must
     beat the plain point-to-point fit (Eq. 12 itself, sampled) inside the occluded region, be no
     worse there than the plain fit with 12-neighbour normals (the fit before this test), and beat
-    both by 5 % on the whole face (medians over the placements; measured: 10 and 16 %). Measured: inside 2.15, 1.08 and
-    1.17 mm (default), 2.15, 1.06, 1.18 (12 neighbours), 1.86, 1.21, 1.36 (point-to-point); whole
-    face 0.93, 0.85, 0.83 against 1.05, 0.94, 0.94 and 1.07, 0.98, 1.01 mm. One placement (seed 1)
+    both by 5 % on the whole face (medians over the placements; measured: 11 and 16 %). Measured: inside 2.15, 1.08 and
+    1.17 mm (default), 2.08, 1.09, 1.16 (12 neighbours), 1.86, 1.21, 1.36 (point-to-point); whole
+    face 0.93, 0.85, 0.83 against 1.06, 0.96, 0.96 and 1.07, 0.98, 1.01 mm. One placement (seed 1)
     is won by point-to-point inside: the plane's gain behind a hand depends on where the hand is.
     """
     import functools
@@ -209,7 +209,9 @@ def test_hand_over_the_eye_of_a_noisy_real_scan_keeps_the_face_behind_it(monkeyp
         pts = np.vstack([sim.points, lo + (hi - lo) * rng.random((len(sim.points) // 10, 3))])
         found["default"].append(errors(pts, sim.unseen))
         with monkeypatch.context() as m:
-            m.setattr(ScanTarget, "normal_neighbours", lambda self: self.k_normals)
+            # 12 neighbours, all alike (the estimate's (k, width); patching normal_neighbours alone,
+            # as this test did, changed nothing since the estimate stopped asking it)
+            m.setattr(ScanTarget, "_normal_estimate", lambda self: (self.k_normals, np.inf))
             found["twelve"].append(errors(pts, sim.unseen, detail=False))      # the fit before this test
         with monkeypatch.context() as m:
             m.setattr(local_fit, "fit_local", functools.partial(local_fit.fit_local, tangential=1.0))
