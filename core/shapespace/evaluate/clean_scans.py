@@ -280,7 +280,7 @@ def _as_models(models) -> dict:
 
 def first_fits(models, inp: CleanInput, samples: int = 50, max_level: int = 5, seed: int = 0,
                box: float = 1.0, detail: bool = True) -> dict:
-    """One untimed-by-the-table fit per model of ``inp``, before :func:`compare`'s rows.
+    """One fit per model of ``inp``, outside the table: run it before :func:`compare`.
 
     The first fit in a process pays once for what later fits reuse: module
     imports (scipy.optimize for the bounded solves) and the model's own
