@@ -80,3 +80,29 @@ def test_demoface_detail_beats_the_plain_fit(ict_wavelet):
     assert errors[True]["median_mm"] < 0.5 * errors[False]["median_mm"]
     assert errors[True]["p90_mm"] < 0.8 * errors[False]["p90_mm"]
     assert set(res.energy) >= {"final", "detail"} and res.settings["detail"] is True
+
+
+def test_membrane_system_matches_its_definition():
+    """The cached-pattern system equals ``sum_e w_e (u_i - u_j)^2 + diag(d)`` assembled term by term.
+
+    On a mesh with shared edges (each summed once per triangle side), a vertex in no triangle
+    and a second topology of the same size (the cache must not mix them up).
+    """
+    from shapespace.fitting.detail import _mesh_operators
+    rng = np.random.default_rng(0)
+    v, faces = _sheet(n=7)
+    v = np.vstack([v + rng.normal(0.0, 0.1, v.shape), [[100.0, 100.0, 0.0]]])   # an isolated vertex
+    for f in (faces, faces[:, [0, 2, 1]][::-1].copy()):
+        area, pattern, w = _mesh_operators(v, f)
+        d = rng.random(len(v))
+        got = pattern.system(w, d).toarray()
+        want = np.diag(d)
+        for e, (i, j) in enumerate(zip(np.concatenate([f[:, 0], f[:, 1], f[:, 2]]),
+                                       np.concatenate([f[:, 1], f[:, 2], f[:, 0]]))):
+            want[i, i] += w[e]
+            want[j, j] += w[e]
+            want[i, j] -= w[e]
+            want[j, i] -= w[e]
+        assert np.allclose(got, want, rtol=0, atol=1e-12)
+        assert np.isclose(area.sum(), 0.5 * np.linalg.norm(np.cross(v[f[:, 1]] - v[f[:, 0]],
+                                                                    v[f[:, 2]] - v[f[:, 0]]), axis=1).sum())

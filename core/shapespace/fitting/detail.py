@@ -27,6 +27,7 @@ sparse symmetric solve.
 """
 from __future__ import annotations
 
+import threading
 import time
 
 import numpy as np
@@ -82,16 +83,21 @@ class _MembranePattern:
 
 
 _PATTERNS: dict = {}
+_PATTERNS_LOCK = threading.Lock()      # batch fits may run in threads
 
 
 def _membrane_pattern(faces: np.ndarray, n: int) -> _MembranePattern:
     """The cached :class:`_MembranePattern` of ``faces`` over ``n`` vertices (keyed by their contents)."""
     key = (n, faces.shape, hash(faces.tobytes()))
-    pattern = _PATTERNS.get(key)
-    if pattern is None:
+    with _PATTERNS_LOCK:
+        hit = _PATTERNS.get(key)
+    if hit is not None and np.array_equal(hit[0], faces):
+        return hit[1]
+    pattern = _MembranePattern(faces, n)
+    with _PATTERNS_LOCK:
         if len(_PATTERNS) >= 8:                 # a few topologies per process: the models in use
             _PATTERNS.pop(next(iter(_PATTERNS)))
-        pattern = _PATTERNS[key] = _MembranePattern(faces, n)
+        _PATTERNS[key] = (faces.copy(), pattern)
     return pattern
 
 
