@@ -293,14 +293,23 @@ def first_fits(models, inp: CleanInput, samples: int = 50, max_level: int = 5, s
     dict
         kind -> seconds of that first fit (its ``timings["total"]``).
     """
+    return {kind: float(_fit_input(model, inp, box, samples, max_level, seed, detail).timings["total"])
+            for kind, model in _as_models(models).items()}
+
+
+def _wavelet_level(model, max_level):
+    """The finest level a wavelet model is fitted to (``max_level`` capped at its own); None otherwise."""
+    if model.kind != "wavelet":
+        return None
+    return min(int(max_level), int(np.max(model.levels_of_coef_)))
+
+
+def _fit_input(model, inp: CleanInput, box, samples, max_level, seed, detail):
+    """One fit of a clean input as the comparison makes it (landmark alignment, mm)."""
     from ..fitting.api import fit
-    out = {}
-    for kind, model in _as_models(models).items():
-        level = min(int(max_level), int(np.max(model.levels_of_coef_))) if kind == "wavelet" else None
-        res = fit(model, inp.scan, landmarks=inp.landmarks, align="landmarks", units="mm",
-                  max_level=level, samples=samples, seed=seed, box=box, detail=detail)
-        out[kind] = float(res.timings["total"])
-    return out
+    return fit(model, inp.scan, landmarks=inp.landmarks, align="landmarks", units="mm",
+               max_level=_wavelet_level(model, max_level), samples=samples, seed=seed, box=box,
+               detail=detail)
 
 
 def compare(models, inputs, samples: int = 50, max_level: int = 5, nricp: bool = True,
@@ -387,15 +396,12 @@ def compare(models, inputs, samples: int = 50, max_level: int = 5, nricp: bool =
 
 def _model_row(model, inp, pts, base, box, samples, max_level, seed, detail=True, repeat=1) -> dict:
     """One shape model's fit of one input: errors on the template and on its own mesh, speed."""
-    from ..fitting.api import fit, fit_weights
+    from ..fitting.api import fit_weights
     from .report import _nn_pass
-    level = None
-    if model.kind == "wavelet":
-        level = min(int(max_level), int(np.max(model.levels_of_coef_)))
+    level = _wavelet_level(model, max_level)
     totals, fits, passes = [], [], []
     for _ in range(max(1, int(repeat))):
-        r = fit(model, inp.scan, landmarks=inp.landmarks, align="landmarks", units="mm",
-                max_level=level, samples=samples, seed=seed, box=box, detail=detail)
+        r = _fit_input(model, inp, box, samples, max_level, seed, detail)
         totals.append(float(r.timings["total"]))
         fits.append(float(r.timings["fit"]))
         passes.append(_nn_pass(pts, r.vertices_mm))

@@ -245,12 +245,12 @@ class _Triangles:
         np.subtract(corners[:, 2].T, corners[:, 1].T, out=data[6:9])  # e1 = c - b
         np.subtract(data[0:3], corners[:, 2].T, out=data[9:12])       # e2 = a - c
         e0, e1, e2 = data[3:6], data[6:9], data[9:12]
-        len2 = np.stack([np.einsum("ij,ij->j", e, e) for e in (e0, e1, e2)])
+        len2 = np.stack([_dot(e, e) for e in (e0, e1, e2)])
         data[12:15] = 0.0
         np.divide(1.0, len2, out=data[12:15], where=len2 > 0)
         longest2 = len2.max(axis=0)
         normal = _cross_rows(e0, -e2)
-        nlen = np.sqrt(np.einsum("ij,ij->j", normal, normal))
+        nlen = np.sqrt(_dot(normal, normal))
         # smallest height = |n| / longest edge, relative to the longest edge
         flat = nlen > _DEGENERATE_HEIGHT * longest2
         unit = data[15:18]
@@ -304,7 +304,7 @@ def _enclosing_balls(corners: np.ndarray):
     # coordinate rows (3, F) of the corners, and the squared lengths (3, F) of the sides
     # opposite a, b, c
     a, b, c = corners[:, 0].T, corners[:, 1].T, corners[:, 2].T
-    s2 = np.stack([np.einsum("ij,ij->j", d, d) for d in (c - b, a - c, b - a)])
+    s2 = np.stack([_dot(d, d) for d in (c - b, a - c, b - a)])
     w = s2 * (s2.sum(axis=0) - 2.0 * s2)
     total = w.sum(axis=0)
     acute = (w > 0).all(axis=0) & (total > 0)
@@ -315,13 +315,9 @@ def _enclosing_balls(corners: np.ndarray):
     beta[:, blunt] = 0.5
     beta[longest[blunt], np.flatnonzero(blunt)] = 0.0     # corner opposite the longest side
     centre = beta[0] * a + beta[1] * b + beta[2] * c
-    r2 = np.maximum(np.maximum(_sq_rows(a - centre), _sq_rows(b - centre)), _sq_rows(c - centre))
+    r2 = np.maximum(np.maximum(_dot(a - centre, a - centre), _dot(b - centre, b - centre)),
+                    _dot(c - centre, c - centre))
     return np.ascontiguousarray(beta.T), np.sqrt(r2)
-
-
-def _sq_rows(d: np.ndarray) -> np.ndarray:
-    """Squared lengths (F,) of coordinate rows ``d`` (3, F)."""
-    return np.einsum("ij,ij->j", d, d)
 
 
 def _subdivision_samples(corners, beta, radius, m):
