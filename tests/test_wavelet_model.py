@@ -368,6 +368,50 @@ def test_corrupted_files_refused(model4, tmp_path):
         load_model(tmp_path / "lev.npz")
 
 
+def test_global_part_is_the_pca_of_the_same_aligned_faces(model4, train):
+    part = model4.global_
+    assert isinstance(part, PCAModel) and part.n_params == train.n_shapes - 1     # 30 capped at T - 1
+    assert np.array_equal(part.mean_, model4.template_mean_)
+    assert part.faces_ is not None and np.array_equal(part.faces_, model4.template_faces_)
+    # the same as a PCA model of the same faces, aligned the same way
+    ref = PCAModel(n_components=None)
+    ref._fit_aligned(model4.procrustes_.aligned, train.faces, train.landmarks, train.units)
+    assert np.allclose(part.std_, ref.std_)
+    assert np.allclose(np.abs(np.einsum("knc,knc->k", part.components_, ref.components_)), 1.0)
+    # a training face is in its span: projected and rebuilt, it comes back
+    face = model4.procrustes_.aligned[4]
+    assert np.abs(part.reconstruct(part.project(face)) - face).max() < 1e-6
+    assert model4.training_["global_components"] == part.n_params
+    assert WaveletModel(levels=4, global_components=None).fit(train).global_ is None
+    assert WaveletModel(levels=4, global_components=5).fit(train).global_.n_params == 5
+
+
+def test_global_part_saved_loaded_and_optional(model4, tmp_path):
+    path = tmp_path / "w.npz"
+    model4.save(path)
+    part = load_model(path).global_
+    for key in ("mean_", "components_", "std_", "all_variance_", "faces_"):
+        assert np.array_equal(getattr(part, key), getattr(model4.global_, key)), key
+    # a file without one (written before it) loads without one
+    arrays = {k: v for k, v in model4.to_arrays().items() if not k.startswith("global_")}
+    np.savez(tmp_path / "old.npz", **arrays)
+    assert load_model(tmp_path / "old.npz").global_ is None
+
+
+def test_corrupted_global_part_refused(model4, tmp_path):
+    arrays = model4.to_arrays()
+    cases = {
+        "partial": ({k: v for k, v in arrays.items() if k != "global_std"}, "lacks global_std"),
+        "shape": (dict(arrays, global_components=arrays["global_components"][:, :-1]), "global_components"),
+        "nan": (dict(arrays, global_std=np.full_like(arrays["global_std"], np.nan)), "finite"),
+    }
+    for name, (bad, match) in cases.items():
+        np.savez(tmp_path / f"{name}.npz", **bad)
+        with pytest.raises(ShapespaceError, match=match) as info:
+            load_model(tmp_path / f"{name}.npz")
+        assert f"{name}.npz" in str(info.value)
+
+
 # ---------------------------------------------------------------------------
 # real data: ICT-FaceKit, 100 faces at 193 x 129
 # ---------------------------------------------------------------------------

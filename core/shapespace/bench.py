@@ -19,6 +19,21 @@ from .io.jsontext import dumps
 from .evaluate.scans_sim import OCCLUSIONS  # the synthesised conditions of the paper's Sec. 5.4
 
 
+def model_fit_options(args) -> dict:
+    """The ``detail`` and ``start`` of a fitting benchmark's fits (``--plain``: the paper's plain fit)."""
+    if getattr(args, "plain", False):
+        return {"detail": False, "start": "mean"}
+    return {"detail": getattr(args, "detail", True), "start": getattr(args, "start", "global")}
+
+
+def _fit_flags(args) -> str:
+    """The command-line flags that give :func:`model_fit_options` (for a JSON's ``command``)."""
+    o = model_fit_options(args)
+    if not o["detail"] and o["start"] == "mean":
+        return " --plain"
+    return ("" if o["detail"] else " --no-detail") + ("" if o["start"] == "global" else " --start mean")
+
+
 def cmd_bench_fit(args) -> int:
     """Time the fit of each model on a synthetic or given scan: stages, peak memory, ratios to one NN pass.
 
@@ -31,7 +46,8 @@ def cmd_bench_fit(args) -> int:
         read_scan(args.scan, units=getattr(args, "units", None))   # a bad file: one line, before any work
     settings = dict(scan=args.scan, points=args.points, seed=args.seed, repeat=args.repeat,
                     max_level=args.max_level, samples=args.samples, box=args.box,
-                    reduce=not getattr(args, "no_reduce", False), units=getattr(args, "units", None))
+                    reduce=not getattr(args, "no_reduce", False), units=getattr(args, "units", None),
+                    **model_fit_options(args))
     ctx = multiprocessing.get_context("spawn")
     rows = []
     with ctx.Pool(1, maxtasksperchild=1) as pool:
@@ -86,7 +102,7 @@ def _bench_fit_one(path: str, settings: dict) -> dict:
         res = fit(model, scan, landmarks=lm, align=align, n_scan_samples=settings["points"],
                   max_level=settings["max_level"] if model.kind == "wavelet" else None,
                   samples=settings["samples"], seed=settings["seed"], box=settings["box"],
-                  reduce=settings["reduce"])
+                  reduce=settings["reduce"], detail=settings["detail"], start=settings["start"])
         times.append(time.perf_counter() - t)
         cpu.append(time.process_time() - c)
         stages.append(res.timings)
@@ -143,7 +159,8 @@ def cmd_bench_accuracy(args) -> int:
                                          rng=args.seed)
             pts = pts + rng.normal(scale=args.noise, size=pts.shape)
             lm = {n: truth[lms[n]] for n in DEFAULT_LANDMARKS}
-            res = fit(model, pts, landmarks=lm, max_level=level, samples=args.samples, box=args.box)
+            res = fit(model, pts, landmarks=lm, max_level=level, samples=args.samples, box=args.box,
+                      **model_fit_options(args))
             fitted = res.template_vertices_mm if res.template_vertices is not None else res.vertices_mm
             v2v = error_stats(np.linalg.norm(fitted - truth, axis=1)).to_dict()
             row["ict_heldout_v2v_mm"] = v2v
@@ -154,7 +171,7 @@ def cmd_bench_accuracy(args) -> int:
             for align in ("landmarks", "auto") if args.landmarks else ("auto",):
                 res = fit(model, args.scan, landmarks=args.landmarks if align == "landmarks" else None,
                           align=align, model_landmarks=names, max_level=level, samples=args.samples,
-                          box=args.box)
+                          box=args.box, **model_fit_options(args))
                 st = res.distance_stats()
                 row[f"scan_{align}_surface_mm"] = st
                 line = (f"{model.kind:8s} {args.scan} ({align} alignment): surface distance median "
@@ -198,8 +215,9 @@ def cmd_bench_occlusion(args) -> int:
             pts = occluded_scan(truth, faces, {n: truth[i] for n, i in lms.items()}, cond, rng,
                                 n_points=args.points, noise_mm=args.noise).points
             for model in models:
-                res = fit(model, pts, landmarks=lm, samples=args.samples, box=args.box, detail=args.detail,
-                          max_level=args.max_level if model.kind == "wavelet" else None)
+                res = fit(model, pts, landmarks=lm, samples=args.samples, box=args.box,
+                          max_level=args.max_level if model.kind == "wavelet" else None,
+                          **model_fit_options(args))
                 fitted = res.template_vertices_mm if res.template_vertices is not None else res.vertices_mm
                 v2v[(model.kind, cond)].append(np.linalg.norm(fitted - truth, axis=1))
                 got = np.array([res.landmarks[n] for n in eval_names]) * res.scale_to_mm
@@ -280,10 +298,10 @@ def cmd_bench_clean(args) -> int:
     inputs = cs.clean_inputs(data_dir, spacing_mm=args.spacing)
     t0 = time.perf_counter()
     first = cs.first_fits(models, inputs[0], samples=args.samples, max_level=args.max_level,
-                          box=boxes[0], detail=args.detail)
+                          box=boxes[0], **model_fit_options(args))
     rows = cs.compare(models, inputs, samples=args.samples, max_level=args.max_level,
                       nricp=not args.no_nricp, nricp_iter=args.nricp_iter, boxes=boxes,
-                      detail=args.detail, repeat=args.repeat)
+                      repeat=args.repeat, **model_fit_options(args))
     wall = time.perf_counter() - t0
     print(f"clean scans from {data_dir} (landmark alignment; errors in mm on the template vertices "
           f"(ICT: 6706) within {cs.COVER_MM:g} mm of the truth mesh; passes = the whole fit's seconds "
@@ -303,7 +321,7 @@ def cmd_bench_clean(args) -> int:
         doc = {"command": "shapespace bench clean " + " ".join(str(p) for p in args.models)
                + f" --data-dir {data_dir} --spacing {args.spacing:g} --samples {args.samples} "
                f"--max-level {args.max_level} --box {','.join(f'{b:g}' for b in boxes)} --repeat {args.repeat}"
-               + (" --no-nricp" if args.no_nricp else "") + ("" if args.detail else " --no-detail")
+               + (" --no-nricp" if args.no_nricp else "") + _fit_flags(args)
                + (f" --nricp-iter {args.nricp_iter}" if args.nricp_iter else ""),
                "data_dir": str(data_dir), "models": {m.kind: p for p, m in loaded},
                "spacing_mm": args.spacing, "samples": args.samples, "max_level": args.max_level,

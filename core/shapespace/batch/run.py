@@ -24,8 +24,8 @@ from .plan import find_landmarks
 
 #: keyword arguments of :func:`shapespace.fit` that a batch passes on
 FIT_OPTIONS = ("align", "tau", "box", "max_level", "samples", "model_landmarks", "units", "gaussian",
-               "refine", "gauss_newton", "max_evals", "n_scan_samples", "seed", "detail", "head", "arkit",
-               "texture", "texture_size")
+               "refine", "gauss_newton", "max_evals", "n_scan_samples", "seed", "detail", "start", "head",
+               "arkit", "texture", "texture_size")
 #: environment variables that cap numpy's BLAS / OpenMP threads in worker processes
 THREAD_ENV = ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS", "BLIS_NUM_THREADS",
               "VECLIB_MAXIMUM_THREADS", "NUMEXPR_NUM_THREADS")

@@ -51,7 +51,7 @@ def _fit_options(args) -> dict:
             "samples": args.samples, "units": args.units, "gaussian": args.gaussian,
             "refine": args.refine, "gauss_newton": args.gauss_newton, "max_evals": args.max_evals,
             "seed": args.seed,
-            "model_landmarks": names, "detail": args.detail,
+            "model_landmarks": names, "detail": args.detail, "start": args.start,
             **({"head": True, "arkit": args.arkit, "texture": not args.no_texture,
                 "texture_size": args.texture_size} if args.head else {})}
 

@@ -129,7 +129,11 @@ def _add_report(bsub) -> None:
     r.add_argument("--data-dir", help="shared data folder with the real scans (default ../shared/data when present)")
     r.add_argument("--no-real-scans", action="store_true", help="skip the shared real scans")
     r.add_argument("--no-detail", dest="detail", action="store_false",
-                   help="fit without the detail stage (the paper's plain model fit)")
+                   help="fit without the detail stage")
+    r.add_argument("--start", choices=("global", "mean"), default="global",
+                   help="wavelet: start from a fit of the model's global part (default) or from the mean")
+    r.add_argument("--plain", action="store_true",
+                   help="the paper's plain model fit: --no-detail --start mean")
     r.add_argument("--seed", type=int, default=0, help="seed of identities, folds and simulated scans")
     r.set_defaults(func=cmd_bench_report)
 
@@ -142,4 +146,9 @@ def _add_fit_bench_options(parser, box: bool = True) -> None:
     parser.add_argument("--max-level", type=int, default=5, help="wavelet: finest level fitted")
     parser.add_argument("--json", help="write the rows as JSON")
     parser.add_argument("--no-detail", dest="detail", action="store_false",
-                        help="fit without the detail stage (the paper's plain model fit)")
+                        help="fit without the detail stage")
+    parser.add_argument("--start", choices=("global", "mean"), default="global",
+                        help="wavelet: start from a fit of the model's global part and stay near it "
+                             "(default), or from the mean (the paper's fit)")
+    parser.add_argument("--plain", action="store_true",
+                        help="the paper's plain model fit: --no-detail --start mean")

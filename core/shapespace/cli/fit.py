@@ -69,7 +69,7 @@ def cmd_fit(args) -> int:
                      box=args.box, max_level=args.max_level, samples=args.samples,
                      model_landmarks=names, units=args.units, gaussian=args.gaussian,
                      refine=args.refine, gauss_newton=args.gauss_newton, max_evals=args.max_evals,
-                     seed=args.seed, detail=args.detail, progress=bar,
+                     seed=args.seed, detail=args.detail, start=args.start, progress=bar,
                      head=bool(args.head), arkit=args.arkit, texture=colours if colours is not None else False,
                      texture_size=args.texture_size)
     finally:
@@ -169,6 +169,9 @@ def add_fit_options(f) -> None:
                    help="the detail stage after the model fit: a small, smooth displacement along the "
                         "normal where the scan is close and normal-compatible (--no-detail: the "
                         "paper's plain model fit)")
+    f.add_argument("--start", choices=("global", "mean"), default="global",
+                   help="wavelet: start from a fit of the model's global part and stay near it where the "
+                        "scan says nothing (default), or from the mean (the paper's fit)")
     f.add_argument("--coords", choices=("scan", "model"), default="scan",
                    help="output coordinates: the scan's own frame and units, or the model frame (mm)")
     f.add_argument("--seed", type=int, default=0, help="seed of the surface sampling and RANSAC")

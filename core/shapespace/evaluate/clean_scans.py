@@ -279,7 +279,7 @@ def _as_models(models) -> dict:
 
 
 def first_fits(models, inp: CleanInput, samples: int = 50, max_level: int = 5, seed: int = 0,
-               box: float = 1.0, detail: bool = True) -> dict:
+               box: float = 1.0, detail: bool = True, start: str = "global") -> dict:
     """One fit per model of ``inp``, outside the table: run it before :func:`compare`.
 
     The first fit in a process pays once for what later fits reuse: module
@@ -293,7 +293,7 @@ def first_fits(models, inp: CleanInput, samples: int = 50, max_level: int = 5, s
     dict
         kind -> seconds of that first fit (its ``timings["total"]``).
     """
-    return {kind: float(_fit_input(model, inp, box, samples, max_level, seed, detail).timings["total"])
+    return {kind: float(_fit_input(model, inp, box, samples, max_level, seed, detail, start).timings["total"])
             for kind, model in _as_models(models).items()}
 
 
@@ -304,16 +304,16 @@ def _wavelet_level(model, max_level):
     return min(int(max_level), int(np.max(model.levels_of_coef_)))
 
 
-def _fit_input(model, inp: CleanInput, box, samples, max_level, seed, detail):
+def _fit_input(model, inp: CleanInput, box, samples, max_level, seed, detail, start="global"):
     """One fit of a clean input as the comparison makes it (landmark alignment, mm)."""
     from ..fitting.api import fit
     return fit(model, inp.scan, landmarks=inp.landmarks, align="landmarks", units="mm",
                max_level=_wavelet_level(model, max_level), samples=samples, seed=seed, box=box,
-               detail=detail)
+               detail=detail, start=start)
 
 
 def compare(models, inputs, samples: int = 50, max_level: int = 5, nricp: bool = True,
-            nricp_iter=None, log=None, seed: int = 0, boxes=(1.0,), detail: bool = True,
+            nricp_iter=None, log=None, seed: int = 0, boxes=(1.0,), detail: bool = True, start: str = "global",
             repeat: int = 1) -> list:
     """Fit every model (and nricp) to every input; errors on the template and speed.
 
@@ -340,7 +340,9 @@ def compare(models, inputs, samples: int = 50, max_level: int = 5, nricp: bool =
         the paper's c = 1 first).
     detail : bool
         The shape models' detail stage (:mod:`~shapespace.fitting.detail`);
-        False: the paper's plain fits.
+        False (with ``start="mean"``): the paper's plain fits.
+    start : {"global", "mean"}
+        Where the wavelet model's fit starts (:func:`~shapespace.fitting.api.fit`).
     repeat : int
         Fits per shape-model row: the errors are the first fit's (the fits
         are deterministic), the seconds and the nearest-neighbour pass are
@@ -377,7 +379,7 @@ def compare(models, inputs, samples: int = 50, max_level: int = 5, nricp: bool =
                 continue
             for box in boxes:
                 rows.append(_model_row(models[kind], inp, pts, base, float(box), samples, max_level, seed,
-                                       detail, repeat))
+                                       detail, repeat, start))
                 log(f"{inp.name}: {kind} (box {box:g}) median {rows[-1]['median_mm']:.3f} mm "
                     f"({rows[-1]['seconds']:.1f} s)")
         if nricp:
@@ -394,14 +396,15 @@ def compare(models, inputs, samples: int = 50, max_level: int = 5, nricp: bool =
     return rows
 
 
-def _model_row(model, inp, pts, base, box, samples, max_level, seed, detail=True, repeat=1) -> dict:
+def _model_row(model, inp, pts, base, box, samples, max_level, seed, detail=True, repeat=1,
+               start="global") -> dict:
     """One shape model's fit of one input: errors on the template and on its own mesh, speed."""
     from ..fitting.api import fit_weights
     from .report import _nn_pass
     level = _wavelet_level(model, max_level)
     totals, fits, passes = [], [], []
     for _ in range(max(1, int(repeat))):
-        r = _fit_input(model, inp, box, samples, max_level, seed, detail)
+        r = _fit_input(model, inp, box, samples, max_level, seed, detail, start)
         totals.append(float(r.timings["total"]))
         fits.append(float(r.timings["fit"]))
         passes.append(_nn_pass(pts, r.vertices_mm))
@@ -415,7 +418,9 @@ def _model_row(model, inp, pts, base, box, samples, max_level, seed, detail=True
         own = own[w > 0]
     own_err = template_errors(own, inp.truth_vertices, inp.truth_faces)
     seconds = float(np.median(totals))
-    row = {**base, "method": model.kind, "box": box, "detail": bool(detail),
+    # the global model has no start; the wavelet model's says where it started from
+    start_from = res.stats.get("start", {}).get("from")
+    row = {**base, "method": model.kind, "box": box, "detail": bool(detail), "start": start_from,
            **template_errors(tv, inp.truth_vertices, inp.truth_faces),
            "output_median_mm": own_err["median_mm"], "output_p90_mm": own_err["p90_mm"],
            "output_vertices": int(len(own)),

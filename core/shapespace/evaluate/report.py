@@ -83,7 +83,8 @@ class Config:
     real_scans: bool = True
     clean_scans: bool = True                 # section 7 (with real_scans and the shared data)
     seed: int = 0
-    detail: bool = True                      # the fits' detail stage (False: the paper's plain fit)
+    detail: bool = True                      # the fits' detail stage (False and start "mean": the paper's plain fit)
+    start: str = "global"                    # where the wavelet fits start (fitting.api.fit)
     extra: dict = field(default_factory=dict)
 
 
@@ -246,6 +247,7 @@ def _fit(model, scan, cfg, landmarks=None, align="landmarks", **kw):
     from ..fitting.api import fit
     level = min(cfg.max_level, int(np.max(model.levels_of_coef_))) if model.kind == "wavelet" else None
     kw.setdefault("detail", cfg.detail)
+    kw.setdefault("start", cfg.start)
     return fit(model, scan, landmarks=landmarks, align=align, max_level=level, samples=cfg.samples,
                n_scan_samples=cfg.points, seed=cfg.seed, **kw)
 
@@ -805,7 +807,7 @@ def section_clean_scans(models, cfg, log, data_dir=None):
         return {"skipped": str(exc)}
     rows = cs.compare(models, inputs, samples=cfg.samples, max_level=cfg.max_level, nricp=True,
                       nricp_iter=cfg.nricp_iter, log=lambda m: log(f"clean scans: {m}"), seed=cfg.seed,
-                      boxes=CLEAN_BOXES, detail=cfg.detail)
+                      boxes=CLEAN_BOXES, detail=cfg.detail, start=cfg.start)
     return {"data_dir": str(data_dir), "spacing_mm": cs.SPACING_MM, "samples": cfg.samples,
             "boxes": list(CLEAN_BOXES),
             "max_level": cfg.max_level, "nricp_iter": cfg.nricp_iter, "cover_mm": cs.COVER_MM,
@@ -1153,8 +1155,10 @@ def _command_line(args) -> str:
             parts.append(f"--{opt.replace('_', '-')} {v}")
     if args.no_real_scans:
         parts.append("--no-real-scans")
-    if not getattr(args, "detail", True):
-        parts.append("--no-detail")
+    from ..bench import _fit_flags
+    flags = _fit_flags(args).strip()
+    if flags:
+        parts.append(flags)
     if args.seed:
         parts.append(f"--seed {args.seed}")
     return " ".join(parts)
@@ -1165,8 +1169,8 @@ def cmd_bench_report(args) -> int:
     cfg = replace(PRESETS[name], seed=args.seed)
     if args.no_real_scans:
         cfg = replace(cfg, real_scans=False)
-    if not getattr(args, "detail", True):
-        cfg = replace(cfg, detail=False)
+    from ..bench import model_fit_options
+    cfg = replace(cfg, **model_fit_options(args))
     source = args.train
     if source is not None and source != "synthetic" and not source.startswith("synthetic:"):
         if not Path(source).exists():

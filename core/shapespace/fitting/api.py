@@ -75,7 +75,7 @@ def _scan_landmarks(landmarks, model, model_landmarks, scale_to_mm):
 def fit(model, scan, landmarks=None, align: str = "landmarks", tau: float = 10.0, box: float = 1.0,
         max_level=None, samples: int = 50, model_landmarks=None, units=None, gaussian: float = 0.0,
         refine: bool = False, gauss_newton: int = 30, max_evals=None,
-        n_scan_samples: int = 80000, seed: int = 0, detail: bool = True,
+        n_scan_samples: int = 80000, seed: int = 0, detail: bool = True, start: str = "global",
         progress=None, name=None, reduce=True, head: bool = False, arkit: bool = False,
         head_components: int = 0, texture=True, texture_size: int = 2048) -> FitResult:
     """Fit a shape model to a scan (paper Sec. 4).
@@ -137,6 +137,17 @@ def fit(model, scan, landmarks=None, align: str = "landmarks", tau: float = 10.0
         whole scan. False fits every point.
     seed : int
         Seed of the surface sampling and RANSAC.
+    start : {"global", "mean"}
+        Wavelet model: where the local fit starts. ``"global"`` (default,
+        for a model with a global part, :attr:`WaveletModel.global_`): a fit
+        of the global part (the Gauss-Newton stage of the global model,
+        shape and pose, box ``box``) is mapped to the grid; the local fit
+        starts there and is pulled towards it with weight
+        ``START_ANCHOR`` (see :func:`~shapespace.fitting.local_fit.fit_local`'s
+        ``anchor``), so that the scan moves the surface along its normal
+        but features do not slide. ``"mean"``: the paper's local fit, from
+        the mean without a pull. A model without a global part always
+        starts from the mean (``stats["start"]`` says which).
     detail : bool
         Add the detail stage after the model fit: a small, regularised
         displacement along the normal where the scan is close and
@@ -182,6 +193,8 @@ def fit(model, scan, landmarks=None, align: str = "landmarks", tau: float = 10.0
         raise ShapespaceError(f"box must be > 0, got {box}")
     if int(samples) < 2:
         raise ShapespaceError(f"samples must be >= 2, got {samples}")
+    if start not in ("global", "mean"):
+        raise ShapespaceError(f"start must be 'global' or 'mean', got {start!r}")
     if max_evals is not None and int(max_evals) < 0:
         raise ShapespaceError(f"max_evals must be >= 0, got {max_evals}")
     if head:
@@ -277,13 +290,21 @@ def fit(model, scan, landmarks=None, align: str = "landmarks", tau: float = 10.0
     else:
         # in the model frame, where distances are scan distances divided by the scale
         from .local_fit import fit_local
+        init, anchor = None, 0.0
+        if start == "global" and getattr(model, "global_", None) is not None:
+            init, transform = _global_start(model, scan_target, transform, tau, box, gauss_newton,
+                                            align != "none", stats)
+            anchor = START_ANCHOR
+        else:
+            stats["start"] = {"from": "mean"}
         scale = transform.scale
         target = scan_target.in_frame(transform.inverse())
         energy["initial"] = target.energy(mean, tau / scale, weights) * scale ** 2
         cb = None if progress is None else (
             lambda done, total, lv, top: progress(f"level {lv} of 0..{top}", done, total))
         params, info = fit_local(model, target, tau=tau / scale, box=box, samples=int(samples),
-                                 max_level=max_level, weights=weights, progress=cb)
+                                 max_level=max_level, weights=weights, progress=cb, init=init,
+                                 anchor=anchor)
         stats.update(batches=info["batches"], sampled_values=info["sampled_values"],
                      seconds_per_level=info["seconds_per_level"])
         for lv, e in enumerate(info["energy_per_level"]):
@@ -317,7 +338,7 @@ def fit(model, scan, landmarks=None, align: str = "landmarks", tau: float = 10.0
     to_units = 1.0 / scan_obj.scale_to_mm
     to_scan = Similarity(to_units, np.eye(3), np.zeros(3)).compose(transform)
     fitted = fitted_mm * to_units
-    settings = {"align": align, "tau_mm": tau, "box": box, "max_level": max_level,
+    settings = {"align": align, "tau_mm": tau, "box": box, "max_level": max_level, "start": start,
                 "samples": int(samples), "gaussian": gaussian, "detail": bool(detail), "refine": refine, "alignment": align_info}
     result = FitResult(
         kind=model.kind, vertices=fitted, vertices_model=fitted_model, faces=model.faces_,
@@ -409,6 +430,46 @@ def _fit_points(scan, model, tau, reduce, n_scan_samples, seed):
     return None, entry, points, normals
 
 
+#: weight of the local fit's pull towards the global part's fit (``fit(start="global")``): the data
+#: rows weigh 1 along the scan normal and 0.1 along the scan. Template p90 (mm) of ``shapespace bench
+#: clean``'s FaceXModel head cloud / DemoFace mesh with 0.3 / 1 / 3 / 10: 0.283 / 0.276 / 0.267 / 0.262
+#: and 1.322 / 1.235 / 1.247 / 1.400 (without the start: 0.307 and 1.434; measured before the grid
+#: pass's longer membrane and the start's shorter truncation)
+START_ANCHOR = 3.0
+#: truncation of the global part's fit for the start, a fraction of tau. On 3 held-out ICT faces under
+#: ``shapespace bench occlusion --conditions none,glasses,hair`` (wavelet v2v mean, mm), 1 / 0.5 / 0.3:
+#: glasses 5.53 / 2.23 / 2.00, hair 3.42 / 2.07 / 1.74, none 1.59 / 1.61 / 1.65 (the mean start: 2.63,
+#: 2.56, 1.93); on the 4 mm DemoFace cloud of ``bench clean`` the template p90 is 1.211 / 1.249 / 1.522
+START_TAU = 0.5
+
+
+def _global_start(model, scan_target, transform, tau, box, gauss_newton, fit_pose, stats):
+    """The local fit's start from the wavelet model's global part: parameters (3N,) and the pose.
+
+    The global part (a PCA of the template, in the model frame) is fitted by
+    the global model's bounded Gauss-Newton stage in the scan frame (shape,
+    and the pose unless ``fit_pose`` is False), truncated at
+    ``START_TAU * tau``: an occluder a few millimetres in front of the face
+    (glasses, hair) would pull a fit truncated at tau, and the local fit's
+    start with it. Its shape is resampled to the grid and projected on the
+    wavelet parameters (exact: the transform has full rank). Records
+    ``stats["start"]``.
+    """
+    from .global_fit import fit_global_gauss_newton
+    t0 = time.perf_counter()
+    part = model.global_
+    q0 = scan_target.n_queries
+    params, transform, gn = fit_global_gauss_newton(
+        part, scan_target, transform, tau=START_TAU * tau, box=box, weights=None,
+        iterations=max(int(gauss_newton), 1), fit_pose=fit_pose)
+    init = model.project(model.resample(part.reconstruct(params)))
+    stats["start"] = {"from": "global", "components": int(part.n_params),
+                      "gauss_newton_iterations": int(gn["iterations"]),
+                      "nn_queries": int(scan_target.n_queries - q0),
+                      "seconds": time.perf_counter() - t0}
+    return init, transform
+
+
 def _lbfgsb_evaluations(max_evals, gauss_newton: int, gaussian: float) -> int:
     """L-BFGS-B's evaluations for the global fit (see :func:`fit`'s ``max_evals``)."""
     if max_evals is None:
@@ -424,10 +485,12 @@ def _detail_stage(model, fitted_model, target, transform, weights, tau, stats, e
     wavelet model's grid gets the stage first; its template (the grid mapped
     back) gets a second pass on its own triangles, whose eye and mouth
     openings are real holes (the grid's hole fill is not pulled by the data,
-    and interpolating across it blurs the rims). Updates ``stats["detail"]``
+    and interpolating across it blurs the rims). The grid pass's membrane is
+    longer (``DETAIL_GRID_SMOOTHING``). Updates ``stats["detail"]``
     and ``energy["detail"]`` (Eq. 12 after the stage, scan mm^2).
     """
-    from .detail import DETAIL_NOISE_MM, DETAIL_SMOOTHING, DETAIL_TAU, detail_displacement
+    from .detail import (DETAIL_GRID_SMOOTHING, DETAIL_NOISE_MM, DETAIL_SMOOTHING, DETAIL_TAU,
+                         detail_displacement)
     # the stage's lengths are given for the paper's tau of 10 mm and scale with tau, so that a scan
     # scaled with its tau (another unit, a smaller face) gets the same stage
     f = tau / 10.0
@@ -442,8 +505,9 @@ def _detail_stage(model, fitted_model, target, transform, weights, tau, stats, e
     s = transform.scale
     kw = {"tau": DETAIL_TAU * f / s, "smoothing": DETAIL_SMOOTHING * f / s,
           "noise_mm": DETAIL_NOISE_MM * f / s, "bound": tau / s}
+    # the grid pass with a longer membrane (the grid is finer than the template, whose pass follows)
     moved, info = detail_displacement(fitted_model, model.geometry_image_.grid_faces(), target,
-                                      weights=weights, **kw)
+                                      weights=weights, **dict(kw, smoothing=DETAIL_GRID_SMOOTHING * f / s))
     out = fitted_model + moved
     energy["detail"] = target.energy(out, tau / s, weights) * s ** 2
     template = model.to_template(out)

@@ -37,6 +37,8 @@ import time
 import numpy as np
 import scipy.sparse as sp
 
+from ..errors import ShapespaceError
+
 
 # ----------------------------------------------------------------- batches
 def disjoint_batches(synthesis_csc: sp.csc_matrix, columns: np.ndarray) -> list:
@@ -136,6 +138,7 @@ class _State:
         self.lam = np.ones(n)
         self.model_normal = None
         self.anchor = np.empty((n, 3))          # where each vertex was at its last refresh
+        self.start_weight, self.start_shape = 0.0, None     # the pull to the start (fit_local's anchor)
         self.update_model_normals()
         self.refresh(np.arange(n))
 
@@ -205,7 +208,8 @@ class _State:
 def fit_local(model, target, tau: float = 10.0, box: float = 1.0, samples: int = 50,
               max_level=None, weights=None, init=None, progress=None, sweeps: int = 4,
               coarse_levels: int = 3, tangential: float = TANGENTIAL, refresh_mm: float = 0.2,
-              support_points: int = 200, plane_cos: float = PLANE_COS, plane_mm=None):
+              support_points: int = 200, plane_cos: float = PLANE_COS, plane_mm=None,
+              anchor: float = 0.0):
     """Coarse-to-fine sampling of the wavelet model's parameters (fast sampler).
 
     Parameters
@@ -277,6 +281,15 @@ def fit_local(model, target, tau: float = 10.0, box: float = 1.0, samples: int =
         hundred, at a fraction of the cost. Every vertex still moves; all
         are refreshed and scored from the first level whose supports are
         small. 0 scores every point.
+    anchor : float
+        Weight ``mu`` of a pull ``mu |x_i - x0_i|^2`` of every grid point
+        towards where it starts (``init``'s shape ``x0``), added to the
+        local energy model (whose data rows weigh 1 along the scan normal
+        and ``tangential`` along the scan): with ``init`` a global model's
+        fit (``fitting.api.fit``'s ``start="global"``), the scan moves the
+        surface along its normal and the start keeps it from sliding along
+        itself, where the data's planes say nothing. 0 (the default): no
+        pull, the paper's sampler. The reported energies stay Eq. 12's.
 
     Returns
     -------
@@ -289,6 +302,10 @@ def fit_local(model, target, tau: float = 10.0, box: float = 1.0, samples: int =
     if plane_mm is None:
         plane_mm = max(PLANE_MM, PLANE_SPACINGS * target.spacing()) if plane_cos > 0 else np.inf
     st = _State(model, target, tau, weights, init, tangential, plane_cos, plane_mm)
+    if not anchor >= 0:
+        raise ShapespaceError(f"anchor must be >= 0, got {anchor}")
+    st.start_weight = float(anchor)
+    st.start_shape = st.shape.copy() if anchor > 0 else None
     csc = synthesis_csc(model)
     levels = model.levels_of_coef_
     top = int(levels.max()) if max_level is None else min(int(max_level), int(levels.max()))
@@ -403,6 +420,8 @@ def _sample_batch(st, cols, support, rot, std, box, samples, refresh_mm=0.0):
     normal = st.normal[rows] if st.use_normals else None
     lam = st.lam[rows]
     g, h = _grouped_quadratic(st, scored & ~single, vw, wts, support, offset, normal, rot_b, lam)
+    if st.start_shape is not None:
+        _add_start_pull(st, rows, wts, support, rot_b, g, h)
     one = _RowScorer(st, np.flatnonzero(single), rows, wts, owner, offset, e2, rot_b, nb, normal, lam)
     ar = np.arange(nb)
     steps = np.zeros((nb, 3))
@@ -421,6 +440,22 @@ def _sample_batch(st, cols, support, rot, std, box, samples, refresh_mm=0.0):
     moved_to = st.shape[rows] + move
     st.shape[rows] = moved_to
     st.refresh_moved(rows, refresh_mm, moved_to)
+
+
+def _add_start_pull(st, rows, wts, support, rot_b, g, h) -> None:
+    """Add the pull ``mu sum |x - x0|^2`` over a batch's rows to its quadratics ``g`` (B, 3), ``h`` (B, 3, 3).
+
+    With ``a_c = w R_c`` a row's move per unit of component c:
+    ``g_c += mu sum w R_c.(x - x0)`` and ``H_cc += mu sum w^2`` (orthonormal
+    rotations), in place.
+    """
+    mu = st.start_weight
+    cols = np.empty((len(rows), 4))
+    np.multiply((mu * wts)[:, None], st.shape[rows] - st.start_shape[rows], out=cols[:, :3])
+    cols[:, 3] = mu * wts * wts
+    sums = support.sums(cols)
+    g += np.einsum("bjc,bj->bc", rot_b, sums[:, :3])
+    h[:, [0, 1, 2], [0, 1, 2]] += sums[:, 3][:, None]
 
 
 class _Support:

@@ -49,26 +49,45 @@ class PCAModel(ShapeModel):
             raise ShapespaceError("PCA needs at least 2 training shapes")
         gpa = generalized_procrustes(ts.shapes, scale=self.scale)
         self.procrustes_ = gpa
-        mean = gpa.aligned.mean(axis=0)
-        data = (gpa.aligned - mean).reshape(ts.n_shapes, -1)
-        _, sing, vt = np.linalg.svd(data, full_matrices=False)
-        rank = ts.n_shapes - 1
-        all_var = sing[:rank] ** 2 / (ts.n_shapes - 1)
-        d = self._choose_d(all_var)
-        self.mean_ = mean
-        self.faces_ = ts.faces.copy()
-        self.landmarks_ = dict(ts.landmarks)
-        self.units_ = ts.units
-        self.components_ = vt[:d].reshape(d, -1, 3)
-        self.std_ = np.sqrt(all_var[:d])
-        self.all_variance_ = all_var
+        self._fit_aligned(gpa.aligned, ts.faces, ts.landmarks, ts.units)
         self.training_ = {
             "source": ts.source, "n_shapes": ts.n_shapes, "scale": bool(self.scale),
-            "n_components": d, "requested": self.n_components,
+            "n_components": self.n_params, "requested": self.n_components,
             "procrustes_iterations": gpa.n_iter, "seconds": time.perf_counter() - t0,
         }
         self._set_head(getattr(ts, "head", None), ts.n_vertices)
         return self
+
+    def _fit_aligned(self, aligned, faces, landmarks, units) -> None:
+        """The PCA of shapes already aligned (T, n, 3), mm: mean, components, variances."""
+        t = aligned.shape[0]
+        mean = aligned.mean(axis=0)
+        _, sing, vt = np.linalg.svd((aligned - mean).reshape(t, -1), full_matrices=False)
+        all_var = sing[:t - 1] ** 2 / (t - 1)
+        d = self._choose_d(all_var)
+        self.mean_ = mean
+        self.faces_ = np.asarray(faces, dtype=np.int64).copy()
+        self.landmarks_ = dict(landmarks)
+        self.units_ = units
+        self.components_ = vt[:d].reshape(d, -1, 3)
+        self.std_ = np.sqrt(all_var[:d])
+        self.all_variance_ = all_var
+
+    @classmethod
+    def from_aligned(cls, aligned, faces, landmarks=None, units: str = "mm", n_components=30) -> "PCAModel":
+        """A PCA model of shapes already aligned, (T, n, 3) mm (no Procrustes, no head asset).
+
+        The wavelet model keeps one of its own aligned training faces as its
+        global part (:attr:`~shapespace.models.wavelet.WaveletModel.global_`).
+        """
+        aligned = np.asarray(aligned, dtype=np.float64)
+        if aligned.ndim != 3 or aligned.shape[0] < 2 or aligned.shape[2] != 3:
+            raise ShapespaceError(f"PCA needs at least 2 aligned shapes (T, n, 3), got {aligned.shape}")
+        model = cls(n_components=n_components)
+        model._fit_aligned(aligned, faces, landmarks or {}, units)
+        model.training_ = {"n_shapes": int(aligned.shape[0]), "n_components": model.n_params}
+        model.head_ = None
+        return model
 
     def _choose_d(self, all_var: np.ndarray) -> int:
         nc = self.n_components

@@ -33,6 +33,7 @@ from ..errors import ShapespaceError
 from . import lifting
 from .base import ShapeModel
 from .geometry_image import GeometryImage
+from .pca import PCAModel
 
 __all__ = ["WaveletModel", "coefficient_pca", "principal_axes", "nearest_grid_nodes"]
 
@@ -121,6 +122,43 @@ def nearest_grid_nodes(uv, base, levels) -> np.ndarray:
     return i * cols + j
 
 
+#: components of a wavelet model's global part (``WaveletModel.global_``) by default
+GLOBAL_COMPONENTS = 30
+
+
+def _global_part(arrays: dict, model) -> "PCAModel | None":
+    """The global part of a wavelet model file (``global_*`` arrays), or None where it has none."""
+    keys = ("global_components", "global_all_variance", "global_std")
+    if not any(k in arrays for k in keys):
+        return None
+    missing = [k for k in keys if k not in arrays]
+    if missing:
+        raise ShapespaceError(f"the global part lacks {', '.join(missing)}")
+    comp = np.asarray(arrays["global_components"])
+    std = np.asarray(arrays["global_std"])
+    var = np.asarray(arrays["global_all_variance"])
+    n_t = model.template_mean_.shape[0]
+    if comp.ndim != 3 or comp.shape[1:] != (n_t, 3) or std.shape != (comp.shape[0],) \
+            or var.ndim != 1 or len(var) < len(std):
+        raise ShapespaceError(
+            f"global_components {comp.shape}, global_std {std.shape} and global_all_variance {var.shape} "
+            f"disagree with a template of {n_t} vertices")
+    for name, a in (("global_components", comp), ("global_std", std), ("global_all_variance", var)):
+        if not np.issubdtype(a.dtype, np.floating) or not np.all(np.isfinite(a)):
+            raise ShapespaceError(f"{name} must be finite floats")
+    part = PCAModel(n_components=int(comp.shape[0]))
+    part.mean_ = model.template_mean_
+    part.faces_ = model.template_faces_
+    part.landmarks_ = dict(model.template_landmarks_)
+    part.units_ = model.units_
+    part.components_ = comp.astype(np.float64)
+    part.std_ = std.astype(np.float64)
+    part.all_variance_ = var.astype(np.float64)
+    part.training_ = {"n_components": int(comp.shape[0])}
+    part.head_ = None
+    return part
+
+
 class WaveletModel(ShapeModel):
     """Local wavelet-PCA model: ``F(r) = D^-1 (s_bar + U r)`` on a regular grid.
 
@@ -133,6 +171,9 @@ class WaveletModel(ShapeModel):
         Number of wavelet levels L; paper: 6, a 193 x 129 grid.
     scale : bool
         Remove uniform scale in the Procrustes alignment.
+    global_components : int or None
+        Components of the model's global part (:attr:`global_`), at most
+        ``T - 1``; None or 0: no global part.
 
     Attributes
     ----------
@@ -158,16 +199,26 @@ class WaveletModel(ShapeModel):
     template_faces_ : ndarray, shape (F, 3)
     template_landmarks_ : dict of str to int
         Landmark -> template vertex index.
+    global_ : PCAModel or None
+        A global PCA of the same aligned training faces on the template
+        (mean ``template_mean_``). The local fit starts from its fit and
+        stays near it where the scan says nothing (see
+        :func:`~shapespace.fitting.local_fit.fit_local`'s ``anchor``): the
+        local model's coefficients are independent, so on their own they
+        let the surface slide along itself, and a feature (an eyelid, the
+        lip line) lands where the scan's points do not pin it. None for a
+        model without one (a file written before it).
     procrustes_ : ProcrustesResult
         Alignment of the training set (only after ``fit``).
     """
 
     kind = "wavelet"
 
-    def __init__(self, base=(5, 7), levels: int = 6, scale: bool = True):
+    def __init__(self, base=(5, 7), levels: int = 6, scale: bool = True, global_components=GLOBAL_COMPONENTS):
         self.base = base
         self.levels = levels
         self.scale = scale
+        self.global_components = global_components
 
     # -- training ----------------------------------------------------------
     def fit(self, training_set) -> "WaveletModel":
@@ -192,9 +243,13 @@ class WaveletModel(ShapeModel):
         self.procrustes_ = gpa
         self._set_learned(image, coef_mean, rotations, std.reshape(-1), template, ts.faces, ts.landmarks)
         self.units_ = ts.units
+        k = self.global_components
+        self.global_ = None if not k else PCAModel.from_aligned(
+            gpa.aligned, ts.faces, ts.landmarks, ts.units, n_components=min(int(k), ts.n_shapes - 1))
         self.training_ = {
             "source": ts.source, "n_shapes": ts.n_shapes, "scale": bool(self.scale),
             "base": list(base), "levels": levels, "procrustes_iterations": gpa.n_iter,
+            "global_components": 0 if self.global_ is None else self.global_.n_params,
             "seconds": time.perf_counter() - t0,
         }
         self._set_head(getattr(ts, "head", None), ts.n_vertices)
@@ -366,6 +421,7 @@ class WaveletModel(ShapeModel):
             "template_triangles": int(self.template_faces_.shape[0]),
             "coefficients_per_level": counts.tolist(),
             "hole_grid_points": int(self.geometry_image_.hole_mask.sum()),
+            "global_components": 0 if getattr(self, "global_", None) is None else int(self.global_.n_params),
         }
 
     # -- files ---------------------------------------------------------------
@@ -383,6 +439,10 @@ class WaveletModel(ShapeModel):
             "template_landmark_indices": np.array([self.template_landmarks_[k] for k in names], dtype=np.int64),
         })
         arrays.update(self.geometry_image_.to_arrays("gi"))
+        if getattr(self, "global_", None) is not None:
+            arrays.update({"global_components": self.global_.components_.astype(np.float64),
+                           "global_all_variance": self.global_.all_variance_.astype(np.float64),
+                           "global_std": self.global_.std_.astype(np.float64)})
         return arrays
 
     @classmethod
@@ -415,6 +475,8 @@ class WaveletModel(ShapeModel):
         model.landmarks_, model.mean_ = landmarks, mean
         model.scale = bool(model.training_.get("scale", True))
         model._set_head(model.head_, model.template_mean_.shape[0])
+        model.global_ = _global_part(arrays, model)
+        model.global_components = 0 if model.global_ is None else model.global_.n_params
         return model
 
     @staticmethod
