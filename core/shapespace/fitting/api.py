@@ -485,8 +485,8 @@ def _detail_stage(model, fitted_model, target, transform, weights, tau, stats, e
     wavelet model's grid gets the stage first; its template (the grid mapped
     back) gets a second pass on its own triangles, whose eye and mouth
     openings are real holes (the grid's hole fill is not pulled by the data,
-    and interpolating across it blurs the rims). The grid pass's membrane is
-    longer (``DETAIL_GRID_SMOOTHING``). Updates ``stats["detail"]``
+    and interpolating across it blurs the rims); the template is mapped from
+    a second, smoother grid pass (membrane ``DETAIL_GRID_SMOOTHING``). Updates ``stats["detail"]``
     and ``energy["detail"]`` (Eq. 12 after the stage, scan mm^2).
     """
     from .detail import (DETAIL_GRID_SMOOTHING, DETAIL_NOISE_MM, DETAIL_SMOOTHING, DETAIL_TAU,
@@ -505,16 +505,19 @@ def _detail_stage(model, fitted_model, target, transform, weights, tau, stats, e
     s = transform.scale
     kw = {"tau": DETAIL_TAU * f / s, "smoothing": DETAIL_SMOOTHING * f / s,
           "noise_mm": DETAIL_NOISE_MM * f / s, "bound": tau / s}
-    # the grid pass with a longer membrane (the grid is finer than the template, whose pass follows)
-    moved, info = detail_displacement(fitted_model, model.geometry_image_.grid_faces(), target,
-                                      weights=weights, **dict(kw, smoothing=DETAIL_GRID_SMOOTHING * f / s))
+    grid_faces = model.geometry_image_.grid_faces()
+    moved, info = detail_displacement(fitted_model, grid_faces, target, weights=weights, **kw)
     out = fitted_model + moved
     energy["detail"] = target.energy(out, tau / s, weights) * s ** 2
-    template = model.to_template(out)
+    # the template's own pass adds the fine part; it starts from a smoother grid pass (a longer
+    # membrane: the grid's fine displacement, interpolated, is wrong at the eyelids and lips)
+    smooth, info_s = detail_displacement(fitted_model, grid_faces, target, weights=weights,
+                                         **dict(kw, smoothing=DETAIL_GRID_SMOOTHING * f / s))
+    template = model.to_template(fitted_model + smooth)
     moved_t, info_t = detail_displacement(template, model.template_faces_, target, **kw)
     info["template"] = info_t
-    info["nn_queries"] += info_t["nn_queries"]
-    info["seconds"] += info_t["seconds"]
+    info["nn_queries"] += info_s["nn_queries"] + info_t["nn_queries"]
+    info["seconds"] += info_s["seconds"] + info_t["seconds"]
     stats["detail"] = info
     return out, template + moved_t
 

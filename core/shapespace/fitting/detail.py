@@ -39,11 +39,13 @@ from ..surface import face_cross, vertex_normals
 DETAIL_TAU = 3.0
 #: default membrane length, mm
 DETAIL_SMOOTHING = 1.5
-#: membrane length of the wavelet model's grid pass, mm (its template pass has ``DETAIL_SMOOTHING``):
-#: the grid is twice as fine as the template, and the template pass adds the fine part. Template p90
-#: of ``shapespace bench clean`` (mm), FaceXModel head cloud / DemoFace mesh / DemoFace at 4 mm, with
-#: the global start: 1.5 mm 0.263 / 1.250 / 1.211, 2.25 mm 0.255 / 1.210 / 1.218, 3 mm 0.249 / 1.192 /
-#: 1.194, 4.5 mm 0.238 / 1.175 / 1.171 (the medians 0.028-0.029 / 0.027-0.038 / 0.064-0.072)
+#: membrane length of the smoother grid pass that the wavelet model's template is mapped from, mm
+#: (the grid output keeps its pass of ``DETAIL_SMOOTHING``; the template's own pass adds the fine part):
+#: the grid's fine displacement, interpolated to the template, is wrong at the eyelids and lips.
+#: Template p90 of ``shapespace bench clean`` (mm), FaceXModel head cloud / DemoFace mesh / DemoFace
+#: at 4 mm, with the global start: 1.5 mm 0.263 / 1.250 / 1.211, 2.25 mm 0.255 / 1.210 / 1.218,
+#: 3 mm 0.249 / 1.192 / 1.194, 4.5 mm 0.238 / 1.175 / 1.171 (the medians 0.028-0.029 / 0.027-0.038 /
+#: 0.064-0.072)
 DETAIL_GRID_SMOOTHING = 3.0
 #: default pull towards the model's shape (per unit area, relative to a data weight of 1)
 DETAIL_BETA = 0.05
