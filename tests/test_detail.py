@@ -41,6 +41,23 @@ def test_follows_a_close_surface_and_ignores_a_far_one():
     assert np.allclose(moved[:, :2], 0.0)                            # along the normal only
 
 
+def test_smoother_is_one_solve_with_the_longer_membrane():
+    """``smoother`` gives the first pass of a stage with that membrane, from the same nearest points."""
+    v, faces = _sheet()
+    rng = np.random.default_rng(3)
+    xy = rng.uniform(0.0, 59.0, size=(20000, 2))
+    target = ScanTarget(np.column_stack([xy, _bump(xy, np.array([30.0, 30.0]), 1.0, 1.5)]))
+    moved, info = detail_displacement(v, faces, target, smoothing=1.5, smoother=4.0)
+    one, _ = detail_displacement(v, faces, target, smoothing=4.0, iterations=1)
+    assert np.allclose(info["smoother"], one, atol=1e-9)
+    assert np.allclose(info["smoother"][:, :2], 0.0)
+    # the longer membrane spreads the narrow bump: lower at its top, higher beside it
+    top = np.argmin(np.hypot(v[:, 0] - 30.0, v[:, 1] - 30.0))
+    beside = np.argmin(np.hypot(v[:, 0] - 34.0, v[:, 1] - 30.0))
+    assert info["smoother"][top, 2] < moved[top, 2] and info["smoother"][beside, 2] > moved[beside, 2]
+    assert "smoother" not in detail_displacement(v, faces, target)[1]
+
+
 def test_noise_lowers_its_confidence():
     """On a noisy scan of the same surface it moves much less: the noise is measured, not followed."""
     v, faces = _sheet()

@@ -94,8 +94,8 @@ def clean_inputs():
 def test_default_local_fit_beats_nricp_on_clean_scans(ict_wavelet, clean_inputs):
     """``bench clean`` at the default settings: the local model's template median and p90 beat nricp's.
 
-    Measured: DemoFace mesh 0.032 / 1.195 against 0.355 / 1.466 mm, at 4 mm
-    0.067 / 1.249 against 0.361 / 1.478, the FaceXModel head 0.028 / 0.249
+    Measured: DemoFace mesh 0.033 / 1.180 against 0.355 / 1.466 mm, at 4 mm
+    0.067 / 1.257 against 0.361 / 1.478, the FaceXModel head 0.028 / 0.249
     against 0.063 / 0.259 (from the mean: 0.025 / 1.434, 0.063 / 1.341 and
     0.035 / 0.307 before the start and the grid pass's longer membrane).
     """

@@ -171,10 +171,12 @@ def test_hand_over_the_eye_of_a_noisy_real_scan_keeps_the_face_behind_it(monkeyp
     default (normals from a neighbourhood that grows with the noise, then the detail stage) must
     beat the plain point-to-point fit (Eq. 12 itself, sampled) inside the occluded region, be no
     worse there than the plain fit with 12-neighbour normals (the fit before this test), and beat
-    both by 5 % on the whole face (medians over the placements; measured: 11 and 16 %). Measured: inside 2.15, 1.08 and
-    1.17 mm (default), 2.08, 1.09, 1.16 (12 neighbours), 1.86, 1.21, 1.36 (point-to-point); whole
-    face 0.93, 0.85, 0.83 against 1.06, 0.96, 0.96 and 1.07, 0.98, 1.01 mm. One placement (seed 1)
-    is won by point-to-point inside: the plane's gain behind a hand depends on where the hand is.
+    both by 5 % on the whole face (medians over the placements). All three start from the wavelet
+    model's global part (``fit(start="global")``). Measured: inside 0.741, 0.895 and 0.864 mm
+    (default), 0.835, 0.844, 1.086 (12 neighbours), 0.769, 0.978, 0.886 (point-to-point); whole
+    face 0.911, 0.925, 0.941 against 1.064, 1.032, 1.151 and 1.048, 1.072, 1.068 mm. (From the
+    mean, before the global start: inside 2.15, 1.08, 1.17 mm (default), 2.08, 1.09, 1.16 and
+    1.86, 1.21, 1.36; whole face 0.93, 0.85, 0.83 against 1.06, 0.96, 0.96 and 1.07, 0.98, 1.01.)
     """
     import functools
     from scipy.spatial import cKDTree

@@ -448,7 +448,9 @@ def _global_start(model, scan_target, transform, tau, box, gauss_newton, fit_pos
 
     The global part (a PCA of the template, in the model frame) is fitted by
     the global model's bounded Gauss-Newton stage in the scan frame (shape,
-    and the pose unless ``fit_pose`` is False), truncated at
+    and the pose unless ``fit_pose`` is False; capping it at 5 iterations
+    saved 20 to 60 ms but lost the occluded region of a noisy scan,
+    ``tests/test_occluders.py``), truncated at
     ``START_TAU * tau``: an occluder a few millimetres in front of the face
     (glasses, hair) would pull a fit truncated at tau, and the local fit's
     start with it. Its shape is resampled to the grid and projected on the
@@ -486,7 +488,8 @@ def _detail_stage(model, fitted_model, target, transform, weights, tau, stats, e
     back) gets a second pass on its own triangles, whose eye and mouth
     openings are real holes (the grid's hole fill is not pulled by the data,
     and interpolating across it blurs the rims); the template is mapped from
-    a second, smoother grid pass (membrane ``DETAIL_GRID_SMOOTHING``). Updates ``stats["detail"]``
+    a smoother grid displacement (membrane ``DETAIL_GRID_SMOOTHING``, one solve
+    on the grid pass's first data term). Updates ``stats["detail"]``
     and ``energy["detail"]`` (Eq. 12 after the stage, scan mm^2).
     """
     from .detail import (DETAIL_GRID_SMOOTHING, DETAIL_NOISE_MM, DETAIL_SMOOTHING, DETAIL_TAU,
@@ -505,19 +508,17 @@ def _detail_stage(model, fitted_model, target, transform, weights, tau, stats, e
     s = transform.scale
     kw = {"tau": DETAIL_TAU * f / s, "smoothing": DETAIL_SMOOTHING * f / s,
           "noise_mm": DETAIL_NOISE_MM * f / s, "bound": tau / s}
-    grid_faces = model.geometry_image_.grid_faces()
-    moved, info = detail_displacement(fitted_model, grid_faces, target, weights=weights, **kw)
+    # the template's own pass adds the fine part; it is mapped from a smoother grid displacement (a
+    # longer membrane: the grid's fine displacement, interpolated, is wrong at the eyelids and lips)
+    moved, info = detail_displacement(fitted_model, model.geometry_image_.grid_faces(), target,
+                                      weights=weights, smoother=DETAIL_GRID_SMOOTHING * f / s, **kw)
     out = fitted_model + moved
     energy["detail"] = target.energy(out, tau / s, weights) * s ** 2
-    # the template's own pass adds the fine part; it starts from a smoother grid pass (a longer
-    # membrane: the grid's fine displacement, interpolated, is wrong at the eyelids and lips)
-    smooth, info_s = detail_displacement(fitted_model, grid_faces, target, weights=weights,
-                                         **dict(kw, smoothing=DETAIL_GRID_SMOOTHING * f / s))
-    template = model.to_template(fitted_model + smooth)
+    template = model.to_template(fitted_model + info.pop("smoother"))
     moved_t, info_t = detail_displacement(template, model.template_faces_, target, **kw)
     info["template"] = info_t
-    info["nn_queries"] += info_s["nn_queries"] + info_t["nn_queries"]
-    info["seconds"] += info_s["seconds"] + info_t["seconds"]
+    info["nn_queries"] += info_t["nn_queries"]
+    info["seconds"] += info_t["seconds"]
     stats["detail"] = info
     return out, template + moved_t
 

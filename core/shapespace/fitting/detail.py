@@ -45,7 +45,8 @@ DETAIL_SMOOTHING = 1.5
 #: Template p90 of ``shapespace bench clean`` (mm), FaceXModel head cloud / DemoFace mesh / DemoFace
 #: at 4 mm, with the global start: 1.5 mm 0.263 / 1.250 / 1.211, 2.25 mm 0.255 / 1.210 / 1.218,
 #: 3 mm 0.249 / 1.192 / 1.194, 4.5 mm 0.238 / 1.175 / 1.171 (the medians 0.028-0.029 / 0.027-0.038 /
-#: 0.064-0.072)
+#: 0.064-0.072), measured with 3 passes of its own; the one solve on the grid pass's first data term
+#: that maps it now gives 0.249 / 1.180 / 1.257
 DETAIL_GRID_SMOOTHING = 3.0
 #: default pull towards the model's shape (per unit area, relative to a data weight of 1)
 DETAIL_BETA = 0.05
@@ -130,7 +131,8 @@ def _mesh_operators(vertices, faces):
 def detail_displacement(vertices, faces, target, tau: float = DETAIL_TAU,
                         smoothing: float = DETAIL_SMOOTHING, beta: float = DETAIL_BETA,
                         min_cos: float = DETAIL_MIN_COS, noise_mm: float = DETAIL_NOISE_MM,
-                        weights=None, iterations: int = 3, reach=None, bound: float = 10.0):
+                        weights=None, iterations: int = 3, reach=None, bound: float = 10.0,
+                        smoother=None):
     """Per-vertex displacements (n, 3) of a fitted mesh towards a close, compatible scan.
 
     Parameters
@@ -170,6 +172,11 @@ def detail_displacement(vertices, faces, target, tau: float = DETAIL_TAU,
         take no part, not even in the scan's spacing and noise, which are
         measured on the points nearest to the vertices: an occluder beyond
         it changes nothing.
+    smoother : float, optional
+        Also solve, once, for a second displacement with this membrane
+        length (mm) and the first pass's data term (the same nearest points,
+        normals and weights: no query of its own); the wavelet model's
+        template is mapped from it.
 
     Returns
     -------
@@ -177,7 +184,8 @@ def detail_displacement(vertices, faces, target, tau: float = DETAIL_TAU,
     info : dict
         ``pulled`` (fraction of vertices pulled by the data in the last
         pass), ``noise_mm`` (estimated), ``confidence``, ``median_mm`` and
-        ``max_mm`` of |u|, ``nn_queries``, ``seconds``.
+        ``max_mm`` of |u|, ``nn_queries``, ``seconds``; with ``smoother``,
+        ``smoother`` (n, 3), that second displacement.
     """
     t0 = time.perf_counter()
     v = np.asarray(vertices, dtype=np.float64)
@@ -215,14 +223,22 @@ def detail_displacement(vertices, faces, target, tau: float = DETAIL_TAU,
             confidence = noise_mm ** 2 / (noise_mm ** 2 + sigma ** 2)
             info["noise_mm"], info["confidence"] = float(sigma), float(confidence)
         wd = np.where(ok, area * w_fit * confidence, 0.0)
-        system = pattern.system(edge_w, beta * area + wd * a * a)
-        diag = system.diagonal()
-        u = _cg(system, -wd * a * b, u, 1.0 / np.where(diag > 0, diag, 1.0))
-        u = np.clip(u, -tau, tau)
+        if it == 0 and smoother is not None:
+            info["smoother"] = _solve(pattern, (smoother / smoothing) ** 2 * edge_w, beta * area, wd, a, b,
+                                      np.zeros(len(v)), tau)[:, None] * normal
+        u = _solve(pattern, edge_w, beta * area, wd, a, b, u, tau)
         info["pulled"] = float(ok.mean())
     info.update(median_mm=float(np.median(np.abs(u))), max_mm=float(np.abs(u).max()) if len(u) else 0.0,
                 nn_queries=int(target.n_queries - q0), seconds=time.perf_counter() - t0)
     return u[:, None] * normal, info
+
+
+def _solve(pattern, edge_w, pull, wd, a, b, u0, tau) -> np.ndarray:
+    """The minimiser ``u`` (n,) of one pass's quadratic (data ``wd (a u + b)^2``, membrane, pull), clipped to tau."""
+    system = pattern.system(edge_w, pull + wd * a * a)
+    diag = system.diagonal()
+    u = _cg(system, -wd * a * b, u0, 1.0 / np.where(diag > 0, diag, 1.0))
+    return np.clip(u, -tau, tau)
 
 
 def _cg(system, rhs, x0, inv_diag, rtol: float = 1e-4, maxiter: int = 300):
