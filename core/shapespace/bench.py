@@ -26,7 +26,7 @@ def model_fit_options(args) -> dict:
     return {"detail": getattr(args, "detail", True), "start": getattr(args, "start", "global")}
 
 
-def _fit_flags(args) -> str:
+def fit_flags(args) -> str:
     """The command-line flags that give :func:`model_fit_options` (for a JSON's ``command``)."""
     o = model_fit_options(args)
     if not o["detail"] and o["start"] == "mean":
@@ -321,7 +321,7 @@ def cmd_bench_clean(args) -> int:
         doc = {"command": "shapespace bench clean " + " ".join(str(p) for p in args.models)
                + f" --data-dir {data_dir} --spacing {args.spacing:g} --samples {args.samples} "
                f"--max-level {args.max_level} --box {','.join(f'{b:g}' for b in boxes)} --repeat {args.repeat}"
-               + (" --no-nricp" if args.no_nricp else "") + _fit_flags(args)
+               + (" --no-nricp" if args.no_nricp else "") + fit_flags(args)
                + (f" --nricp-iter {args.nricp_iter}" if args.nricp_iter else ""),
                "data_dir": str(data_dir), "models": {m.kind: p for p, m in loaded},
                "spacing_mm": args.spacing, "samples": args.samples, "max_level": args.max_level,

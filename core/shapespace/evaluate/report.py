@@ -1155,8 +1155,8 @@ def _command_line(args) -> str:
             parts.append(f"--{opt.replace('_', '-')} {v}")
     if args.no_real_scans:
         parts.append("--no-real-scans")
-    from ..bench import _fit_flags
-    flags = _fit_flags(args).strip()
+    from ..bench import fit_flags
+    flags = fit_flags(args).strip()
     if flags:
         parts.append(flags)
     if args.seed:

@@ -65,13 +65,18 @@ class PCAModel(ShapeModel):
         _, sing, vt = np.linalg.svd((aligned - mean).reshape(t, -1), full_matrices=False)
         all_var = sing[:t - 1] ** 2 / (t - 1)
         d = self._choose_d(all_var)
+        self._set_parts(mean, np.asarray(faces, dtype=np.int64).copy(), landmarks, units,
+                        vt[:d].reshape(d, -1, 3), np.sqrt(all_var[:d]), all_var)
+
+    def _set_parts(self, mean, faces, landmarks, units, components, std, all_variance) -> None:
+        """Set the learned arrays: mean (n, 3), faces (F, 3), components (d, n, 3), std (d,), all variances."""
         self.mean_ = mean
-        self.faces_ = np.asarray(faces, dtype=np.int64).copy()
+        self.faces_ = faces
         self.landmarks_ = dict(landmarks)
         self.units_ = units
-        self.components_ = vt[:d].reshape(d, -1, 3)
-        self.std_ = np.sqrt(all_var[:d])
-        self.all_variance_ = all_var
+        self.components_ = components
+        self.std_ = std
+        self.all_variance_ = all_variance
 
     @classmethod
     def from_aligned(cls, aligned, faces, landmarks=None, units: str = "mm", n_components=30) -> "PCAModel":

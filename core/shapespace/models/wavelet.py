@@ -147,13 +147,8 @@ def _global_part(arrays: dict, model) -> "PCAModel | None":
         if not np.issubdtype(a.dtype, np.floating) or not np.all(np.isfinite(a)):
             raise ShapespaceError(f"{name} must be finite floats")
     part = PCAModel(n_components=int(comp.shape[0]))
-    part.mean_ = model.template_mean_
-    part.faces_ = model.template_faces_
-    part.landmarks_ = dict(model.template_landmarks_)
-    part.units_ = model.units_
-    part.components_ = comp.astype(np.float64)
-    part.std_ = std.astype(np.float64)
-    part.all_variance_ = var.astype(np.float64)
+    part._set_parts(model.template_mean_, model.template_faces_, model.template_landmarks_, model.units_,
+                    comp.astype(np.float64), std.astype(np.float64), var.astype(np.float64))
     part.training_ = {"n_components": int(comp.shape[0])}
     part.head_ = None
     return part
