@@ -8,7 +8,7 @@ from __future__ import annotations
 import numpy as np
 
 
-def sample_triangles(vertices, faces, n: int, rng=None):
+def sample_triangles(vertices, faces, n: int, rng=None, cross=None):
     """Area-uniform random points on a triangle mesh.
 
     A triangle is picked with probability proportional to its area, then a
@@ -23,6 +23,8 @@ def sample_triangles(vertices, faces, n: int, rng=None):
     n : int
         Number of samples.
     rng : numpy.random.Generator or int or None
+    cross : ndarray, shape (F, 3), optional
+        The triangles' :func:`face_cross`, when the caller has them already.
 
     Returns
     -------
@@ -32,7 +34,9 @@ def sample_triangles(vertices, faces, n: int, rng=None):
     """
     rng = np.random.default_rng(rng)
     tri = np.asarray(vertices, dtype=np.float64)[faces]
-    cdf = np.cumsum(np.linalg.norm(np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0]), axis=1))
+    if cross is None:
+        cross = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
+    cdf = np.cumsum(np.linalg.norm(cross, axis=1))
     pick = np.minimum(_search_right(cdf, rng.random(n) * cdf[-1]), len(cdf) - 1)
     r1 = np.sqrt(rng.random(n))[:, None]
     r2 = rng.random(n)[:, None]
@@ -73,9 +77,12 @@ def face_cross(vertices, faces) -> np.ndarray:
     return np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
 
 
-def vertex_normals(vertices, faces) -> np.ndarray:
-    """Area-weighted unit vertex normals (m, 3); zero for vertices in no triangle."""
-    cross = face_cross(vertices, faces)
+def vertex_normals(vertices, faces, cross=None) -> np.ndarray:
+    """Area-weighted unit vertex normals (m, 3); zero for vertices in no triangle.
+
+    ``cross`` (F, 3): the triangles' :func:`face_cross`, when the caller has them already.
+    """
+    cross = face_cross(vertices, faces) if cross is None else cross
     m = len(vertices)
     idx = np.asarray(faces).ravel()
     acc = np.stack([np.bincount(idx, weights=np.repeat(cross[:, k], 3), minlength=m)

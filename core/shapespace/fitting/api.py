@@ -268,14 +268,19 @@ def fit(model, scan, landmarks=None, align: str = "landmarks", tau: float = 10.0
         if progress is not None:
             progress("global fit", 0, 2)
         target = scan_target
-        energy["initial"] = target.energy(transform.apply(mean), tau, weights)
+        aligned = transform
         params, transform, gn = fit_global_gauss_newton(
             model, target, transform, tau=tau, box=box, weights=weights,
             iterations=gauss_newton, fit_pose=align != "none")
+        # Eq. 12 at the mean and the alignment: the Gauss-Newton stage's first measurement
+        energy["initial"] = gn["initial_energy"] if gn["initial_energy"] is not None else \
+            target.energy(aligned.apply(mean), tau, weights)
         if progress is not None:
             progress("global fit", 1, 2)
         evals = _lbfgsb_evaluations(max_evals, gauss_newton, gaussian)
+        fit_nearest = gn["nearest"]        # the nearest scan points at the answer, when measured there
         if evals > 0:
+            fit_nearest = None
             params, info = fit_global(model, target, tau=tau, box=box, gaussian=gaussian,
                                       max_evals=evals, weights=weights, init=params, pose=transform)
             energy["lbfgsb"] = energy["final"] = info["energy"]
@@ -290,6 +295,7 @@ def fit(model, scan, landmarks=None, align: str = "landmarks", tau: float = 10.0
     else:
         # in the model frame, where distances are scan distances divided by the scale
         from .local_fit import fit_local
+        fit_nearest = None
         init, anchor = None, 0.0
         if start == "global" and getattr(model, "global_", None) is not None:
             init, transform = _global_start(model, scan_target, transform, tau, box, gauss_newton,
@@ -319,7 +325,7 @@ def fit(model, scan, landmarks=None, align: str = "landmarks", tau: float = 10.0
         if progress is not None:
             progress("detail", 0, 1)
         fitted_model, template_model = _detail_stage(model, fitted_model, target, transform, weights, tau,
-                                                     stats, energy)
+                                                     stats, energy, fit_nearest)
         if progress is not None:
             progress("detail", 1, 1)
         timings["detail"] = time.perf_counter() - t5
@@ -479,7 +485,7 @@ def _lbfgsb_evaluations(max_evals, gauss_newton: int, gaussian: float) -> int:
     return int(max_evals)
 
 
-def _detail_stage(model, fitted_model, target, transform, weights, tau, stats, energy):
+def _detail_stage(model, fitted_model, target, transform, weights, tau, stats, energy, nearest=None):
     """The model fit (n, 3) and, for the wavelet model, its template (model frame) with the detail stage.
 
     The global model's target is in the scan frame, the wavelet model's in
@@ -490,7 +496,9 @@ def _detail_stage(model, fitted_model, target, transform, weights, tau, stats, e
     and interpolating across it blurs the rims); the template is mapped from
     a smoother grid displacement (membrane ``DETAIL_GRID_SMOOTHING``, one solve
     on the grid pass's first data term). Updates ``stats["detail"]``
-    and ``energy["detail"]`` (Eq. 12 after the stage, scan mm^2).
+    and ``energy["detail"]`` (Eq. 12 after the stage, scan mm^2). ``nearest``:
+    the global fit's last nearest scan points at ``fitted_model`` (bound tau),
+    not queried again.
     """
     from .detail import (DETAIL_GRID_SMOOTHING, DETAIL_NOISE_MM, DETAIL_SMOOTHING, DETAIL_TAU,
                          detail_displacement)
@@ -501,7 +509,7 @@ def _detail_stage(model, fitted_model, target, transform, weights, tau, stats, e
         placed = transform.apply(fitted_model)
         moved, info = detail_displacement(placed, model.faces_, target, tau=DETAIL_TAU * f,
                                           smoothing=DETAIL_SMOOTHING * f, noise_mm=DETAIL_NOISE_MM * f,
-                                          weights=weights, bound=tau)
+                                          weights=weights, bound=tau, nearest=nearest)
         energy["detail"] = target.energy(placed + moved, tau, weights)
         stats["detail"] = info
         return transform.inverse().apply(placed + moved), None

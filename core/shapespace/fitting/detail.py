@@ -132,7 +132,7 @@ def detail_displacement(vertices, faces, target, tau: float = DETAIL_TAU,
                         smoothing: float = DETAIL_SMOOTHING, beta: float = DETAIL_BETA,
                         min_cos: float = DETAIL_MIN_COS, noise_mm: float = DETAIL_NOISE_MM,
                         weights=None, iterations: int = 3, reach=None, bound: float = 10.0,
-                        smoother=None):
+                        smoother=None, nearest=None):
     """Per-vertex displacements (n, 3) of a fitted mesh towards a close, compatible scan.
 
     Parameters
@@ -177,6 +177,10 @@ def detail_displacement(vertices, faces, target, tau: float = DETAIL_TAU,
         length (mm) and the first pass's data term (the same nearest points,
         normals and weights: no query of its own); the wavelet model's
         template is mapped from it.
+    nearest : tuple of ndarray, optional
+        ``(d2, idx)``, (n,) each: the nearest scan points of ``vertices``
+        as ``target.nearest(vertices, bound=bound)`` gives them (e.g. the
+        model fit's last measurement), so that they are not queried again.
 
     Returns
     -------
@@ -191,7 +195,12 @@ def detail_displacement(vertices, faces, target, tau: float = DETAIL_TAU,
     v = np.asarray(vertices, dtype=np.float64)
     f = np.asarray(faces, dtype=np.int64)
     q0 = target.n_queries
-    d2_0, idx_0 = target.nearest(v, bound=bound)
+    if nearest is None:
+        d2_0, idx_0 = target.nearest(v, bound=bound)
+    else:
+        d2_0, idx_0 = (np.asarray(a) for a in nearest)
+        if d2_0.shape != (len(v),) or idx_0.shape != (len(v),):
+            raise ValueError(f"nearest: expected two arrays of shape ({len(v)},), got {d2_0.shape}, {idx_0.shape}")
     among = np.unique(idx_0[idx_0 < len(target.points)])
     if reach is None:
         reach = max(tau, DETAIL_SPACINGS * target.spacing(among=among))

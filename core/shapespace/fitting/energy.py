@@ -12,7 +12,7 @@ from scipy.spatial import cKDTree
 from ..align.spin import unoriented_normals
 from ..errors import ShapespaceError
 from ..threads import kdtree_workers
-from ..surface import face_cross, sample_triangles
+from ..surface import face_cross, sample_triangles, vertex_normals
 
 
 #: queries of fewer points than this run on one thread
@@ -56,7 +56,8 @@ class ScanTarget:
         if points.ndim != 2 or points.shape[1] != 3 or len(points) == 0:
             raise ShapespaceError(f"scan must be a non-empty (m, 3) point set, got {points.shape}")
         self.points = points
-        self.tree = cKDTree(points) if tree is None else tree
+        # sliding-midpoint splits: a third faster to build, queries as fast (measured on 90,000 points)
+        self.tree = cKDTree(points, balanced_tree=False) if tree is None else tree
         self._normals = None if normals is None else np.asarray(normals, dtype=np.float64)
         self._estimate_buffer = self._estimated = None     # normals estimated so far (normals_at)
         self.k_normals = k_normals
@@ -317,9 +318,10 @@ def scan_points_for_fit(scan, n_samples: int = 80000, rng=0):
     good = area > 0
     if not np.any(good):
         return scan.points, None
-    samples, pick = sample_triangles(scan.points, scan.faces[good], n_samples, rng)
+    # the triangles' cross products once: the sampling's areas, the samples' and the vertices' normals
+    samples, pick = sample_triangles(scan.points, scan.faces[good], n_samples, rng, cross=cross[good])
     normals = cross[good][pick] / area[good][pick, None]
-    vn = scan.normals()
+    vn = vertex_normals(scan.points, scan.faces, cross=cross)
     used = np.zeros(len(scan.points), bool)
     used[scan.faces.ravel()] = True
     points = np.concatenate([samples, scan.points[used]])

@@ -229,9 +229,12 @@ def fit_global_gauss_newton(model, target, pose, tau: float = 10.0, box: float =
     params : ndarray (d,)
     pose : Similarity
     info : dict
-        ``iterations``, and ``energy``: Eq. 12 (mm^2, weighted) at the
+        ``iterations``; ``energy``: Eq. 12 (mm^2, weighted) at the
         returned parameters and pose when the last iteration measured it
-        there, else None.
+        there, else None, and ``nearest``: that measurement's nearest scan
+        points ``(d2, idx)`` (as :meth:`ScanTarget.nearest` with
+        ``bound=tau``), else None; ``initial_energy``: Eq. 12 at ``init``
+        and ``pose`` (None when no iteration ran).
     """
     from ..align.similarity import Similarity, axis_angle_matrix
     d = model.n_params
@@ -246,13 +249,18 @@ def fit_global_gauss_newton(model, target, pose, tau: float = 10.0, box: float =
     gram_all = np.dot(flat_phi.T, flat_phi * np.repeat(w, 3)[:, None])
     it = 0
     last = np.inf
-    previous = None              # (s, pose, Eq. 12 energy) before the last step
+    previous = None              # (s, pose, Eq. 12 energy, nearest points) before the last step
     energy = None                # Eq. 12 at the returned (s, pose), when measured
+    nearest = None               # and the nearest scan points (d2, idx) there
+    first_energy = None
     for it in range(1, iterations + 1):
         x = model.mean_ + np.einsum("i,inj->nj", s, model.components_)     # reconstruct, without BLAS
         f = pose.apply(x)
         d2, idx = target.nearest(f, bound=tau)
+        nearest = (d2, idx)
         energy = float((w * np.minimum(d2, tau * tau)).sum())
+        if first_energy is None:
+            first_energy = energy
         keep = (d2 < tau * tau) & (w > 0)
         if keep.sum() < d + 7:
             break
@@ -267,10 +275,10 @@ def fit_global_gauss_newton(model, target, pose, tau: float = 10.0, box: float =
         objective = float(tangential * np.einsum("n,ni,ni->", wk, r, r) + (1.0 - tangential) * np.einsum("n,n,n->", wk, rn, rn))
         if it > 1 and objective > (1.0 - rel_tol) * last:
             if objective > last:                   # the last step made it worse: undo it
-                s, pose, energy = previous
+                s, pose, energy, nearest = previous
             break
         last = objective
-        previous = (s.copy(), pose, energy)
+        previous = (s.copy(), pose, energy, nearest)
         centre = (wk[:, None] * f).sum(axis=0) / wk.sum()
         y = f - centre
         h, g = _normal_equations(phi, flat_phi, gram_all, w, wk, keep, r, nrm, rn, y, pose, tangential)
@@ -289,7 +297,7 @@ def fit_global_gauss_newton(model, target, pose, tau: float = 10.0, box: float =
         pose = delta.compose(pose)
         radius = float(np.sqrt((y[keep] ** 2).sum(1).max()))
         moved = np.abs(step[:d]).sum() + radius * (angle + abs(sig)) + np.linalg.norm(t)
-        energy = None                              # (s, pose) moved since it was measured
+        energy = nearest = None                    # (s, pose) moved since they were measured
         if moved < tol:
             break
-    return s, pose, {"iterations": it, "energy": energy}
+    return s, pose, {"iterations": it, "energy": energy, "nearest": nearest, "initial_energy": first_energy}
