@@ -172,11 +172,12 @@ def test_hand_over_the_eye_of_a_noisy_real_scan_keeps_the_face_behind_it(monkeyp
     beat the plain point-to-point fit (Eq. 12 itself, sampled) inside the occluded region, be no
     worse there than the plain fit with 12-neighbour normals (the fit before this test), and beat
     both by 5 % on the whole face (medians over the placements). All three start from the wavelet
-    model's global part (``fit(start="global")``). Measured: inside 0.741, 0.895 and 0.864 mm
-    (default), 0.835, 0.844, 1.086 (12 neighbours), 0.769, 0.978, 0.886 (point-to-point); whole
-    face 0.911, 0.925, 0.941 against 1.064, 1.032, 1.151 and 1.048, 1.072, 1.068 mm. (From the
-    mean, before the global start: inside 2.15, 1.08, 1.17 mm (default), 2.08, 1.09, 1.16 and
-    1.86, 1.21, 1.36; whole face 0.93, 0.85, 0.83 against 1.06, 0.96, 0.96 and 1.07, 0.98, 1.01.)
+    model's global part (``fit(start="global")``); the crop and the simulator's landmarks come from
+    the paper's plain fit from the mean, so that the scans do not change with the defaults. Measured:
+    inside 1.185, 1.119 and 0.787 mm (default), 1.279, 1.434, 0.929 (12 neighbours), 1.176, 1.164,
+    0.924 (point-to-point); whole face 0.914, 1.005, 0.892 against 1.118, 1.229, 1.042 and 1.050,
+    1.189, 1.079 mm. (The default from the mean, before the global start, on the same scans: inside
+    2.150, 1.084, 1.165 mm, whole face 0.928, 0.850, 0.834.)
     """
     import functools
     from scipy.spatial import cKDTree
@@ -190,7 +191,9 @@ def test_hand_over_the_eye_of_a_noisy_real_scan_keeps_the_face_behind_it(monkeyp
         shared_data("ict-facekit", "ict_narrow_face_mm.npz"), samples=100, seed=0))
     inp = cs.demoface_scan(shared_data())
     # the simulator's landmarks (eye corners, chin) and the face's extent from a plain fit of the clean scan
-    plain = shapespace.fit(model, inp.scan, landmarks=inp.landmarks, units="mm", max_level=3, detail=False)
+    # the paper's plain fit (from the mean), so that the scans do not change with the fit's defaults
+    plain = shapespace.fit(model, inp.scan, landmarks=inp.landmarks, units="mm", max_level=3, detail=False,
+                           start="mean")
     near = surface_distance(inp.truth_vertices, plain.vertices_mm[fit_weights(model) > 0]) < 15.0
     verts, faces = _crop_to(inp.truth_vertices, inp.truth_faces, near)
     lm = plain.landmarks_mm()
