@@ -174,9 +174,9 @@ def test_hand_over_the_eye_of_a_noisy_real_scan_keeps_the_face_behind_it(monkeyp
     both by 5 % on the whole face (medians over the placements). All three start from the wavelet
     model's global part (``fit(start="global")``); the crop and the simulator's landmarks come from
     the paper's plain fit from the mean, so that the scans do not change with the defaults. Measured:
-    inside 1.185, 1.119 and 0.787 mm (default), 1.279, 1.434, 0.929 (12 neighbours), 1.176, 1.164,
-    0.924 (point-to-point); whole face 0.914, 1.005, 0.892 against 1.118, 1.229, 1.042 and 1.050,
-    1.189, 1.079 mm. (The default from the mean, before the global start, on the same scans: inside
+    inside 1.190, 1.143 and 0.782 mm (default), 1.273, 1.435, 0.915 (12 neighbours), 1.153, 1.197,
+    0.884 (point-to-point); whole face 0.917, 1.004, 0.887 against 1.122, 1.222, 1.042 and 1.047,
+    1.185, 1.067 mm. (The default from the mean, before the global start, on the same scans: inside
     2.150, 1.084, 1.165 mm, whole face 0.928, 0.850, 0.834.)
     """
     import functools

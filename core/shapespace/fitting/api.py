@@ -296,11 +296,12 @@ def fit(model, scan, landmarks=None, align: str = "landmarks", tau: float = 10.0
         # in the model frame, where distances are scan distances divided by the scale
         from .local_fit import fit_local
         fit_nearest = None
-        init, anchor = None, 0.0
+        init, anchor, sweeps = None, 0.0, COARSE_SWEEPS
         if start == "global" and getattr(model, "global_", None) is not None:
             init, transform = _global_start(model, scan_target, transform, tau, box, gauss_newton,
                                             align != "none", stats)
-            anchor = START_ANCHOR
+            anchor, sweeps = START_ANCHOR, START_SWEEPS
+            stats["start"]["coarse_sweeps"] = sweeps
         else:
             stats["start"] = {"from": "mean"}
         scale = transform.scale
@@ -310,7 +311,7 @@ def fit(model, scan, landmarks=None, align: str = "landmarks", tau: float = 10.0
             lambda done, total, lv, top: progress(f"level {lv} of 0..{top}", done, total))
         params, info = fit_local(model, target, tau=tau / scale, box=box, samples=int(samples),
                                  max_level=max_level, weights=weights, progress=cb, init=init,
-                                 anchor=anchor)
+                                 anchor=anchor, sweeps=sweeps)
         stats.update(batches=info["batches"], sampled_values=info["sampled_values"],
                      seconds_per_level=info["seconds_per_level"])
         for lv, e in enumerate(info["energy_per_level"]):
@@ -447,6 +448,15 @@ START_ANCHOR = 3.0
 #: glasses 5.53 / 2.23 / 2.00, hair 3.42 / 2.07 / 1.74, none 1.59 / 1.61 / 1.65 (the mean start: 2.63,
 #: 2.56, 1.93); on the 4 mm DemoFace cloud of ``bench clean`` the template p90 is 1.211 / 1.249 / 1.522
 START_TAU = 0.5
+#: sweeps of the local fit over each of its 3 coarsest levels from the mean (``fit_local``'s default)
+COARSE_SWEEPS = 4
+#: ... and from the global start, which has placed the coarse shape already. ``shapespace bench clean``
+#: (template median / p90, mm; DemoFace mesh, DemoFace at 4 mm, FaceXModel head) with 4 / 2 / 1
+#: sweeps: 0.033 / 1.180, 0.067 / 1.257, 0.028 / 0.249; 0.032 / 1.179, 0.067 / 1.246, 0.028 / 0.249;
+#: 0.033 / 1.150, 0.067 / 1.200, 0.029 / 0.251, the whole fit 1.64, 1.37, 1.21 s against 1.51, 1.11,
+#: 0.97 s with one sweep; ``bench occlusion`` (3 faces, none, eye, glasses, hand_eye, hair, and none,
+#: hand_eye with 1.5 mm noise) within 0.006 mm of 4 sweeps in every condition
+START_SWEEPS = 1
 
 
 def _global_start(model, scan_target, transform, tau, box, gauss_newton, fit_pose, stats):
