@@ -47,6 +47,10 @@ def test_start_is_reported_and_switchable(synth_wavelet, synth_scan):
     plain = shapespace.fit(synth_wavelet, pts, landmarks=lm, samples=7, units="mm", start="mean")
     assert plain.stats["start"] == {"from": "mean"} and plain.settings["start"] == "mean"
     assert not np.allclose(plain.vertices, res.vertices)
+    # from the start the coarse levels are swept once (START_SWEEPS), from the mean four times
+    from shapespace.fitting.api import COARSE_SWEEPS, START_SWEEPS
+    assert start["coarse_sweeps"] == START_SWEEPS < COARSE_SWEEPS
+    assert res.stats["batches"] < plain.stats["batches"]
     # a model without a global part (a file from before it) starts from the mean
     old = WaveletModel.from_arrays({k: v for k, v in synth_wavelet.to_arrays().items()
                                     if not k.startswith("global_")})
