@@ -48,7 +48,8 @@ def test_start_is_reported_and_switchable(synth_wavelet, synth_scan):
     assert plain.stats["start"] == {"from": "mean"} and plain.settings["start"] == "mean"
     assert not np.allclose(plain.vertices, res.vertices)
     # from the start the coarse levels are swept once (START_SWEEPS), from the mean four times
-    from shapespace.fitting.api import COARSE_SWEEPS, START_SWEEPS
+    from shapespace.fitting.api import START_SWEEPS
+    from shapespace.fitting.local_fit import COARSE_SWEEPS
     assert start["coarse_sweeps"] == START_SWEEPS < COARSE_SWEEPS
     assert res.stats["batches"] < plain.stats["batches"]
     # a model without a global part (a file from before it) starts from the mean

@@ -260,6 +260,7 @@ def fit(model, scan, landmarks=None, align: str = "landmarks", tau: float = 10.0
     # tau and the energies are in scan millimetres
     stats = {"scan_points_used": int(len(points))}
     energy = {}
+    fit_nearest = None      # the model fit's last nearest scan points, when measured at its answer
     t3 = time.perf_counter()
     if model.kind == "pca":
         # in the scan frame: shape and pose by bounded Gauss-Newton on re-linearised
@@ -278,14 +279,13 @@ def fit(model, scan, landmarks=None, align: str = "landmarks", tau: float = 10.0
         if progress is not None:
             progress("global fit", 1, 2)
         evals = _lbfgsb_evaluations(max_evals, gauss_newton, gaussian)
-        fit_nearest = gn["nearest"]        # the nearest scan points at the answer, when measured there
         if evals > 0:
-            fit_nearest = None
             params, info = fit_global(model, target, tau=tau, box=box, gaussian=gaussian,
                                       max_evals=evals, weights=weights, init=params, pose=transform)
             energy["lbfgsb"] = energy["final"] = info["energy"]
         else:
             info = {"evaluations": 0}
+            fit_nearest = gn["nearest"]
             e = gn["energy"]
             energy["gauss_newton"] = energy["final"] = (
                 e if e is not None else target.energy(transform.apply(model.reconstruct(params)), tau, weights))
@@ -294,8 +294,7 @@ def fit(model, scan, landmarks=None, align: str = "landmarks", tau: float = 10.0
             progress("global fit", 2, 2)
     else:
         # in the model frame, where distances are scan distances divided by the scale
-        from .local_fit import fit_local
-        fit_nearest = None
+        from .local_fit import COARSE_SWEEPS, fit_local
         init, anchor, sweeps = None, 0.0, COARSE_SWEEPS
         if start == "global" and getattr(model, "global_", None) is not None:
             init, transform = _global_start(model, scan_target, transform, tau, box, gauss_newton,
@@ -448,9 +447,8 @@ START_ANCHOR = 3.0
 #: glasses 5.53 / 2.23 / 2.00, hair 3.42 / 2.07 / 1.74, none 1.59 / 1.61 / 1.65 (the mean start: 2.63,
 #: 2.56, 1.93); on the 4 mm DemoFace cloud of ``bench clean`` the template p90 is 1.211 / 1.249 / 1.522
 START_TAU = 0.5
-#: sweeps of the local fit over each of its 3 coarsest levels from the mean (``fit_local``'s default)
-COARSE_SWEEPS = 4
-#: ... and from the global start, which has placed the coarse shape already. ``shapespace bench clean``
+#: sweeps of the local fit over each of its 3 coarsest levels from the global start, which has placed
+#: the coarse shape already (from the mean: ``local_fit.COARSE_SWEEPS``, 4). ``shapespace bench clean``
 #: (template median / p90, mm; DemoFace mesh, DemoFace at 4 mm, FaceXModel head) with 4 / 2 / 1
 #: sweeps: 0.033 / 1.180, 0.067 / 1.257, 0.028 / 0.249; 0.032 / 1.179, 0.067 / 1.246, 0.028 / 0.249;
 #: 0.033 / 1.150, 0.067 / 1.200, 0.029 / 0.251, the whole fit 1.64, 1.37, 1.21 s against 1.51, 1.11,

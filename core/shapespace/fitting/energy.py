@@ -319,8 +319,9 @@ def scan_points_for_fit(scan, n_samples: int = 80000, rng=0):
     if not np.any(good):
         return scan.points, None
     # the triangles' cross products once: the sampling's areas, the samples' and the vertices' normals
-    samples, pick = sample_triangles(scan.points, scan.faces[good], n_samples, rng, cross=cross[good])
-    normals = cross[good][pick] / area[good][pick, None]
+    cross_good = cross[good]
+    samples, pick = sample_triangles(scan.points, scan.faces[good], n_samples, rng, cross=cross_good)
+    normals = cross_good[pick] / area[good][pick, None]
     vn = vertex_normals(scan.points, scan.faces, cross=cross)
     used = np.zeros(len(scan.points), bool)
     used[scan.faces.ravel()] = True

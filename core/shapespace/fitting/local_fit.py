@@ -205,8 +205,12 @@ class _State:
 
 
 # ------------------------------------------------------------ fast sampler
+#: sweeps over each of the coarsest levels (``fit_local``'s ``sweeps``) by default
+COARSE_SWEEPS = 4
+
+
 def fit_local(model, target, tau: float = 10.0, box: float = 1.0, samples: int = 50,
-              max_level=None, weights=None, init=None, progress=None, sweeps: int = 4,
+              max_level=None, weights=None, init=None, progress=None, sweeps: int = COARSE_SWEEPS,
               coarse_levels: int = 3, tangential: float = TANGENTIAL, refresh_mm: float = 0.2,
               support_points: int = 200, plane_cos: float = PLANE_COS, plane_mm=None,
               anchor: float = 0.0):
