@@ -16,7 +16,7 @@ from shapespace.evaluate.errors import TriangleDistance
 from shapespace.fitting.reduction import reduce_scan, reduction_spacing
 from shapespace.io.meshes import _read_obj_arrays, _read_obj_lines, read_mesh
 from shapespace.io.scans import Scan, read_scan
-from shapespace.surface import sample_triangles
+from shapespace.geometry.surface import sample_triangles
 
 DEMO_LANDMARKS = "right_eye_inner,left_eye_inner,nose_tip,mouth_right,mouth_left"
 

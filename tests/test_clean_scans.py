@@ -147,7 +147,7 @@ def test_cli_errors(tmp_path, monkeypatch, capsys):
 
 def _truth_normals(inp, points):
     """Unit normals (m, 3) of the truth mesh at its vertex nearest to each point, and that vertex."""
-    from shapespace.surface import vertex_normals
+    from shapespace.geometry.surface import vertex_normals
     _, nearest = cKDTree(inp.truth_vertices).query(points)
     return vertex_normals(inp.truth_vertices, inp.truth_faces)[nearest], nearest
 

@@ -30,7 +30,7 @@ def synth_wavelet():
 @pytest.fixture(scope="module")
 def synth_scan():
     from shapespace import synth
-    from shapespace.surface import sample_triangles
+    from shapespace.geometry.surface import sample_triangles
     verts, faces = synth.face(synth.random_identity(np.random.default_rng(5)))
     pts = sample_triangles(verts, faces, 8000, np.random.default_rng(0))[0]
     lm = {n: verts[synth.landmark_indices()[n]] for n in shapespace.fitting.DEFAULT_LANDMARKS}

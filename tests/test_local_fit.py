@@ -48,7 +48,7 @@ def test_point_to_plane_reaches_the_surface_of_a_sparse_cloud(training, seed):
     """Between the points of a 4 mm cloud the default (mostly point-to-plane) model halves the error."""
     from shapespace.align.spin import voxel_downsample
     from shapespace.evaluate.errors import surface_distance
-    from shapespace.surface import sample_triangles
+    from shapespace.geometry.surface import sample_triangles
     model = WaveletModel(base=(5, 7), levels=5).fit(training)
     w = fit_weights(model)
     verts, faces = _held_out(seed)

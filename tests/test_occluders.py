@@ -18,7 +18,7 @@ from shapespace import synth
 from shapespace.data import load_training_set
 from shapespace.evaluate.errors import surface_distance
 from shapespace.fitting import DEFAULT_LANDMARKS
-from shapespace.surface import sample_triangles
+from shapespace.geometry.surface import sample_triangles
 
 TAU = 10.0
 #: radius of the eye hole (mm): its centre is farther from the hole's rim than the

@@ -39,8 +39,8 @@ import numpy as np
 
 from .errors import ShapespaceError
 from .io.figures import write_png
-from .surface import sample_triangles as sample_surface
-from .surface import vertex_normals
+from .geometry.surface import sample_triangles as sample_surface
+from .geometry.surface import vertex_normals
 
 __all__ = [
     "PARAMETERS", "LANDMARK_NAMES", "template", "random_identity", "face",

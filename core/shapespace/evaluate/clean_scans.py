@@ -106,7 +106,7 @@ def dense_cloud(vertices, faces, spacing_mm: float = SPACING_MM, samples: int = 
         Voxel edge of the subsampling, mm (> 0).
     samples : int
         Area-uniform surface samples drawn first
-        (:func:`~shapespace.surface.sample_triangles`, seed ``seed``).
+        (:func:`~shapespace.geometry.surface.sample_triangles`, seed ``seed``).
     seed : int
 
     Returns
@@ -115,7 +115,7 @@ def dense_cloud(vertices, faces, spacing_mm: float = SPACING_MM, samples: int = 
         One sample per occupied voxel (:func:`~shapespace.align.spin.voxel_downsample`), mm.
     """
     from ..align.spin import voxel_downsample
-    from ..surface import sample_triangles
+    from ..geometry.surface import sample_triangles
     if not spacing_mm > 0:
         raise ShapespaceError(f"spacing must be > 0 mm, got {spacing_mm}")
     pts, _ = sample_triangles(np.asarray(vertices, dtype=np.float64), np.asarray(faces), int(samples), seed)

@@ -18,7 +18,7 @@ import numpy as np
 
 from ..align.similarity import fit_similarity
 from ..errors import ShapespaceError
-from ..surface import sample_triangles
+from ..geometry.surface import sample_triangles
 from .errors import error_stats, surface_distance
 
 #: scan kinds: the head parts whose surface the synthetic scan samples

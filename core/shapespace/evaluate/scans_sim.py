@@ -37,7 +37,7 @@ import numpy as np
 from scipy.spatial import cKDTree
 
 from ..errors import ShapespaceError
-from ..surface import sample_triangles, vertex_normals
+from ..geometry.surface import sample_triangles, vertex_normals
 
 __all__ = ["SimScan", "OCCLUSIONS", "occluded_scan", "depth_sensor_scan", "stereo_scan",
            "unseen_vertices"]

@@ -338,7 +338,7 @@ def fit(model, scan, landmarks=None, align: str = "landmarks", tau: float = 10.0
     if reduced is not None:
         all_distances = reduced.distance(np.vstack([fitted_mm, template_mm]))
     else:
-        from ..evaluate.errors import surface_distance
+        from ..geometry.triangles import surface_distance
         all_distances = surface_distance(np.vstack([fitted_mm, template_mm]), scan_obj.points, scan_obj.faces)
     distances = all_distances[:len(fitted_mm)]
     to_units = 1.0 / scan_obj.scale_to_mm

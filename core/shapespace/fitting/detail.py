@@ -33,7 +33,7 @@ import time
 import numpy as np
 import scipy.sparse as sp
 
-from ..surface import face_cross, vertex_normals
+from ..geometry.surface import face_cross, vertex_normals
 
 #: default truncation of the detail stage, mm: scan points farther than this from a vertex do not move it
 DETAIL_TAU = 3.0

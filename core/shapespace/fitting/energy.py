@@ -12,7 +12,7 @@ from scipy.spatial import cKDTree
 from ..align.spin import unoriented_normals
 from ..errors import ShapespaceError
 from ..threads import kdtree_workers
-from ..surface import face_cross, sample_triangles, vertex_normals
+from ..geometry.surface import face_cross, sample_triangles, vertex_normals
 
 
 #: queries of fewer points than this run on one thread

@@ -146,7 +146,7 @@ class _State:
         """Unit normals (n, 3) of the current fit (the grid's triangles), for the plane's reliability test."""
         if not self.use_normals or self.plane_cos <= 0:
             return
-        from ..surface import vertex_normals
+        from ..geometry.surface import vertex_normals
         faces = self.model.geometry_image_.grid_faces() if hasattr(self.model, "geometry_image_") else None
         if faces is None:
             return

@@ -263,7 +263,7 @@ def _point_distance(points: np.ndarray):
 
 def _triangle_distance(vertices: np.ndarray, faces: np.ndarray, centre: np.ndarray, radius: np.ndarray):
     """Exact point-triangle distances, skipping pairs whose enclosing ball is farther than ``bound``."""
-    from ..evaluate.errors import _Triangles
+    from ..geometry.triangles import Triangles
 
     def dist(q, items, bound=None):
         out = np.full(len(q), np.inf)
@@ -274,7 +274,7 @@ def _triangle_distance(vertices: np.ndarray, faces: np.ndarray, centre: np.ndarr
         if not len(rows):
             return out
         uniq, local = np.unique(items[rows], return_inverse=True)
-        tri = _Triangles(vertices[faces[uniq]])
+        tri = Triangles(vertices[faces[uniq]])
         for s in range(0, len(rows), 8192):
             r = rows[s:s + 8192]
             out[r] = tri.distance(q[r], local[s:s + 8192])
@@ -428,7 +428,7 @@ def _reduce_mesh(vertices: np.ndarray, faces: np.ndarray, h: float, force: bool)
         tree = cKDTree(centres)                 # one tree for the fit and the outputs
         index = VoxelIndex(groups, centres, reach, tri_dist, tree=tree)
         return ReducedScan(centres, _unit(nsum), h, len(faces), "mesh", index, tree)
-    from ..evaluate.errors import TriangleDistance
+    from ..geometry.triangles import TriangleDistance
     index = VoxelIndex(groups, centres, reach, tri_dist, extra=TriangleDistance(vertices, faces[large]).distance)
     sp, sw, sn = _large_triangle_samples(vertices, faces, large, area2, h)
     pos = np.concatenate([centre[small], sp])

@@ -166,7 +166,7 @@ class FitResult:
         dict
             name -> distance (mm), and ``"stats"`` with mean, median, std, max.
         """
-        from ..evaluate.errors import error_stats, landmark_distance
+        from ..geometry.point_errors import error_stats, landmark_distance
         names = list(names)
         missing = [n for n in names if n not in self.landmarks]
         if missing:

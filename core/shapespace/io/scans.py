@@ -12,7 +12,7 @@ from pathlib import Path
 import numpy as np
 
 from ..errors import ShapespaceError
-from ..surface import face_cross, sample_triangles, vertex_normals
+from ..geometry.surface import face_cross, sample_triangles, vertex_normals
 from .meshes import (_checked, _existing_file, _fan_triangles, _number_rows,
                      _read_bytes, _read_text, _read_obj, _read_with_trimesh,
                      _strip_triangles)

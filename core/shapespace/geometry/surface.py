@@ -1,4 +1,4 @@
-"""Triangle surfaces: area-uniform sampling and vertex normals.
+"""Triangle surfaces: area-uniform sampling, face cross products and vertex normals.
 
 Shared by scans (fitting against a mesh's surface), the synthetic scan
 generator and the benchmarks.
@@ -51,8 +51,7 @@ def _search_right(cdf: np.ndarray, u: np.ndarray) -> np.ndarray:
     Random lookups into a long ``cdf`` (m,) miss the cache on every step of
     the binary search; a table of where each of ``4 m`` equal bins starts
     puts every lookup within a few entries of its answer, and the entries
-    left are stepped over together. Three times faster for 80,000 samples
-    of an 18,000-triangle scan; the same answers.
+    left are stepped over together (the same answers).
     """
     m = len(cdf)
     total = float(cdf[-1]) if m else 0.0
