@@ -19,7 +19,7 @@ def shared_data(*parts) -> Path:
     """Return ``../shared/data/<parts>``, or skip (fail under CI) when absent."""
     path = DATA.joinpath(*parts)
     if not path.exists():
-        reason = f"real face data not found at {path} (see README: Real data)"
+        reason = f"real face data not found at {path} (see docs/evaluation.md: Real data)"
         if os.environ.get("SHAPESPACE_REQUIRE_DATA") == "1":
             pytest.fail(reason + "; SHAPESPACE_REQUIRE_DATA=1 requires it")
         pytest.skip(reason)
