@@ -13,7 +13,7 @@ import shapespace
 def main(source="synthetic:60", out="model_pca.npz"):
     training = shapespace.load_training_set(source, samples=100, seed=0)
     model = shapespace.PCAModel(n_components=min(30, training.n_shapes - 1)).fit(training)
-    model.save(out)
+    shapespace.save_model(model, out)
     print(f"{model.n_params} components explain {100 * model.compactness()[model.n_params - 1]:.1f} % "
           f"of {training.n_shapes} faces -> {out}")
 

@@ -40,7 +40,7 @@ DEMO_NAMES = "right_eye_inner,left_eye_inner,nose_tip,mouth_right,mouth_left"
 # ------------------------------------------------------------------ inputs
 def train_model(path) -> Path:
     ts = shapespace.load_training_set("synthetic:40")
-    shapespace.PCAModel(n_components=10).fit(ts).save(path)
+    shapespace.save_model(shapespace.PCAModel(n_components=10).fit(ts), path)
     return Path(path)
 
 

@@ -69,7 +69,7 @@ def truth_errors(vertices_mm, demoface):
 
 
 def test_spacing_follows_the_model_and_tau(cli_models):
-    from shapespace.io.modelfile import load_model
+    from shapespace import load_model
     model = load_model(cli_models[0])
     v, f = model.mean_, model.faces_
     edge = float(np.median(np.linalg.norm(v[f[:, [1, 2, 0]]] - v[f], axis=2)))
@@ -121,7 +121,7 @@ def test_voxel_distances_are_exact(demoface):
 def test_sparse_scans_are_not_reduced(demoface, ict_models):
     """A scan no denser than the spacing is fitted as before, and the report says so."""
     import shapespace
-    from shapespace.io.modelfile import load_model
+    from shapespace import load_model
     v, f, _ = demoface
     model = load_model(ict_models[0])
     h = reduction_spacing(model, 10.0)
@@ -137,7 +137,7 @@ def test_sparse_scans_are_not_reduced(demoface, ict_models):
 def test_reduced_dense_cloud_fits_as_accurately(kind, ict_models, dense_cloud, demoface):
     """The same fit of a 400,000-point cloud with and without the reduction: as accurate on the dense truth."""
     import shapespace
-    from shapespace.io.modelfile import load_model
+    from shapespace import load_model
     model = load_model(ict_models[0] if kind == "pca" else ict_models[1])
     opts = dict(landmarks=demoface[2], model_landmarks=DEMO_LANDMARKS.split(","))
     if kind == "wavelet":

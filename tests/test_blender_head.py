@@ -24,9 +24,10 @@ def head_inputs(tmp_path_factory):
     paths = {"pca": tmp / "pca.npz", "wavelet": tmp / "wavelet.npz", "narrow": tmp / "narrow.npz",
              "glb": tmp / "head.glb", "scan": scan}
     pca = shapespace.PCAModel(n_components=10).fit(ts)
-    pca.save(paths["pca"])
-    shapespace.WaveletModel(levels=4).fit(ts).save(paths["wavelet"])
-    shapespace.PCAModel(n_components=5).fit(shapespace.load_training_set(narrow_npz, samples=10)).save(paths["narrow"])
+    shapespace.save_model(pca, paths["pca"])
+    shapespace.save_model(shapespace.WaveletModel(levels=4).fit(ts), paths["wavelet"])
+    shapespace.save_model(shapespace.PCAModel(n_components=5).fit(shapespace.load_training_set(narrow_npz, samples=10)),
+                          paths["narrow"])
     shapespace.fit(pca, scan, align="auto", head=True).save_head(paths["glb"])
     paths["coloured_scan"] = _coloured_scan(tmp, ts.head)
     return {k: str(v) for k, v in paths.items()}

@@ -15,6 +15,7 @@ from scipy.spatial import cKDTree
 from conftest import err_line, shared_data
 from shapespace.cli import main
 from shapespace.errors import ShapespaceError
+from shapespace.io.modelfile import save_model
 from shapespace.evaluate import clean_scans as cs
 
 KEYS = {"input", "method", "points", "fit_points", "median_mm", "p90_mm", "mean_mm", "max_mm",
@@ -117,7 +118,7 @@ def test_cli_runs_and_writes_json(small_models, inputs, tmp_path, monkeypatch, c
     paths = []
     for kind, model in small_models.items():
         paths.append(tmp_path / f"{kind}.npz")
-        model.save(paths[-1])
+        save_model(model, paths[-1])
     monkeypatch.setattr(cs, "clean_inputs", lambda *a, **kw: [inputs[1]])
     js = tmp_path / "clean.json"
     assert main(["bench", "clean", *map(str, paths), "--data-dir", str(shared_data()), "--no-nricp",

@@ -170,7 +170,7 @@ def test_bad_inputs(synth_model, tmp_path):
 def test_cli_bad_input_writes_nothing(synth_model, tmp_path, capsys):
     from shapespace.cli import main
     model_path = tmp_path / "m.npz"
-    synth_model.save(model_path)
+    shapespace.save_model(synth_model, model_path)
     out = tmp_path / "out.ply"
     bad = tmp_path / "nan.xyz"
     bad.write_text("nan nan nan\nnan nan nan\n")

@@ -30,8 +30,8 @@ def head_models(head_npz, tmp_path_factory):
     pca = shapespace.PCAModel(n_components=20).fit(ts)
     wav = shapespace.WaveletModel(base=(5, 7), levels=6).fit(ts)
     paths = folder / "pca.npz", folder / "wavelet.npz"
-    pca.save(paths[0])
-    wav.save(paths[1])
+    shapespace.save_model(pca, paths[0])
+    shapespace.save_model(wav, paths[1])
     return {"pca": shapespace.load_model(paths[0]), "wavelet": shapespace.load_model(paths[1]),
             "paths": paths}
 
@@ -72,7 +72,7 @@ def test_a_model_without_a_head_says_so(ict_npz, tmp_path, capsys):
         model.require_head()
     assert "\n" not in str(exc.value)
     path = tmp_path / "narrow.npz"
-    model.save(path)
+    shapespace.save_model(model, path)
     assert shapespace.load_model(path).head_ is None
     scan = shared_data("scans", "fran", "fran_cut.vtk")
     with pytest.raises(ShapespaceError, match="no head asset"):

@@ -135,5 +135,5 @@ def test_texture_files_and_no_colour(setup, tmp_path):
 def _save(model, tmp):
     path = tmp / "model.npz"
     if not path.exists():
-        model.save(path)
+        shapespace.save_model(model, path)
     return path

@@ -12,7 +12,7 @@ import shapespace
 def head_model(tmp_path_factory):
     path = tmp_path_factory.mktemp("ml_head") / "head_pca.npz"
     ts = shapespace.load_training_set(shared_data("ict-facekit", "ict_head_mm.npz"), samples=20)
-    shapespace.PCAModel(n_components=10).fit(ts).save(path)
+    shapespace.save_model(shapespace.PCAModel(n_components=10).fit(ts), path)
     return path
 
 

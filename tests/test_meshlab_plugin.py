@@ -55,7 +55,7 @@ def pymeshlab():
 def model(tmp_path_factory):
     import shapespace
     path = tmp_path_factory.mktemp("ml_model") / "pca.npz"
-    shapespace.PCAModel(n_components=20).fit(shapespace.load_training_set("synthetic:40")).save(path)
+    shapespace.save_model(shapespace.PCAModel(n_components=20).fit(shapespace.load_training_set("synthetic:40")), path)
     return path
 
 

@@ -5,7 +5,8 @@ import pytest
 import shapespace
 from shapespace.data import load_training_set
 from shapespace.errors import ShapespaceError
-from shapespace.io.modelfile import load_model
+from shapespace.io.modelfile import save_model
+from shapespace.store import load_model
 from shapespace.models.pca import PCAModel
 
 
@@ -16,7 +17,7 @@ def model():
 
 def test_round_trip(model, tmp_path):
     path = tmp_path / "m.npz"
-    model.save(path)
+    save_model(model, path)
     loaded = shapespace.load_model(path)
     assert isinstance(loaded, PCAModel)
     np.testing.assert_array_equal(loaded.mean_, model.mean_)
@@ -92,5 +93,5 @@ def test_save_is_atomic(model, tmp_path, monkeypatch):
         raise RuntimeError("disk full")
     monkeypatch.setattr(np, "savez_compressed", boom)
     with pytest.raises(RuntimeError):
-        model.save(path)
+        save_model(model, path)
     assert list(tmp_path.iterdir()) == []

@@ -139,7 +139,7 @@ def ict_case(tmp_path_factory):
     tmp = tmp_path_factory.mktemp("quality")
     ts = load_training_set(ict, samples=102, seed=0)
     model = shapespace.PCAModel(n_components=30).fit(ts.subset(np.arange(100)))
-    model.save(tmp / "ict_pca.npz")
+    shapespace.save_model(model, tmp / "ict_pca.npz")
     rot = Rotation.from_euler("xyz", [10, 25, -5], degrees=True).as_matrix()
     posed = ts.shapes[101] @ rot.T + [20.0, -30.0, 400.0]
     write_ply(tmp / "face.ply", posed, ts.faces)

@@ -15,7 +15,7 @@ import pytest
 from conftest import shared_data
 from shapespace.cli import main
 from shapespace.evaluate import scans_sim
-from shapespace import synth
+from shapespace.data import synthetic
 
 SECTIONS = ("meta", "measures", "cross_validation", "initialization", "occlusion", "noisy", "timing")
 
@@ -100,7 +100,7 @@ def test_report_errors(tmp_path, capsys):
 
 @pytest.mark.parametrize("condition", scans_sim.OCCLUSIONS)
 def test_occluded_scans(condition):
-    ts = synth.training_set(2, seed=3)
+    ts = synthetic.training_set(2, seed=3)
     v, f = ts.shapes[0], ts.faces
     lm = {n: v[i] for n, i in ts.landmarks.items()}
     a = scans_sim.occluded_scan(v, f, lm, condition, np.random.default_rng(1), n_points=6000)
@@ -121,7 +121,7 @@ def test_occluded_scans(condition):
 
 
 def test_sensor_scans():
-    ts = synth.training_set(2, seed=4)
+    ts = synthetic.training_set(2, seed=4)
     v, f = ts.shapes[0], ts.faces
     d = scans_sim.depth_sensor_scan(v, f, np.random.default_rng(0))
     assert 3000 < len(d.points) and 0.02 < d.unseen.mean() < 0.6

@@ -4,6 +4,7 @@ import numpy as np
 import pytest
 
 from shapespace import synth
+from shapespace.data import synthetic
 from shapespace.errors import ShapespaceError
 
 
@@ -40,9 +41,9 @@ def test_template_is_cached_and_copied():
 
 
 def test_determinism():
-    a = synth.training_set(4, seed=3)
-    b = synth.training_set(4, seed=3)
-    c = synth.training_set(4, seed=4)
+    a = synthetic.training_set(4, seed=3)
+    b = synthetic.training_set(4, seed=3)
+    c = synthetic.training_set(4, seed=4)
     np.testing.assert_array_equal(a.shapes, b.shapes)
     assert not np.allclose(a.shapes, c.shapes)
     assert not np.allclose(a.shapes[0], a.shapes[1])
@@ -53,7 +54,7 @@ def test_determinism():
 
 
 def test_training_set_fields():
-    ts = synth.training_set(5, seed=2)
+    ts = synthetic.training_set(5, seed=2)
     v, f = synth.face()
     assert ts.shapes.shape == (5,) + v.shape
     np.testing.assert_array_equal(ts.faces, f)
@@ -132,16 +133,16 @@ def test_parameters_and_limits():
     with pytest.raises(ShapespaceError):
         synth.random_identity(0)
     with pytest.raises(ShapespaceError):
-        synth.training_set(1)
+        synthetic.training_set(1)
     with pytest.raises(ShapespaceError, match="bad seed"):
-        synth.training_set(3, seed=-1)
+        synthetic.training_set(3, seed=-1)
 
 
 def test_extreme_identities_stay_valid():
     """Every parameter at its limits keeps a front-facing, fold-free mesh."""
     f = synth.template()[1]
     for name in synth.PARAMETERS:
-        for end in synth._limits(name):
+        for end in synth.generator._limits(name):
             v, _ = synth.face({name: end})
             tri = v[f]
             n = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])

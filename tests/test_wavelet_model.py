@@ -10,7 +10,7 @@ from shapespace.data import load_training_set
 from shapespace.errors import ShapespaceError
 from shapespace.evaluate import wavelet_stats as ws
 from shapespace.evaluate.measures import specificity
-from shapespace.io.modelfile import load_model
+from shapespace import load_model, save_model
 from shapespace.models import lifting
 from shapespace.models.pca import PCAModel
 from shapespace.models.wavelet import WaveletModel, coefficient_pca
@@ -337,7 +337,7 @@ def test_specificity_batches_pool_exactly(model4, train):
 # ---------------------------------------------------------------------------
 def test_save_load_round_trip(model4, tmp_path):
     path = tmp_path / "w.npz"
-    model4.save(path)
+    save_model(model4, path)
     m = load_model(path)
     assert isinstance(m, WaveletModel) and m.kind == "wavelet"
     for key in ("mean_", "faces_", "coef_mean_", "rotations_", "std_", "levels_of_coef_",
@@ -388,7 +388,7 @@ def test_global_part_is_the_pca_of_the_same_aligned_faces(model4, train):
 
 def test_global_part_saved_loaded_and_optional(model4, tmp_path):
     path = tmp_path / "w.npz"
-    model4.save(path)
+    save_model(model4, path)
     part = load_model(path).global_
     for key in ("mean_", "components_", "std_", "all_variance_", "faces_"):
         assert np.array_equal(getattr(part, key), getattr(model4.global_, key)), key

@@ -3,36 +3,41 @@
 Train a global PCA or a local wavelet-PCA model from registered meshes and
 fit it to noisy, incomplete or occluded scans (Brunton et al., a review of
 statistical shape spaces).
+
+Every public name loads on first use, so that ``import shapespace`` (and the
+command line's ``--help``) imports neither numpy nor scipy.
 """
-from .data import TrainingSet, load_training_set
 from .errors import ShapespaceError
-from .io.modelfile import load_model, save_model
-from .models.pca import PCAModel
 
 __version__ = "0.1.0"
 
-__all__ = ["PCAModel", "WaveletModel", "TrainingSet", "ShapespaceError", "fit", "fit_many",
-           "FitResult", "load_model", "save_model", "load_training_set", "read_scan", "Scan", "__version__"]
+#: public name -> the module that defines it
+_HOMES = {
+    "PCAModel": "models.pca",
+    "WaveletModel": "models.wavelet",
+    "TrainingSet": "data.training",
+    "load_training_set": "data.sources",
+    "load_model": "store.catalog",
+    "save_model": "io.modelfile",
+    "fit": "fitting",
+    "fit_many": "batch",
+    "FitResult": "fitting.result",
+    "read_scan": "io.scans",
+    "Scan": "io.scans",
+}
+
+__all__ = [*_HOMES, "ShapespaceError", "__version__"]
 
 
 def __getattr__(name):
-    # heavier parts load on first use
-    if name == "WaveletModel":
-        from .models.wavelet import WaveletModel
-        return WaveletModel
-    if name == "fit":
-        from .fitting import fit
-        return fit
-    if name == "fit_many":
-        from .batch import fit_many
-        return fit_many
-    if name == "FitResult":
-        from .fitting.result import FitResult
-        return FitResult
-    if name == "read_scan":
-        from .io.scans import read_scan
-        return read_scan
-    if name == "Scan":
-        from .io.scans import Scan
-        return Scan
-    raise AttributeError(f"module 'shapespace' has no attribute {name!r}")
+    home = _HOMES.get(name)
+    if home is None:
+        raise AttributeError(f"module 'shapespace' has no attribute {name!r}")
+    import importlib
+    value = getattr(importlib.import_module(f".{home}", __name__), name)
+    globals()[name] = value          # later look-ups skip this function
+    return value
+
+
+def __dir__():
+    return sorted({*globals(), *_HOMES})

@@ -14,10 +14,12 @@ from . import synth
 from .data import load_training_set
 from .errors import ShapespaceError
 from .fitting import DEFAULT_LANDMARKS, fit
-from .io.meshes import write_ply
 from .io.landmarks import write_landmarks
+from .io.meshes import write_ply
+from .io.modelfile import save_model
 from .models.pca import PCAModel
 from .progress import ProgressBar
+from .render import render_png
 
 
 def make_demo_scan(seed: int = 7):
@@ -52,7 +54,7 @@ def run_demo(out: Path, verbose: bool = True, n_train: int = 60, wavelet: bool =
         models["wavelet"] = WaveletModel(base=(5, 7), levels=5).fit(ts)
         say(f"trained a wavelet model: {models['wavelet'].n_vertices} grid points")
     for kind, model in models.items():
-        model.save(out / f"model_{kind}.npz")
+        save_model(model, out / f"model_{kind}.npz")
     scan = make_demo_scan()
     write_ply(out / "scan.ply", scan["points"])
     names = list(DEFAULT_LANDMARKS)
@@ -79,9 +81,9 @@ def run_demo(out: Path, verbose: bool = True, n_train: int = 60, wavelet: bool =
         say(f"{kind:8s} fit in {result.timings['total']:.2f} s: surface distance median "
             f"{st['median']:.3f} mm, error to the true face {truth_err:.3f} mm")
         try:
-            synth.render_png(result.vertices_model, result.faces, out / f"fit_{kind}.png",   # model frame: true views
-                             values=result.distances, title=f"{kind} fit, distance to scan",
-                             value_range=(0.0, 5.0), value_label="distance to the scan, mm (0 to 5, as the PLY colours)")
+            render_png(result.vertices_model, result.faces, out / f"fit_{kind}.png",   # model frame: true views
+                       values=result.distances, title=f"{kind} fit, distance to scan",
+                       value_range=(0.0, 5.0), value_label="distance to the scan, mm (0 to 5, as the PLY colours)")
         except ShapespaceError as exc:
             say(f"(no picture: {exc})")
     (out / "summary.json").write_text(json.dumps(summary, indent=2))

@@ -5,8 +5,6 @@ import json
 import time
 from pathlib import Path
 
-import numpy as np
-
 from ..errors import ShapespaceError
 from .common import add_parser, out_path
 
@@ -39,18 +37,19 @@ def _train_model(args):
 
 # -------------------------------------------------------------- commands
 def cmd_train(args) -> int:
+    from ..io.modelfile import save_model
     out = out_path(args.output)
     t0 = time.perf_counter()
     model, ts = _train_model(args)
     seconds = time.perf_counter() - t0
-    model.save(out)
+    save_model(model, out)
     print(f"trained {model.kind} model on {ts.n_shapes} shapes ({ts.source}) in {seconds:.2f} s: "
           f"{model.n_vertices} vertices, {model.n_params} parameters -> {out}")
     return 0
 
 
 def cmd_info(args) -> int:
-    from ..io.modelfile import load_model
+    from ..store import load_model
     model = load_model(args.model)
     info = model.summary()
     if args.json:
@@ -85,8 +84,9 @@ def cmd_info(args) -> int:
 
 
 def cmd_sample(args) -> int:
+    import numpy as np
     from ..io.meshes import write_ply
-    from ..io.modelfile import load_model
+    from ..store import load_model
     model = load_model(args.model)
     out = out_path(args.output)
     if args.sigma < 0:
@@ -98,8 +98,9 @@ def cmd_sample(args) -> int:
 
 
 def cmd_export(args) -> int:
+    import numpy as np
     from ..io.meshes import write_ply
-    from ..io.modelfile import load_model
+    from ..store import load_model
     model = load_model(args.model)
     folder = Path(args.out)
     folder.mkdir(parents=True, exist_ok=True)

@@ -29,7 +29,7 @@ def load_training_set(source, samples: int = 100, seed: int = 0) -> TrainingSet:
         return from_meshes(source)
     text = str(source)
     if text.startswith("synthetic:") or text == "synthetic":
-        from .. import synth
+        from . import synthetic
         count = text.partition(":")[2] or "100"
         try:
             n = int(count)
@@ -37,7 +37,7 @@ def load_training_set(source, samples: int = 100, seed: int = 0) -> TrainingSet:
             raise ShapespaceError(f"synthetic source needs a count, e.g. synthetic:100, got {text!r}") from None
         if n < 2:
             raise ShapespaceError(f"synthetic source needs at least 2 faces, got {n}")
-        return synth.training_set(n, seed=seed)
+        return synthetic.training_set(n, seed=seed)
     path = Path(text)
     if not path.exists():
         raise ShapespaceError(f"{path}: no such file or folder")

@@ -14,16 +14,12 @@ from pathlib import Path
 import numpy as np
 
 from ..errors import ShapespaceError, one_line
+from ..models import KINDS, model_class
+from ..models.base import FORMAT_VERSION
 from .atomic import atomic_file
 
 COMMON_KEYS = ("format_version", "kind", "units", "mean", "faces", "landmark_names",
                "landmark_indices", "std", "training")
-
-
-def _model_classes() -> dict:
-    from ..models.pca import PCAModel
-    from ..models.wavelet import WaveletModel
-    return {"pca": PCAModel, "wavelet": WaveletModel}
 
 
 def save_model(model, path) -> None:
@@ -33,20 +29,21 @@ def save_model(model, path) -> None:
         np.savez_compressed(fh, **arrays)
 
 
-def load_model(path):
-    """Load a model file written by :func:`save_model`, or a stored model by name (``"ict-local"``,
-    see :mod:`shapespace.store`).
+def read_model(path):
+    """Read a model file written by :func:`save_model`.
+
+    Store names (``"ict-local"``) are resolved by
+    :func:`shapespace.load_model` (:func:`shapespace.store.catalog.load_model`),
+    which then calls this reader.
 
     Returns the right model class (:class:`~shapespace.models.pca.PCAModel`
-    or :class:`~shapespace.models.wavelet.WaveletModel`). Any problem (not a
-    model file, unknown version or kind, missing key, wrong shape) raises a
-    :class:`ShapespaceError` naming the file and the problem.
+    or :class:`~shapespace.models.wavelet.WaveletModel`). Any problem (no
+    such file, not a model file, unknown version or kind, missing key, wrong
+    shape) raises a :class:`ShapespaceError` naming the file and the problem.
     """
-    from ..models.base import FORMAT_VERSION
-    if not Path(path).is_file():
-        from ..store.catalog import resolve_model      # a store name, e.g. "ict-local"
-        path = resolve_model(path)
     path = Path(path)
+    if not path.is_file():
+        raise ShapespaceError(f"{path}: no such model file")
     if not zipfile.is_zipfile(path):
         raise ShapespaceError(f"{path}: not a shapespace model file (not an .npz archive)")
     try:
@@ -64,13 +61,12 @@ def load_model(path):
         raise ShapespaceError(
             f"{path}: unsupported model format version {version} (this shapespace reads {FORMAT_VERSION})")
     kind = str(arrays["kind"])
-    classes = _model_classes()
-    if kind not in classes:
-        raise ShapespaceError(f"{path}: unknown model kind {kind!r} (known: {', '.join(classes)})")
+    if kind not in KINDS:
+        raise ShapespaceError(f"{path}: unknown model kind {kind!r} (known: {', '.join(KINDS)})")
     for key in COMMON_KEYS:
         if key not in arrays:
             raise ShapespaceError(f"{path}: missing key {key!r}")
-    cls = classes[kind]
+    cls = model_class(kind)
     _check_common(path, arrays)
     expected = cls.array_shapes(arrays)
     for key, shape in expected.items():

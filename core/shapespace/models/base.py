@@ -137,7 +137,7 @@ class ShapeModel:
         return (f"<{type(self).__name__} kind={self.kind!r}: {self.n_vertices} vertices, "
                 f"{self.n_params} parameters, {len(self.landmarks_)} landmarks, units {self.units_}>")
 
-    # -- model files ---------------------------------------------------
+    # -- arrays (written to and read from files by shapespace.io.modelfile) --
     def _common_arrays(self) -> dict:
         names = list(self.landmarks_)
         return {
@@ -168,11 +168,6 @@ class ShapeModel:
         self.training_ = json.loads(str(arrays["training"]))
         from ..head.asset import HeadAsset
         self.head_ = HeadAsset.from_arrays(arrays, "head_")
-
-    def save(self, path) -> None:
-        """Write the model to ``path`` (.npz); see :mod:`shapespace.io.modelfile`."""
-        from ..io.modelfile import save_model
-        save_model(self, path)
 
     def _check_fitted(self):
         if not hasattr(self, "mean_"):

@@ -9,11 +9,11 @@
   pinned commit and checked against their SHA-256.
 """
 from .build import DEFAULT_MODELS, build_models, ict_source, licence_text
-from .catalog import (MODEL_LABELS, StoredModel, display_label, home, is_model_name, list_models,
+from .catalog import (MODEL_LABELS, StoredModel, display_label, home, is_model_name, list_models, load_model,
                       models_folder, resolve_model, sources_folder)
 
 __all__ = ["home", "models_folder", "sources_folder", "StoredModel", "list_models", "resolve_model",
-           "is_model_name", "display_label", "MODEL_LABELS", "DEFAULT_MODELS", "build_models",
+           "load_model", "is_model_name", "display_label", "MODEL_LABELS", "DEFAULT_MODELS", "build_models",
            "ict_source", "licence_text", "download_source"]
 
 

@@ -123,6 +123,7 @@ def build_models(source=None, out=None, progress=None) -> list[Path]:
     """
     from ..data import load_training_set
     from ..io.atomic import OutputSet
+    from ..io.modelfile import save_model
     src = ict_source(source)
     folder = Path(out) if out is not None else models_folder()
     try:
@@ -147,7 +148,7 @@ def build_models(source=None, out=None, progress=None) -> list[Path]:
             model = _train(kind, settings, ts, n_modes)
             model.training_ = {**model.training_, "store_name": name, "built": built,
                                "train_seconds": round(time.perf_counter() - t0, 2)}
-            model.save(outputs.staging(target))
+            save_model(model, outputs.staging(target))
         step("writing", total - 1)
         if notice:
             outputs.staging(folder / LICENCE_FILE).write_text(notice, encoding="utf-8")

@@ -5,7 +5,8 @@ folder from :mod:`platformdirs`, e.g. ``~/.local/share/shapespace`` on Linux)
 with ``models/<name>.npz`` (models by name) and ``sources/`` (downloaded
 training sources). A model *name* is a file stem without a folder part,
 such as ``ict-local``; it works wherever a model path does
-(:func:`resolve_model`, used by :func:`shapespace.load_model`).
+(:func:`resolve_model`, and :func:`load_model`, which is
+:func:`shapespace.load_model`).
 """
 from __future__ import annotations
 
@@ -22,7 +23,7 @@ import numpy as np
 from ..errors import ShapespaceError
 
 __all__ = ["home", "models_folder", "sources_folder", "StoredModel", "list_models", "resolve_model",
-           "is_model_name", "display_label", "MODEL_LABELS"]
+           "load_model", "is_model_name", "display_label", "MODEL_LABELS"]
 
 #: labels the front ends show for the default models
 MODEL_LABELS = {"ict-global": "ICT global", "ict-local": "ICT local"}
@@ -162,3 +163,26 @@ def resolve_model(spec, folders=None) -> Path:
     else:
         have = f"the store {where} is empty: run 'shapespace models build --from SOURCE' or 'models download'"
     raise ShapespaceError(f"{text}: no such model file, and no stored model of that name; {have}")
+
+
+def load_model(spec):
+    """Load a model file, or a stored model by name (``"ict-local"``).
+
+    Parameters
+    ----------
+    spec : str or path
+        A model file (``.npz``, written by :func:`shapespace.save_model`) or
+        the name of a model in the store (see :func:`resolve_model`).
+
+    Returns
+    -------
+    PCAModel or WaveletModel
+        The model of the file's kind (:func:`shapespace.io.modelfile.read_model`).
+
+    Raises
+    ------
+    ShapespaceError
+        One line: no such file or stored model, or what is wrong with the file.
+    """
+    from ..io.modelfile import read_model
+    return read_model(resolve_model(spec))
