@@ -52,14 +52,14 @@ def test_the_command_line_is_one_package():
 
 
 def test_readme_example_outputs_are_ignored_by_git():
-    """Models, fits and reports the README's commands write at the repository root are git-ignored."""
+    """Models, fits and reports the README's and docs/' commands write at the repository root are git-ignored."""
     root = CORE.parents[1]
     if shutil.which("git") is None or not (root / ".git").exists():
         pytest.skip("not a git checkout")
-    readme = (root / "README.md").read_text()
+    readme = "\n".join(p.read_text() for p in [root / "README.md", *sorted((root / "docs").glob("*.md"))])
     blocks = "\n".join(re.findall(r"```sh\n(.*?)```", readme, re.S))
-    written = set(re.findall(r"(?:-o|--report|--json|--figure) ([\w.]+\.(?:npz|ply|json|png|obj|off|stl|mlp))\b",
-                             blocks))
+    written = set(re.findall(r"(?:-o|--report|--json|--figure|--head|--params|--template-output) "
+                             r"([\w.]+\.(?:npz|ply|json|png|obj|off|stl|mlp|glb))\b", blocks))
     python = "\n".join(re.findall(r"```python\n(.*?)```", readme, re.S))
     written |= set(re.findall(r"""(?:save|save_ply|save_report|save_current_mesh)\("([\w.]+)"\)""", python))
     written |= {d + "/" for d in re.findall(r"--out (report_quick|report_full|rep|fits|modes)\b", blocks)}
