@@ -23,7 +23,7 @@ when those numbers are not to be trusted, and why. It looks at:
   millimetres; outside the plausible range of adult faces (or at the end of
   the automatic alignment's search range) the units or the landmarks are wrong.
 
-The thresholds are :class:`QualityThresholds` (documented in the README,
+The thresholds are :class:`QualityThresholds` (documented in docs/fitting.md,
 "Fit quality"); :func:`assess` returns the ``quality`` block of the report.
 """
 from __future__ import annotations

@@ -69,7 +69,7 @@ def reduction_spacing(model, tau: float) -> float:
     vertices 2.5 mm apart) and 1.46 mm (the local model's 24,897-point grid,
     1.94 mm apart). At the full model spacing a noise-free dense mesh fitted
     by the local model lost 5 % of its median accuracy; at three quarters of
-    it no fit measured lost more than 1 % (README, "Big scans").
+    it no fit measured lost more than 1 % (docs/performance.md, "Big scans").
     """
     return float(min(SPACING_FRACTION * model_spacing(model), TAU_FRACTION * float(tau)))
 
