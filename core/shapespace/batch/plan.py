@@ -19,13 +19,17 @@ from pathlib import Path
 
 from ..errors import ShapespaceError, one_line
 from ..fitting.quality import summary_line
+from ..io import formats
 from ..io.jsontext import dumps
 from ..io.atomic import atomic_file
+from ..io.landmarks import READ_SUFFIXES
 
-#: suffixes read as scans (see :func:`shapespace.io.scans.read_scan`)
-SCAN_SUFFIXES = (".ply", ".obj", ".off", ".stl", ".vtk", ".xyz", ".pts", ".asc", ".txt", ".csv")
+#: suffixes read as scans (the scan formats of :mod:`shapespace.io.formats`)
+SCAN_SUFFIXES = formats.suffixes("read-scan")
 #: suffixes of landmark files, in the order they are looked for
-LANDMARK_SUFFIXES = (".pp", ".json", ".ljson", ".csv", ".txt")
+LANDMARK_SUFFIXES = READ_SUFFIXES
+#: the format of a batch's meshes (PLY keeps the per-vertex distance and error colours)
+MESH_FORMAT = "ply"
 #: file names looked for, per scan stem, in the order they are tried
 LANDMARK_NAMES = ("{stem}", "{stem}_landmarks")
 #: the summary files in the output folder
@@ -130,14 +134,17 @@ def find_landmarks(scan, landmarks_dir=None) -> Path | None:
 # ------------------------------------------------------------------ outputs
 def output_names(stem: str, params: bool = False, template: bool = False, head=None) -> dict:
     """The output file names of a scan, by role: mesh, report and optional params / template mesh /
-    whole head (``head``: its format, ``"glb"``, ``"obj"`` (with its ``.mtl``) or ``"ply"``)."""
-    names = {"mesh": f"{stem}.ply"}
+    whole head (``head``: the name of a head format of :mod:`shapespace.io.formats`, ``"glb"``,
+    ``"obj"`` (with its ``.mtl``, role ``head_mtl``) or ``"ply"``)."""
+    mesh = formats.named(MESH_FORMAT, "write-mesh").suffix
+    names = {"mesh": f"{stem}{mesh}"}
     if template:
-        names["template"] = f"{stem}_template.ply"
+        names["template"] = f"{stem}_template{mesh}"
     if head:
-        names["head"] = f"{stem}_head.{head}"
-        if head == "obj":
-            names["head_mtl"] = f"{stem}_head.mtl"
+        fmt = formats.named(head, "write-head")
+        names["head"] = f"{stem}_head{fmt.suffix}"
+        for suffix in fmt.head_companions:
+            names["head_" + suffix.lstrip(".")] = f"{stem}_head{suffix}"
     if params:
         names["params"] = f"{stem}.npz"
     names["report"] = f"{stem}.json"     # written last: it marks the scan as done
@@ -212,9 +219,9 @@ def write_outputs(out_dir, stem: str, result, prov: dict, coords: str = "scan",
         pass
     except OSError as exc:
         raise ShapespaceError(f"{report_path}: cannot replace ({exc.strerror or one_line(exc)})") from None
-    result.save_ply(out_dir / names["mesh"], coords=coords)
+    result.save_mesh(out_dir / names["mesh"], coords=coords, fmt=MESH_FORMAT)
     if template:
-        result.save_ply(out_dir / names["template"], coords=coords, topology="template")
+        result.save_mesh(out_dir / names["template"], coords=coords, topology="template", fmt=MESH_FORMAT)
     if params:
         result.save_params(out_dir / names["params"])
     extra = []

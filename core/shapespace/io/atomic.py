@@ -162,3 +162,9 @@ def check_writable(path) -> Path:
     if p.exists() and not os.access(p, os.W_OK) and not os.access(folder, os.W_OK):
         raise ShapespaceError(f"{p}: cannot write (permission denied)")
     return p
+
+
+def write_bytes_atomic(path, data: bytes) -> None:
+    """Write ``data`` (bytes) to ``path`` atomically (see :func:`atomic_file`)."""
+    with atomic_file(path) as fh:
+        fh.write(data)

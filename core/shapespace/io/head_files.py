@@ -1,5 +1,9 @@
 """Writing a fitted head (:class:`~shapespace.head.mesh.Head`): glTF 2.0 binary, OBJ + MTL, PLY.
 
+The head formats are records of :mod:`shapespace.io.formats` (suffix, the
+files written beside the main one, whether textures are embedded); each
+names its writer here (``write_*_head``).
+
 glTF goes through pygltflib (a maintained glTF 2.0 library: it owns the JSON
 schema, the binary chunk layout and the padding rules, so none of that is
 packed by hand here). glTF stores one attribute set per vertex, so vertices
@@ -15,6 +19,7 @@ from pathlib import Path
 import numpy as np
 
 from ..errors import ShapespaceError
+from . import formats
 from .atomic import OutputSet
 
 #: base colours (linear RGBA) per ICT material; names not listed are grey
@@ -35,15 +40,22 @@ def texture_paths(path, materials) -> dict:
 
 
 def head_files(path, textured=()) -> list:
-    """Every file a head output ``path`` writes, for an OutputSet: the OBJ's MTL, and the PNG
-    textures of the materials ``textured`` beside an OBJ or PLY (a GLB embeds them)."""
+    """Every file a head output ``path`` writes, for an OutputSet: the main file, its companions (an
+    OBJ's MTL), and the PNG textures of the materials ``textured`` unless the format embeds them (GLB).
+
+    Raises
+    ------
+    ShapespaceError
+        The suffix names no head format of :mod:`shapespace.io.formats`.
+    """
     p = Path(path)
-    suffix = p.suffix.lower()
-    if suffix not in (".glb", ".obj", ".ply"):
-        raise ShapespaceError(f"{p}: a head is written as .glb (glTF binary with expressions), "
-                              f".obj (+ .mtl) or .ply; got {suffix or 'no suffix'!r}")
-    files = [p, p.with_suffix(".mtl")] if suffix == ".obj" else [p]
-    if suffix != ".glb":
+    fmt = formats.find(p, "write-head")
+    if fmt is None:
+        listed = [f.suffix + (f" ({f.head_note})" if f.head_note else "") for f in formats.formats("write-head")]
+        raise ShapespaceError(f"{p}: a head is written as {formats.or_list(listed)}; "
+                              f"got {p.suffix.lower() or 'no suffix'!r}")
+    files = [p] + [p.with_suffix(s) for s in fmt.head_companions]
+    if not fmt.head_embeds_textures:
         files += list(texture_paths(p, textured).values())
     return files
 
@@ -61,17 +73,28 @@ def write_head(path, head, stage=None) -> list:
 
 
 def _write(files, head, stage) -> None:
-    suffix = files[0].suffix.lower()
-    pngs = texture_paths(files[0], head.textures) if suffix != ".glb" else {}
+    """The PNG textures beside the head (unless its format embeds them), then its format's files."""
+    fmt = formats.find(files[0], "write-head")
+    pngs = {} if fmt.head_embeds_textures else texture_paths(files[0], head.textures)
     for material, png in pngs.items():
         write_png(stage(png), head.textures[material])
-    if suffix == ".glb":
-        write_glb(stage(files[0]), head)
-    elif suffix == ".obj":
-        write_obj(stage(files[0]), head, mtl_name=files[1].name)
-        write_mtl(stage(files[1]), head.material_names, {m: p.name for m, p in pngs.items()})
-    else:
-        write_ply(stage(files[0]), head, {m: p.name for m, p in pngs.items()})
+    fmt.function("head_writer")(files, head, stage, {m: p.name for m, p in pngs.items()})
+
+
+def write_glb_head(files, head, stage, textures) -> None:
+    """The GLB of a head (``files[0]``; the textures are embedded, ``textures`` is empty)."""
+    write_glb(stage(files[0]), head)
+
+
+def write_obj_head(files, head, stage, textures) -> None:
+    """The OBJ (``files[0]``) and its MTL (``files[1]``) of a head, naming the PNG ``textures``."""
+    write_obj(stage(files[0]), head, mtl_name=files[1].name)
+    write_mtl(stage(files[1]), head.material_names, textures)
+
+
+def write_ply_head(files, head, stage, textures) -> None:
+    """The PLY of a head (``files[0]``), naming the PNG ``textures``."""
+    write_ply(stage(files[0]), head, textures)
 
 
 def write_png(path, image) -> None:

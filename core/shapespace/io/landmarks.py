@@ -34,7 +34,8 @@ import numpy as np
 
 from ..errors import ShapespaceError
 from ..errors import one_line as _one_line
-from .meshes import _atomic_write, _existing_file, _read_text
+from .atomic import write_bytes_atomic
+from .files import existing_file, read_text
 
 __all__ = ["read_landmarks", "write_landmarks"]
 
@@ -109,7 +110,7 @@ def _read_text_landmarks(path: Path):
     """``x y z`` or ``name x y z`` lines; optional header line."""
     names, coords, wheres = [], [], []
     width = None
-    for lineno, line in enumerate(_read_text(path).splitlines(), 1):
+    for lineno, line in enumerate(read_text(path).splitlines(), 1):
         fields = _fields(line)
         if not fields or fields == [""]:
             continue
@@ -156,7 +157,7 @@ def _json_entry(where: str, entry) -> tuple:
 def _read_json_landmarks(path: Path):
     """Any of the JSON layouts in the module docstring."""
     try:
-        obj = json.loads(_read_text(path))
+        obj = json.loads(read_text(path))
     except json.JSONDecodeError as exc:
         raise ShapespaceError(f"{path} line {exc.lineno}: invalid JSON ({exc.msg})") from None
     if isinstance(obj, dict) and "landmarks" in obj:
@@ -194,7 +195,7 @@ def _read_json_landmarks(path: Path):
 def _read_pp_landmarks(path: Path):
     """Active ``<point>`` elements of a MeshLab picked-points file."""
     try:
-        root = ET.fromstring(_read_text(path))
+        root = ET.fromstring(read_text(path))
     except ET.ParseError as exc:
         line = exc.position[0] if exc.position else "?"
         raise ShapespaceError(f"{path} line {line}: invalid XML ({_one_line(exc)})") from None
@@ -295,7 +296,7 @@ def _ljson_names(path: Path, group: str, n_points: int, labels: list) -> list:
 def _read_ljson_landmarks(path: Path):
     """menpo LJSON: points named by their labels (see the module docstring)."""
     try:
-        obj = json.loads(_read_text(path))
+        obj = json.loads(read_text(path))
     except json.JSONDecodeError as exc:
         raise ShapespaceError(f"{path} line {exc.lineno}: invalid JSON ({exc.msg})") from None
     group, points, labels = _ljson_groups(path, obj)
@@ -344,7 +345,7 @@ def read_landmarks(path) -> tuple[list[str] | None, np.ndarray]:
     if ext not in READ_SUFFIXES:
         raise ShapespaceError(f"{p}: unsupported landmark file type {ext or '(no suffix)'} "
                               f"(supported: {', '.join(READ_SUFFIXES)})")
-    p = _existing_file(p)
+    p = existing_file(p)
     if ext == ".pp":
         return _read_pp_landmarks(p)
     if ext == ".json":
@@ -455,4 +456,4 @@ def write_landmarks(path, names, points) -> None:
         text = _json_text(names, pts)
     else:
         text = _text_lines(p, names, pts, "," if ext == ".csv" else " ")
-    _atomic_write(p, text.encode("utf-8"))
+    write_bytes_atomic(p, text.encode("utf-8"))

@@ -14,9 +14,10 @@ from pathlib import Path
 import numpy as np
 
 from ..errors import ShapespaceError, one_line
+from . import formats
 
-#: suffixes whose colours are read
-COLOUR_SUFFIXES = (".ply", ".obj", ".glb", ".gltf")
+#: suffixes whose colours are read (the formats of :mod:`shapespace.io.formats` that hold colours)
+COLOUR_SUFFIXES = formats.suffixes("colours")
 
 
 @dataclass
@@ -161,7 +162,7 @@ def read_scan_colours(path) -> ColourSource | None:
     """
     import trimesh
     p = Path(path)
-    if p.suffix.lower() not in COLOUR_SUFFIXES:
+    if formats.find(p, "colours") is None:
         return None
     try:
         loaded = trimesh.load(p, process=False, maintain_order=True)

@@ -1,0 +1,202 @@
+"""PLY (Stanford polygon files): meshes and point clouds, read in file order, written binary.
+
+Binary PLYs of the common layout are read by whole-block array reads, any
+other PLY (ASCII, polygons, lists) by trimesh's loader. The writer stores
+per-vertex colours and a per-vertex ``quality`` (MeshLab's scalar, e.g. a
+fitting error in mm).
+"""
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+
+from ..errors import ShapespaceError
+from .atomic import write_bytes_atomic
+from .files import existing_file
+from .mesh_arrays import as_array, vertex_colors
+from .trimesh_exchange import trimesh_arrays, trimesh_load
+
+__all__ = ["read_ply", "read_ply_vertex_data", "write_ply"]
+
+
+_PLY_TYPES = {"char": "i1", "int8": "i1", "uchar": "u1", "uint8": "u1", "short": "i2", "int16": "i2",
+              "ushort": "u2", "uint16": "u2", "int": "i4", "int32": "i4", "uint": "u4", "uint32": "u4",
+              "float": "f4", "float32": "f4", "double": "f8", "float64": "f8"}
+
+
+def _ply_header(data) -> tuple[str, list, int] | None:
+    """(format, [(element, count, [(property, type or (count type, item type))])], body offset), or None."""
+    end = data.find(b"end_header", 0, 1 << 16)
+    if not data.startswith(b"ply") or end < 0:
+        return None
+    body = data.find(b"\n", end) + 1
+    fmt, elements = None, []
+    for line in bytes(data[:end]).decode("latin-1").splitlines()[1:]:
+        f = line.split()
+        if not f or f[0] in ("comment", "obj_info"):
+            continue
+        if f[0] == "format" and len(f) >= 2:
+            fmt = f[1]
+        elif f[0] == "element" and len(f) == 3 and f[2].isdigit():
+            elements.append((f[1], int(f[2]), []))
+        elif f[0] == "property" and elements and len(f) == 3 and f[1] in _PLY_TYPES:
+            elements[-1][2].append((f[2], _PLY_TYPES[f[1]]))
+        elif (f[0] == "property" and elements and len(f) == 5 and f[1] == "list"
+              and f[2] in _PLY_TYPES and f[3] in _PLY_TYPES):
+            elements[-1][2].append((f[4], (_PLY_TYPES[f[2]], _PLY_TYPES[f[3]])))
+        else:
+            return None
+    return (fmt, elements, body) if body > 0 else None
+
+
+def _read_ply_binary(path: Path):
+    """Vertices and triangles of a binary PLY by whole-block array reads, or None to use trimesh.
+
+    Takes the common layout: scalar vertex properties with ``x y z``, and
+    triangles as one ``vertex_indices`` list of count 3 (plus scalar
+    properties) per face; other elements with scalar properties are skipped.
+    """
+    with open(path, "rb") as fh:
+        head = fh.read(1 << 16)
+    parsed = _ply_header(head)
+    if parsed is None or parsed[0] not in ("binary_little_endian", "binary_big_endian"):
+        return None
+    fmt, elements, offset = parsed
+    order = "<" if fmt == "binary_little_endian" else ">"
+    data = np.memmap(path, dtype=np.uint8, mode="r")
+    vertices, faces = None, np.zeros((0, 3), dtype=np.int64)
+    for name, count, props in elements:
+        fields = []
+        for prop, kind in props:
+            if isinstance(kind, tuple):
+                if name != "face" or prop not in ("vertex_indices", "vertex_index"):
+                    return None
+                fields += [("__n", order + kind[0]), ("__i", order + kind[1], (3,))]
+            else:
+                fields.append((prop, order + kind))
+        dtype = np.dtype(fields)
+        size = count * dtype.itemsize
+        if offset + size > len(data):
+            return None
+        block = np.frombuffer(data, dtype=dtype, count=count, offset=offset)
+        offset += size
+        if name == "vertex":
+            if not {"x", "y", "z"} <= set(dtype.names):
+                return None
+            vertices = np.empty((count, 3), dtype=np.float64)
+            for k, axis in enumerate("xyz"):
+                vertices[:, k] = block[axis]
+        elif name == "face" and "__i" in dtype.names:
+            if count and not (block["__n"] == 3).all():
+                return None                          # polygons or a variable layout: trimesh
+            faces = block["__i"].astype(np.int64)
+    if vertices is None or offset != len(data):
+        return None
+    return vertices, faces
+
+
+
+def read_ply(path: Path) -> tuple[np.ndarray, np.ndarray | None]:
+    """Vertices (file order) and faces of a PLY file (binary PLY read by array reads, else trimesh)."""
+    try:
+        fast = _read_ply_binary(path)
+    except (OSError, ValueError):
+        fast = None
+    if fast is not None:
+        return fast
+    return trimesh_arrays(path, "PLY")
+
+
+def read_ply_vertex_data(path) -> dict[str, np.ndarray]:
+    """Every per-vertex property of a PLY file, by property name.
+
+    Parameters
+    ----------
+    path : str or Path
+        A ``.ply`` file (ASCII or binary).
+
+    Returns
+    -------
+    dict of str to ndarray, each shape (n,)
+        E.g. ``'x'``, ``'y'``, ``'z'``, ``'red'``, ``'quality'``, in the
+        file's dtypes and vertex order.
+    """
+    p = existing_file(path)
+    kw = trimesh_load(p, "PLY")
+    raw = kw.get("metadata", {}).get("_ply_raw", {})
+    data = raw.get("vertex", {}).get("data")
+    if data is None:
+        raise ShapespaceError(f"{p}: no vertices")
+    if isinstance(data, dict):
+        return {k: np.asarray(v) for k, v in data.items()}
+    return {k: np.asarray(data[k]) for k in data.dtype.names}
+
+
+
+def write_ply(path, vertices, faces=None, colors=None, quality=None) -> None:
+    """Write a binary little-endian PLY mesh or point cloud (atomically).
+
+    Parameters
+    ----------
+    path : str or Path
+        Destination ``.ply`` file; its folder must exist.
+    vertices : array_like, shape (n, 3)
+        Vertex positions (mm), stored as ``double``.
+    faces : array_like, shape (F, 3), int, optional
+        Triangles (0-based); ``None`` writes a point cloud.
+    colors : array_like, shape (n, 3) or (n, 4), uint8, optional
+        Per-vertex RGB or RGBA (``red green blue [alpha]`` properties).
+    quality : array_like, shape (n,), float, optional
+        Per-vertex scalar stored as ``float quality`` (MeshLab's per-vertex
+        quality, e.g. a fitting error in mm).
+
+    Raises
+    ------
+    ShapespaceError
+        Bad shapes, face indices out of range, unwritable destination.
+    """
+    p = Path(path)
+    v = as_array(p, vertices, "vertices", "an (n, 3) array", np.float64)
+    if v.ndim != 2 or v.shape[1] != 3:
+        raise ShapespaceError(f"{p}: vertices must have shape (n, 3), got {v.shape}")
+    n = len(v)
+    fields = [("x", "<f8"), ("y", "<f8"), ("z", "<f8")]
+    props = ["property double x", "property double y", "property double z"]
+    c = None if colors is None else vertex_colors(p, colors, n)
+    if c is not None:
+        names = ["red", "green", "blue", "alpha"][: c.shape[1]]
+        fields += [(k, "u1") for k in names]
+        props += [f"property uchar {k}" for k in names]
+    q = None
+    if quality is not None:
+        q = as_array(p, quality, "quality", "an (n,) array of numbers", np.float32)
+        if q.shape != (n,):
+            raise ShapespaceError(f"{p}: quality must have shape ({n},), got {q.shape}")
+        fields.append(("quality", "<f4"))
+        props.append("property float quality")
+    vert = np.empty(n, dtype=fields)
+    vert["x"], vert["y"], vert["z"] = v[:, 0], v[:, 1], v[:, 2]
+    if c is not None:
+        for i, k in enumerate(["red", "green", "blue", "alpha"][: c.shape[1]]):
+            vert[k] = c[:, i]
+    if q is not None:
+        vert["quality"] = q
+
+    header = ["ply", "format binary_little_endian 1.0", "comment written by shapespace",
+              f"element vertex {n}", *props]
+    body = [vert.tobytes()]
+    if faces is not None:
+        f = as_array(p, faces, "faces", "an (F, 3) integer array", np.int64)
+        if f.ndim != 2 or f.shape[1] != 3:
+            raise ShapespaceError(f"{p}: faces must have shape (F, 3), got {f.shape}")
+        if f.size and (f.min() < 0 or f.max() >= n):
+            raise ShapespaceError(f"{p}: face index out of range for {n} vertices")
+        rec = np.empty(len(f), dtype=[("n", "u1"), ("i", "<i4", (3,))])
+        rec["n"] = 3
+        rec["i"] = f
+        header += [f"element face {len(f)}", "property list uchar int vertex_indices"]
+        body.append(rec.tobytes())
+    header.append("end_header")
+    write_bytes_atomic(p, ("\n".join(header) + "\n").encode("ascii") + b"".join(body))
+
