@@ -14,7 +14,8 @@ from conftest import shared_data
 from shapespace.cli import main
 from shapespace.evaluate.errors import TriangleDistance
 from shapespace.fitting.reduction import reduce_scan, reduction_spacing
-from shapespace.io.meshes import _read_obj_arrays, _read_obj_lines, read_mesh
+from shapespace.io.meshes import read_mesh
+from shapespace.io.obj import _read_obj_arrays, _read_obj_lines
 from shapespace.io.scans import Scan, read_scan
 from shapespace.geometry.surface import sample_triangles
 
