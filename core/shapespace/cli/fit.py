@@ -12,6 +12,9 @@ from .common import add_parser
 def fit_outputs(args, model_kind=None, textured=()):
     """Check the fit command's output paths before any work.
 
+    The mesh and head outputs' suffixes must name formats of
+    :mod:`shapespace.io.formats` that write meshes and heads.
+
     Returns
     -------
     OutputSet
@@ -127,8 +130,9 @@ def _check_quality(args, result) -> None:
 
 
 def _fmt(path) -> str:
-    from pathlib import Path
-    return Path(path).suffix.lower().lstrip(".")
+    """The name of the mesh format that ``path``'s suffix names (checked by :func:`fit_outputs`)."""
+    from ..io.formats import find
+    return find(path, "write-mesh").name
 
 
 def _evaluation_landmarks(args):
