@@ -7,7 +7,7 @@ import pytest
 from scipy.spatial import cKDTree
 
 from conftest import shared_data
-from shapespace.align.auto import auto_align, landmark_align
+from shapespace.align.auto import AutoAlignSettings, auto_align, landmark_align
 from shapespace.align.icp import icp
 from shapespace.align.ransac import match_descriptors, ransac_similarity
 from shapespace.align.similarity import (Similarity, axis_angle_matrix, fit_similarity,
@@ -313,6 +313,21 @@ def test_auto_align_rejects_a_scan_without_the_shape():
         auto_align(model, blob[:, :2])
 
 
+def test_auto_align_settings_and_keyword_overrides_agree():
+    rng = np.random.default_rng(4)
+    model = bumpy_surface(rng, 8000)
+    scan = Similarity(1.05, random_rotation(rng, 30.0), [5.0, -3.0, 2.0]).apply(bumpy_surface(rng, 9000))
+    by_kw, info_kw = auto_align(model, scan, rng=1, n_trials=2000, scale_bands=(1.0,))
+    by_settings, info_s = auto_align(model, scan, rng=1,
+                                     settings=AutoAlignSettings(n_trials=2000, scale_bands=(1.0,)))
+    assert by_kw.scale == by_settings.scale and info_kw["energy"] == info_s["energy"]
+    np.testing.assert_array_equal(by_kw.rotation, by_settings.rotation)
+    with pytest.raises(TypeError):
+        auto_align(model, scan, rng=1, no_such_knob=1)
+    with pytest.raises(Exception):
+        AutoAlignSettings().tau_mm = 5.0  # frozen
+
+
 # ---------------------------------------------------------------- auto_align, ICT faces
 
 def ict_scan(seed, path):
@@ -382,8 +397,8 @@ def demo_face():
 def test_auto_align_ict_neutral_onto_demo_face(rot_seed, ict_npz, demo_face):
     """Finds the face on a head-and-shoulders scan with hair, neck and clothes.
 
-    Measured: landmark errors 3.0-6.9 mm (right inner eye corner worst; the
-    5-landmark similarity fit itself leaves 1.5-2 mm), about 1 s on 2 cores.
+    The bound of 10 mm leaves room for the mean face's own misfit (the 5-landmark
+    similarity fit itself leaves 1.5-2 mm).
     """
     scan, landmarks = demo_face
     data = np.load(ict_npz)

@@ -143,20 +143,8 @@ def icp(source, target, init: Similarity | None = None, *, scale: bool = True, m
         Bad arguments, or fewer than ``min_pairs`` pairs within ``tau_mm``
         (the initial pose is too far off).
     """
-    src = _as_points(source, "ICP source points")
-    dst = _as_points(target, "ICP target points")
-    if not 0.0 < trim <= 1.0:
-        raise ShapespaceError(f"trim must be in (0, 1], got {trim}")
-    if not tau_mm > 0:
-        raise ShapespaceError(f"tau_mm must be > 0, got {tau_mm}")
-    if method not in ("auto", "point", "plane"):
-        raise ShapespaceError(f"unknown ICP method {method!r}; use 'auto', 'point' or 'plane'")
-    if len(dst) < 3:
-        raise ShapespaceError(f"ICP target has {len(dst)} points; need at least 3")
-    sn = None if source_normals is None else np.asarray(source_normals, dtype=np.float64)
-    tn = None if target_normals is None else np.asarray(target_normals, dtype=np.float64)
-    if tn is not None and tn.shape != dst.shape:
-        raise ShapespaceError(f"target_normals shape {tn.shape} does not match target shape {dst.shape}")
+    src, dst, sn, tn = _icp_inputs(source, target, source_normals, target_normals, trim, tau_mm,
+                                   method)
     tree = cKDTree(dst) if target_tree is None else target_tree
     workers = kdtree_workers() if workers is None else int(workers)
     plane_normals = tn if tn is not None else _LazyNormals(dst, tree)
@@ -180,9 +168,7 @@ def icp(source, target, init: Similarity | None = None, *, scale: bool = True, m
             new = fit_similarity(src[keep], dst[j[keep]], scale=scale)
         else:
             new = _plane_step(moved[keep], dst[j[keep]], plane_normals[j[keep]], scale).compose(cur)
-        d_rot = rotation_angle_deg(cur.rotation, new.rotation)
-        d_pos = np.linalg.norm(new.apply(src.mean(axis=0)) - cur.apply(src.mean(axis=0)))
-        d_pos += abs(new.scale - cur.scale) * radius + np.radians(d_rot) * radius * cur.scale
+        d_rot, d_pos = _step_size(cur, new, src, radius)
         cur = new
         if d_rot < tol_deg and d_pos < tol_mm:
             stop = "tolerance"
@@ -191,18 +177,47 @@ def icp(source, target, init: Similarity | None = None, *, scale: bool = True, m
         if small >= 5:
             stop = "stalled"
             break
+    info = _final_pairs_info(cur, src, dst, sn, tn, tree, tau_mm, trim, max_normal_deg, workers)
+    return cur, {"iterations": it, "converged": stop != "max_iter", "stop": stop, **info}
+
+
+def _icp_inputs(source, target, source_normals, target_normals, trim, tau_mm, method):
+    """Checked ICP inputs: source (n, 3), target (m, 3) and their normals (or None), float64."""
+    src = _as_points(source, "ICP source points")
+    dst = _as_points(target, "ICP target points")
+    if not 0.0 < trim <= 1.0:
+        raise ShapespaceError(f"trim must be in (0, 1], got {trim}")
+    if not tau_mm > 0:
+        raise ShapespaceError(f"tau_mm must be > 0, got {tau_mm}")
+    if method not in ("auto", "point", "plane"):
+        raise ShapespaceError(f"unknown ICP method {method!r}; use 'auto', 'point' or 'plane'")
+    if len(dst) < 3:
+        raise ShapespaceError(f"ICP target has {len(dst)} points; need at least 3")
+    sn = None if source_normals is None else np.asarray(source_normals, dtype=np.float64)
+    tn = None if target_normals is None else np.asarray(target_normals, dtype=np.float64)
+    if tn is not None and tn.shape != dst.shape:
+        raise ShapespaceError(f"target_normals shape {tn.shape} does not match target shape {dst.shape}")
+    return src, dst, sn, tn
+
+
+def _step_size(cur: Similarity, new: Similarity, src, radius: float):
+    """Rotation change (deg) and a bound of the largest source point move (mm) from cur to new."""
+    d_rot = rotation_angle_deg(cur.rotation, new.rotation)
+    d_pos = np.linalg.norm(new.apply(src.mean(axis=0)) - cur.apply(src.mean(axis=0)))
+    d_pos += abs(new.scale - cur.scale) * radius + np.radians(d_rot) * radius * cur.scale
+    return d_rot, d_pos
+
+
+def _final_pairs_info(cur, src, dst, sn, tn, tree, tau_mm, trim, max_normal_deg, workers) -> dict:
+    """``rms_mm``, ``median_mm``, ``n_pairs`` and ``inlier_fraction`` of the pairs kept at ``cur``."""
     moved = cur.apply(src)
     dist, j = tree.query(moved, distance_upper_bound=tau_mm, workers=workers)
     mn = None if sn is None else cur.apply_vectors(sn)
     keep = _select_pairs(moved, dist, j, tau_mm, trim, mn, tn, max_normal_deg, None, dst)
     d = dist[keep]
-    info = {
-        "iterations": it,
-        "converged": stop != "max_iter",
-        "stop": stop,
+    return {
         "rms_mm": float(np.sqrt(np.mean(d**2))) if len(d) else float("nan"),
         "median_mm": float(np.median(d)) if len(d) else float("nan"),
         "n_pairs": int(len(d)),
         "inlier_fraction": float(len(d) / len(src)),
     }
-    return cur, info

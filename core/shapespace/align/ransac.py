@@ -322,6 +322,39 @@ def ransac_similarity(src, dst, rng, *, src_normals=None, dst_normals=None, weig
         w = np.clip(np.asarray(weights, dtype=np.float64), 0.0, None) + 1e-12
         p = w / w.sum()
     sg = None if signs is None else np.where(np.asarray(signs) < 0, -1, 1)
+    tri = _draw_samples(rng, src, dst, src_normals, dst_normals, p, sg, n_trials, guided,
+                        scale_range, min_side_mm)
+    info = {"samples": int(n_trials)}
+    ok = _plausible(src[tri], dst[tri], scale_range, min_side_mm, ratio_tol, min_sine)
+    tri = tri[ok]
+    info["plausible"] = int(len(tri))
+    if len(tri) == 0:
+        raise ShapespaceError("RANSAC found no geometrically consistent correspondence triple")
+    s, rot, t, hsign = _fit_samples(src, dst, tri, src_normals, dst_normals, sg, scale_range,
+                                    max_normal_deg)
+    info["fitted"] = int(len(s))
+    if len(s) == 0:
+        raise ShapespaceError("RANSAC found no correspondence triple with a consistent pose")
+    n_in = _count_within(s, rot, t, src, dst, inlier_mm)
+    order = np.argsort(-n_in, kind="stable")[: max(n_verify, top_k)]
+    s, rot, t, n_in, hsign = s[order], rot[order], t[order], n_in[order], hsign[order]
+    if verify_points is not None and verify_tree is not None:
+        score = surface_score((s, rot, t), verify_points, verify_tree, verify_mm,
+                              verify_normals, verify_target_normals,
+                              signs=None if sg is None else hsign).astype(np.float64)
+    else:
+        score = n_in.astype(np.float64)
+    chosen = _distinct_best(s, rot, t, n_in, score, hsign, src, dst, inlier_mm, scale_range, top_k,
+                            distinct_deg, distinct_mm)
+    return chosen, info
+
+
+def _draw_samples(rng, src, dst, src_normals, dst_normals, p, sg, n_trials, guided, scale_range,
+                  min_side_mm) -> np.ndarray:
+    """Index triples (t, 3): uniform or weighted samples, then the guided share (when normals given).
+
+    ``p``: normalised sampling weights (c,) or None; ``sg``: signs (c,) of +1/-1 or None.
+    """
     n_guided = int(round(n_trials * guided)) if src_normals is not None and dst_normals is not None else 0
     tri = _sample_triples(rng, len(src), n_trials - n_guided, p, sg)
     if n_guided:
@@ -336,12 +369,14 @@ def ransac_similarity(src, dst, rng, *, src_normals=None, dst_normals=None, weig
             share = len(idx) / len(src) if p is None else float(p[idx].sum())
             wg = None if p is None else p[idx] / max(share, 1e-300)
             tri = np.concatenate([tri, idx[_guided_triples(rng, cons, int(round(n_guided * share)), wg)]])
-    info = {"samples": int(n_trials)}
-    ok = _plausible(src[tri], dst[tri], scale_range, min_side_mm, ratio_tol, min_sine)
-    tri = tri[ok]
-    info["plausible"] = int(len(tri))
-    if len(tri) == 0:
-        raise ShapespaceError("RANSAC found no geometrically consistent correspondence triple")
+    return tri
+
+
+def _fit_samples(src, dst, tri, src_normals, dst_normals, sg, scale_range, max_normal_deg):
+    """Similarities fitted to the samples ``tri`` (t, 3) that pass the scale and normal checks.
+
+    Returns s (h,), R (h, 3, 3), t (h, 3) and each one's sign (h,) of +1/-1.
+    """
     s, rot, t = fit_similarity_batch(src[tri], dst[tri])
     good = np.isfinite(s) & (s >= scale_range[0]) & (s <= scale_range[1])
     if src_normals is not None and dst_normals is not None:
@@ -351,18 +386,12 @@ def ransac_similarity(src, dst, rng, *, src_normals=None, dst_normals=None, weig
         good &= np.all(cosang >= np.cos(np.radians(max_normal_deg)), axis=1)
     s, rot, t = s[good], rot[good], t[good]
     hsign = np.ones(len(s), dtype=np.int64) if sg is None else sg[tri[good, 0]]
-    info["fitted"] = int(len(s))
-    if len(s) == 0:
-        raise ShapespaceError("RANSAC found no correspondence triple with a consistent pose")
-    n_in = _count_within(s, rot, t, src, dst, inlier_mm)
-    order = np.argsort(-n_in, kind="stable")[: max(n_verify, top_k)]
-    s, rot, t, n_in, hsign = s[order], rot[order], t[order], n_in[order], hsign[order]
-    if verify_points is not None and verify_tree is not None:
-        score = surface_score((s, rot, t), verify_points, verify_tree, verify_mm,
-                              verify_normals, verify_target_normals,
-                              signs=None if sg is None else hsign).astype(np.float64)
-    else:
-        score = n_in.astype(np.float64)
+    return s, rot, t, hsign
+
+
+def _distinct_best(s, rot, t, n_in, score, hsign, src, dst, inlier_mm, scale_range, top_k,
+                   distinct_deg, distinct_mm) -> list[Hypothesis]:
+    """Up to ``top_k`` hypotheses by score then inliers, skipping near-duplicates, each refitted."""
     order = np.lexsort((-n_in, -score))
     centre = src.mean(axis=0)
     chosen: list[Hypothesis] = []
@@ -378,7 +407,7 @@ def ransac_similarity(src, dst, rng, *, src_normals=None, dst_normals=None, weig
                                  int(n_in[h]), float(score[h]), int(hsign[h])))
         if len(chosen) >= top_k:
             break
-    return chosen, info
+    return chosen
 
 
 def _refit_on_inliers(transform, src, dst, inlier_mm, scale_range):
