@@ -21,6 +21,7 @@ from shapespace.align.similarity import Similarity, _as_points, fit_similarity
 from shapespace.align.spin import (estimate_normals, farthest_point_sampling, spin_images,
                                    support_offset, voxel_downsample)
 from shapespace.errors import ShapespaceError
+from shapespace.options import DEFAULT_TAU_MM
 
 
 def landmark_align(model_landmarks, scan_landmarks, scale: bool = True) -> Similarity:
@@ -134,14 +135,14 @@ class AutoAlignSettings:
     scale_range: tuple = (0.7, 1.4)
     n_trials: int = 10000
     n_candidates: int = 6
-    icp_tau_mm: float = 10.0
+    icp_tau_mm: float = DEFAULT_TAU_MM
     icp_trim: float = 0.9
     icp_points: int = 1500
     icp_iter: int = 40
     final_mm: float = 3.0
     min_inlier_fraction: float = 0.3
     max_offset: float = 0.2
-    tau_mm: float = 10.0
+    tau_mm: float = DEFAULT_TAU_MM
     min_overlap: float = 0.1
     min_relative_inliers: float = 0.5
     scale_bands: tuple = (1.0, 2.0, 0.5)

@@ -20,6 +20,7 @@ from shapespace.align.similarity import (Similarity, _as_points, axis_angle_matr
                                          rotation_angle_deg)
 from shapespace.align.spin import unoriented_normals
 from shapespace.errors import ShapespaceError
+from shapespace.options import DEFAULT_TAU_MM
 from shapespace.threads import kdtree_workers
 
 
@@ -80,7 +81,7 @@ def _plane_step(x, y, n, scale: bool, damping: float = 1e-6) -> Similarity:
 
 
 def icp(source, target, init: Similarity | None = None, *, scale: bool = True, max_iter: int = 50,
-        trim: float = 0.9, tau_mm: float = 10.0, method: str = "plane", source_normals=None,
+        trim: float = 0.9, tau_mm: float = DEFAULT_TAU_MM, method: str = "plane", source_normals=None,
         target_normals=None, max_normal_deg: float = 60.0, reciprocal: bool = False,
         tol_deg: float = 1e-2, tol_mm: float = 1e-2, target_tree: cKDTree | None = None,
         min_pairs: int = 10, workers: int | None = None):
