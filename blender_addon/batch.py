@@ -37,6 +37,22 @@ from pathlib import Path
 import bpy
 
 SCAN_TYPES = (".ply", ".obj")
+#: the core's fit options this script offers (``--max-level`` also takes -1: all levels)
+CORE_OPTIONS = ("tau", "box", "max_level", "samples")
+
+
+def core_options():
+    """The core's :mod:`shapespace.options` (the installed extension's wheel, or a ``shapespace`` on the path).
+
+    Exits with status 2 (a one-line error) when the core cannot be imported.
+    """
+    try:
+        import shapespace.options
+    except ImportError as exc:
+        print(f"batch.py: error: the shapespace core cannot be imported ({exc}): install the Shape Space "
+              "extension, or pip install shapespace into this Python", file=sys.stderr)
+        raise SystemExit(2) from None
+    return shapespace.options
 
 
 def parse_args(argv):
@@ -50,10 +66,8 @@ def parse_args(argv):
                     help="initial alignment (default: landmarks from vertex groups if any, else automatic)")
     ap.add_argument("--units", default="AUTO", type=str.upper, choices=["AUTO", "SCENE", "MM", "CM", "M"],
                     help="scan units (default AUTO: inferred from the scan's size)")
-    ap.add_argument("--tau", type=float, default=10.0, help="truncation distance, mm (default 10)")
-    ap.add_argument("--box", type=float, default=1.0, help="hyper-box prior in standard deviations (default 1)")
-    ap.add_argument("--max-level", type=int, default=-1, help="wavelet model: finest level (-1: all)")
-    ap.add_argument("--samples", type=int, default=50, help="wavelet model: samples per coefficient (default 50)")
+    options = core_options()              # --tau, --box, ... as the core declares them
+    options.add_arguments(ap, [options.FitOptions.get(name) for name in CORE_OPTIONS])
     ap.add_argument("--shape-keys", type=int, default=0, help="global model: components as shape keys (default 0)")
     if "--" in argv:
         argv = argv[argv.index("--") + 1:]
@@ -215,8 +229,9 @@ def run(args, scans) -> int:
     from shapespace.io.jsontext import dumps
     clear_startup_scene()
     options = dict(model_path=str(args.model.resolve()), alignment=args.alignment, units=args.units,
-                   tau=args.tau, box=args.box, max_level=args.max_level, samples=args.samples,
-                   shape_keys=args.shape_keys)
+                   shape_keys=args.shape_keys, **{name: getattr(args, name) for name in CORE_OPTIONS})
+    if options["max_level"] is None:
+        options["max_level"] = -1                  # the operator's "all levels"
     summary, stems = [], set()
     for path in scans:
         stem = path.stem

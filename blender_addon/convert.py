@@ -3,7 +3,8 @@
 Nothing here imports ``bpy``: the operators read Blender data into numpy
 arrays, call these functions, and write the arrays they return back into
 Blender data. ``shapespace`` itself is imported lazily, inside the functions,
-so that registering the add-on stays cheap.
+so that registering the add-on stays cheap; only its option records
+(:mod:`shapespace.options`, no numpy) give the fit's defaults here.
 
 Coordinates: Blender world coordinates are in Blender units (BU); a BU is
 ``scene.unit_settings.scale_length`` metres. The core infers a scan's unit
@@ -20,6 +21,7 @@ import time
 from dataclasses import dataclass, field
 
 import numpy as np
+from shapespace.options import FitOptions, HeadOptions
 
 #: unit choices: (identifier, label, tooltip)
 UNIT_ITEMS = (
@@ -299,10 +301,10 @@ def legend(error_range_mm: float = DEFAULT_ERROR_RANGE_MM, steps: int = 5) -> li
 
 
 def fit_points(model, points_world, *, alignment="LANDMARKS_OR_AUTO", landmarks=None,
-               tau=10.0, box=1.0, max_level=-1, samples=50, units="AUTO", scale_length=1.0,
-               shape_keys=10, error_range_mm=DEFAULT_ERROR_RANGE_MM, progress=None,
-               cancel: threading.Event | None = None, triangles=None, name: str = "scan",
-               head: bool = False, arkit: bool = False, colours=None) -> FitOutput:
+               tau=FitOptions.tau, box=FitOptions.box, max_level=-1, samples=FitOptions.samples,
+               units="AUTO", scale_length=1.0, shape_keys=10, error_range_mm=DEFAULT_ERROR_RANGE_MM,
+               progress=None, cancel: threading.Event | None = None, triangles=None, name: str = "scan",
+               head: bool = HeadOptions.head, arkit: bool = HeadOptions.arkit, colours=None) -> FitOutput:
     """Fit ``model`` to world-space points with ``shapespace.fit`` and map the result back.
 
     Parameters
@@ -315,7 +317,8 @@ def fit_points(model, points_world, *, alignment="LANDMARKS_OR_AUTO", landmarks=
     landmarks : dict of str to (3,), optional
         Scan landmarks in world coordinates, by model landmark name.
     tau, box, max_level, samples
-        The core's fit settings (``max_level`` < 0: all levels).
+        The core's fit options (:class:`shapespace.options.FitOptions`, whose
+        defaults these are; ``max_level`` < 0: all levels).
     units, scale_length
         One of :data:`UNIT_ITEMS` and the scene's unit scale.
     shape_keys : int

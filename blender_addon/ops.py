@@ -15,7 +15,7 @@ from mathutils import Matrix
 from bpy.props import EnumProperty, FloatProperty, IntProperty, StringProperty
 
 from . import convert
-from .props import FIT_SETTINGS, fit_annotations
+from .props import FIT_SETTINGS, OPTION_SETTINGS, fit_annotations
 
 ERROR_ATTRIBUTE = "fit_distance"
 COLOR_ATTRIBUTE = "fit_error"
@@ -482,12 +482,12 @@ class SHAPESPACE_OT_fit_model(bpy.types.Operator):
         if self.properties.is_property_set("head") and self.head and model.head_ is None:
             raise convert.AddonError(f"head: {os.path.basename(model_path)} has no head asset (train it from an "
                                      "ICT-FaceKit head source) - untick 'Whole head'")
-        kwargs = dict(alignment=s["alignment"], landmarks=landmarks, tau=s["tau"], box=s["box"],
-                      max_level=s["max_level"], samples=s["samples"], units=s["units"],
+        # the core's options as the panel has them (tau, box, ...); the head only where the model has one
+        kwargs = dict({name: s[name] for name in OPTION_SETTINGS}, head=head,
+                      alignment=s["alignment"], landmarks=landmarks, units=s["units"],
                       scale_length=context.scene.unit_settings.scale_length,
                       shape_keys=s["shape_keys"], error_range_mm=s["error_range"],
-                      triangles=triangles, name=f"'{obj.name}'", head=head, arkit=s["arkit"],
-                      colours=colours)
+                      triangles=triangles, name=f"'{obj.name}'", colours=colours)
         collection = obj.users_collection[0] if obj.users_collection else context.scene.collection
         coll_name = None if collection == context.scene.collection else collection.name
         self._scan = (obj.name, _matrix(obj), coll_name, model_path)
@@ -668,7 +668,8 @@ class SHAPESPACE_OT_train_from_selected(bpy.types.Operator):
                                   levels=s.train_levels, units=s.units,
                                   scale_length=context.scene.unit_settings.scale_length)
             os.makedirs(os.path.dirname(path) or ".", exist_ok=True)
-            model.save(path)
+            from shapespace import save_model
+            save_model(model, path)
         except Exception as exc:
             report_exception(self, exc, "Train")
             return {"CANCELLED"}

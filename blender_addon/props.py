@@ -2,23 +2,68 @@
 
 Both are built from one table, so the operator takes the same names as the
 scene settings; an operator property that is given overrides the scene's.
+The fit's own options (tau, box, ...) are made from the core's option records
+(:mod:`shapespace.options`, which imports no numpy): label, tooltip, default,
+bounds.
 """
 import bpy
 from bpy.props import (BoolProperty, EnumProperty, FloatProperty, FloatVectorProperty, IntProperty,
                        StringProperty)
+from shapespace.options import FitOptions, HeadOptions
 
 from . import convert
 from .convert import ALIGNMENT_ITEMS, DEFAULT_ERROR_RANGE_MM, UNIT_ITEMS
 
+#: the core's options the panel shows, as properties of the same names
+OPTION_SETTINGS = ("tau", "box", "max_level", "samples", "head", "arkit")
 #: settings shared by the scene and the fit operator, in panel order
 FIT_SETTINGS = ("model_path", "alignment", "units", "tau", "box", "max_level", "samples",
                 "shape_keys", "error_range", "head", "arkit")
+#: an exclusive lower bound (tau > 0) as a property's minimum
+ABOVE_STEP = 1e-3
+#: a property's value for "none given" (``max_level``: -1 = all levels)
+UNSET_INT = -1
+
+
+def core_option(name):
+    """The :class:`shapespace.options.Option` called ``name`` (fit or head)."""
+    cls = HeadOptions if name in HeadOptions.names() else FitOptions
+    return cls.get(name)
+
+
+def option_property(opt, **opts):
+    """A bpy property made from a core option: label, help, Blender's default, lower bound, slider end.
+
+    An optional integer (``max_level``, None: all levels) takes
+    :data:`UNSET_INT` for None.
+    """
+    default = opt.default_for("blender")
+    text = opt.help[:1].upper() + opt.help[1:]
+    if opt.kind is bool:
+        return BoolProperty(name=opt.label, description=text, default=bool(default), **opts)
+    bounds = {}
+    if opt.low is not None:
+        bounds["min"] = opt.low
+    elif opt.above is not None:
+        bounds["min"] = opt.above + ABOVE_STEP
+    if opt.soft_max is not None:
+        bounds["soft_max"] = opt.soft_max
+    if opt.kind is float:
+        return FloatProperty(name=opt.label, description=text, default=float(default), **bounds, **opts)
+    if opt.kind is int:
+        if default is None:
+            default, bounds["min"] = UNSET_INT, UNSET_INT
+            text += f"; {UNSET_INT}: all"
+        return IntProperty(name=opt.label, description=text, default=int(default),
+                           **{k: int(v) for k, v in bounds.items()}, **opts)
+    raise TypeError(f"no Blender property for the option {opt.name} ({opt.kind.__name__})")
 
 
 def fit_annotations(operator: bool) -> dict:
     """bpy property definitions of :data:`FIT_SETTINGS` (operator ones are not remembered)."""
     opts = {"options": {"SKIP_SAVE"}} if operator else {}
-    return {
+    core = {name: option_property(core_option(name), **opts) for name in OPTION_SETTINGS}
+    own = {
         "model_path": StringProperty(
             name="Model", description="Shape model file (.npz) from 'shapespace train' or 'Train from selected', "
             "or the name of a stored model (e.g. ict-local, from the drop-down)",
@@ -29,18 +74,6 @@ def fit_annotations(operator: bool) -> dict:
         "units": EnumProperty(
             name="Scan units", description="Length unit of the scan's Blender coordinates",
             items=UNIT_ITEMS, default="AUTO", **opts),
-        "tau": FloatProperty(
-            name="Tau (mm)", description="Truncation distance of the fit energy, in scan millimetres",
-            default=10.0, min=1e-3, soft_max=100.0, **opts),
-        "box": FloatProperty(
-            name="Box", description="Hyper-box prior: each parameter within box x its standard deviation",
-            default=1.0, min=1e-3, soft_max=5.0, **opts),
-        "max_level": IntProperty(
-            name="Max level", description="Wavelet model: finest level fitted (-1: all levels)",
-            default=-1, min=-1, soft_max=8, **opts),
-        "samples": IntProperty(
-            name="Samples", description="Wavelet model: values sampled per coefficient component",
-            default=50, min=2, soft_max=200, **opts),
         "shape_keys": IntProperty(
             name="Shape keys", description="Global model: the fitted face's leading components as shape "
             "keys (value 1 = +1 standard deviation); 0 for none",
@@ -48,16 +81,8 @@ def fit_annotations(operator: bool) -> dict:
         "error_range": FloatProperty(
             name="Colour range (mm)", description="Distance shown as full red in the error colours",
             default=DEFAULT_ERROR_RANGE_MM, min=1e-3, soft_max=50.0, **opts),
-        "head": BoolProperty(
-            name="Whole head", description="Also create '<scan>_head': the fit completed to the model's "
-            "whole head, with UVs, materials, parts as vertex groups and the expressions as shape keys "
-            "(models trained from an ICT-FaceKit head source; skipped for other models)",
-            default=True, **opts),
-        "arkit": BoolProperty(
-            name="ARKit names", description="Name the head's expression shape keys as ARKit's blendshapes "
-            "(browInnerUp and cheekPuff merged, ICT's extras left out)",
-            default=False, **opts),
     }
+    return {name: core[name] if name in core else own[name] for name in FIT_SETTINGS}
 
 
 _STORED_ITEMS = []          # Blender needs the enum item strings kept alive

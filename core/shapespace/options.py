@@ -16,7 +16,7 @@ from dataclasses import dataclass, field, fields, replace
 
 from .errors import ShapespaceError
 
-__all__ = ["Option", "FitOptions", "HeadOptions", "option", "DEFAULT_TAU_MM", "PAPER_TAU_MM"]
+__all__ = ["Option", "FitOptions", "HeadOptions", "option", "add_arguments", "DEFAULT_TAU_MM", "PAPER_TAU_MM"]
 
 #: the paper's truncation distance of Eq. 12 (mm): the default of ``tau``, and the length for
 #: which the detail stage's own lengths are given (they scale with ``tau / PAPER_TAU_MM``)
@@ -87,6 +87,20 @@ class Option:
     def default_for(self, front_end: str) -> object:
         """The default in a front end (``"cli"``, ``"blender"``, ``"meshlab"``)."""
         return (self.host_default or {}).get(front_end, self.default)
+
+    def argv(self, value) -> list:
+        """The command-line words that give ``value`` (none for None or an empty text)."""
+        if value is None or (isinstance(value, str) and not value):
+            return []
+        if self.kind is bool:
+            return [self.flag if value else "--no-" + self.flag[2:]]
+        if self.kind is tuple and not isinstance(value, str):
+            value = ",".join(str(v) for v in value)
+        elif self.kind is float:
+            value = repr(float(value))
+        elif self.kind is int:
+            value = str(int(value))
+        return [self.flag, str(value)]
 
     def check(self, value, shown: str | None = None):
         """``value`` converted to the option's kind; a ShapespaceError naming ``shown`` when it is not allowed."""
@@ -162,6 +176,13 @@ def _spacing_or_bool(value, shown):
 
 
 
+def _units(value, shown):
+    """``units``: ``"mm"``, ``"cm"`` or ``"m"``, or None (inferred from the scan's size)."""
+    if value is None or value in ("mm", "cm", "m"):
+        return value
+    raise ShapespaceError(f"{shown}: unknown units {value!r} (use 'mm', 'cm' or 'm')")
+
+
 def _bool_or_source(value, shown):
     """``texture``: True or False, or a colour source a host hands over (passed on as it is)."""
     if isinstance(value, bool) or type(value).__name__ == "bool_":
@@ -194,6 +215,23 @@ class _Options:
             if opt.name == name:
                 return opt
         raise KeyError(name)
+
+    @classmethod
+    def from_args(cls, args, **given):
+        """The options of an argparse namespace (its attributes named after the options), then ``given``.
+
+        Only options offered on the command line (``Option.cli``) are read
+        (``--head`` is the fit's output file, not the ``head`` option); an
+        option the namespace lacks keeps its default; an empty
+        ``--model-landmarks`` is not given (None).
+        """
+        values = {}
+        for opt in cls.options():
+            if opt.cli and hasattr(args, opt.name):
+                value = getattr(args, opt.name)
+                values[opt.name] = None if opt.kind is tuple and value == "" else value
+        values.update(given)
+        return cls(**values)
 
     @classmethod
     def from_kwargs(cls, kwargs: dict, what: str = "fit()"):
@@ -245,6 +283,41 @@ class _Options:
         """Checks that need the model (none here)."""
 
 
+def add_arguments(parser, options, prefix: str = "") -> None:
+    """Add an argparse argument per :class:`Option` offered on the command line (``Option.cli``).
+
+    Parameters
+    ----------
+    parser : argparse.ArgumentParser or argument group
+    options : iterable of Option
+        E.g. ``FitOptions.options()``; the dest of each is the option's name.
+    prefix : str
+        Put before each help text (``"head: "``).
+
+    Notes
+    -----
+    A bool defaulting to False is a switch (``--refine``), one defaulting to
+    True has its ``--no-`` form (``--no-detail``); a list of names
+    (``model_landmarks``) is one comma-separated text, split by
+    :meth:`Option.check`. Help texts end with the default and its unit.
+    """
+    import argparse
+    types = {int: int, float: float}
+    for opt in options:
+        if not opt.cli:
+            continue
+        text = (prefix + opt.help).replace("%", "%%")
+        if opt.kind is not bool and opt.default_for("cli") is not None:
+            text += f" (default: %(default)s{' ' + opt.unit if opt.unit else ''})"
+        if opt.kind is bool:
+            action = argparse.BooleanOptionalAction if opt.default_for("cli") else "store_true"
+            parser.add_argument(opt.flag, action=action, default=bool(opt.default_for("cli")), help=text)
+            continue
+        extra = {"choices": opt.choices} if opt.choices else {}
+        parser.add_argument(opt.flag, type=types.get(opt.kind, str), default=opt.default_for("cli"),
+                            help=text, **extra)
+
+
 @dataclass(frozen=True)
 class FitOptions(_Options):
     """How a fit is made (paper Sec. 4): alignment, energy, prior and optimiser settings.
@@ -263,7 +336,7 @@ class FitOptions(_Options):
         "landmark file, or the default eight)", label="Model landmarks", optional=True)
     units: str | None = option(
         None, str, "scan units (default: inferred from the scan's size, and reported)",
-        label="Scan units", choices=("mm", "cm", "m"), optional=True)
+        label="Scan units", choices=("mm", "cm", "m"), optional=True, convert=_units)
     tau: float = option(
         DEFAULT_TAU_MM, float, "truncation distance of the energy (Eq. 12), in scan millimetres",
         label="Tau (mm)", unit="mm", above=0.0, soft_max=100.0)
@@ -343,4 +416,8 @@ class HeadOptions(_Options):
     texture_size: int = option(
         2048, int, "width and height of each baked texture, texels", label="Texture size", unit="px",
         low=1, soft_max=8192)
+
+    def _check_model(self, model, shown) -> None:
+        if model is not None and self.head:
+            model.require_head()              # a clear error for a model without a head asset
 

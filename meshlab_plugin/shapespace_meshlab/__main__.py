@@ -5,9 +5,11 @@ import argparse
 import sys
 import time
 
+from shapespace.options import FitOptions, add_arguments
+
 from ._plugin import (PluginError, build_plugin, find_plugin, gui_plugin_dir, install_gui,
                       plugin_dir)
-from .project import ProjectError, fit_to_project
+from .project import FIT_OPTIONS as PROJECT_OPTIONS, ProjectError, fit_to_project
 
 _PRECISION_HELP = {
     "double": "double: pymeshlab and MeshLab2025.07d",
@@ -73,12 +75,7 @@ def main(argv=None) -> int:
     f.add_argument("-o", "--output", required=True, help="MeshLab project (.mlp)")
     f.add_argument("--alignment", choices=("automatic", "landmarks", "none"), default="automatic")
     f.add_argument("--landmarks", help="scan landmarks (.pp, .csv, .json, .txt)")
-    f.add_argument("--model-landmarks", help="comma-separated model landmark names")
-    f.add_argument("--tau", type=float, default=10.0)
-    f.add_argument("--box", type=float, default=1.0)
-    f.add_argument("--max-level", type=int, default=None)
-    f.add_argument("--samples", type=int, default=50)
-    f.add_argument("--units", choices=("mm", "cm", "m"), default=None, help="scan units (default: inferred)")
+    add_arguments(f, [FitOptions.get(name) for name in PROJECT_OPTIONS])    # as shapespace fit has them
 
     pth = sub.add_parser("path", help="print where the plugin is (or would be) built")
     _precision(pth)
@@ -113,9 +110,8 @@ def main(argv=None) -> int:
                 print(f"wrote {path}")
         elif args.command == "fit":
             rep = fit_to_project(args.scan, args.model, args.output, alignment=args.alignment,
-                                 landmarks=args.landmarks, model_landmarks=args.model_landmarks,
-                                 tau=args.tau, box=args.box, max_level=args.max_level,
-                                 samples=args.samples, units=args.units)
+                                 landmarks=args.landmarks,
+                                 **{name: getattr(args, name) for name in PROJECT_OPTIONS})
             d = rep["surface_distance_mm"]
             print(f"wrote {args.output}: median {d['median']:.3f} mm, mean {d['mean']:.3f} mm, "
                   f"max {d['max']:.3f} mm")

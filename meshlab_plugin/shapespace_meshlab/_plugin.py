@@ -24,11 +24,31 @@ DEBIAN_PACKAGES = "qtbase5-dev libqt5opengl5-dev libglew-dev libeigen3-dev"
 #: works as root (a container without sudo) and as a user with sudo
 APT_COMMAND = f'$([ "$(id -u)" = 0 ] || echo sudo) apt-get install -y cmake g++ {DEBIAN_PACKAGES}'
 
+#: the fit filter's parameters that are core options (:mod:`shapespace.options`), each with
+#: MeshLab's value for "not given" where the core's default is None (max_level -1: all levels)
+FIT_OPTION_PARAMETERS = {"model_landmarks": "", "tau": None, "box": None, "max_level": -1,
+                         "samples": None, "units": "auto", "head": None}
+
+
+def meshlab_default(name: str):
+    """The fit filter's default of a core option (:mod:`shapespace.options`), as the plugin declares it."""
+    from shapespace.options import FitOptions, HeadOptions
+    opt = (HeadOptions if name in HeadOptions.names() else FitOptions).get(name)
+    default = opt.default_for("meshlab")
+    return FIT_OPTION_PARAMETERS[name] if default is None else default
+
+
+def _fit_parameters() -> dict:
+    """The fit filter's parameters in the plugin's order; the core's options take the core's defaults."""
+    core = {name: meshlab_default(name) for name in FIT_OPTION_PARAMETERS}
+    return dict(model="", alignment="automatic", landmarks="", model_landmarks=core["model_landmarks"],
+                tau=core["tau"], box=core["box"], max_level=core["max_level"], samples=core["samples"],
+                units=core["units"], report="", head=core["head"], python="")
+
+
 #: The filters, with their Python parameters and defaults (as the plugin declares them).
 FILTERS = {
-    "fit_statistical_shape_model": dict(
-        model="", alignment="automatic", landmarks="", model_landmarks="", tau=10.0, box=1.0,
-        max_level=-1, samples=50, units="auto", report="", head=False, python=""),
+    "fit_statistical_shape_model": _fit_parameters(),
     "generate_statistical_shape_model_sample": dict(model="", seed=0, sigma=1.0, python=""),
     "train_statistical_shape_model": dict(
         output="", kind="global", components=0, base="5x7", levels=6, python=""),

@@ -13,10 +13,14 @@ import sys
 from pathlib import Path
 from xml.sax.saxutils import quoteattr
 
+from shapespace.options import FitOptions
+
 #: scan formats MeshLab opens itself (others are written as PLY beside the project)
 MESHLAB_FORMATS = {".ply", ".obj", ".off", ".stl"}
 
 ALIGN_ARGS = {"automatic": "auto", "landmarks": "landmarks", "none": "none"}
+#: the core's fit options a project fit takes, passed on to ``shapespace fit`` by their flags
+FIT_OPTIONS = ("model_landmarks", "tau", "box", "max_level", "samples", "units")
 
 _IDENTITY = "1 0 0 0 0 1 0 0 0 0 1 0 0 0 0 1 \n"
 
@@ -60,11 +64,15 @@ def _scan_for_meshlab(scan: Path, out_prefix: Path, units: str | None) -> Path:
 
 
 def fit_to_project(scan, model, output, alignment="automatic", landmarks=None, model_landmarks=None,
-                   tau=10.0, box=1.0, max_level=None, samples=50, units=None) -> dict:
+                   tau=FitOptions.tau, box=FitOptions.box, max_level=None, samples=FitOptions.samples,
+                   units=None) -> dict:
     """Fit ``model`` to ``scan`` and write ``output`` (.mlp) with ``<stem>_fit.ply`` and ``<stem>_fit.json``.
 
-    Returns the fit report (the core's JSON). Raises ProjectError with the
-    core's one-line message on failure; then no project is written.
+    ``model_landmarks`` ... ``units`` are the core's fit options
+    (:class:`shapespace.options.FitOptions`, whose defaults these are;
+    ``max_level`` < 0: all levels). Returns the fit report (the core's JSON).
+    Raises ProjectError with the core's one-line message on failure; then no
+    project is written.
     """
     import json
     scan, model, output = Path(scan), Path(model), Path(output)
@@ -78,16 +86,13 @@ def fit_to_project(scan, model, output, alignment="automatic", landmarks=None, m
     fit_ply = prefix.with_name(prefix.name + "_fit.ply")
     report = prefix.with_name(prefix.name + "_fit.json")
     cmd = [sys.executable, "-m", "shapespace", "fit", str(model), str(scan), "-o", str(fit_ply),
-           "--report", str(report), "--align", ALIGN_ARGS[alignment], "--tau", repr(float(tau)),
-           "--box", repr(float(box)), "--samples", str(int(samples))]
+           "--report", str(report), "--align", ALIGN_ARGS[alignment]]
     if landmarks:
         cmd += ["--landmarks", str(landmarks)]
-    if model_landmarks:
-        cmd += ["--model-landmarks", model_landmarks]
-    if max_level is not None and max_level >= 0:
-        cmd += ["--max-level", str(int(max_level))]
-    if units:
-        cmd += ["--units", units]
+    values = dict(model_landmarks=model_landmarks, tau=tau, box=box, samples=samples, units=units,
+                  max_level=None if max_level is None or max_level < 0 else max_level)
+    for name in FIT_OPTIONS:             # the command line checks them (one-line errors)
+        cmd += FitOptions.get(name).argv(values[name])
     proc = subprocess.run(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     if proc.returncode != 0:
         lines = [ln for ln in proc.stderr.splitlines() if ln.strip()]

@@ -20,12 +20,12 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from ..errors import ShapespaceError, one_line
+from ..io.modelfile import save_model
+from ..options import FitOptions, HeadOptions
 from .plan import find_landmarks
 
-#: keyword arguments of :func:`shapespace.fit` that a batch passes on
-FIT_OPTIONS = ("align", "tau", "box", "max_level", "samples", "model_landmarks", "units", "gaussian",
-               "refine", "gauss_newton", "max_evals", "n_scan_samples", "seed", "detail", "start", "head",
-               "arkit", "texture", "texture_size")
+#: keyword arguments of :func:`shapespace.fit` that a batch passes on: the fit's and the head's options
+FIT_OPTIONS = FitOptions.names() + HeadOptions.names()
 #: environment variables that cap numpy's BLAS / OpenMP threads in worker processes
 THREAD_ENV = ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS", "BLIS_NUM_THREADS",
               "VECLIB_MAXIMUM_THREADS", "NUMEXPR_NUM_THREADS")
@@ -186,7 +186,7 @@ def _pool_init(model_path: str, threads: int, started, parent: int) -> None:
     cap_process_threads(threads)
     _WORKER["started"] = started
     try:
-        from ..io.modelfile import load_model
+        from ..store import load_model
         _WORKER["model"] = load_model(model_path)
     except Exception as exc:
         _WORKER["error"] = f"worker could not load the model: {one_line(exc)}"
@@ -285,14 +285,16 @@ def _jobs(scans, landmarks, landmarks_dir) -> list:
 
 
 def _check_options(options: dict) -> dict:
+    """``options`` checked by :class:`FitOptions` and :class:`HeadOptions` (once, before any scan)."""
     unknown = sorted(set(options) - set(FIT_OPTIONS))
     if unknown:
         raise TypeError(f"fit_many() got unexpected options {', '.join(unknown)} "
                         f"(fit options: {', '.join(FIT_OPTIONS)})")
-    align = options.get("align")
-    if align not in (None, "landmarks", "auto", "none"):
-        raise ShapespaceError(f"align must be 'landmarks', 'auto', 'none' or None, got {align!r}")
-    return dict(options)
+    checked = {}
+    for cls in (FitOptions, HeadOptions):
+        given = {k: v for k, v in options.items() if k in cls.names()}
+        checked.update(cls.from_kwargs(given, "fit_many()").validate().as_dict())
+    return {k: checked[k] for k in options}
 
 
 def fit_many(model, scans, *, landmarks=None, landmarks_dir=None, workers: int | None = 0,
@@ -324,9 +326,10 @@ def fit_many(model, scans, *, landmarks=None, landmarks_dir=None, workers: int |
     threads : int
         Threads per worker process (local or Dask) for BLAS and KD-tree queries.
     **options
-        Keyword arguments of :func:`shapespace.fit` (``align``, ``tau``,
-        ``box``, ``max_level``, ``samples``, ``model_landmarks``, ``units``,
-        ...). ``align=None`` (the default) uses the landmarks where a scan
+        The fit's options, keyword arguments of :func:`shapespace.fit`: the
+        fields of :class:`~shapespace.options.FitOptions` and
+        :class:`~shapespace.options.HeadOptions` (``align``, ``tau``, ``box``,
+        ..., checked once before any scan). ``align=None`` (the default) uses the landmarks where a scan
         has them and automatic alignment elsewhere; ``"landmarks"`` makes a
         scan without landmarks fail. ``model_landmarks`` names the points of
         landmark files that do not name them with model landmark names.
@@ -354,7 +357,7 @@ def fit_many(model, scans, *, landmarks=None, landmarks_dir=None, workers: int |
     if workers < 0:
         raise ShapespaceError(f"workers must be >= 0, got {workers}")
     if workers == 0:
-        from ..io.modelfile import load_model
+        from ..store import load_model
         m = load_model(model) if isinstance(model, (str, Path)) else model
         for job in jobs:
             yield fit_job(m, job, options)
@@ -366,7 +369,7 @@ def fit_many(model, scans, *, landmarks=None, landmarks_dir=None, workers: int |
         else:
             tmp = tempfile.mkdtemp(prefix="shapespace-batch-")
             path = Path(tmp) / "model.npz"
-            model.save(path)
+            save_model(model, path)
         yield from _run_pool(str(path.resolve()), jobs, options, workers, threads)
     finally:
         if tmp is not None:
@@ -381,5 +384,5 @@ def _model_bytes(model) -> bytes:
             raise ShapespaceError(f"{model}: cannot read the model file ({exc.strerror or one_line(exc)})") from None
     with tempfile.TemporaryDirectory(prefix="shapespace-batch-") as tmp:
         path = Path(tmp) / "model.npz"
-        model.save(path)
+        save_model(model, path)
         return path.read_bytes()

@@ -10,7 +10,7 @@ from pathlib import Path
 
 from ..errors import ShapespaceError, one_line
 from .common import add_parser
-from .fit import add_fit_options
+from .fit import add_fit_options, flag
 
 EXAMPLE = ("shapespace batch ict_pca.npz scans/ '../more/*.obj' --out fits --workers 2 --resume\n"
            "  shapespace batch ict_pca.npz /shared/scans --out /shared/fits --scheduler tcp://HOST:8786")
@@ -45,29 +45,25 @@ def add_commands(sub) -> None:
 
 
 # ------------------------------------------------------------------ helpers
-def _fit_options(args) -> dict:
-    names = args.model_landmarks.split(",") if args.model_landmarks else None
-    return {"align": args.align, "tau": args.tau, "box": args.box, "max_level": args.max_level,
-            "samples": args.samples, "units": args.units, "gaussian": args.gaussian,
-            "refine": args.refine, "gauss_newton": args.gauss_newton, "max_evals": args.max_evals,
-            "seed": args.seed,
-            "model_landmarks": names, "detail": args.detail, "start": args.start,
-            **({"head": True, "arkit": args.arkit, "texture": not args.no_texture,
-                "texture_size": args.texture_size} if args.head else {})}
+def _fit_options(args, model) -> dict:
+    """The fit's options of the command line (and the head's with ``--head``), checked once against ``model``.
+
+    Errors name the flag, once before any scan (fit() would report them for
+    every scan). ``align`` stays None when not given: each scan's own
+    landmarks decide.
+    """
+    from ..options import FitOptions, HeadOptions
+    options = FitOptions.from_args(args).validate(model, shown=flag)
+    out = {opt.name: getattr(options, opt.name) for opt in FitOptions.options() if opt.cli}
+    if args.head:
+        head = HeadOptions.from_args(args, head=True).validate(model, shown=flag)
+        out.update({opt.name: getattr(head, opt.name) for opt in HeadOptions.options()
+                    if opt.cli or opt.name == "head"})
+    return out
 
 
 def _check_options(args, model) -> None:
-    """Settings errors once, before any scan (fit() would report them for every scan)."""
-    if not args.tau > 0:
-        raise ShapespaceError(f"--tau must be > 0 mm, got {args.tau}")
-    if not args.box > 0:
-        raise ShapespaceError(f"--box must be > 0, got {args.box}")
-    if args.samples < 2:
-        raise ShapespaceError(f"--samples must be >= 2, got {args.samples}")
-    if args.gauss_newton < 0:
-        raise ShapespaceError(f"--gauss-newton must be >= 0, got {args.gauss_newton}")
-    if args.max_evals is not None and args.max_evals < 0:
-        raise ShapespaceError(f"--max-evals must be >= 0, got {args.max_evals}")
+    """The batch's own settings: errors once, before any scan."""
     if args.workers is not None and args.workers < 0:
         raise ShapespaceError(f"--workers must be >= 0, got {args.workers}")
     if args.threads_per_worker < 1:
@@ -80,14 +76,8 @@ def _check_options(args, model) -> None:
                                   f"got {args.scheduler!r}")
         from ..batch._dask import import_distributed
         import_distributed()
-    if model.kind != "wavelet" and (args.max_level is not None or args.template):
-        raise ShapespaceError(f"{'--max-level' if args.max_level is not None else '--template'} "
-                              "applies to wavelet models only")
-    if args.max_level is not None:
-        import numpy as np
-        top = int(np.max(model.levels_of_coef_))
-        if not 0 <= args.max_level <= top:
-            raise ShapespaceError(f"--max-level must be within 0..{top} for this model, got {args.max_level}")
+    if model.kind != "wavelet" and args.template:
+        raise ShapespaceError("--template applies to wavelet models only")
     if args.head:
         model.require_head()
     if args.landmarks_dir is not None and not Path(args.landmarks_dir).is_dir():
@@ -170,13 +160,14 @@ def _term_as_interrupt():
 
 # ------------------------------------------------------------------ command
 def cmd_batch(args) -> int:
-    from ..io.modelfile import load_model
+    from ..store import load_model
     from ..batch import plan
     from ..batch.run import default_workers, fit_many
     from ..store.catalog import resolve_model
     t0 = time.perf_counter()
     args.model = str(resolve_model(args.model))       # a store name -> its file, for the workers and the stamp
     model = load_model(args.model)
+    options = _fit_options(args, model)
     _check_options(args, model)
     scans = plan.find_scans(args.scans)
     out = _out_dir(args.out)
@@ -184,7 +175,6 @@ def cmd_batch(args) -> int:
     plan.check_outputs(scans, out, landmarks.values(), args.params, args.template, args.head)
     model_bytes = Path(args.model).read_bytes()
     model_stamp = {"path": str(Path(args.model).resolve()), "sha256": plan.sha256_bytes(model_bytes)}
-    options = _fit_options(args)
     settings = dict(options, coords=args.coords, params=args.params, template=args.template,
                     **({"head_format": args.head} if args.head else {}))
 

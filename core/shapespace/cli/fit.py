@@ -1,7 +1,6 @@
 """``shapespace fit``: one scan, one model, the outputs written together."""
 from __future__ import annotations
 
-import argparse
 import sys
 
 from ..errors import ShapespaceError
@@ -41,40 +40,55 @@ def head_files(path, textured=()) -> list:
 
 def scan_colours(args):
     """The scan's colours for the head's texture (None: no ``--head``, ``--no-texture`` or none in the scan)."""
-    if not args.head or args.no_texture:
+    if not args.head or not args.texture:
         return None
     from ..io.scan_colours import read_scan_colours
     return read_scan_colours(args.scan)
 
 
+def fit_options(args, model):
+    """The fit's and the head's options from the command line, each value checked once against ``model``.
+
+    Returns
+    -------
+    (FitOptions, HeadOptions)
+        ``align`` resolved (landmarks when ``--landmarks`` is given, else
+        auto); ``head`` set when ``--head`` is. Errors name the flag
+        (``--tau must be > 0 mm``).
+    """
+    from ..options import FitOptions, HeadOptions
+    options = FitOptions.from_args(args)
+    options = options.replace(align=options.resolved_align(bool(args.landmarks))).validate(model, shown=flag)
+    head = HeadOptions.from_args(args, head=bool(args.head)).validate(model, shown=flag)
+    return options, head
+
+
+def flag(opt) -> str:
+    """How a command-line error names an option: its flag (``--max-level``)."""
+    return opt.flag
+
+
 def cmd_fit(args) -> int:
-    from ..io.modelfile import load_model
+    from ..store import load_model
     from ..fitting.api import fit
     from ..head.texture import SKIN_MATERIALS
     colours = scan_colours(args)
     outputs = fit_outputs(args, textured=SKIN_MATERIALS if colours is not None else ())
     model = load_model(args.model)
-    names = args.model_landmarks.split(",") if args.model_landmarks else None
     # every input and output is checked before the fit; the outputs are written together
-    args.align = resolve_align(args)
-    if args.align == "landmarks" and not args.landmarks:
+    options, head = fit_options(args, model)
+    if options.align == "landmarks" and not args.landmarks:
         raise ShapespaceError("--align landmarks needs --landmarks FILE (or use --align auto)")
     if args.template_output and model.kind != "wavelet":
         raise ShapespaceError("--template-output applies to wavelet models only")
     if args.head:
         model.require_head()
     evaluation = _evaluation_landmarks(args) if args.eval_landmarks else None
-    if args.max_evals is not None and args.max_evals < 0:
-        raise ShapespaceError(f"--max-evals must be >= 0, got {args.max_evals}")
+    head = head.replace(texture=colours if colours is not None else False)
     bar = ProgressBar()
     try:
-        result = fit(model, args.scan, landmarks=args.landmarks, align=args.align, tau=args.tau,
-                     box=args.box, max_level=args.max_level, samples=args.samples,
-                     model_landmarks=names, units=args.units, gaussian=args.gaussian,
-                     refine=args.refine, gauss_newton=args.gauss_newton, max_evals=args.max_evals,
-                     seed=args.seed, detail=args.detail, start=args.start, progress=bar,
-                     head=bool(args.head), arkit=args.arkit, texture=colours if colours is not None else False,
-                     texture_size=args.texture_size)
+        result = fit(model, args.scan, landmarks=args.landmarks, progress=bar, **options.as_dict(),
+                     **head.as_dict())
     finally:
         bar.close()
     dropped = result.scan.get("dropped_points", 0)
@@ -110,9 +124,9 @@ def cmd_fit(args) -> int:
           f"{', scan frame' if args.coords == 'scan' else ', model frame mm'})")
     if args.head:
         h = result.head
-        tex = (f"; scan colours baked into {len(h.textures)} textures of {args.texture_size} px in "
+        tex = (f"; scan colours baked into {len(h.textures)} textures of {head.texture_size} px in "
                f"{result.timings['texture']:.2f} s" if h.textures else
-               "; no texture (--no-texture)" if args.no_texture else "; no texture: the scan has no colour")
+               "; no texture (--no-texture)" if not args.texture else "; no texture: the scan has no colour")
         print(f"head: {h.n_vertices} vertices, {len(h.material_names)} materials, "
               f"{len(h.expression_names)} expressions, completed in {result.timings['head']:.2f} s{tex} -> {args.head}")
     return 0
@@ -148,51 +162,15 @@ def _evaluation_landmarks(args):
 
 
 def add_fit_options(f) -> None:
-    """The options a fit takes (shared by ``fit`` and ``batch``)."""
-    f.add_argument("--model-landmarks", help="model landmark names matching the scan landmarks, in "
-                   "order, e.g. right_eye_inner,left_eye_inner,nose_tip,mouth_right,mouth_left "
-                   "(default: the names in the landmark file, or the default eight)")
-    f.add_argument("--align", choices=("landmarks", "auto", "none"), default=None,
-                   help="initial alignment: from landmarks, automatic (spin images + RANSAC + ICP), "
-                        "or none (scan already in model coordinates); default: landmarks when "
-                        "landmarks are given, else auto")
-    f.add_argument("--tau", type=float, default=10.0, help="truncation distance of the energy, mm")
-    f.add_argument("--box", type=float, default=1.0, help="hyper-box prior, multiples of sigma")
-    f.add_argument("--max-level", type=int, help="wavelet: finest level fitted (default: all)")
-    f.add_argument("--samples", type=int, default=50, help="wavelet: values sampled per coefficient")
-    f.add_argument("--units", choices=("mm", "cm", "m"),
-                   help="scan units (default: inferred from the scan's size, and reported)")
-    f.add_argument("--gaussian", type=float, default=0.0, help="PCA: Gaussian prior weight, 0 = off")
-    f.add_argument("--refine", action="store_true", help="ICP of the mean after landmark alignment")
-    f.add_argument("--gauss-newton", type=int, default=30,
-                   help="PCA: Gauss-Newton iterations, 0 = off (L-BFGS-B alone: the paper's fit)")
-    f.add_argument("--max-evals", type=int, default=None,
-                   help="PCA: L-BFGS-B energy evaluations (default: 1000 with --gauss-newton 0, "
-                        "else none after the Gauss-Newton stage)")
-    f.add_argument("--detail", action=argparse.BooleanOptionalAction, default=True,
-                   help="the detail stage after the model fit: a small, smooth displacement along the "
-                        "normal where the scan is close and normal-compatible (--no-detail: the "
-                        "paper's plain model fit)")
-    f.add_argument("--start", choices=("global", "mean"), default="global",
-                   help="wavelet: start from a fit of the model's global part and stay near it where the "
-                        "scan says nothing (default), or from the mean (the paper's fit)")
+    """The options a fit takes (shared by ``fit`` and ``batch``): FitOptions' and HeadOptions', then ours."""
+    from ..options import FitOptions, HeadOptions, add_arguments
+    add_arguments(f, FitOptions.options())
+    add_arguments(f, HeadOptions.options(), prefix="head: ")
     f.add_argument("--coords", choices=("scan", "model"), default="scan",
                    help="output coordinates: the scan's own frame and units, or the model frame (mm)")
-    f.add_argument("--seed", type=int, default=0, help="seed of the surface sampling and RANSAC")
-    f.add_argument("--no-texture", action="store_true",
-                   help="head: do not bake the scan's colours (vertex colours or texture) onto the head's UVs")
-    f.add_argument("--texture-size", type=int, default=2048, help="head: width and height of each baked texture")
-    f.add_argument("--arkit", action="store_true",
-                   help="head expressions under ARKit's blendshape names (browInnerUp and cheekPuff "
-                        "merged, ICT's extras left out: 51 of ARKit's 52, ICT has no tongueOut)")
     f.add_argument("--strict", action="store_true",
                    help="a poor fit (see the report's quality block) is an error: exit status 1, "
                         "nothing written")
-
-
-def resolve_align(args) -> str:
-    """``--align`` with its default: landmarks when a landmark file is given, else auto."""
-    return args.align or ("landmarks" if getattr(args, "landmarks", None) else "auto")
 
 
 def add_commands(sub) -> None:
