@@ -230,7 +230,7 @@ def test_more_bad_fit_arguments(models, tmp_path, capsys):
     scan = str(tmp_path / "s.xyz")
     np.savetxt(scan, np.random.default_rng(1).normal(size=(300, 3)) * 50)
     assert main(["fit", wav, scan, "--align", "none", "--max-level", "9", "-o", str(tmp_path / "o.ply")]) == 1
-    assert "max_level must be within 0..3" in _err_line(capsys)
+    assert "--max-level must be within 0..3" in _err_line(capsys)
     assert main(["fit", pca, scan, "--align", "none", "-o", str(tmp_path)]) == 1
     assert "is a folder" in _err_line(capsys)
     assert main(["fit", scan, scan, "--align", "none", "-o", str(tmp_path / "o.ply")]) == 1
