@@ -21,7 +21,7 @@ class ModelPlugin(WorkerPlugin):
         self.error = None
 
     def setup(self, worker=None):
-        from ..io.modelfile import load_model
+        from ..store import load_model
         cap_process_threads(self.threads)
         folder = getattr(worker, "local_directory", None) or tempfile.gettempdir()
         path = Path(folder) / f"shapespace-model-{secrets.token_hex(6)}.npz"
