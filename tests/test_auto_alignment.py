@@ -188,14 +188,14 @@ def test_no_face_still_fails_with_the_one_message(synthetic):
 def test_alignment_time_of_a_10k_point_scan(synthetic):
     """Reported, not asserted (machines differ by 4x): auto_align of a 10,000-point cloud."""
     from shapespace.align.auto import auto_align
-    from shapespace.fitting.api import _fit_vertices
+    from shapespace.fitting.fitters import fit_vertices
     model, _, cloud, _ = synthetic
     pts = cloud[np.random.default_rng(0).choice(len(cloud), 10000, replace=False)]
-    auto_align(_fit_vertices(model), pts, rng=0)            # the model side is cached from here on
+    auto_align(fit_vertices(model), pts, rng=0)            # the model side is cached from here on
     times = []
     for seed in range(3):
         t0 = time.perf_counter()
-        auto_align(_fit_vertices(model), pts, rng=seed)
+        auto_align(fit_vertices(model), pts, rng=seed)
         times.append(time.perf_counter() - t0)
     print(f"auto_align, 10,000 points: median {np.median(times):.2f} s of {np.round(times, 2)}")
     if RESULTS:

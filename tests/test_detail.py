@@ -29,7 +29,7 @@ def test_follows_a_close_surface_and_ignores_a_far_one():
     z = _bump(xy, np.array([20.0, 30.0]), 1.5, 5.0)
     occluder = np.hypot(xy[:, 0] - 45.0, xy[:, 1] - 30.0) < 8.0
     z[occluder] = DETAIL_TAU + 5.0                                  # in front, beyond the stage's reach
-    moved, info = detail_displacement(v, faces, ScanTarget(np.column_stack([xy, z])))
+    moved, info = detail_displacement(v, faces, ScanTarget(np.column_stack([xy, z])), bound=10.0)
     got = v[:, 2] + moved[:, 2]
     want = _bump(v[:, :2], np.array([20.0, 30.0]), 1.5, 5.0)
     near_bump = np.hypot(v[:, 0] - 20.0, v[:, 1] - 30.0) < 4.0
@@ -47,15 +47,15 @@ def test_smoother_is_one_solve_with_the_longer_membrane():
     rng = np.random.default_rng(3)
     xy = rng.uniform(0.0, 59.0, size=(20000, 2))
     target = ScanTarget(np.column_stack([xy, _bump(xy, np.array([30.0, 30.0]), 1.0, 1.5)]))
-    moved, info = detail_displacement(v, faces, target, smoothing=1.5, smoother=4.0)
-    one, _ = detail_displacement(v, faces, target, smoothing=4.0, iterations=1)
+    moved, info = detail_displacement(v, faces, target, smoothing=1.5, smoother=4.0, bound=10.0)
+    one, _ = detail_displacement(v, faces, target, smoothing=4.0, iterations=1, bound=10.0)
     assert np.allclose(info["smoother"], one, atol=1e-9)
     assert np.allclose(info["smoother"][:, :2], 0.0)
     # the longer membrane spreads the narrow bump: lower at its top, higher beside it
     top = np.argmin(np.hypot(v[:, 0] - 30.0, v[:, 1] - 30.0))
     beside = np.argmin(np.hypot(v[:, 0] - 34.0, v[:, 1] - 30.0))
     assert info["smoother"][top, 2] < moved[top, 2] and info["smoother"][beside, 2] > moved[beside, 2]
-    assert "smoother" not in detail_displacement(v, faces, target)[1]
+    assert "smoother" not in detail_displacement(v, faces, target, bound=10.0)[1]
 
 
 def test_noise_lowers_its_confidence():
@@ -64,9 +64,9 @@ def test_noise_lowers_its_confidence():
     rng = np.random.default_rng(1)
     xy = rng.uniform(0.0, 59.0, size=(3500, 2))                      # 1 point per mm^2, as a face scan
     flat = np.column_stack([xy, np.zeros(len(xy))])
-    clean, info_c = detail_displacement(v, faces, ScanTarget(flat + [0.0, 0.0, 0.5]))
+    clean, info_c = detail_displacement(v, faces, ScanTarget(flat + [0.0, 0.0, 0.5]), bound=10.0)
     noisy = flat + [0.0, 0.0, 0.5] + rng.normal(scale=[0.0, 0.0, 1.5], size=flat.shape)
-    moved, info_n = detail_displacement(v, faces, ScanTarget(noisy))
+    moved, info_n = detail_displacement(v, faces, ScanTarget(noisy), bound=10.0)
     print(f"clean: confidence {info_c['confidence']:.2f}, median move {np.median(clean[:, 2]):.3f} mm; "
           f"1.5 mm noise: noise {info_n['noise_mm']:.2f} mm, confidence {info_n['confidence']:.2f}, "
           f"move std {moved[:, 2].std():.3f} mm")

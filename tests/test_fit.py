@@ -316,18 +316,20 @@ def test_gauss_newton_hands_on_its_measurements(synth_model):
     verts, faces = _test_face(77)
     target = ScanTarget(_cloud(verts, faces, noise=0.1))
     pose = Similarity(1.02, np.eye(3), np.array([0.5, -0.3, 0.2]))
-    params, fitted_pose, info = fit_global_gauss_newton(synth_model, target, pose, tau=10.0)
+    params, fitted_pose, info = fit_global_gauss_newton(synth_model, target, pose, tau=10.0, box=1.0,
+                                                        iterations=30)
     assert info["initial_energy"] == pytest.approx(target.energy(pose.apply(synth_model.mean_), 10.0), rel=1e-12)
     placed = fitted_pose.apply(synth_model.reconstruct(params))
     if info["nearest"] is not None:
         d2, idx = target.nearest(placed, bound=10.0)
         np.testing.assert_allclose(info["nearest"][0], d2, rtol=1e-9, atol=1e-12)
         np.testing.assert_array_equal(info["nearest"][1], idx)
-        a, _ = detail_displacement(placed, synth_model.faces_, target, nearest=info["nearest"])
-        b, _ = detail_displacement(placed, synth_model.faces_, target)
+        a, _ = detail_displacement(placed, synth_model.faces_, target, bound=10.0, nearest=info["nearest"])
+        b, _ = detail_displacement(placed, synth_model.faces_, target, bound=10.0)
         np.testing.assert_allclose(a, b, atol=1e-9)
     else:
         # the last step moved the shape after its measurement: nothing to hand on
         assert info["energy"] is None
     with pytest.raises(ValueError, match="nearest"):
-        detail_displacement(placed, synth_model.faces_, target, nearest=(np.zeros(3), np.zeros(3, int)))
+        detail_displacement(placed, synth_model.faces_, target, bound=10.0,
+                            nearest=(np.zeros(3), np.zeros(3, int)))

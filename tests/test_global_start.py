@@ -16,7 +16,7 @@ import shapespace
 from conftest import shared_data
 from shapespace.data import load_training_set
 from shapespace.errors import ShapespaceError
-from shapespace.fitting import api
+from shapespace.fitting.fitters import local_wavelet
 from shapespace.fitting.energy import ScanTarget
 from shapespace.fitting.local_fit import fit_local
 from shapespace.models.wavelet import WaveletModel
@@ -48,7 +48,7 @@ def test_start_is_reported_and_switchable(synth_wavelet, synth_scan):
     assert plain.stats["start"] == {"from": "mean"} and plain.settings["start"] == "mean"
     assert not np.allclose(plain.vertices, res.vertices)
     # from the start the coarse levels are swept once (START_SWEEPS), from the mean four times
-    from shapespace.fitting.api import START_SWEEPS
+    from shapespace.fitting.fitters.local_wavelet import START_SWEEPS
     from shapespace.fitting.local_fit import COARSE_SWEEPS
     assert start["coarse_sweeps"] == START_SWEEPS < COARSE_SWEEPS
     assert res.stats["batches"] < plain.stats["batches"]
@@ -69,14 +69,14 @@ def test_anchor_pulls_the_local_fit_to_its_start(synth_wavelet, synth_scan):
     target = ScanTarget(pts - pts.mean(0) + m.mean_.mean(0))
     init = m.project(m.mean_ + np.array([0.0, 0.0, 1.5]))          # the mean, 1.5 mm off along z
     start = m.reconstruct(init)
-    held, _ = fit_local(m, target, samples=9, init=init, anchor=1e6)
+    held, _ = fit_local(m, target, tau=10.0, box=1.0, samples=9, init=init, anchor=1e6)
     assert np.abs(m.reconstruct(held) - start).max() < 0.05
-    free, _ = fit_local(m, target, samples=9, init=init)
+    free, _ = fit_local(m, target, tau=10.0, box=1.0, samples=9, init=init)
     assert np.abs(m.reconstruct(free) - start).max() > 1.0
-    none, _ = fit_local(m, target, samples=9, init=init, anchor=0.0)
+    none, _ = fit_local(m, target, tau=10.0, box=1.0, samples=9, init=init, anchor=0.0)
     assert np.array_equal(none, free)
     with pytest.raises(ShapespaceError, match="anchor must be >= 0"):
-        fit_local(m, target, samples=9, anchor=-1.0)
+        fit_local(m, target, tau=10.0, box=1.0, samples=9, anchor=-1.0)
 
 
 # ---------------------------------------------------------------------------
@@ -152,10 +152,10 @@ def test_the_start_is_truncated_short_of_glasses(ict_wavelet, monkeypatch):
                         n_points=35000, noise_mm=0.3).points
     lm = {n: truth[lms[n]] for n in shapespace.fitting.DEFAULT_LANDMARKS}
     v2v = {}
-    for frac in (1.0, api.START_TAU):
-        monkeypatch.setattr(api, "START_TAU", frac)
+    for frac in (1.0, local_wavelet.START_TAU):
+        monkeypatch.setattr(local_wavelet, "START_TAU", frac)
         res = shapespace.fit(ict_wavelet, pts, landmarks=lm, units="mm", max_level=5, samples=50)
         v2v[frac] = float(np.linalg.norm(res.template_vertices_mm - truth, axis=1).mean())
     print("glasses, v2v mean by the start's truncation (fraction of tau): "
           + ", ".join(f"{k:g}: {v:.3f} mm" for k, v in v2v.items()))
-    assert v2v[api.START_TAU] < 0.8 * v2v[1.0]
+    assert v2v[local_wavelet.START_TAU] < 0.8 * v2v[1.0]

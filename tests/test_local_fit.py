@@ -5,7 +5,7 @@ import pytest
 import shapespace
 from shapespace import synth
 from shapespace.data import load_training_set
-from shapespace.fitting.api import fit_weights
+from shapespace.fitting.fitters import fit_weights
 from shapespace.fitting.energy import ScanTarget, scan_points_for_fit
 from shapespace.fitting.local_fit import (coefficient_batches, fit_local, fit_local_reference,
                                           synthesis_csc)
@@ -35,8 +35,8 @@ def test_fast_sampler_matches_or_beats_reference(training, base, levels, seed):
     model = WaveletModel(base=base, levels=levels).fit(training)
     target = ScanTarget(_cloud(*_held_out(seed), seed=seed))
     w = fit_weights(model)
-    _, ref = fit_local_reference(model, target, samples=11, weights=w)
-    _, fast = fit_local(model, target, samples=11, weights=w, tangential=1.0)   # Eq. 12 itself
+    _, ref = fit_local_reference(model, target, tau=10.0, box=1.0, samples=11, weights=w)
+    _, fast = fit_local(model, target, tau=10.0, box=1.0, samples=11, weights=w, tangential=1.0)   # Eq. 12 itself
     print(f"grid {model.grid_shape} seed {seed}: fast {fast['energy']:.1f} ({fast['nn_queries']} NN queries)"
           f" vs reference {ref['energy']:.1f} ({ref['nn_queries']} queries)")
     assert fast["energy"] <= ref["energy"]
@@ -57,7 +57,7 @@ def test_point_to_plane_reaches_the_surface_of_a_sparse_cloud(training, seed):
     median = {}
     for name, lam in (("point-to-point", 1.0), ("default", None)):
         kw = {} if lam is None else {"tangential": lam}
-        params, _ = fit_local(model, ScanTarget(cloud), samples=20, weights=w, **kw)
+        params, _ = fit_local(model, ScanTarget(cloud), tau=10.0, box=1.0, samples=20, weights=w, **kw)
         d = surface_distance(model.reconstruct(params), verts, faces)
         d = d if w is None else d[w > 0]
         median[name] = float(np.median(d))
@@ -84,7 +84,7 @@ def test_bounds_levels_and_recovery(training):
     truth_params = rng.uniform(-0.7, 0.7, std.size) * std
     truth = model.reconstruct(truth_params)
     target = ScanTarget(_cloud(truth, model.faces_, noise=0.1))
-    params, info = fit_local(model, target, samples=21, box=1.0, weights=fit_weights(model))
+    params, info = fit_local(model, target, tau=10.0, samples=21, box=1.0, weights=fit_weights(model))
     assert np.all(np.abs(params) <= std + 1e-12)
     err = np.linalg.norm(model.reconstruct(params) - truth, axis=1).mean()
     mean_err = np.linalg.norm(model.mean_ - truth, axis=1).mean()
@@ -92,11 +92,11 @@ def test_bounds_levels_and_recovery(training):
     assert err < 0.4 * mean_err and err < 0.4
     # energies fall level by level
     assert np.all(np.diff(info["energy_per_level"]) <= 1e-9)
-    coarse, cinfo = fit_local(model, target, samples=21, max_level=1)
+    coarse, cinfo = fit_local(model, target, tau=10.0, box=1.0, samples=21, max_level=1)
     finer = model.levels_of_coef_ > 1
     assert np.all(coarse.reshape(-1, 3)[finer] == 0)
     assert cinfo["energy"] >= info["energy"]
-    small, _ = fit_local(model, target, samples=21, box=0.2)
+    small, _ = fit_local(model, target, tau=10.0, samples=21, box=0.2)
     assert np.all(np.abs(small) <= 0.2 * std + 1e-12)
 
 

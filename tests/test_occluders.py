@@ -185,7 +185,7 @@ def test_hand_over_the_eye_of_a_noisy_real_scan_keeps_the_face_behind_it(monkeyp
     from shapespace.evaluate import clean_scans as cs
     from shapespace.evaluate.scans_sim import occluded_scan
     from shapespace.fitting import local_fit
-    from shapespace.fitting.api import fit_weights
+    from shapespace.fitting.fitters import fit_weights
     from shapespace.fitting.energy import ScanTarget
     model = shapespace.WaveletModel().fit(load_training_set(
         shared_data("ict-facekit", "ict_narrow_face_mm.npz"), samples=100, seed=0))

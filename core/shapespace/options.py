@@ -49,9 +49,9 @@ class Option:
         Inclusive (``low``) or exclusive (``above``) lower bound.
     soft_max : float, optional
         Upper end of a host's slider (not a limit).
-    models : tuple of str
+    models : tuple of str, optional
         Model kinds the option applies to (a non-default value for another
-        kind is an error).
+        kind is an error); None: every kind.
     optional : bool
         None is allowed (the fit decides, see ``help``).
     cli : bool
@@ -73,7 +73,7 @@ class Option:
     low: float | None = None
     above: float | None = None
     soft_max: float | None = None
-    models: tuple = ("pca", "wavelet")
+    models: tuple | None = None
     optional: bool = False
     cli: bool = True
     host_default: dict | None = None
@@ -270,7 +270,7 @@ class _Options:
         values = {}
         for opt in self.options():
             value = opt.check(getattr(self, opt.name), shown(opt))
-            if model is not None and value is not None and value != opt.default \
+            if model is not None and value is not None and value != opt.default and opt.models is not None \
                     and getattr(model, "kind", None) not in opt.models:
                 raise ShapespaceError(f"{shown(opt)} applies to {' and '.join(opt.models)} models only "
                                       f"(this model is {getattr(model, 'kind', '?')})")

@@ -41,12 +41,7 @@ DETAIL_TAU = 3.0
 DETAIL_SMOOTHING = 1.5
 #: membrane length of the smoother grid pass that the wavelet model's template is mapped from, mm
 #: (the grid output keeps its pass of ``DETAIL_SMOOTHING``; the template's own pass adds the fine part):
-#: the grid's fine displacement, interpolated to the template, is wrong at the eyelids and lips.
-#: Template p90 of ``shapespace bench clean`` (mm), FaceXModel head cloud / DemoFace mesh / DemoFace
-#: at 4 mm, with the global start: 1.5 mm 0.263 / 1.250 / 1.211, 2.25 mm 0.255 / 1.210 / 1.218,
-#: 3 mm 0.249 / 1.192 / 1.194, 4.5 mm 0.238 / 1.175 / 1.171 (the medians 0.028-0.029 / 0.027-0.038 /
-#: 0.064-0.072), measured with 3 passes of its own; the one solve on the grid pass's first data term
-#: that maps it now gives 0.249 / 1.180 / 1.257
+#: the grid's fine displacement, interpolated to the template, is wrong at the eyelids and lips
 DETAIL_GRID_SMOOTHING = 3.0
 #: default pull towards the model's shape (per unit area, relative to a data weight of 1)
 DETAIL_BETA = 0.05
@@ -131,7 +126,7 @@ def _mesh_operators(vertices, faces):
 def detail_displacement(vertices, faces, target, tau: float = DETAIL_TAU,
                         smoothing: float = DETAIL_SMOOTHING, beta: float = DETAIL_BETA,
                         min_cos: float = DETAIL_MIN_COS, noise_mm: float = DETAIL_NOISE_MM,
-                        weights=None, iterations: int = 3, reach=None, bound: float = 10.0,
+                        weights=None, iterations: int = 3, reach=None, *, bound: float,
                         smoother=None, nearest=None):
     """Per-vertex displacements (n, 3) of a fitted mesh towards a close, compatible scan.
 

@@ -56,7 +56,7 @@ class ScanTarget:
         if points.ndim != 2 or points.shape[1] != 3 or len(points) == 0:
             raise ShapespaceError(f"scan must be a non-empty (m, 3) point set, got {points.shape}")
         self.points = points
-        # sliding-midpoint splits: a third faster to build, queries as fast (measured on 90,000 points)
+        # sliding-midpoint splits: faster to build than a balanced tree, queries as fast
         self.tree = cKDTree(points, balanced_tree=False) if tree is None else tree
         self._normals = None if normals is None else np.asarray(normals, dtype=np.float64)
         self._estimate_buffer = self._estimated = None     # normals estimated so far (normals_at)
@@ -118,11 +118,8 @@ class ScanTarget:
         weighs its neighbours by distance within about one point spacing
         (``unoriented_normals(width=1)``): where a sparse cloud folds, an
         eyelid or the lips, the far neighbours of a plain plane lie across
-        the fold and tilt it. On the 4 mm FaceXModel head cloud of
-        ``shapespace bench clean`` the template p90 goes from 0.369 to
-        0.321 mm (local model) and from 0.269 to 0.216 mm (global model).
-        Any other cloud weighs its (on a noisy cloud larger) neighbourhood
-        all alike. The width is a switch, not a function of the measured
+        the fold and tilt it. Any other cloud weighs its (on a noisy cloud
+        larger) neighbourhood all alike. The width is a switch, not a function of the measured
         noise, and the weights use each point's own spacing: an occluder
         beyond tau that shifts the scan's statistics changes no normal.
         """
@@ -298,13 +295,14 @@ class _FramedTarget(ScanTarget):
         return d2 * (self._scale * self._scale), i
 
 
-def scan_points_for_fit(scan, n_samples: int = 80000, rng=0):
+def scan_points_for_fit(scan, n_samples: int | None = None, rng=0):
     """Points and normals representing a :class:`~shapespace.io.scans.Scan` for fitting.
 
     A mesh is a surface, not only its vertices: its triangles are sampled
-    uniformly by area (``n_samples`` points, plus the vertices) and each sample
-    takes its triangle's normal. A point cloud is used as is (normals
-    estimated later).
+    uniformly by area (``n_samples`` points, default
+    :attr:`FitOptions.n_scan_samples <shapespace.options.FitOptions>`, plus
+    the vertices) and each sample takes its triangle's normal. A point
+    cloud is used as is (normals estimated later).
 
     Returns
     -------
@@ -313,6 +311,9 @@ def scan_points_for_fit(scan, n_samples: int = 80000, rng=0):
     """
     if scan.faces is None:
         return scan.points, None
+    if n_samples is None:
+        from ..options import FitOptions
+        n_samples = FitOptions.get("n_scan_samples").default
     cross = face_cross(scan.points, scan.faces)
     area = np.linalg.norm(cross, axis=1)
     good = area > 0

@@ -17,8 +17,8 @@ from scipy.optimize import minimize
 TANGENTIAL = 0.1
 
 
-def fit_global(model, target, tau: float = 10.0, box: float = 1.0, gaussian: float = 0.0,
-               max_evals: int = 1000, init=None, weights=None, pose=None, tangential: float = TANGENTIAL):
+def fit_global(model, target, tau: float, box: float | None, gaussian: float, max_evals: int, init=None,
+               weights=None, pose=None, tangential: float = TANGENTIAL):
     """Minimise the truncated energy over the PCA parameters.
 
     Parameters
@@ -70,7 +70,7 @@ def fit_global(model, target, tau: float = 10.0, box: float = 1.0, gaussian: flo
     def fun(s):
         evals["n"] += 1
         # matrix-vector products by einsum: a threaded BLAS gemv of this size costs more in thread
-        # hand-offs than it computes on a busy machine (40 ms against 0.3 ms measured)
+        # hand-offs than it computes on a busy machine
         shape = (mean + np.einsum("i,ij->j", s, phi)).reshape(-1, 3)
         energy, residual, d2, idx = target.residuals(place(shape), tau)
         t12 = np.minimum(d2, tau * tau)                 # Eq. 12 at s, kept for the final report
@@ -180,8 +180,56 @@ def _skew_rows(y):
                       np.stack([-y[:, 1], y[:, 0], z], 1)], 1)
 
 
-def fit_global_gauss_newton(model, target, pose, tau: float = 10.0, box: float = 1.0,
-                            iterations: int = 30, tangential: float = TANGENTIAL, init=None,
+def _gauss_newton_step(basis, wk, keep, r, nrm, rn, f, s, pose, bound, tangential, fit_pose):
+    """One bounded Gauss-Newton step from the parameters ``s`` (d,) and ``pose``.
+
+    Parameters
+    ----------
+    basis : tuple
+        ``(phi (n, 3, d), flat_phi (3n, d), gram_all (d, d), w (n,))`` of
+        :func:`_normal_equations`.
+    wk, keep, r, nrm, rn
+        The iteration's weights (n,) (0 for vertices left out), kept
+        vertices (n,), residuals (n, 3), scan normals (n, 3) and normal
+        residuals (n,).
+    f : ndarray (n, 3)
+        The placed vertices.
+    bound : ndarray (d,)
+        The box: ``|s_i| <= bound_i``.
+
+    Returns
+    -------
+    s : ndarray (d,)
+    pose : Similarity
+    moved : float
+        A bound of the largest vertex move, mm.
+    """
+    from ..align.similarity import Similarity, axis_angle_matrix
+    phi, flat_phi, gram_all, w = basis
+    d = phi.shape[2]
+    centre = (wk[:, None] * f).sum(axis=0) / wk.sum()
+    y = f - centre
+    h, g = _normal_equations(phi, flat_phi, gram_all, w, wk, keep, r, nrm, rn, y, pose, tangential)
+    lo = np.r_[-bound - s, np.full(7, -np.inf)]
+    hi = np.r_[bound - s, np.full(7, np.inf)]
+    lo[d:d + 3], hi[d:d + 3] = -0.2, 0.2
+    lo[d + 6], hi[d + 6] = -0.2, 0.2
+    if not fit_pose:
+        lo[d:], hi[d:] = -1e-12, 1e-12
+    step = _bounded_normal_solve(h, -g, lo, hi)
+    s = np.clip(s + step[:d], -bound, bound)
+    omega, t, sig = step[d:d + 3], step[d + 3:d + 6], step[d + 6]
+    angle = float(np.linalg.norm(omega))
+    rot = axis_angle_matrix(omega / angle, angle) if angle > 0 else np.eye(3)
+    delta = Similarity(1.0 + sig, rot, centre + t - (1.0 + sig) * rot @ centre)
+    pose = delta.compose(pose)
+    radius = float(np.sqrt((y[keep] ** 2).sum(1).max()))
+    moved = np.abs(step[:d]).sum() + radius * (angle + abs(sig)) + np.linalg.norm(t)
+    return s, pose, moved
+
+
+def fit_global_gauss_newton(model, target, pose, tau: float, box: float, iterations: int,
+                            tangential: float = TANGENTIAL, init=None,
                             weights=None, tol: float = 1e-3, rel_tol: float = 1e-3,
                             fit_pose: bool = True):
     """Shape and pose by bounded Gauss-Newton steps on re-linearised correspondences.
@@ -236,7 +284,6 @@ def fit_global_gauss_newton(model, target, pose, tau: float = 10.0, box: float =
         ``bound=tau``), else None; ``initial_energy``: Eq. 12 at ``init``
         and ``pose`` (None when no iteration ran).
     """
-    from ..align.similarity import Similarity, axis_angle_matrix
     d = model.n_params
     n = model.n_vertices
     phi = np.ascontiguousarray(model.components_.transpose(1, 2, 0))   # (n, 3, d)
@@ -272,31 +319,16 @@ def fit_global_gauss_newton(model, target, pose, tau: float = 10.0, box: float =
         nrm[keep] = target.normals_at(idx[keep])
         rn = np.einsum("ni,ni->n", nrm, r)
         # the stop test first: the last iteration only measures, it builds no normal equations
-        objective = float(tangential * np.einsum("n,ni,ni->", wk, r, r) + (1.0 - tangential) * np.einsum("n,n,n->", wk, rn, rn))
+        objective = float(tangential * np.einsum("n,ni,ni->", wk, r, r)
+                          + (1.0 - tangential) * np.einsum("n,n,n->", wk, rn, rn))
         if it > 1 and objective > (1.0 - rel_tol) * last:
             if objective > last:                   # the last step made it worse: undo it
                 s, pose, energy, nearest = previous
             break
         last = objective
         previous = (s.copy(), pose, energy, nearest)
-        centre = (wk[:, None] * f).sum(axis=0) / wk.sum()
-        y = f - centre
-        h, g = _normal_equations(phi, flat_phi, gram_all, w, wk, keep, r, nrm, rn, y, pose, tangential)
-        lo = np.r_[-box * std - s, np.full(7, -np.inf)]
-        hi = np.r_[box * std - s, np.full(7, np.inf)]
-        lo[d:d + 3], hi[d:d + 3] = -0.2, 0.2
-        lo[d + 6], hi[d + 6] = -0.2, 0.2
-        if not fit_pose:
-            lo[d:], hi[d:] = -1e-12, 1e-12
-        step = _bounded_normal_solve(h, -g, lo, hi)
-        s = np.clip(s + step[:d], -box * std, box * std)
-        omega, t, sig = step[d:d + 3], step[d + 3:d + 6], step[d + 6]
-        angle = float(np.linalg.norm(omega))
-        rot = axis_angle_matrix(omega / angle, angle) if angle > 0 else np.eye(3)
-        delta = Similarity(1.0 + sig, rot, centre + t - (1.0 + sig) * rot @ centre)
-        pose = delta.compose(pose)
-        radius = float(np.sqrt((y[keep] ** 2).sum(1).max()))
-        moved = np.abs(step[:d]).sum() + radius * (angle + abs(sig)) + np.linalg.norm(t)
+        s, pose, moved = _gauss_newton_step((phi, flat_phi, gram_all, w), wk, keep, r, nrm, rn, f, s, pose,
+                                            box * std, tangential, fit_pose)
         energy = nearest = None                    # (s, pose) moved since they were measured
         if moved < tol:
             break

@@ -209,10 +209,9 @@ class _State:
 COARSE_SWEEPS = 4
 
 
-def fit_local(model, target, tau: float = 10.0, box: float = 1.0, samples: int = 50,
-              max_level=None, weights=None, init=None, progress=None, sweeps: int = COARSE_SWEEPS,
-              coarse_levels: int = 3, tangential: float = TANGENTIAL, refresh_mm: float = 0.2,
-              support_points: int = 200, plane_cos: float = PLANE_COS, plane_mm=None,
+def fit_local(model, target, tau: float, box: float, samples: int, max_level=None, weights=None, init=None,
+              progress=None, sweeps: int = COARSE_SWEEPS, coarse_levels: int = 3, tangential: float = TANGENTIAL,
+              refresh_mm: float = 0.2, support_points: int = 200, plane_cos: float = PLANE_COS, plane_mm=None,
               anchor: float = 0.0):
     """Coarse-to-fine sampling of the wavelet model's parameters (fast sampler).
 
@@ -254,19 +253,14 @@ def fit_local(model, target, tau: float = 10.0, box: float = 1.0, samples: int =
         nearest neighbour, the model of Eq. 12 itself. Either way the
         energies reported are Eq. 12's (point-to-point, truncated at tau).
         A cloud's normals come from a neighbourhood that grows with its
-        noise (:meth:`~shapespace.fitting.energy.ScanTarget.normal_neighbours`):
-        normals of 12 neighbours of a 1.5 mm-noise cloud are mostly noise,
-        and their planes pulled the face towards wrong surfaces next to an
-        occluder (``tests/test_occluders.py``).
+        noise (:meth:`~shapespace.fitting.energy.ScanTarget.normal_neighbours`).
     plane_cos : float
         With ``plane_cos > 0`` the plane is used only where the scan normal
         at the vertex's nearest point agrees with the fit's normal
         (``|cos| >= plane_cos``; the fit's normals are taken at the start of
         every level) and the vertex is within ``plane_mm`` of that point,
-        point-to-point elsewhere. Off by default: measured on held-out ICT
-        faces with a hand over the eye, it drags the vertices in the
-        occluded region towards the edge of the data (v2v mean 1.81 to
-        1.96 mm with ``plane_cos=0.9``).
+        point-to-point elsewhere. Off by default: it drags the vertices of
+        an occluded region towards the edge of the data.
     plane_mm : float, optional
         See ``tangential`` (mm, model frame); default ``PLANE_SPACINGS``
         times the scan's point spacing (:meth:`ScanTarget.spacing`), at
@@ -290,7 +284,7 @@ def fit_local(model, target, tau: float = 10.0, box: float = 1.0, samples: int =
         towards where it starts (``init``'s shape ``x0``), added to the
         local energy model (whose data rows weigh 1 along the scan normal
         and ``tangential`` along the scan): with ``init`` a global model's
-        fit (``fitting.api.fit``'s ``start="global"``), the scan moves the
+        fit (``fit(start="global")``), the scan moves the
         surface along its normal and the start keeps it from sliding along
         itself, where the data's planes say nothing. 0 (the default): no
         pull, the paper's sampler. The reported energies stay Eq. 12's.
@@ -313,12 +307,26 @@ def fit_local(model, target, tau: float = 10.0, box: float = 1.0, samples: int =
     csc = synthesis_csc(model)
     levels = model.levels_of_coef_
     top = int(levels.max()) if max_level is None else min(int(max_level), int(levels.max()))
-    rot = model.rotations_
-    std = model.std_.reshape(-1, 3)
     q0 = target.n_queries
     info = {"energy_per_level": [], "seconds_per_level": [], "batches": 0, "sampled_values": 0}
     plan = [(lv, coefficient_batches(model, lv, csc) * (int(sweeps) if lv < coarse_levels else 1))
             for lv in range(top + 1)]
+    _sample_levels(st, csc, plan, top, box, samples, refresh_mm, support_points, progress, info)
+    info["energy"] = info["energy_per_level"][-1] if info["energy_per_level"] else st.exact_energy()
+    info["nn_queries"] = target.n_queries - q0
+    return st.r.ravel().copy(), info
+
+
+def _sample_levels(st, csc, plan, top, box, samples, refresh_mm, support_points, progress, info) -> None:
+    """Sample the batches of ``plan`` (level, batches), level by level, in place; ``info`` gets the counts.
+
+    Before each level the vertices it scores get fresh nearest neighbours
+    where theirs are stale; after it, the vertices left unscored (a coarse
+    level's sub-grid) follow their coefficients.
+    """
+    model = st.model
+    rot = model.rotations_
+    std = model.std_.reshape(-1, 3)
     total = sum(len(b) for _, b in plan)
     done = 0
     fresh = np.ones(model.n_vertices, bool)        # vertices whose neighbours are up to date
@@ -345,9 +353,6 @@ def fit_local(model, target, tau: float = 10.0, box: float = 1.0, samples: int =
             st.shape = model.reconstruct(st.r.ravel())
         info["seconds_per_level"].append(time.perf_counter() - t0)
         info["energy_per_level"].append(st.exact_energy())
-    info["energy"] = info["energy_per_level"][-1] if info["energy_per_level"] else st.exact_energy()
-    info["nn_queries"] = target.n_queries - q0
-    return st.r.ravel().copy(), info
 
 
 def _scored_vertices(model, csc, level, support_points):
@@ -613,8 +618,8 @@ class _RowScorer:
 
 
 # ------------------------------------------------------- reference sampler
-def fit_local_reference(model, target, tau: float = 10.0, box: float = 1.0, samples: int = 50,
-                        max_level=None, weights=None, init=None):
+def fit_local_reference(model, target, tau: float, box: float, samples: int, max_level=None, weights=None,
+                        init=None):
     """Straightforward sequential sampler with exact nearest neighbours (slow reference).
 
     Same parameters and returns as :func:`fit_local`.

@@ -64,12 +64,8 @@ def reduction_spacing(model, tau: float) -> float:
     ``min(SPACING_FRACTION * median model edge, TAU_FRACTION * tau)``: the scan
     keeps somewhat more points than the model has vertices where it covers
     the model (each the mean of all the points in its voxel, so less noisy
-    than any of them), and many points within tau of every vertex. For
-    ICT-trained models and tau = 10 mm: 1.90 mm (global model, 6,706
-    vertices 2.5 mm apart) and 1.46 mm (the local model's 24,897-point grid,
-    1.94 mm apart). At the full model spacing a noise-free dense mesh fitted
-    by the local model lost 5 % of its median accuracy; at three quarters of
-    it no fit measured lost more than 1 % (docs/performance.md, "Big scans").
+    than any of them), and many points within tau of every vertex (the
+    measurements behind the fractions: docs/performance.md, "Big scans").
     """
     return float(min(SPACING_FRACTION * model_spacing(model), TAU_FRACTION * float(tau)))
 

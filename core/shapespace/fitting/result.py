@@ -8,6 +8,7 @@ import numpy as np
 from ..align.similarity import Similarity
 from ..errors import ShapespaceError
 from ..io.atomic import atomic_file
+from ..options import DEFAULT_TAU_MM
 
 
 @dataclass
@@ -82,7 +83,7 @@ class FitResult:
     template_distances: np.ndarray | None = None
     units: str = "mm"
     scale_to_mm: float = 1.0
-    coverage_tau_mm: float = 10.0
+    coverage_tau_mm: float = DEFAULT_TAU_MM
     head: object = None
     quality: dict | None = None
 
@@ -225,12 +226,13 @@ class FitResult:
         """Write the whole head (:attr:`head`) as ``.glb``, ``.obj`` (+ ``.mtl``) or ``.ply``.
 
         All its files are written atomically together; returns their paths.
-        See :meth:`shapespace.head.mesh.Head.save`.
+        See :func:`shapespace.io.head_files.write_head`.
         """
         if self.head is None:
             raise ShapespaceError("this fit has no head: fit with head=True (--head on the command line) "
                                   "and a model trained from an ICT-FaceKit head source")
-        return self.head.save(path, stage=stage)
+        from ..io.head_files import write_head
+        return write_head(path, self.head, stage=stage)
 
     def save_report(self, path) -> None:
         """Write :meth:`to_report` as JSON, atomically."""

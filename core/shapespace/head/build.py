@@ -10,7 +10,7 @@ from .completion import completer_for
 from .mesh import Head
 
 
-def complete_fit(model, face_mm, target=None, to_target=None, tau=10.0, to_units=1.0, arkit=False,
+def complete_fit(model, face_mm, target=None, to_target=None, *, tau: float, to_units=1.0, arkit=False,
                  identity_components=None, units="mm") -> Head:
     """The whole head of a fit.
 

@@ -82,7 +82,7 @@ def rasterize(texel_tris, size: int, max_candidates: int = 4_000_000):
     return np.concatenate(out_t), np.concatenate(out_tri), np.concatenate(out_b)
 
 
-def bake(head, source, tau: float, size: int = 2048, grow: int = 8, max_query: int = 512) -> dict:
+def bake(head, source, tau: float, size: int, grow: int = 8, max_query: int = 512) -> dict:
     """Textures of the skin materials from a coloured scan.
 
     A scan's colour has a finest detail: its vertex spacing (vertex colours)

@@ -1,0 +1,109 @@
+"""What a fitter is: the part of a fit that depends on the model's kind.
+
+The pipeline (:mod:`shapespace.fitting.pipeline`) reads, reduces and aligns
+the scan, then hands the shape fit and the detail stage to the model kind's
+:class:`Fitter`, and builds the outputs from what it returns. A fitter never
+reads files or writes outputs.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+
+@dataclass
+class ShapeFit:
+    """A fitter's model fit.
+
+    Attributes
+    ----------
+    params : ndarray (d,)
+        The model's parameters.
+    pose : Similarity
+        Model frame (mm) -> scan frame (mm).
+    target : ScanTarget
+        The scan in the frame the fit measured in (:attr:`Fitter.frame`).
+    nearest : tuple of ndarray, optional
+        ``(d2, idx)``: the fit's last nearest scan points at its answer, in
+        ``target``, when it measured them there (the detail stage reuses them).
+    """
+
+    params: np.ndarray
+    pose: object
+    target: object
+    nearest: tuple | None = None
+
+
+class Fitter:
+    """The model kind's part of a fit.
+
+    A subclass sets :attr:`kind` and :attr:`frame` and implements
+    :meth:`fit_shape` and :meth:`detail`; the other methods have defaults
+    for a kind without a template mesh, hole fill or head components. The
+    pipeline calls, in order: :meth:`weights`, :meth:`refine_automatic_pose`
+    (automatic alignment only), :meth:`fit_shape`, then :meth:`detail` or
+    :meth:`template`, then :meth:`template_topology`; the head stage calls
+    :meth:`head_components`.
+
+    Parameters
+    ----------
+    model : ShapeModel
+        A fitted model of this kind.
+
+    Attributes
+    ----------
+    kind : str
+        The model kind (``model.kind``) this fitter fits.
+    frame : {"scan", "model"}
+        The frame of :attr:`ShapeFit.target`: the scan frame (mm), or the
+        model frame, where lengths are scan mm over the pose's scale.
+    """
+
+    kind = ""
+    frame = "scan"
+
+    def __init__(self, model):
+        self.model = model
+
+    def weights(self) -> np.ndarray | None:
+        """Per-vertex energy weights (n,) of the fit (0: a vertex the data must not move), or None for all 1."""
+        return None
+
+    def alignment_vertices(self) -> np.ndarray:
+        """The model's mean vertices (k, 3) mm that a rigid alignment uses (those of weight > 0)."""
+        weights = self.weights()
+        mean = self.model.mean_
+        return mean if weights is None else mean[weights > 0]
+
+    def refine_automatic_pose(self, ctx, pose):
+        """An automatic alignment's pose adjusted for this kind's fit: ``(pose, entries of the report's alignment)``."""
+        return pose, {}
+
+    def fit_shape(self, ctx, pose) -> ShapeFit:
+        """Fit the model from ``pose`` (model -> scan mm) to ``ctx.target``.
+
+        Records its energies (Eq. 12, scan mm^2) in ``ctx.energy`` (at least
+        ``"initial"`` and ``"final"``) and its counts in ``ctx.stats``.
+        """
+        raise NotImplementedError
+
+    def template(self, fitted: np.ndarray) -> np.ndarray | None:
+        """The fit (n, 3) on the model's template mesh (model frame), or None for a model without one."""
+        return None
+
+    def detail(self, ctx, shape: ShapeFit, fitted: np.ndarray):
+        """The detail stage: ``(fitted (n, 3), template (t, 3) or None)``, model frame, with their displacements.
+
+        Records ``ctx.stats["detail"]`` and ``ctx.energy["detail"]`` (Eq. 12
+        after the stage, scan mm^2).
+        """
+        raise NotImplementedError
+
+    def template_topology(self):
+        """``(faces (T, 3), landmarks {name: vertex})`` of the template mesh, or None for a model without one."""
+        return None
+
+    def head_components(self, count: int, pose):
+        """``(steps, names)``: the face's displacement (k, n_face, 3), scan mm, along ``count`` components, or None."""
+        return None

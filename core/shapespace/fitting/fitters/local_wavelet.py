@@ -1,0 +1,133 @@
+"""The local wavelet model's fitter: a global start, coarse-to-fine sampling in the model frame, the detail stage.
+
+The local fit (:func:`~shapespace.fitting.local_fit.fit_local`) measures in
+the model frame, where distances are scan distances over the pose's scale.
+With ``start="global"`` it starts from a fit of the model's global PCA part
+(:attr:`WaveletModel.global_ <shapespace.models.wavelet.WaveletModel>`) and
+is pulled towards it; the detail stage runs on the grid, and the template
+mesh gets a pass of its own.
+"""
+from __future__ import annotations
+
+import time
+
+import numpy as np
+
+from .base import Fitter, ShapeFit
+
+#: weight of the local fit's pull towards the global part's fit (``start="global"``; the data rows
+#: weigh 1 along the scan normal and 0.1 along the scan)
+START_ANCHOR = 3.0
+#: truncation of the global part's fit for the start, a fraction of tau: an occluder a few mm in
+#: front of the face (glasses, hair) would pull a start truncated at tau
+START_TAU = 0.5
+#: sweeps of the local fit over each of its 3 coarsest levels from the global start, which has placed
+#: the coarse shape already (from the mean: ``local_fit.COARSE_SWEEPS``)
+START_SWEEPS = 1
+
+
+class LocalFitter(Fitter):
+    """The fitter of :class:`~shapespace.models.wavelet.WaveletModel` (kind ``"wavelet"``), in the model frame."""
+
+    kind = "wavelet"
+    frame = "model"
+
+    def weights(self):
+        """0 for the grid points inside the template's filled holes (eyes, mouth), else None (all 1)."""
+        mask = getattr(self.model.geometry_image_, "hole_mask", None)
+        if mask is None or not np.any(mask):
+            return None
+        return (~np.asarray(mask, bool).ravel()).astype(np.float64)
+
+    def fit_shape(self, ctx, pose) -> ShapeFit:
+        """The global start (when asked for and the model has a global part), then the local fit.
+
+        Records ``stats["start"]``, ``batches``, ``sampled_values``,
+        ``seconds_per_level``; energies ``initial``, ``level<k>`` and
+        ``final`` (scan mm^2). Progress: ``"level k of 0..L"``, by batches.
+        """
+        from ..local_fit import COARSE_SWEEPS, fit_local
+        model, opts, stats = self.model, ctx.options, ctx.stats
+        init, anchor, sweeps = None, 0.0, COARSE_SWEEPS
+        if opts.start == "global" and getattr(model, "global_", None) is not None:
+            init, pose = self._global_start(ctx, pose)
+            anchor, sweeps = START_ANCHOR, START_SWEEPS
+            stats["start"]["coarse_sweeps"] = sweeps
+        else:
+            stats["start"] = {"from": "mean"}
+        scale = pose.scale
+        tau = ctx.tau.in_frame(scale)
+        target = ctx.target.in_frame(pose.inverse())
+        ctx.energy["initial"] = target.energy(model.mean_, tau, ctx.weights) * scale ** 2
+        cb = None if ctx.progress is None else (
+            lambda done, total, lv, top: ctx.progress(f"level {lv} of 0..{top}", done, total))
+        params, info = fit_local(model, target, tau=tau, box=opts.box, samples=int(opts.samples),
+                                 max_level=opts.max_level, weights=ctx.weights, progress=cb, init=init,
+                                 anchor=anchor, sweeps=sweeps)
+        stats.update(batches=info["batches"], sampled_values=info["sampled_values"],
+                     seconds_per_level=info["seconds_per_level"])
+        for lv, e in enumerate(info["energy_per_level"]):
+            ctx.energy[f"level{lv}"] = e * scale ** 2
+        ctx.energy["final"] = info["energy"] * scale ** 2
+        return ShapeFit(params, pose, target)
+
+    def _global_start(self, ctx, pose):
+        """The local fit's start from the global part: parameters (3N,) and the pose.
+
+        The global part (a PCA of the template, in the model frame) is fitted
+        by the global model's bounded Gauss-Newton stage in the scan frame
+        (shape, and the pose unless the alignment is ``"none"``), truncated
+        at ``START_TAU`` times tau, so that an occluder in front of the face
+        does not pull the start. Its shape is resampled to the grid and
+        projected on the wavelet parameters (exact: the transform has full
+        rank). Records ``stats["start"]``.
+        """
+        from ..global_fit import fit_global_gauss_newton
+        t0 = time.perf_counter()
+        model, target = self.model, ctx.target
+        part = model.global_
+        q0 = target.n_queries
+        params, pose, gn = fit_global_gauss_newton(
+            part, target, pose, tau=ctx.tau.fraction(START_TAU), box=ctx.options.box, weights=None,
+            iterations=max(int(ctx.options.gauss_newton), 1), fit_pose=ctx.align != "none")
+        init = model.project(model.resample(part.reconstruct(params)))
+        ctx.stats["start"] = {"from": "global", "components": int(part.n_params),
+                              "gauss_newton_iterations": int(gn["iterations"]),
+                              "nn_queries": int(target.n_queries - q0),
+                              "seconds": time.perf_counter() - t0}
+        return init, pose
+
+    def template(self, fitted):
+        """The grid fit mapped to the template mesh (:meth:`WaveletModel.to_template`)."""
+        return self.model.to_template(fitted)
+
+    def detail(self, ctx, shape: ShapeFit, fitted):
+        """The detail stage on the grid, then on the template mesh.
+
+        The template's own pass (its eye and mouth openings are real holes,
+        which the grid's hole fill is not) adds the fine part to a template
+        mapped from a smoother grid displacement (one solve of membrane
+        ``DETAIL_GRID_SMOOTHING`` on the grid pass's first data term): the
+        grid's fine displacement, interpolated, is wrong at the eyelids and
+        lips.
+        """
+        from ..detail import detail_displacement
+        model, target, weights = self.model, shape.target, ctx.weights
+        s = shape.pose.scale
+        kw = ctx.tau.detail(s)
+        smoother = kw.pop("grid_smoothing")
+        moved, info = detail_displacement(fitted, model.geometry_image_.grid_faces(), target,
+                                          weights=weights, smoother=smoother, **kw)
+        out = fitted + moved
+        ctx.energy["detail"] = target.energy(out, ctx.tau.in_frame(s), weights) * s ** 2
+        template = model.to_template(fitted + info.pop("smoother"))
+        moved_t, info_t = detail_displacement(template, model.template_faces_, target, **kw)
+        info["template"] = info_t
+        info["nn_queries"] += info_t["nn_queries"]
+        info["seconds"] += info_t["seconds"]
+        ctx.stats["detail"] = info
+        return out, template + moved_t
+
+    def template_topology(self):
+        """The template mesh's triangles and landmarks."""
+        return self.model.template_faces_, getattr(self.model, "template_landmarks_", {})

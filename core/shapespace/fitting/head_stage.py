@@ -1,0 +1,65 @@
+"""The stages after a fit for a model with a head asset: the whole head, then the scan's colours on its UVs."""
+from __future__ import annotations
+
+import time
+from pathlib import Path
+
+from ..align.similarity import Similarity
+
+
+def complete_head(ctx, result, head_options) -> None:
+    """``result.head``: the fit completed to the model's whole head (:func:`shapespace.head.build.complete_fit`).
+
+    The fitted face (on the template mesh when the model has one, with its
+    detail) is completed in the scan frame (mm), following the scan's points
+    (the reduced ones for a dense scan) beyond the face within tau.
+
+    Parameters
+    ----------
+    ctx : FitContext
+        The fit's stages (:func:`shapespace.fitting.pipeline.run`).
+    result : FitResult
+    head_options : HeadOptions
+        Validated.
+    """
+    from ..head.build import complete_fit
+    t = time.perf_counter()
+    face = ctx.template if ctx.template is not None else ctx.fitted
+    pose = ctx.shape.pose
+    components = ctx.fitter.head_components(head_options.head_components, pose)
+    result.head = complete_fit(ctx.model, pose.apply(face), target=ctx.target, to_target=Similarity.identity(),
+                               tau=ctx.tau.scan_mm, to_units=ctx.to_units, arkit=head_options.arkit,
+                               identity_components=components, units=ctx.scan.units)
+    result.timings["head"] = time.perf_counter() - t
+
+
+def bake_texture(result, scan, texture, tau_units: float, size: int) -> None:
+    """Bake the scan's colours onto ``result.head`` (in place); the head's report says where they came from.
+
+    Parameters
+    ----------
+    result : FitResult
+        With its :attr:`~FitResult.head`.
+    scan : path, Scan or ndarray
+        The scan as given to the fit (True reads the colours of a scan file).
+    texture : True or ColourSource
+        Where the colours come from.
+    tau_units : float
+        tau in the scan's units.
+    size : int
+        Width and height of each texture, texels.
+    """
+    t0 = time.perf_counter()
+    source = texture
+    if texture is True:
+        from ..io.scan_colours import read_scan_colours
+        source = read_scan_colours(scan) if isinstance(scan, (str, Path)) else None
+    head = result.head
+    if source is None:
+        head.info["texture"] = "none: the scan has no colour (vertex colours or a texture)"
+        return
+    from ..head.texture import bake
+    baked = bake(head, source, tau=tau_units, size=size)
+    head.textures = baked["images"]
+    head.info["texture"] = baked["info"]
+    result.timings["texture"] = time.perf_counter() - t0
