@@ -134,6 +134,45 @@ def test_no_two_units_of_the_core_import_each_other():
     assert not pairs, "\n".join(detail)
 
 
+def _cycle(deps: dict):
+    """One import cycle among the units (a list of units, first == last), or None: a depth-first search."""
+    state, stack = {}, []
+
+    def visit(unit):
+        state[unit] = "open"
+        stack.append(unit)
+        for dep in sorted(deps.get(unit, {})):
+            if state.get(dep) == "open":
+                return stack[stack.index(dep):] + [dep]
+            if dep not in state:
+                found = visit(dep)
+                if found:
+                    return found
+        state[unit] = "done"
+        stack.pop()
+        return None
+
+    for unit in sorted(deps):
+        if unit not in state:
+            found = visit(unit)
+            if found:
+                return found
+    return None
+
+
+def test_cycle_search_finds_a_cycle_of_three():
+    assert _cycle({"a": {"b": 1}, "b": {"c": 1}, "c": {"a": 1}}) == ["a", "b", "c", "a"]
+    assert _cycle({"a": {"b": 1}, "b": {"c": 1}}) is None
+
+
+def test_the_units_of_the_core_are_floors():
+    """No import cycle of any length: the units can be laid out as floors that import downwards only."""
+    deps = _unit_imports()
+    cycle = _cycle(deps)
+    where = [f"{a} -> {b} at {sorted(set(deps[a][b]))[:3]}" for a, b in zip(cycle, cycle[1:])] if cycle else []
+    assert cycle is None, "\n".join(where)
+
+
 # ---------------------------------------------------------------------------
 # start-up: what the light commands import (sys.modules after them, not timings)
 # ---------------------------------------------------------------------------

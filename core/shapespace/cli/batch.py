@@ -9,6 +9,7 @@ import time
 from pathlib import Path
 
 from ..errors import ShapespaceError, one_line
+from ..io.formats import formats
 from .common import add_parser
 from .fit import add_fit_options, flag
 
@@ -29,8 +30,9 @@ def add_commands(sub) -> None:
     b.add_argument("--params", action="store_true", help="also write <stem>.npz (parameters, transform)")
     b.add_argument("--template", action="store_true",
                    help="wavelet: also write <stem>_template.ply (the fit on the original template)")
-    b.add_argument("--head", choices=("glb", "obj", "ply"),
-                   help="also write <stem>_head.glb/.obj/.ply: the fit completed to the model's whole head "
+    heads = [f.name for f in formats("write-head")]
+    b.add_argument("--head", choices=heads,
+                   help=f"also write <stem>_head.{'/.'.join(heads)}: the fit completed to the model's whole head "
                         "(see shapespace fit --head)")
     b.add_argument("--workers", type=int, default=None,
                    help="worker processes; 0 = fit in this process (default: one per core)")

@@ -57,7 +57,7 @@ def _narrow_face_triangles(sizes, corners, n=NARROW_FACE_VERTICES) -> np.ndarray
     poly = np.repeat(np.arange(len(sizes)), sizes)
     outside = np.zeros(len(sizes), dtype=bool)
     np.logical_or.at(outside, poly, corners >= n)
-    from ..io.mesh_arrays import fan_triangles as _fan_triangles
+    from ..geometry.polygons import fan_triangles as _fan_triangles
     return _fan_triangles(corners[~outside[poly]], sizes[~outside])
 
 

@@ -5,6 +5,7 @@
   :class:`TriangleDistance`, :func:`surface_distance`);
 * :mod:`~shapespace.geometry.point_errors`: per-point errors in correspondence and their summary
   (:func:`error_stats`, :func:`landmark_distance`, :func:`vertex_to_vertex`);
+* :mod:`~shapespace.geometry.polygons`: polygon index arrays split into triangle fans;
 * :mod:`~shapespace.geometry.arrays`: the input checks they share.
 
 Importing the package imports none of them (numpy and scipy load with the module that needs them).

@@ -17,7 +17,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from ..errors import ShapespaceError
-from ..io.mesh_arrays import fan_triangles as _fan_triangles
+from ..geometry.polygons import fan_triangles as _fan_triangles
 
 #: parts of the head that form the connected skin surface (face, scalp, neck and the
 #: sockets behind the lips and eyelids); the rest are separate meshes placed on it

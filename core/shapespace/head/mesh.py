@@ -9,9 +9,6 @@ import numpy as np
 from ..errors import ShapespaceError
 from .asset import PolygonLayout
 
-#: what ``Head.save`` writes, by suffix
-HEAD_FORMATS = (".glb", ".obj", ".ply")
-
 
 @dataclass
 class Head(PolygonLayout):
@@ -96,23 +93,3 @@ class Head(PolygonLayout):
                 "materials": list(self.material_names), "parts": {k: list(v) for k, v in self.parts.items()},
                 "expressions": list(self.expression_names), "identity_shape_keys": len(self.identity_names),
                 "units": self.units, **self.info}
-
-    def save(self, path, stage=None) -> list:
-        """Write the head in the format of ``path``'s suffix; returns the files written.
-
-        ``.glb``: glTF 2.0 binary with UVs, one material per head material and
-        the expressions as named morph targets; ``.obj``: OBJ + MTL (quads,
-        UVs, material groups; no morphs); ``.ply``: the polygons fan-split
-        into triangles with per-corner UVs as MeshLab reads them (``texcoord``
-        face lists).
-
-        Parameters
-        ----------
-        path : path
-        stage : callable(path) -> path, optional
-            Where to write each file instead (an
-            :class:`~shapespace.io.atomic.OutputSet`'s ``staging``); without
-            it, all files are written atomically together.
-        """
-        from ..io import head_files
-        return head_files.write_head(path, self, stage=stage)
