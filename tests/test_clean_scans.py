@@ -101,14 +101,16 @@ def test_compare_rows(rows, small_models):
 
 
 def test_report_section(rows, small_models, inputs):
-    from shapespace.evaluate.report import PRESETS, _markdown_clean, section_clean_scans
+    from shapespace.evaluate.report import PRESETS
+    from shapespace.evaluate.report.markdown import markdown_clean
+    from shapespace.evaluate.report.sections import section_clean_scans
     tiny = section_clean_scans(small_models, PRESETS["tiny"], print, data_dir=shared_data())
     assert "skipped" in tiny                           # CI's preset does not run it
     rep = {"clean_scans": {"data_dir": "D", "spacing_mm": 4.0, "samples": 6, "max_level": 1,
                            "nricp_iter": 1, "cover_mm": 10.0, "rows": rows, "verdicts": cs.verdicts(rows),
                            "inputs": [{"name": inputs[1].name, "points": inputs[1].n_points,
                                        "description": inputs[1].description}]}}
-    md = "\n".join(_markdown_clean(rep, "shapespace bench report", {"models": {"pca": "p.npz"}}))
+    md = "\n".join(markdown_clean(rep, "shapespace bench report", {"models": {"pca": "p.npz"}}))
     assert "## 7. Clean scans: shape models against free-form fitting" in md
     assert "_Produced by `shapespace bench report`" in md and "shapespace bench clean p.npz" in md
     assert md.count("| DemoFace_10K at 4 mm |") == 3 and "nricp (no prior)" in md
@@ -134,8 +136,8 @@ def test_cli_runs_and_writes_json(small_models, inputs, tmp_path, monkeypatch, c
 
 
 def test_cli_errors(tmp_path, monkeypatch, capsys):
-    from shapespace.evaluate import report
-    monkeypatch.setattr(report, "_shared_data_dir", lambda: None)
+    from shapespace.evaluate import shared_data
+    monkeypatch.setattr(shared_data, "shared_data_dir", lambda: None)
     assert main(["bench", "clean", "model.npz"]) == 1
     assert "--data-dir" in err_line(capsys)
     assert main(["bench", "clean", "model.npz", "--data-dir", str(tmp_path / "nope")]) == 1

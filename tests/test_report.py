@@ -132,28 +132,29 @@ def test_sensor_scans():
 def test_user_scans_are_found_with_their_landmarks(tmp_path):
     import shutil
     from pathlib import Path
-    from shapespace.evaluate.report import PRESETS, _real_scans
+    from shapespace.evaluate.report import PRESETS
+    from shapespace.evaluate.report.initialization import real_scans
     data = Path(__file__).resolve().parents[1] / "samples" / "data"
     shutil.copy(data / "synthetic_scan.ply", tmp_path / "a.ply")
     shutil.copy(data / "synthetic_scan_landmarks.pp", tmp_path / "a_landmarks.pp")
     shutil.copy(data / "synthetic_scan.ply", tmp_path / "b.ply")              # no landmarks
-    items = _real_scans(PRESETS["tiny"], None, tmp_path, None, print)
+    items = real_scans(PRESETS["tiny"], None, tmp_path, None, print)
     found = {i["name"]: i["landmarks"] for i in items}
     assert set(found) == {"a.ply", "b.ply"}
     assert found["a.ply"].name == "a_landmarks.pp" and found["b.ply"] is None
     with pytest.raises(Exception, match="not a folder"):
-        _real_scans(PRESETS["tiny"], None, tmp_path / "a_landmarks.pp", None, print)
+        real_scans(PRESETS["tiny"], None, tmp_path / "a_landmarks.pp", None, print)
     (tmp_path / "empty").mkdir()
     with pytest.raises(Exception, match="no scans"):
-        _real_scans(PRESETS["tiny"], None, tmp_path / "empty", None, print)
+        real_scans(PRESETS["tiny"], None, tmp_path / "empty", None, print)
 
 
 def test_given_models_fix_the_held_out_identities():
     from types import SimpleNamespace
-    from shapespace.evaluate.report import _model_stream
+    from shapespace.evaluate.report.protocol import model_stream
     ict = SimpleNamespace(training_={"source": "../shared/data/ict-facekit/ict_narrow_face_mm.npz "
                                                "(samples=100, seed=7)"})
-    assert _model_stream(ict) == (100, 7)
-    assert _model_stream(ict, "/x/ict_narrow_face_mm.npz") == (100, 7)
-    assert _model_stream(ict, "/x/other.npz") is None
-    assert _model_stream(SimpleNamespace(training_={"source": "synthetic:60"})) is None
+    assert model_stream(ict) == (100, 7)
+    assert model_stream(ict, "/x/ict_narrow_face_mm.npz") == (100, 7)
+    assert model_stream(ict, "/x/other.npz") is None
+    assert model_stream(SimpleNamespace(training_={"source": "synthetic:60"})) is None

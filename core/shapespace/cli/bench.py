@@ -1,14 +1,21 @@
-"""``shapespace bench``: benchmarks as commands (timings, accuracy, occlusion, clean scans, the evaluation report)."""
+"""``shapespace bench``: benchmarks as commands (timings, accuracy, occlusion, clean scans, the evaluation report).
+
+The parsers; the handlers are in :mod:`~shapespace.cli.bench_commands`.
+"""
 from __future__ import annotations
 
-from pathlib import Path
-
+from ..options import FitOptions
 from .common import add_parser
+from .bench_commands import (cmd_bench_accuracy, cmd_bench_clean, cmd_bench_fit, cmd_bench_head,
+                             cmd_bench_occlusion, cmd_bench_report)
+
+#: the fit's default hyper-box size (FitOptions), the benchmarks' default too
+_BOX = FitOptions.get("box").default
 
 
 def add_commands(sub) -> None:
     """Register ``shapespace bench`` and its benchmarks."""
-    from ..bench import OCCLUSIONS, cmd_bench_accuracy, cmd_bench_clean, cmd_bench_fit, cmd_bench_occlusion
+    from ..evaluate.occlusions import OCCLUSIONS
     b = add_parser(sub, "bench", "benchmarks (timings and accuracy as commands)",
                    "shapespace bench fit ict_pca.npz ict_wavelet.npz --repeat 3")
     bsub = b.add_subparsers(dest="bench", required=True, metavar="BENCHMARK", parser_class=type(b))
@@ -21,7 +28,7 @@ def add_commands(sub) -> None:
     bf.add_argument("--seed", type=int, default=0, help="seed of the synthetic scan and sampling")
     bf.add_argument("--units", choices=("mm", "cm", "m"), help="units of --scan (default: inferred)")
     bf.add_argument("--no-reduce", action="store_true", help="fit every point of a dense scan "
-                    "(default: reduce it to the density the fit can use; see README, Big scans)")
+                    "(default: reduce it to the density the fit can use; see docs/method.md, Big scans)")
     _add_fit_bench_options(bf)
     bf.set_defaults(func=cmd_bench_fit)
     ba = add_parser(bsub, "accuracy", "held-out ICT face (v2v) and a real scan (surface distance)", "shapespace bench accuracy ict_pca.npz --ict ../shared/data/ict-facekit/ict_narrow_face_mm.npz")
@@ -53,7 +60,7 @@ def add_commands(sub) -> None:
     bc.add_argument("models", nargs="+", help="model files (one global and/or one wavelet, ICT topology)")
     bc.add_argument("--data-dir", help="shared data folder (default ../shared/data when present)")
     bc.add_argument("--spacing", type=float, default=4.0, help="point spacing of the subsampled clouds, mm")
-    bc.add_argument("--box", default="1", help="comma-separated hyper-box sizes c (Eq. 14) to fit the "
+    bc.add_argument("--box", default=f"{_BOX:g}", help="comma-separated hyper-box sizes c (Eq. 14) to fit the "
                     "models with, one row each (the paper's c = 1; e.g. 1,3)")
     bc.add_argument("--no-nricp", action="store_true", help="skip trimesh's nricp_amberg")
     bc.add_argument("--nricp-iter", type=int, help="cap on the iterations of each of nricp's 4 stages (None: trimesh's 10)")
@@ -69,48 +76,14 @@ def add_commands(sub) -> None:
     bh.add_argument("--part", default="head_and_neck", help="head part the errors are measured on")
     bh.add_argument("--noise", type=float, default=0.1, help="scan noise, mm")
     bh.add_argument("--max-level", type=int, help="wavelet: finest level fitted (default: all)")
-    bh.add_argument("--box", type=float, default=1.0, help="hyper-box prior of the face fits, multiples of sigma")
+    bh.add_argument("--box", type=float, default=_BOX, help="hyper-box prior of the face fits, multiples of sigma")
     bh.add_argument("--json", help="write every number as JSON")
     bh.set_defaults(func=cmd_bench_head)
     _add_report(bsub)
 
 
-def cmd_bench_head(args) -> int:
-    """Print the completion table of :func:`shapespace.evaluate.head_completion.completion_errors`."""
-    from ..io.jsontext import dumps
-    from ..evaluate.head_completion import completion_errors
-    from ..io.atomic import atomic_file, check_writable
-    from ..io.modelfile import load_model
-    if args.json:
-        check_writable(args.json)
-    rows = {}
-    print(f"{'model':<22} {'scan':<6} {'v2v med':>8} {'v2v p90':>8} {'pose-free med':>14} {'p90':>6} "
-          f"{'generic med':>12} {'p90':>6} {'surface med':>12} {'p90':>6} {'head s':>7} {'fit s':>6}")
-    for path in args.models:
-        model = load_model(path)
-        model.require_head()
-        kw = {"max_level": args.max_level} if model.kind == "wavelet" and args.max_level is not None else {}
-        kw["box"] = args.box
-        r = completion_errors(model, n_faces=args.faces, part=args.part, noise=args.noise, fit_kw=kw)
-        rows[path] = r
-        for kind in ("face", "head"):
-            k = r[kind]
-            c, pf, b, s = (k[x] for x in ("completed", "completed_pose_free", "baseline_pose_free",
-                                           "completed_surface"))
-            print(f"{Path(path).name:<22} {kind:<6} {c['median']:8.2f} {c['p90']:8.2f} {pf['median']:14.2f} "
-                  f"{pf['p90']:6.2f} {b['median']:12.2f} {b['p90']:6.2f} {s['median']:12.2f} {s['p90']:6.2f} "
-                  f"{k['head_seconds']:7.2f} {k['fit_seconds']:6.2f}")
-    print(f"errors in mm on '{args.part}', {args.faces} held-out identities per row; 'generic': the neutral "
-          "head rigidly placed on the true face; 'pose-free': each head aligned on the true face first")
-    if args.json:
-        with atomic_file(args.json, "w") as fh:
-            fh.write(dumps(rows, indent=2))
-    return 0
-
-
 def _add_report(bsub) -> None:
     """Register ``shapespace bench report`` under the ``bench`` subparsers."""
-    from ..evaluate.report import cmd_bench_report
     r = add_parser(bsub, "report", "the paper's Section 5 as one report (measures, cross-validation, "
                    "initialization, occlusion, noisy scans, timing) beside a non-rigid ICP baseline",
                    "shapespace bench report --quick --out report_quick")
@@ -141,8 +114,9 @@ def _add_report(bsub) -> None:
 def _add_fit_bench_options(parser, box: bool = True) -> None:
     """Options every fitting benchmark takes: the wavelet fit's settings, the box and a JSON output."""
     if box:
-        parser.add_argument("--box", type=float, default=1.0, help="hyper-box size c of Eq. 14 (the paper's 1)")
-    parser.add_argument("--samples", type=int, default=50, help="wavelet: values sampled per coefficient")
+        parser.add_argument("--box", type=float, default=_BOX, help="hyper-box size c of Eq. 14 (the paper's 1)")
+    parser.add_argument("--samples", type=int, default=FitOptions.get("samples").default,
+                        help="wavelet: values sampled per coefficient")
     parser.add_argument("--max-level", type=int, default=5, help="wavelet: finest level fitted")
     parser.add_argument("--json", help="write the rows as JSON")
     parser.add_argument("--no-detail", dest="detail", action="store_false",

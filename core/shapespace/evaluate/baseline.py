@@ -17,6 +17,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from ..errors import ShapespaceError
+from ..options import DEFAULT_TAU_MM
 
 #: trimesh's default schedule (ws smoothness, wl landmark weight, wn normal weight, max iterations)
 DEFAULT_STEPS = ((0.01, 10, 0.5, 10), (0.02, 5, 0.5, 10), (0.03, 2.5, 0.5, 10), (0.01, 0, 0.0, 10))
@@ -32,12 +33,36 @@ class BaselineResult:
     align: str
     settings: dict = field(default_factory=dict)
 
-    def distance_stats(self, covered=False, tau=10.0) -> dict:
+    def distance_stats(self, covered=False, tau=DEFAULT_TAU_MM) -> dict:
         from .errors import error_stats
         d = self.distances[np.isfinite(self.distances)]
         if covered:
             d = d[d <= tau]
         return error_stats(d).to_dict()
+
+
+def template(models: dict):
+    """The baseline's template: the mean face on the training topology, with its landmarks.
+
+    Parameters
+    ----------
+    models : dict
+        ``"pca"`` and/or ``"wavelet"`` -> a fitted model; the global model's
+        mean is used when there is one, else the wavelet model's template.
+
+    Returns
+    -------
+    vertices : ndarray, shape (n, 3)
+        The mean face, mm.
+    faces : ndarray, shape (F, 3)
+    landmarks : dict
+        Name -> vertex index.
+    """
+    if "pca" in models:
+        m = models["pca"]
+        return m.mean_, m.faces_, dict(m.landmarks_)
+    m = models["wavelet"]
+    return m.template_mean_, m.template_faces_, dict(m.template_landmarks_)
 
 
 def steps_for(max_iter=None):

@@ -18,7 +18,7 @@ distance to the dense truth mesh (the mesh the cloud came from), over the
 vertices within 10 mm of it. Speed is given in units of one
 nearest-neighbour pass (all fitted model vertices queried against the
 k-d tree of the points the fit used), measured in the same run right after
-each fit, because machines differ in speed by a factor of 4.
+each fit, because machines differ in speed.
 """
 from __future__ import annotations
 
@@ -30,7 +30,8 @@ import numpy as np
 from ..errors import ShapespaceError
 
 __all__ = ["CleanInput", "clean_inputs", "demoface_scan", "demoface_cloud", "facex_head",
-           "dense_cloud", "check_data", "fit_points", "template_errors", "compare", "verdicts", "format_table",
+           "dense_cloud", "check_data", "as_models", "fit_points", "template_errors", "compare", "verdicts",
+           "format_table",
            "DEMOFACE_LANDMARKS", "COVER_MM", "SPACING_MM"]
 
 #: model landmarks of the 5 unnamed points of DemoFaceLandmarks.csv, in file order
@@ -88,7 +89,7 @@ def _need(data_dir, *parts) -> Path:
     path = Path(data_dir).joinpath(*parts)
     if not path.exists():
         raise ShapespaceError(f"{path}: not found (the clean-scan inputs need the shared data "
-                              f"folder, see README: Real data)")
+                              f"folder, see docs/evaluation.md: Real data)")
     return path
 
 
@@ -266,7 +267,7 @@ def template_errors(vertices, truth_vertices, truth_faces, cover_mm: float = COV
             "mean_mm": float(v.mean()), "max_mm": float(v.max()), "coverage": float(ok.mean())}
 
 
-def _as_models(models) -> dict:
+def as_models(models) -> dict:
     """``{"pca": ..., "wavelet": ...}`` from a dict or a sequence of models (one per kind)."""
     if isinstance(models, dict):
         return dict(models)
@@ -294,7 +295,7 @@ def first_fits(models, inp: CleanInput, samples: int = 50, max_level: int = 5, s
         kind -> seconds of that first fit (its ``timings["total"]``).
     """
     return {kind: float(_fit_input(model, inp, box, samples, max_level, seed, detail, start).timings["total"])
-            for kind, model in _as_models(models).items()}
+            for kind, model in as_models(models).items()}
 
 
 def _wavelet_level(model, max_level):
@@ -346,8 +347,8 @@ def compare(models, inputs, samples: int = 50, max_level: int = 5, nricp: bool =
     repeat : int
         Fits per shape-model row: the errors are the first fit's (the fits
         are deterministic), the seconds and the nearest-neighbour pass are
-        medians over the repeats (a pass on a shared machine varies by a
-        factor of two from one measurement to the next).
+        medians over the repeats (a pass on a shared machine varies from
+        one measurement to the next).
 
     Returns
     -------
@@ -364,9 +365,9 @@ def compare(models, inputs, samples: int = 50, max_level: int = 5, nricp: bool =
         the same errors on the model's own output mesh (the wavelet's grid
         without its hole fill; the global model's is its template).
     """
-    from .baseline import nricp_fit
-    from .report import _nn_pass, _template
-    models = _as_models(models)
+    from .baseline import nricp_fit, template
+    from .speed import nn_pass
+    models = as_models(models)
     if not models:
         raise ShapespaceError("no models to compare")
     log = log or (lambda msg: None)
@@ -383,10 +384,10 @@ def compare(models, inputs, samples: int = 50, max_level: int = 5, nricp: bool =
                 log(f"{inp.name}: {kind} (box {box:g}) median {rows[-1]['median_mm']:.3f} mm "
                     f"({rows[-1]['seconds']:.1f} s)")
         if nricp:
-            tv, tf, tl = _template(models)
+            tv, tf, tl = template(models)
             b = nricp_fit(tv, tf, tl, pts, scan_landmarks=inp.landmarks, align="landmarks",
                           max_iter=nricp_iter, seed=seed)
-            nn = _nn_pass(pts, b.vertices)
+            nn = nn_pass(pts, b.vertices)
             row = {**base, "method": "nricp",
                    **template_errors(b.vertices, inp.truth_vertices, inp.truth_faces),
                    "seconds": float(b.seconds), "nn_vertices": int(len(b.vertices)), "nn_pass_s": nn,
@@ -400,14 +401,14 @@ def _model_row(model, inp, pts, base, box, samples, max_level, seed, detail=True
                start="global") -> dict:
     """One shape model's fit of one input: errors on the template and on its own mesh, speed."""
     from ..fitting.api import fit_weights
-    from .report import _nn_pass
+    from .speed import nn_pass
     level = _wavelet_level(model, max_level)
     totals, fits, passes = [], [], []
     for _ in range(max(1, int(repeat))):
         r = _fit_input(model, inp, box, samples, max_level, seed, detail, start)
         totals.append(float(r.timings["total"]))
         fits.append(float(r.timings["fit"]))
-        passes.append(_nn_pass(pts, r.vertices_mm))
+        passes.append(nn_pass(pts, r.vertices_mm))
         if len(totals) == 1:
             res = r                          # the errors: the fits are deterministic
     nn = float(np.median(passes))

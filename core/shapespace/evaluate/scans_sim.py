@@ -38,12 +38,10 @@ from scipy.spatial import cKDTree
 
 from ..errors import ShapespaceError
 from ..geometry.surface import sample_triangles, vertex_normals
+from .occlusions import OCCLUSIONS
 
 __all__ = ["SimScan", "OCCLUSIONS", "occluded_scan", "depth_sensor_scan", "stereo_scan",
            "unseen_vertices"]
-
-#: occlusion conditions, in the order of the report's tables
-OCCLUSIONS = ("none", "eye", "mouth", "half", "glasses", "hand_eye", "hand_mouth", "hair")
 
 
 @dataclass
