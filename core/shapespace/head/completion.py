@@ -196,8 +196,8 @@ class HeadCompleter:
                 self.rigid.append(rows)
 
     # -- the completion -------------------------------------------------------
-    def complete(self, face, target=None, to_target: Similarity | None = None,
-                 tau: float = 10.0) -> CompletedHead:
+    def complete(self, face, target=None, to_target: Similarity | None = None, *,
+                 tau: float | None = None) -> CompletedHead:
         """Complete ``face`` (n_face, 3), model frame (mm), to the whole head.
 
         Parameters
@@ -210,9 +210,13 @@ class HeadCompleter:
         to_target : Similarity
             Model frame -> the target's frame.
         tau : float
-            Truncation distance in the target's frame.
+            Truncation distance in the target's frame (the fit's, converted by
+            :class:`~shapespace.fitting.truncation.Truncation`); needed with a
+            ``target`` only.
         """
         import time
+        if target is not None and tau is None:
+            raise ValueError("complete(): a target needs its truncation distance tau")
         t0 = time.perf_counter()
         st = self.settings
         face = np.asarray(face, dtype=np.float64)
