@@ -28,6 +28,10 @@ from pathlib import Path
 import numpy as np
 
 from ..errors import ShapespaceError
+from ..options import FitOptions
+
+#: the fit's defaults (samples, box), from the options home
+_DEFAULTS = FitOptions()
 
 __all__ = ["CleanInput", "clean_inputs", "demoface_scan", "demoface_cloud", "facex_head",
            "dense_cloud", "check_data", "as_models", "fit_points", "template_errors", "compare", "verdicts",
@@ -279,8 +283,8 @@ def as_models(models) -> dict:
     return out
 
 
-def first_fits(models, inp: CleanInput, samples: int = 50, max_level: int = 5, seed: int = 0,
-               box: float = 1.0, detail: bool = True, start: str = "global") -> dict:
+def first_fits(models, inp: CleanInput, samples: int = _DEFAULTS.samples, max_level: int = 5, seed: int = 0,
+               box: float = _DEFAULTS.box, detail: bool = True, start: str = "global") -> dict:
     """One fit per model of ``inp``, outside the table: run it before :func:`compare`.
 
     The first fit in a process pays once for what later fits reuse: module
@@ -313,8 +317,9 @@ def _fit_input(model, inp: CleanInput, box, samples, max_level, seed, detail, st
                detail=detail, start=start)
 
 
-def compare(models, inputs, samples: int = 50, max_level: int = 5, nricp: bool = True,
-            nricp_iter=None, log=None, seed: int = 0, boxes=(1.0,), detail: bool = True, start: str = "global",
+def compare(models, inputs, samples: int = _DEFAULTS.samples, max_level: int = 5, nricp: bool = True,
+            nricp_iter=None, log=None, seed: int = 0, boxes=(_DEFAULTS.box,), detail: bool = True,
+            start: str = "global",
             repeat: int = 1) -> list:
     """Fit every model (and nricp) to every input; errors on the template and speed.
 
