@@ -6,6 +6,7 @@ import time
 from pathlib import Path
 
 from ..errors import ShapespaceError
+from ..models import KINDS
 from .common import add_parser, out_path
 
 
@@ -186,7 +187,7 @@ def add_commands(sub) -> None:
                    "shapespace train ../shared/data/ict-facekit/ict_narrow_face_mm.npz -o ict_pca.npz")
     t.add_argument("source", help="mesh folder, ICT-FaceKit folder or npz, or synthetic:N")
     t.add_argument("-o", "--output", required=True, help="model file (.npz)")
-    t.add_argument("--kind", choices=("pca", "wavelet"), default="pca",
+    t.add_argument("--kind", choices=KINDS, default="pca",
                    help="global PCA or local wavelet-PCA model")
     t.add_argument("--components", type=int, help="PCA: number of components (default 30)")
     t.add_argument("--variance", type=float, help="PCA: fraction of variance to keep, e.g. 0.98")
@@ -223,7 +224,7 @@ def add_commands(sub) -> None:
     st = add_parser(sub, "stats", "compactness, generalization, specificity (Sec. 3.1)",
                     "shapespace stats synthetic:40 --figure fig8.png")
     st.add_argument("source", help="training source, as for train")
-    st.add_argument("--kind", choices=("pca", "wavelet"), default="pca", help="model kind")
+    st.add_argument("--kind", choices=KINDS, default="pca", help="model kind")
     st.add_argument("--base", default="5x7", help="wavelet: base grid WxH")
     st.add_argument("--levels", type=int, default=6, help="wavelet: levels")
     st.add_argument("--ply-prefix", help="wavelet: also write per-level variability PLYs with this prefix")
