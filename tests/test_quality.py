@@ -106,8 +106,8 @@ def test_mirror_names():
 
 
 def test_thresholds_are_settable():
-    q = assess(_result(np.full(100, 3.0)), thresholds=QualityThresholds(max_covered_rms=0.2))
-    assert q["verdict"] == "poor" and q["thresholds"]["max_covered_rms"] == 0.2
+    q = assess(_result(np.full(100, 3.0)), thresholds=QualityThresholds(max_covered_rms_fraction_of_tau=0.2))
+    assert q["verdict"] == "poor" and q["thresholds"]["max_covered_rms_fraction_of_tau"] == 0.2
 
 
 def test_report_is_strict_json_in_degenerate_cases(tmp_path):

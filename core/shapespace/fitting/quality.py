@@ -52,10 +52,11 @@ class QualityThresholds:
     min_coverage : float
         Least share (0-1) of model vertices within tau of the scan. A half
         face covers about 0.6, a complete face 0.95 to 1.
-    max_covered_rms : float
+    max_covered_rms_fraction_of_tau : float
         Largest RMS distance of the covered vertices, as a fraction of tau
-        (0.4: 4 mm at the default tau of 10 mm). Good fits measured here
-        stay under 3.1 mm (fran's half face, automatic alignment), fits from
+        (0.4: 4 mm at the default tau of 10 mm; the report's thresholds
+        also give it in mm for the fit's tau, ``max_covered_rms_mm``). Good
+        fits measured here stay under 3.1 mm (fran's half face, automatic alignment), fits from
         mirrored or swapped landmarks reach 4.4 to 5.5 mm.
     max_landmark_mm : float
         Largest distance (mm) of a scan landmark from its fitted model
@@ -68,7 +69,7 @@ class QualityThresholds:
     """
 
     min_coverage: float = 0.5
-    max_covered_rms: float = 0.4
+    max_covered_rms_fraction_of_tau: float = 0.4
     max_landmark_mm: float = 12.0
     scale_range: tuple = (0.7, 1.4)
 
@@ -249,9 +250,10 @@ def assess(result, landmark_names=None, scan_landmarks_mm=None, mean_landmarks_m
         what = ("no model vertex is" if coverage == 0 else f"only {100 * coverage:.0f} % of the model is")
         reasons.append(f"{what} within tau ({tau:g} mm) of the scan (at least {100 * th.min_coverage:.0f} % "
                        f"expected): the alignment failed or the scan shows little of a face{hint}")
-    if rms is not None and rms > th.max_covered_rms * tau:
+    max_rms_mm = th.max_covered_rms_fraction_of_tau * tau
+    if rms is not None and rms > max_rms_mm:
         reasons.append(f"the covered part of the model is {rms:.1f} mm RMS from the scan (more than "
-                       f"{th.max_covered_rms * tau:.1f} mm): the fit crosses the surface instead of "
+                       f"{max_rms_mm:.1f} mm): the fit crosses the surface instead of "
                        "following it")
     lo, hi = th.scale_range
     if not lo <= scale <= hi:
@@ -268,7 +270,8 @@ def assess(result, landmark_names=None, scan_landmarks_mm=None, mean_landmarks_m
             reasons += lm_reasons
             measures.update(lm_measures)
     return {"verdict": "poor" if reasons else "ok", "reasons": reasons, "measures": measures,
-            "thresholds": {k: list(v) if isinstance(v, tuple) else v for k, v in asdict(th).items()}}
+            "thresholds": {**{k: list(v) if isinstance(v, tuple) else v for k, v in asdict(th).items()},
+                           "max_covered_rms_mm": max_rms_mm}}
 
 
 def summary_line(quality: dict | None) -> str:
