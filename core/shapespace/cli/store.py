@@ -38,12 +38,19 @@ def cmd_list(args) -> int:
     if not models:
         print(f"no models in {folder}: run 'shapespace models build --from SOURCE' or 'shapespace models download'")
         return 0
-    rows = [(m.name, m.kind + (" + head" if m.head else ""), _size(m.size), m.source, m.date) for m in models]
+    rows = [(m.name, "BROKEN" if m.broken else m.kind + (" + head" if m.head else ""), _size(m.size),
+             m.problem if m.broken else m.source, m.date) for m in models]
     head = ("name", "kind", "size", "source", "date")
-    widths = [max(len(r[i]) for r in rows + [head]) for i in range(4)]
+    good = [r for r, m in zip(rows, models) if not m.broken]
+    widths = [max(len(r[i]) for r in rows + [head]) for i in range(3)]
+    widths.append(max(len(r[3]) for r in good + [head]))      # a broken file's reason does not widen the table
     print(f"models in {folder}:")
     for r in [head] + rows:
         print("  " + "  ".join(c.ljust(w) for c, w in zip(r[:4], widths)) + "  " + r[4])
+    broken = [m.name for m in models if m.broken]
+    if broken:
+        print(f"{len(broken)} broken ({', '.join(broken)}): rebuild with 'shapespace models build --from SOURCE' "
+              "(the default models) or retrain with 'shapespace train'")
     return 0
 
 

@@ -4,22 +4,49 @@ Common keys (every kind): ``format_version`` (int), ``kind`` (str), ``units``
 (str), ``mean`` (n, 3), ``faces`` (F, 3), ``landmark_names`` (k,) str,
 ``landmark_indices`` (k,), ``std`` (d,) and ``training`` (a JSON string with
 the training settings). Each kind adds its own arrays (see the model classes'
-``array_shapes``).
+``array_shapes`` and ``file_kinds``); a model with a whole head adds the
+``head_*`` arrays of :class:`~shapespace.head.asset.HeadAsset`.
+
+The reader opens only the members it knows, and checks each one's npy header
+(dtype, shape, and the bytes that shape needs against the member's size)
+before it loads anything, so that a file cannot make it allocate more than
+the model it declares. Then it checks the numbers (finite, standard deviations
+not negative, indices in range) before the model is built.
 """
 from __future__ import annotations
 
+import math
 import zipfile
+import zlib
 from pathlib import Path
 
 import numpy as np
 
 from ..errors import ShapespaceError, one_line
 from ..models import KINDS, model_class
-from ..models.base import FORMAT_VERSION
+from ..models.base import COMMON_FILE_KINDS, FORMAT_VERSION, UNITS, training_settings
 from .atomic import atomic_file
 
-COMMON_KEYS = ("format_version", "kind", "units", "mean", "faces", "landmark_names",
-               "landmark_indices", "std", "training")
+COMMON_KEYS = tuple(COMMON_FILE_KINDS)
+#: the arrays of a whole-head asset (:class:`~shapespace.head.asset.HeadAsset`), stored as ``head_<key>``
+HEAD_FILE_KINDS = {
+    "neutral": "mm", "identity_modes": "f", "polygon_sizes": "i", "polygon_vertices": "i", "uvs": "f",
+    "polygon_uvs": "i", "polygon_material": "i", "material_names": "U", "part_names": "U", "part_ranges": "i",
+    "expression_names": "U", "expression_deltas": "f", "face_vertices": "i", "source": "U", "face_gram": "f",
+}
+HEAD_PREFIX = "head_"
+#: largest magnitude of a model's numbers (mm, mm^2, unit directions): beyond it a fit overflows
+MAX_ABS = 1e12
+#: largest magnitude of a model's positions ("mm" arrays: a kilometre; a face is a few hundred mm)
+MAX_MM = 1e6
+#: what a damaged file's message suggests
+REBUILD = ("rebuild it ('shapespace models build --from SOURCE' for the stored ict-global / ict-local, "
+           "'shapespace train' for others) or copy it again")
+#: what reading a damaged archive can raise (zip structure, deflate stream, CRC, short data, npy header)
+_DAMAGED = (zipfile.BadZipFile, zlib.error, EOFError, OSError, ValueError, NotImplementedError, RuntimeError,
+            OverflowError)
+_DTYPE_WORDS = {"f": "floats", "f+": "floats", "f>": "floats", "mm": "floats", "i": "integers", "U": "text",
+                "b": "booleans"}
 
 
 def save_model(model, path) -> None:
@@ -27,6 +54,21 @@ def save_model(model, path) -> None:
     arrays = model.to_arrays()
     with atomic_file(path) as fh:
         np.savez_compressed(fh, **arrays)
+
+
+class _Header:
+    """A member's npy header: what loading it would give, without loading it."""
+
+    def __init__(self, info: zipfile.ZipInfo, shape: tuple, dtype: np.dtype, offset: int):
+        self.info, self.shape, self.dtype, self.offset = info, shape, dtype, offset
+
+    @property
+    def ndim(self) -> int:
+        return len(self.shape)
+
+    @property
+    def size(self) -> int:
+        return math.prod(self.shape)
 
 
 def read_model(path):
@@ -38,64 +80,213 @@ def read_model(path):
 
     Returns the right model class (:class:`~shapespace.models.pca.PCAModel`
     or :class:`~shapespace.models.wavelet.WaveletModel`). Any problem (no
-    such file, not a model file, unknown version or kind, missing key, wrong
-    shape) raises a :class:`ShapespaceError` naming the file and the problem.
+    such file, not a model file, damaged or truncated, unknown version, kind
+    or units, missing key, wrong shape or dtype, numbers that are not finite,
+    negative standard deviations, indices out of range) raises a
+    :class:`ShapespaceError` naming the file, the field and the problem.
+    Members the reader does not know are not read.
     """
     path = Path(path)
-    if not path.is_file():
-        raise ShapespaceError(f"{path}: no such model file")
-    if not zipfile.is_zipfile(path):
-        raise ShapespaceError(f"{path}: not a shapespace model file (not an .npz archive)")
+    with _archive(path) as zf:
+        kind, headers = _inspect(path, zf)
+        arrays = {key: _load(path, key, h, zf) for key, h in headers.items()}
+    _check_values(path, arrays, _kinds(model_class(kind)))
     try:
-        with np.load(path, allow_pickle=False) as data:
-            arrays = {k: data[k] for k in data.files}
-    except (zipfile.BadZipFile, OSError, ValueError, EOFError) as exc:
-        raise ShapespaceError(f"{path}: not a shapespace model file ({one_line(exc)})") from None
-    if not isinstance(arrays, dict) or "format_version" not in arrays or "kind" not in arrays:
-        raise ShapespaceError(f"{path}: not a shapespace model file (no format_version/kind)")
-    try:
-        version = int(arrays["format_version"])
-    except (TypeError, ValueError):
-        raise ShapespaceError(f"{path}: format_version is not an integer") from None
-    if version != FORMAT_VERSION:
-        raise ShapespaceError(
-            f"{path}: unsupported model format version {version} (this shapespace reads {FORMAT_VERSION})")
-    kind = str(arrays["kind"])
-    if kind not in KINDS:
-        raise ShapespaceError(f"{path}: unknown model kind {kind!r} (known: {', '.join(KINDS)})")
-    for key in COMMON_KEYS:
-        if key not in arrays:
-            raise ShapespaceError(f"{path}: missing key {key!r}")
-    cls = model_class(kind)
-    _check_common(path, arrays)
-    expected = cls.array_shapes(arrays)
-    for key, shape in expected.items():
-        if key not in arrays:
-            raise ShapespaceError(f"{path}: missing key {key!r} for a {kind} model")
-        _check_shape(path, key, arrays[key], shape)
-    try:
-        return cls.from_arrays(arrays)
+        return model_class(kind).from_arrays(arrays)
     except ShapespaceError as exc:
         raise ShapespaceError(f"{path}: {exc}") from None
     except (KeyError, ValueError, TypeError, IndexError) as exc:
         raise ShapespaceError(f"{path}: corrupt {kind} model ({one_line(exc)})") from None
 
 
-def _check_common(path, arrays):
-    mean = arrays["mean"]
-    _check_shape(path, "mean", mean, (None, 3))
-    n = mean.shape[0]
-    _check_shape(path, "faces", arrays["faces"], (None, 3))
-    _check_shape(path, "std", arrays["std"], (None,))
-    names, idx = arrays["landmark_names"], arrays["landmark_indices"]
+def describe_model(path, verify: bool = True) -> dict:
+    """What a model file is, from its headers and small members, without loading its arrays.
+
+    Parameters
+    ----------
+    path : str or Path
+    verify : bool
+        Also read every known member through, checking its CRC-32 (a bit
+        flipped on disk), in 1 MB pieces (memory stays small).
+
+    Returns
+    -------
+    dict
+        ``kind`` (str), ``units`` (str), ``training`` (dict), ``head`` (bool).
+
+    Raises
+    ------
+    ShapespaceError
+        One line: what :func:`read_model` would say about the file's
+        structure (the numbers themselves are checked only when loading).
+    """
+    path = Path(path)
+    with _archive(path) as zf:
+        kind, headers = _inspect(path, zf)
+        small = {k: _load(path, k, headers[k], zf) for k in ("units", "training")}
+        if verify:
+            for key, h in headers.items():
+                _read_through(path, key, h, zf)
+    return {"kind": kind, "units": str(small["units"]), "training": training_settings(small["training"]),
+            "head": any(k.startswith(HEAD_PREFIX) for k in headers)}
+
+
+def _archive(path: Path) -> zipfile.ZipFile:
+    if not path.is_file():
+        raise ShapespaceError(f"{path}: no such model file")
+    magic = b""
+    try:
+        with open(path, "rb") as fh:
+            magic = fh.read(4)
+        zf = zipfile.ZipFile(path)
+    except (zipfile.BadZipFile, OSError, ValueError, EOFError) as exc:
+        if magic == b"PK\x03\x04":          # a zip's start without its end: truncated, or damaged
+            raise ShapespaceError(f"{path}: damaged or truncated model file ({one_line(exc)}); {REBUILD}") from None
+        raise ShapespaceError(f"{path}: not a shapespace model file (not an .npz archive)") from None
+    return zf
+
+
+def _kinds(cls) -> dict:
+    """Every key a model file of class ``cls`` may hold -> its kind of values."""
+    return {**COMMON_FILE_KINDS, **cls.file_kinds, **{HEAD_PREFIX + k: v for k, v in HEAD_FILE_KINDS.items()}}
+
+
+def _inspect(path: Path, zf: zipfile.ZipFile):
+    """The model's kind and the headers of its known members, every header checked; nothing large read."""
+    members = {info.filename[:-4]: info for info in zf.infolist() if info.filename.endswith(".npy")}
+    if "format_version" not in members or "kind" not in members:
+        raise ShapespaceError(f"{path}: not a shapespace model file (no format_version/kind)")
+    version = _scalar(path, "format_version", "i", members, zf)
+    if int(version) != FORMAT_VERSION:
+        raise ShapespaceError(
+            f"{path}: unsupported model format version {int(version)} (this shapespace reads {FORMAT_VERSION})")
+    kind = str(_scalar(path, "kind", "U", members, zf))
+    if kind not in KINDS:
+        raise ShapespaceError(f"{path}: unknown model kind {kind!r} (known: {', '.join(KINDS)})")
+    cls = model_class(kind)
+    kinds = _kinds(cls)
+    for key in COMMON_KEYS:
+        if key not in members:
+            raise ShapespaceError(f"{path}: missing key {key!r}")
+    headers = {key: _header(path, key, kinds[key], members[key], zf) for key in kinds if key in members}
+    for key in ("units", "training"):
+        _check_shape(path, key, headers[key], ())
+    units = str(_load(path, "units", headers["units"], zf))
+    if units not in UNITS:
+        raise ShapespaceError(f"{path}: units {units!r} unknown (a model is in {' or '.join(UNITS)})")
+    try:
+        training_settings(_load(path, "training", headers["training"], zf))
+    except ShapespaceError as exc:
+        raise ShapespaceError(f"{path}: {exc}") from None
+    _check_common(path, headers)
+    for key, shape in cls.array_shapes(headers).items():
+        if key not in headers:
+            if key in cls.optional_keys:
+                continue
+            raise ShapespaceError(f"{path}: missing key {key!r} for a {kind} model")
+        _check_shape(path, key, headers[key], shape)
+    return kind, headers
+
+
+def _scalar(path, key, kind, members, zf):
+    header = _header(path, key, kind, members[key], zf)
+    _check_shape(path, key, header, ())
+    return _load(path, key, header, zf)
+
+
+def _header(path: Path, key: str, kind: str, info: zipfile.ZipInfo, zf: zipfile.ZipFile) -> _Header:
+    """The npy header of member ``key``, checked: a plain dtype of ``kind``, and as many bytes as it declares."""
+    try:
+        with zf.open(info) as fh:
+            version = np.lib.format.read_magic(fh)
+            if version == (1, 0):
+                shape, fortran, dtype = np.lib.format.read_array_header_1_0(fh)
+            elif version == (2, 0):
+                shape, fortran, dtype = np.lib.format.read_array_header_2_0(fh)
+            else:
+                raise ShapespaceError(f"{path}: {key}: unsupported npy format version {version}")
+            offset = fh.tell()
+    except ShapespaceError:
+        raise
+    except _DAMAGED as exc:
+        raise ShapespaceError(f"{path}: {key}: damaged member ({one_line(exc)}); {REBUILD}") from None
+    if dtype.hasobject:
+        raise ShapespaceError(f"{path}: {key} holds Python objects, not a shapespace model file "
+                              "(pickled data are refused)")
+    header = _Header(info, tuple(int(s) for s in shape), dtype, offset)
+    need = offset + header.size * dtype.itemsize
+    if need != info.file_size:
+        raise ShapespaceError(f"{path}: {key} declares shape {header.shape} of {dtype} ({need} bytes) but holds "
+                              f"{info.file_size} bytes; {REBUILD}")
+    if not _dtype_fits(dtype, kind, header.size):
+        raise ShapespaceError(f"{path}: {key} must be {_DTYPE_WORDS[kind]}, got {dtype}")
+    return header
+
+
+def _dtype_fits(dtype: np.dtype, kind: str, size: int) -> bool:
+    if kind == "U":
+        return dtype.kind == "U"
+    if size == 0 and dtype.kind in "biuf":          # an empty list: any real dtype
+        return True
+    return dtype.kind in {"i": "iu", "b": "b"}.get(kind, "f")
+
+
+def _load(path: Path, key: str, header: _Header, zf: zipfile.ZipFile) -> np.ndarray:
+    """Member ``key`` as an array (its header already checked), its CRC checked."""
+    try:
+        with zf.open(header.info) as fh:
+            array = np.lib.format.read_array(fh, allow_pickle=False)
+            fh.read(1)                                   # at the end: zipfile checks the CRC-32
+    except MemoryError:
+        raise ShapespaceError(f"{path}: {key} {header.shape} needs {header.size * header.dtype.itemsize / 1e9:.1f} "
+                              "GB, more memory than is free") from None
+    except _DAMAGED as exc:
+        raise ShapespaceError(f"{path}: {key}: damaged member ({one_line(exc)}); {REBUILD}") from None
+    return array
+
+
+def _read_through(path: Path, key: str, header: _Header, zf: zipfile.ZipFile) -> None:
+    """Read member ``key`` to its end in 1 MB pieces: zipfile checks its CRC-32."""
+    try:
+        with zf.open(header.info) as fh:
+            while fh.read(1 << 20):
+                pass
+    except _DAMAGED as exc:
+        raise ShapespaceError(f"{path}: {key}: damaged member ({one_line(exc)}); {REBUILD}") from None
+
+
+def _check_common(path, headers):
+    """The common arrays' shapes (headers or arrays): mean (n, 3), faces (F, 3), std (d,), k landmarks."""
+    _check_shape(path, "mean", headers["mean"], (None, 3))
+    _check_shape(path, "faces", headers["faces"], (None, 3))
+    _check_shape(path, "std", headers["std"], (None,))
+    names, idx = headers["landmark_names"], headers["landmark_indices"]
     if names.shape != idx.shape or names.ndim != 1:
         raise ShapespaceError(
             f"{path}: landmark_names {names.shape} and landmark_indices {idx.shape} differ in shape")
-    for key in ("mean", "std"):
-        if not np.issubdtype(arrays[key].dtype, np.floating) or not np.all(np.isfinite(arrays[key])):
-            raise ShapespaceError(f"{path}: {key} must be finite floats")
-    faces = arrays["faces"]
-    if faces.size and (not np.issubdtype(faces.dtype, np.integer) or faces.min() < 0 or faces.max() >= n):
+
+
+def _check_values(path, arrays: dict, kinds: dict) -> None:
+    """The numbers: floats finite and within bounds (:data:`MAX_ABS`, :data:`MAX_MM`), "f+" ones not
+    negative, "f>" ones positive, the common indices in range."""
+    for key, array in arrays.items():
+        kind = kinds[key]
+        if kind not in ("f", "f+", "f>", "mm") or array.size == 0:
+            continue
+        finite = np.isfinite(array)
+        if not finite.all():
+            raise ShapespaceError(f"{path}: {key} must be finite, holds {array.flat[int(np.argmin(finite))]}")
+        top, limit = float(np.abs(array).max()), (MAX_MM if kind == "mm" else MAX_ABS)
+        if top > limit:
+            what = "positions in mm within a kilometre" if kind == "mm" else f"numbers within {limit:g}"
+            raise ShapespaceError(f"{path}: {key} holds {top:.3g}: a model's {key} are {what}")
+        low = float(array.min())
+        if (kind == "f+" and low < 0) or (kind == "f>" and low <= 0):
+            need = "negative" if kind == "f+" else "zero or negative"
+            raise ShapespaceError(f"{path}: {key} must not be {need}, holds {low:.6g}")
+    n = arrays["mean"].shape[0]
+    faces, idx = arrays["faces"], arrays["landmark_indices"]
+    if faces.size and (faces.min() < 0 or faces.max() >= n):
         raise ShapespaceError(f"{path}: faces index outside 0..{n - 1}")
     if idx.size and (idx.min() < 0 or idx.max() >= n):
         raise ShapespaceError(f"{path}: landmark_indices outside 0..{n - 1}")

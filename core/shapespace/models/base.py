@@ -15,6 +15,15 @@ from ..errors import ShapespaceError
 
 FORMAT_VERSION = 1
 
+#: Length units a model may be in: the fit, its options and its outputs work in millimetres.
+UNITS = ("mm",)
+
+#: What each array of a model file holds, by key (see :attr:`ShapeModel.file_kinds`).
+COMMON_FILE_KINDS = {
+    "format_version": "i", "kind": "U", "units": "U", "mean": "mm", "faces": "i", "landmark_names": "U",
+    "landmark_indices": "i", "std": "f+", "training": "U",
+}
+
 
 class ShapeModel:
     """Base class of statistical shape models (scikit-learn estimator style).
@@ -41,6 +50,12 @@ class ShapeModel:
 
     kind = "base"
     head_ = None
+    #: the kind's own arrays of a model file, by key (a key of the common ones overrides it): ``"f"``
+    #: finite floats, ``"f+"`` finite floats >= 0, ``"f>"`` finite floats > 0, ``"mm"`` positions (finite,
+    #: within a kilometre), ``"i"`` integers, ``"U"`` text, ``"b"`` booleans (the reader checks each)
+    file_kinds: dict = {}
+    #: keys of :attr:`file_kinds` a model file may lack
+    optional_keys: tuple = ()
 
     def require_head(self):
         """The model's :class:`~shapespace.head.HeadAsset`; a one-line error when it has none."""
@@ -161,17 +176,30 @@ class ShapeModel:
         self.mean_ = np.asarray(arrays["mean"], dtype=np.float64)
         self.faces_ = np.asarray(arrays["faces"], dtype=np.int64)
         self.units_ = str(arrays["units"])
+        if self.units_ not in UNITS:
+            raise ShapespaceError(f"units {self.units_!r} unknown (a model is in {' or '.join(UNITS)})")
         self.std_ = np.asarray(arrays["std"], dtype=np.float64)
         names = [str(n) for n in np.atleast_1d(arrays["landmark_names"])]
         idx = np.atleast_1d(arrays["landmark_indices"]).astype(np.int64)
         self.landmarks_ = dict(zip(names, idx.tolist()))
-        self.training_ = json.loads(str(arrays["training"]))
+        self.training_ = training_settings(arrays["training"])
         from ..head.asset import HeadAsset
         self.head_ = HeadAsset.from_arrays(arrays, "head_")
 
     def _check_fitted(self):
         if not hasattr(self, "mean_"):
             raise ShapespaceError(f"{type(self).__name__} is not fitted: call fit() first")
+
+
+def training_settings(text) -> dict:
+    """The training settings of a model file's ``training`` field (a JSON object); one line when it is not one."""
+    try:
+        value = json.loads(str(text))
+    except (ValueError, RecursionError) as exc:
+        raise ShapespaceError(f"training is not JSON ({' '.join(str(exc).split())})") from None
+    if not isinstance(value, dict):
+        raise ShapespaceError(f"training is a JSON {type(value).__name__}, expected an object of settings")
+    return value
 
 
 def landmark_sort_key(name: str):

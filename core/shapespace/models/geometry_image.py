@@ -571,8 +571,10 @@ def _arrays_to_csr(arrays, prefix) -> sp.csr_matrix:
         raise ShapespaceError(f"geometry image arrays lack {missing[0]!r}")
     data, indices, indptr, shape = (np.asarray(arrays[k]) for k in keys)
     try:
-        return sp.csr_matrix((data, indices, indptr), shape=tuple(int(s) for s in shape))
-    except (ValueError, TypeError) as exc:
+        matrix = sp.csr_matrix((data, indices, indptr), shape=tuple(int(s) for s in shape))
+        matrix.check_format(full_check=True)          # indices in range, indptr ordered
+        return matrix
+    except (ValueError, TypeError, IndexError, OverflowError) as exc:
         reason = str(exc).splitlines()[0] if str(exc) else type(exc).__name__
         raise ShapespaceError(f"geometry image arrays {prefix}_*: bad sparse matrix ({reason})") from None
 

@@ -36,6 +36,7 @@ class PCAModel(ShapeModel):
     """
 
     kind = "pca"
+    file_kinds = {"std": "f>", "components": "f", "all_variance": "f+"}   # a component of no variance: no box
 
     def __init__(self, n_components=30, scale: bool = True):
         self.n_components = n_components

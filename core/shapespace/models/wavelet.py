@@ -208,6 +208,15 @@ class WaveletModel(ShapeModel):
     """
 
     kind = "wavelet"
+    file_kinds = {
+        "coef_mean": "mm", "rotations": "f", "base": "i", "levels": "i", "template_mean": "mm",
+        "template_faces": "i", "template_landmark_names": "U", "template_landmark_indices": "i",
+        "gi_base": "i", "gi_levels": "i", "gi_uv": "f", "gi_hole_mask": "b",
+        **{f"gi_{m}_{k}": t for m in "RG" for k, t in (("data", "f"), ("indices", "i"), ("indptr", "i"),
+                                                       ("shape", "i"))},
+        "global_components": "f", "global_all_variance": "f+", "global_std": "f>",
+    }
+    optional_keys = ("global_components", "global_all_variance", "global_std")
 
     def __init__(self, base=(5, 7), levels: int = 6, scale: bool = True, global_components=GLOBAL_COMPONENTS):
         self.base = base

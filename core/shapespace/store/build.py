@@ -122,7 +122,7 @@ def build_models(source=None, out=None, progress=None) -> list[Path]:
         notice, when found beside the source, is written with them (:data:`LICENCE_FILE`).
     """
     from ..data import load_training_set
-    from ..io.atomic import OutputSet
+    from ..io.atomic import OutputSet, clean_stale
     from ..io.modelfile import save_model
     src = ict_source(source)
     folder = Path(out) if out is not None else models_folder()
@@ -130,6 +130,7 @@ def build_models(source=None, out=None, progress=None) -> list[Path]:
         folder.mkdir(parents=True, exist_ok=True)
     except OSError as exc:
         raise ShapespaceError(f"{folder}: cannot create the model folder ({exc.strerror})") from None
+    clean_stale(folder)                   # what an earlier build killed on its way left behind
     targets = [folder / f"{name}.npz" for name in DEFAULT_MODELS]
     notice = licence_text(src)
     outputs = OutputSet(targets + ([folder / LICENCE_FILE] if notice else []))

@@ -10,15 +10,11 @@ such as ``ict-local``; it works wherever a model path does
 """
 from __future__ import annotations
 
-import json
 import os
 import re
-import zipfile
 from dataclasses import dataclass
 from datetime import datetime, timezone
 from pathlib import Path
-
-import numpy as np
 
 from ..errors import ShapespaceError
 
@@ -79,6 +75,8 @@ class StoredModel:
         When it was built (UTC, ISO 8601 to the second; the file time when not recorded).
     head : bool
         Whether the model carries a whole-head asset.
+    problem : str
+        Why the file cannot be used (one line, what loading it would say); ``""`` for a good one.
     """
 
     name: str
@@ -88,31 +86,65 @@ class StoredModel:
     source: str
     date: str
     head: bool
+    problem: str = ""
 
     @property
     def label(self) -> str:
         return display_label(self.name)
 
+    @property
+    def broken(self) -> bool:
+        """Whether the file cannot be used (:attr:`problem` says why)."""
+        return bool(self.problem)
+
 
 def _describe(path: Path) -> StoredModel:
-    kind, source, date, head = "?", "unreadable model file", "", False
+    """A model file's entry, never an exception: a file that cannot be used is listed with its problem."""
+    from ..io.modelfile import describe_model
+    kind, source, date, head, problem = "?", "", "", False, ""
     try:
-        with np.load(path, allow_pickle=False) as data:      # only the small members are read
-            kind = str(data["kind"])
-            training = json.loads(str(data["training"]))
-            head = any(k.startswith("head_") for k in data.files)
+        facts = describe_model(path)
+        kind, head, training = facts["kind"], facts["head"], facts["training"]
         source = str(training.get("source", "?"))
         date = str(training.get("built", ""))
-    except (OSError, KeyError, ValueError, zipfile.BadZipFile, EOFError):
-        pass
-    st = path.stat()
+    except ShapespaceError as exc:
+        problem = str(exc).replace(f"{path}: ", "", 1)
+    except Exception as exc:          # noqa: BLE001 - one bad file must not break the listing of the others
+        problem = f"unreadable ({type(exc).__name__}: {' '.join(str(exc).split())})"
+    try:
+        st = path.stat()
+        size, mtime = st.st_size, st.st_mtime
+    except OSError as exc:
+        size, mtime, problem = 0, 0.0, problem or f"unreadable ({exc.strerror})"
     if not date:
-        date = datetime.fromtimestamp(st.st_mtime, timezone.utc).strftime("%Y-%m-%dT%H:%M:%SZ")
-    return StoredModel(path.stem, path, kind, st.st_size, source, date, head)
+        date = datetime.fromtimestamp(mtime, timezone.utc).strftime("%Y-%m-%dT%H:%M:%SZ")
+    return StoredModel(path.stem, path, kind, size, source, date, head, problem)
+
+
+def _model_files(folders=None) -> dict:
+    """name -> path of the model files of ``folders`` and then the store (earlier folders win on equal names)."""
+    found = {}
+    for folder in [*(folders or ()), models_folder()]:
+        folder = Path(folder)
+        try:
+            paths = sorted(folder.glob("*.npz")) if folder.is_dir() else []
+        except OSError:
+            continue
+        for path in paths:
+            if path.name.startswith(".") or path.stem in found or not path.is_file():
+                continue
+            found[path.stem] = path
+    return found
 
 
 def list_models(folders=None) -> list[StoredModel]:
     """The models of the store, and of ``folders`` before it (earlier folders win on equal names).
+
+    Each file's headers, small fields and CRC-32 are checked (its arrays are
+    not loaded): a file that cannot be used is listed with its
+    :attr:`~StoredModel.problem`, and the others are listed as they are. The
+    staging files an interrupted build left in the store are removed
+    (:func:`shapespace.io.atomic.clean_stale`).
 
     Parameters
     ----------
@@ -124,16 +156,10 @@ def list_models(folders=None) -> list[StoredModel]:
     -------
     list of StoredModel, sorted by name
     """
-    found = {}
-    for folder in [*(folders or ()), models_folder()]:
-        folder = Path(folder)
-        if not folder.is_dir():
-            continue
-        for path in sorted(folder.glob("*.npz")):
-            if path.name.startswith(".") or path.stem in found or not path.is_file():
-                continue
-            found[path.stem] = _describe(path)
-    return [found[k] for k in sorted(found)]
+    from ..io.atomic import clean_stale
+    clean_stale(models_folder())
+    found = _model_files(folders)
+    return [_describe(found[k]) for k in sorted(found)]
 
 
 def resolve_model(spec, folders=None) -> Path:
@@ -151,15 +177,14 @@ def resolve_model(spec, folders=None) -> Path:
     if path.is_file():
         return path
     text = str(spec)
-    models = list_models(folders)
+    models = _model_files(folders)              # names only: the files are read when one is loaded
     if is_model_name(text):
         stem = text[:-4] if text.endswith(".npz") else text
-        for m in models:
-            if m.name == stem:
-                return m.path
+        if stem in models:
+            return models[stem]
     where = models_folder()
     if models:
-        have = f"stored models: {', '.join(m.name for m in models)} (store {where})"
+        have = f"stored models: {', '.join(sorted(models))} (store {where})"
     else:
         have = f"the store {where} is empty: run 'shapespace models build --from SOURCE' or 'models download'"
     raise ShapespaceError(f"{text}: no such model file, and no stored model of that name; {have}")
