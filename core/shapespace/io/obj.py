@@ -197,5 +197,7 @@ def write_obj(path, vertices, faces=None, colors=None, quality=None) -> None:
     """
     p = Path(path)
     v, f = writer_arrays(p, vertices, faces)
-    write_bytes_atomic(p, trimesh_export(p, v, f, colors, "obj",
-                                         include_normals=False, include_texture=False))
+    data = trimesh_export(p, v, f, colors, "obj", include_normals=False, include_texture=False)
+    if len(f) == 0:                 # trimesh writes an empty "f " line for a point cloud: unreadable
+        data = data.replace(b"\nf \n", b"\n")
+    write_bytes_atomic(p, data)
