@@ -14,7 +14,7 @@ import numpy as np
 from ..errors import ShapespaceError
 from .atomic import write_bytes_atomic
 from .files import existing_file
-from .mesh_arrays import as_array, vertex_colors
+from .mesh_arrays import as_array, fan_triangles, vertex_colors
 from .trimesh_exchange import trimesh_arrays, trimesh_load
 
 __all__ = ["read_ply", "read_ply_vertex_data", "write_ply"]
@@ -50,6 +50,50 @@ def _ply_header(data) -> tuple[str, list, int] | None:
     return (fmt, elements, body) if body > 0 else None
 
 
+def _face_block(data, offset: int, count: int, props, order: str):
+    """Triangles (polygons fan-split) of a binary ``face`` element and the offset after it, or None.
+
+    Takes one ``vertex_indices`` list among scalar properties. Faces that all
+    have the first face's corner count are read by one array read; a mix
+    (triangles and quads, as Blender writes) by a walk over the counts, since
+    trimesh reads binary lists of one length only. None (trimesh then
+    decides) when the layout differs or the data does not fit the file.
+    """
+    at = [i for i, (_, kind) in enumerate(props) if isinstance(kind, tuple)]
+    if len(at) != 1 or props[at[0]][0] not in ("vertex_indices", "vertex_index"):
+        return None
+    cdt, idt = (np.dtype(order + k) for k in props[at[0]][1])
+    pre = sum(np.dtype(k).itemsize for _, k in props[:at[0]])
+    fixed = pre + cdt.itemsize + sum(np.dtype(k).itemsize for _, k in props[at[0] + 1:])
+    if count == 0:
+        return np.zeros((0, 3), dtype=np.int64), offset
+    if offset + count * fixed > len(data):
+        return None
+    k = int(np.frombuffer(data, dtype=cdt, count=1, offset=offset + pre)[0])
+    size = fixed + k * idt.itemsize
+    if k >= 3 and offset + count * size <= len(data):
+        rec = np.dtype({"names": ["n", "i"], "formats": [cdt, (idt, (k,))],
+                        "offsets": [pre, pre + cdt.itemsize], "itemsize": size})
+        block = np.frombuffer(data, dtype=rec, count=count, offset=offset)
+        if (block["n"] == k).all():
+            return fan_triangles(block["i"].astype(np.int64).ravel(), np.full(count, k)), offset + count * size
+    raw = memoryview(data)
+    byteorder, signed = ("little" if order == "<" else "big"), cdt.kind == "i"
+    counts, starts, pos = np.empty(count, np.int64), np.empty(count, np.int64), offset
+    for j in range(count):                           # mixed corner counts
+        c = int.from_bytes(raw[pos + pre:pos + pre + cdt.itemsize], byteorder, signed=signed)
+        if c < 3 or pos + fixed + c * idt.itemsize > len(data):
+            return None
+        counts[j], starts[j] = c, pos + pre + cdt.itemsize
+        pos += fixed + c * idt.itemsize
+    inside = np.zeros(pos - offset + 1, dtype=np.int8)     # +1 at each list's first byte, -1 after it
+    inside[starts - offset] = 1
+    inside[starts - offset + counts * idt.itemsize] -= 1
+    keep = np.cumsum(inside[:-1], dtype=np.int8).astype(bool)
+    idx = np.asarray(data[offset:pos])[keep].view(idt)
+    return fan_triangles(idx.astype(np.int64), counts), pos
+
+
 def _read_ply_binary(path: Path):
     """Vertices and triangles of a binary PLY by whole-block array reads, or None to use trimesh.
 
@@ -67,6 +111,12 @@ def _read_ply_binary(path: Path):
     data = np.memmap(path, dtype=np.uint8, mode="r")
     vertices, faces = None, np.zeros((0, 3), dtype=np.int64)
     for name, count, props in elements:
+        if name == "face" and any(isinstance(kind, tuple) for _, kind in props):
+            got = _face_block(data, offset, count, props, order)
+            if got is None:
+                return None
+            faces, offset = got
+            continue
         fields = []
         for prop, kind in props:
             if isinstance(kind, tuple):
@@ -87,10 +137,6 @@ def _read_ply_binary(path: Path):
             vertices = np.empty((count, 3), dtype=np.float64)
             for k, axis in enumerate("xyz"):
                 vertices[:, k] = block[axis]
-        elif name == "face" and "__i" in dtype.names:
-            if count and not (block["__n"] == 3).all():
-                return None                          # polygons or a variable layout: trimesh
-            faces = block["__i"].astype(np.int64)
     if vertices is None or offset != len(data):
         return None
     return vertices, faces
