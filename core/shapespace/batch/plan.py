@@ -115,7 +115,7 @@ def find_scans(inputs) -> list[Path]:
 def find_landmarks(scan, landmarks_dir=None) -> Path | None:
     """The landmark file of a scan, found by the scan's name, or None.
 
-    Looks for ``<stem>.pp``, ``.json``, ``.csv``, ``.txt``, then
+    Looks for ``<stem>.pp``, ``.json``, ``.ljson``, ``.csv``, ``.txt``, then
     ``<stem>_landmarks.*`` with the same suffixes, first in
     ``landmarks_dir`` (when given), then beside the scan. The scan file
     itself never counts.
@@ -281,7 +281,7 @@ def completed_report(out_dir, stem: str, prov: dict, params: bool = False,
 #: summary columns, in order
 COLUMNS = ("scan", "status", "error", "landmarks", "units", "units_inferred", "alignment",
            "energy_mm2", "distance_mean_mm", "distance_median_mm", "distance_max_mm", "coverage",
-           "quality", "seconds", "mesh")
+           "quality", "warning", "seconds", "mesh")
 
 
 def _num(x):
@@ -294,7 +294,11 @@ def _num(x):
 
 def summary_row(scan, status: str, report: dict | None = None, error: str = "", landmarks=None,
                 seconds=None, mesh=None) -> dict:
-    """One summary row; the numbers come from a fit report (fresh, or from an earlier run)."""
+    """One summary row; the numbers come from a fit report (fresh, or from an earlier run).
+
+    ``warning`` is the report's ``settings.alignment.landmarks_unusable``: why
+    the scan's landmark file was not used (the scan was aligned automatically).
+    """
     row = dict.fromkeys(COLUMNS)
     row.update(scan=str(scan), status=status, error=error or "",
                landmarks=None if landmarks is None else str(landmarks), mesh=mesh)
@@ -306,7 +310,8 @@ def summary_row(scan, status: str, report: dict | None = None, error: str = "", 
                    energy_mm2=_num((report.get("energy") or {}).get("final")),
                    distance_mean_mm=_num(st.get("mean")), distance_median_mm=_num(st.get("median")),
                    distance_max_mm=_num(st.get("max")), coverage=_num(report.get("coverage")),
-                   quality=summary_line(report.get("quality")) or None)
+                   quality=summary_line(report.get("quality")) or None,
+                   warning=((report.get("settings") or {}).get("alignment") or {}).get("landmarks_unusable"))
         if seconds is None:
             seconds = (report.get("timings_s") or {}).get("total")
     row["seconds"] = _num(seconds)

@@ -4,6 +4,11 @@
 complete. A scan that cannot be fitted (unreadable, empty, degenerate,
 failed alignment, or any other exception) gives an item with
 ``status == "failed"`` and a one-line ``error``; the other scans go on.
+A landmark file found for a scan that cannot be used (unreadable, in a
+labelling no model landmark matches, too few or degenerate points) does not
+fail the scan unless ``align="landmarks"`` was asked for: the scan is aligned
+automatically, with a one-line ``warning`` on its item (and in its report,
+``settings.alignment.landmarks_unusable``).
 """
 from __future__ import annotations
 
@@ -60,6 +65,9 @@ class BatchItem:
     error : str
         One line naming the problem, when ``status == "failed"``
         (``TypeName: message`` for errors that are not a ShapespaceError).
+    warning : str
+        One line, when the scan's landmark file could not be used and the
+        scan was aligned automatically instead (else empty).
     seconds : float
         Wall time of the fit in its worker.
     worker : str
@@ -74,6 +82,7 @@ class BatchItem:
     error: str = ""
     seconds: float = 0.0
     worker: str = "main"
+    warning: str = ""
 
 
 def default_workers() -> int:
@@ -96,26 +105,55 @@ def _landmark_names_for(path, model, model_landmarks):
     return list(model_landmarks)
 
 
+def _usable_landmarks(path, model, model_landmarks):
+    """The ``model_landmarks`` a fit with the landmark file ``path`` takes, after the checks the fit makes.
+
+    Raises
+    ------
+    ShapespaceError
+        The file cannot be read, or its points are no model landmarks, too
+        few or degenerate (what the fit's landmark alignment would refuse).
+    """
+    from ..fitting.landmarks import scan_landmarks
+    names = _landmark_names_for(path, model, model_landmarks)
+    scan_landmarks(path, model, names, 1.0)        # the checks do not depend on the scan's units
+    return names
+
+
 def fit_job(model, job: Job, options: dict, worker: str = "main") -> BatchItem:
-    """Fit one scan; every exception becomes a failed item (never raised)."""
+    """Fit one scan; every exception becomes a failed item (never raised).
+
+    Without ``align`` in ``options``, a landmark file that cannot be used
+    gives an automatic alignment and the item's ``warning``, not a failure.
+    """
     from ..fitting.api import fit
     t0 = time.perf_counter()
+    warning = ""
     try:
         opts = dict(options)
-        align = opts.pop("align", None) or ("landmarks" if job.landmarks else "auto")
+        asked = opts.pop("align", None)
+        align = asked or ("landmarks" if job.landmarks else "auto")
         landmarks = None
         if align == "landmarks":
             if job.landmarks is None:
                 raise ShapespaceError(
-                    f"{job.scan}: no landmark file (looked for <stem>.pp, .json, .csv, .txt and "
+                    f"{job.scan}: no landmark file (looked for <stem>.pp, .json, .ljson, .csv, .txt and "
                     "<stem>_landmarks.* beside the scan and in --landmarks-dir); use --align auto")
-            landmarks = job.landmarks
-            opts["model_landmarks"] = _landmark_names_for(landmarks, model, opts.get("model_landmarks"))
-        else:
+            try:
+                opts["model_landmarks"] = _usable_landmarks(job.landmarks, model, opts.get("model_landmarks"))
+                landmarks = job.landmarks
+            except ShapespaceError as exc:
+                if asked:
+                    raise
+                warning = f"landmarks not used, aligned automatically: {one_line(exc)}"
+                align = "auto"
+        if align != "landmarks":
             opts.pop("model_landmarks", None)
         result = fit(model, job.scan, landmarks=landmarks, align=align, **opts)
+        if warning:
+            result.settings.setdefault("alignment", {})["landmarks_unusable"] = warning
         return BatchItem(job.index, job.scan, job.landmarks, "ok", result=result,
-                         seconds=time.perf_counter() - t0, worker=worker)
+                         seconds=time.perf_counter() - t0, worker=worker, warning=warning)
     except ShapespaceError as exc:
         error = one_line(exc)
     except MemoryError:
@@ -123,7 +161,7 @@ def fit_job(model, job: Job, options: dict, worker: str = "main") -> BatchItem:
     except Exception as exc:          # one bad scan never stops the batch
         error = f"{type(exc).__name__}: {one_line(exc)}"
     return BatchItem(job.index, job.scan, job.landmarks, "failed", error=error,
-                     seconds=time.perf_counter() - t0, worker=worker)
+                     seconds=time.perf_counter() - t0, worker=worker, warning=warning)
 
 
 def _failed(job: Job, error: str, worker: str = "") -> BatchItem:

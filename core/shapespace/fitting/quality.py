@@ -18,7 +18,11 @@ when those numbers are not to be trusted, and why. It looks at:
   model point, and that one on its own, the two are reported as swapped;
   when relabelling the landmarks as their mirror images (the subject's left
   and right exchanged, as between some markups) fits them far better than
-  the given labels, that is reported too;
+  the given labels, that is reported too. The jaw contour (Multi-PIE 0-16,
+  and the model landmarks at their points, such as an ICT model's ``chin``)
+  has a tolerance of its own: annotators put it on the face's outline in an
+  image, which moves with the view and lies on hair or a beard, 10 to 34 mm
+  from the model's point on good fits;
 * **scale**: the similarity's scale from model millimetres to scan
   millimetres; outside the plausible range of adult faces (or at the end of
   the automatic alignment's search range) the units or the landmarks are wrong.
@@ -34,7 +38,10 @@ import numpy as np
 
 from ..errors import input_name
 
-__all__ = ["QualityThresholds", "assess", "mirror_name", "summary_line"]
+__all__ = ["QualityThresholds", "assess", "contour_landmarks", "mirror_name", "summary_line"]
+
+#: Multi-PIE 68 numbering: the jaw contour, 0 (subject's right, at the ear) to 16
+JAW_CONTOUR = tuple(str(i) for i in range(17))
 
 #: Multi-PIE 68 numbering: each landmark's mirror image (the subject's right <-> left)
 _MIRROR_PAIRS = ([(i, 16 - i) for i in range(8)] + [(17 + i, 26 - i) for i in range(5)]
@@ -62,7 +69,15 @@ class QualityThresholds:
         Largest distance (mm) of a scan landmark from its fitted model
         landmark. On good fits landmarks stay within 7.5 mm (68 ICT
         landmarks) and 11 mm (eye corners behind glasses); swapped mouth
-        corners are 50 mm off.
+        corners are 50 mm off. Not for the jaw contour (below).
+    max_contour_landmark_mm : float
+        The same for the jaw contour (:func:`contour_landmarks`): a human
+        annotator places it on the face's outline in an image, which moves
+        with the view and lies on hair or a beard, so on good fits of
+        realistic markups it lies 10 to 34 mm from the model's point (23 mm
+        on a real bearded scan; tests/test_reliability_landmarks.py builds
+        such markups on held-out ICT faces); a contour in another markup's
+        order (mirrored, reversed) is 60 to 140 mm off at its ends.
     scale_range : (float, float)
         Plausible scale from model mm to scan mm (the automatic alignment
         searches the same range around its scale bands).
@@ -71,6 +86,7 @@ class QualityThresholds:
     min_coverage: float = 0.5
     max_covered_rms_fraction_of_tau: float = 0.4
     max_landmark_mm: float = 12.0
+    max_contour_landmark_mm: float = 40.0
     scale_range: tuple = (0.7, 1.4)
 
 
@@ -85,6 +101,30 @@ def mirror_name(name: str) -> str:
     parts = name.split("_")
     swapped = ["left" if p == "right" else "right" if p == "left" else p for p in parts]
     return "_".join(swapped)
+
+
+def contour_landmarks(names, model_landmarks) -> list[bool]:
+    """Which of ``names`` are jaw-contour landmarks: Multi-PIE 0-16, and any other name at one of their points.
+
+    Parameters
+    ----------
+    names : sequence of str
+        Model landmark names.
+    model_landmarks : dict of str to array_like (3,)
+        Every landmark of the model at the fit (:meth:`FitResult.landmarks_mm`):
+        a name at exactly the point of a contour number (an ICT model's
+        ``chin`` is 8) is the contour point under another name.
+
+    Returns
+    -------
+    list of bool
+        One per name.
+    """
+    contour = {tuple(np.asarray(model_landmarks[n], dtype=np.float64).tolist())
+               for n in JAW_CONTOUR if n in model_landmarks}
+    return [n in JAW_CONTOUR or (n in model_landmarks and
+                                 tuple(np.asarray(model_landmarks[n], dtype=np.float64).tolist()) in contour)
+            for n in names]
 
 
 def _similarity_rms(model_pts, scan_pts) -> tuple[float, np.ndarray]:
@@ -127,24 +167,31 @@ def _swapped_pairs(fitted, scan, flagged, limit):
     return pairs, moved
 
 
-def _mirror_rms(names, scan, mean_landmarks, rms0, limit):
+def _mirror_rms(names, scan, mean_landmarks, rms0, limits):
     """RMS after alignment of the mirror-relabelled landmarks, when it explains them far better; else None."""
     index = {n: i for i, n in enumerate(names)}
     perm = [index.get(mirror_name(n), i) for i, n in enumerate(names)]
     if sum(p != i for i, p in enumerate(perm)) < 4:     # too few mirror pairs to tell
         return None
     rms_m, r_m = _similarity_rms(mean_landmarks[perm], scan)
-    return rms_m if rms_m < 0.5 * rms0 and r_m.max() <= limit else None
+    return rms_m if rms_m < 0.5 * rms0 and np.all(r_m <= limits) else None
 
 
-def _landmark_reasons(names, fitted, scan, mean_landmarks, th) -> tuple[list, dict]:
-    """Reasons and measures from the landmarks of a landmark alignment (all mm, scan frame)."""
+def _landmark_reasons(names, fitted, scan, mean_landmarks, th, contour=None) -> tuple[list, dict]:
+    """Reasons and measures from the landmarks of a landmark alignment (all mm, scan frame).
+
+    ``contour`` (bool per landmark) marks the jaw-contour landmarks, judged
+    with ``th.max_contour_landmark_mm`` instead of ``th.max_landmark_mm``.
+    """
     names = list(names)
     k = len(names)
     resid = np.linalg.norm(fitted - scan, axis=1)
     limit = th.max_landmark_mm
-    flagged = resid > limit
-    measures = {"landmark_residuals_mm": {n: float(r) for n, r in zip(names, resid)}}
+    contour = np.zeros(k, bool) if contour is None else np.asarray(contour, dtype=bool)
+    limits = np.where(contour, max(th.max_contour_landmark_mm, limit), limit)
+    flagged = resid > limits
+    measures = {"landmark_residuals_mm": {n: float(r) for n, r in zip(names, resid)},
+                "contour_landmarks": [n for n, c in zip(names, contour) if c]}
     if mean_landmarks is not None:
         rms0, _ = _similarity_rms(mean_landmarks, scan)
         measures["landmark_rms_after_alignment_mm"] = rms0
@@ -152,24 +199,25 @@ def _landmark_reasons(names, fitted, scan, mean_landmarks, th) -> tuple[list, di
     measures["swapped_landmarks"] = [[names[i], names[j]] for i, j in pairs]
     if not flagged.any():
         return [], measures
-    worst = int(np.argmax(resid))
-    many = (f"{int(flagged.sum())} of {k} landmarks are more than {limit:g} mm from their model points "
+    worst = int(np.argmax(np.where(flagged, resid, -np.inf)))
+    tolerance = (f"{limit:g} mm (the jaw contour: {limits.max():g} mm)" if contour.any() else f"{limit:g} mm")
+    many = (f"{int(flagged.sum())} of {k} landmarks are more than {tolerance} from their model points "
             f"after the fit (worst: {names[worst]} at {resid[worst]:.0f} mm)")
     mirrored = None
     if mean_landmarks is not None and flagged.sum() >= 2:
-        mirrored = _mirror_rms(names, scan, mean_landmarks, rms0, limit)
+        mirrored = _mirror_rms(names, scan, mean_landmarks, rms0, limits)
     if mirrored is not None:
         measures["mirrored_landmarks"] = True
         return [f"the landmarks look mirrored (the subject's left and right exchanged, as in another "
                 f"markup): relabelled as their mirror images they fit {mirrored:.1f} mm RMS after "
                 f"alignment instead of {rms0:.1f} mm", many], measures
-    reasons = _placed_reasons(names, resid, flagged, pairs, moved)
+    reasons = _placed_reasons(names, resid, flagged, pairs, moved, contour)
     if len(reasons) > 4:          # a file in another markup's order: one summary, not 50 lines
         reasons = [_summary_reason(many, names, pairs, moved)]
     return reasons, measures
 
 
-def _placed_reasons(names, resid, flagged, pairs, moved) -> list:
+def _placed_reasons(names, resid, flagged, pairs, moved, contour) -> list:
     """One sentence per swapped pair, per landmark on another's point, per other far landmark."""
     reasons = [f"landmarks {names[i]} and {names[j]} look swapped: they are {resid[i]:.0f} and "
                f"{resid[j]:.0f} mm from their own model points after the fit, each near the other's"
@@ -177,8 +225,9 @@ def _placed_reasons(names, resid, flagged, pairs, moved) -> list:
     reasons += [f"landmark {names[i]} is {resid[i]:.0f} mm from its model point after the fit but "
                 f"{dij:.1f} mm from {names[j]}'s: wrong order or wrong name?" for i, j, dij in moved]
     placed = {i for p in pairs for i in p} | {i for i, _, _ in moved}
-    reasons += [f"landmark {names[i]} is {resid[i]:.0f} mm from its model point after the fit: "
-                "wrong order or wrong name?" for i in np.flatnonzero(flagged) if int(i) not in placed]
+    reasons += [f"landmark {names[i]} is {resid[i]:.0f} mm from its model point after the fit"
+                f"{' (far even for the jaw contour)' if contour[i] else ''}: wrong order or wrong name?"
+                for i in np.flatnonzero(flagged) if int(i) not in placed]
     return reasons
 
 
@@ -266,7 +315,8 @@ def assess(result, landmark_names=None, scan_landmarks_mm=None, mean_landmarks_m
             fitted = np.array([fitted_all[n] for n in names], dtype=np.float64)
             lm_reasons, lm_measures = _landmark_reasons(
                 names, fitted, np.asarray(scan_landmarks_mm, dtype=np.float64),
-                None if mean_landmarks_mm is None else np.asarray(mean_landmarks_mm, dtype=np.float64), th)
+                None if mean_landmarks_mm is None else np.asarray(mean_landmarks_mm, dtype=np.float64), th,
+                contour_landmarks(names, fitted_all))
             reasons += lm_reasons
             measures.update(lm_measures)
     return {"verdict": "poor" if reasons else "ok", "reasons": reasons, "measures": measures,

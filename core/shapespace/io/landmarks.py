@@ -10,12 +10,17 @@ Formats, chosen by suffix:
 * ``.ljson`` -- menpo's landmark JSON (versions 1 to 3, as menpo and
   menpo3d write it): labelled groups of points. Points are named by their
   labels: menpo's iBUG 68 labelling (``jaw``, ``left_eyebrow``,
-  ``right_eyebrow``, ``nose``, ``left_eye``, ``right_eye``, ``mouth``) maps
-  onto the Multi-PIE numbers ``"0"`` to ``"67"`` the models use (the k-th
-  point of ``mouth``, in file order as menpo counts them, is ``48 + k``,
-  wherever the label's points are in the file); a label with one point names
-  it (``nose_tip``). Points with ``null`` coordinates (not
-  annotated) are skipped;
+  ``right_eyebrow``, ``nose``, ``left_eye``, ``right_eye``, ``mouth``, or
+  the older ``chin``, ``leyebrow``, ``reyebrow``, ``nose``, ``leye``,
+  ``reye``, ``mouth``; sides as the image shows them, so ``left_eye`` is the
+  subject's right eye, 36-41) maps onto the Multi-PIE numbers ``"0"`` to
+  ``"67"`` the models use (the k-th point of ``mouth``, in file order as
+  menpo counts them, is ``48 + k``, wherever the label's points are in the
+  file; menpo's 66-, 65-, 51- and 49-point forms too); ``all`` or ``tri``
+  alone over 68 points numbers them in order; a label with one point names
+  it (``nose_tip``). Labels are read by their masks (index lists or one
+  boolean per point). Of several groups, those that can be named must
+  agree. Points with ``null`` coordinates (not annotated) are skipped;
 * ``.csv`` and ``.txt`` -- text, one landmark a line: ``x y z`` or
   ``name x y z``, separated by commas or whitespace (commas win when a line
   has one), ``#`` comments, an optional header line.
@@ -42,9 +47,20 @@ __all__ = ["read_landmarks", "write_landmarks"]
 LANDMARK_SUFFIXES = (".pp", ".json", ".csv", ".txt")
 #: what :func:`read_landmarks` reads (the writer writes :data:`LANDMARK_SUFFIXES`)
 READ_SUFFIXES = (".pp", ".json", ".ljson", ".csv", ".txt")
-#: menpo's iBUG 68 labels -> (first Multi-PIE number, number of points)
+#: menpo's iBUG 68 labels -> (first Multi-PIE number, number of points). menpo names sides as an
+#: image shows them: its ``left_eye`` is the subject's right eye (Multi-PIE 36-41)
 IBUG68_LABELS = {"jaw": (0, 17), "left_eyebrow": (17, 5), "right_eyebrow": (22, 5), "nose": (27, 9),
                  "left_eye": (36, 6), "right_eye": (42, 6), "mouth": (48, 20)}
+#: every part label menpo has written for the 68-point markup -> its iBUG 68 label: the labels of
+#: ``face_ibug_68`` / ``ibug_face_68`` (menpo 0.5 on) and those of ``ibug_68_points`` (pybug and
+#: menpo up to 0.4: ``chin``, ``leye``, ``reye``, ``leyebrow``, ``reyebrow``, ``nose``, ``mouth``)
+MENPO_LABEL_ALIASES = {**{k: k for k in IBUG68_LABELS}, "chin": "jaw", "leyebrow": "left_eyebrow",
+                       "reyebrow": "right_eyebrow", "leye": "left_eye", "reye": "right_eye"}
+#: labels that hold the whole markup in one (``ibug_68_trimesh``'s ``tri``, the older groups' ``all``)
+WHOLE_LABELS = ("all", "tri")
+#: menpo's mouths of fewer points -> their Multi-PIE numbers: 18 (the 66- and 49-point markups,
+#: without the inner corners 60 and 64) and 17 (``ibug_68_closed_mouth``, without 65-67)
+MOUTH_VARIANTS = {18: tuple(range(48, 60)) + (61, 62, 63, 65, 66, 67), 17: tuple(range(48, 65))}
 
 
 # ----------------------------------------------------------------------------
@@ -227,8 +243,37 @@ def _ljson_point(where: str, value):
     return _xyz(where, value)
 
 
-def _ljson_groups(path: Path, obj) -> tuple[str, list, list]:
-    """(group name, points, [(label, point indices)]) of an LJSON document, any version."""
+def _ljson_mask(path: Path, label: str, mask, n_points: int) -> list:
+    """A label's mask as sorted unique point indices: menpo's index list, or one boolean per point."""
+    if not isinstance(mask, list):
+        raise ShapespaceError(f"{path}: label {label!r}: mask is {type(mask).__name__}, not a list")
+    if mask and all(isinstance(m, bool) for m in mask):
+        if len(mask) != n_points:
+            raise ShapespaceError(f"{path}: label {label!r}: {len(mask)} mask values for {n_points} points")
+        return [i for i, m in enumerate(mask) if m]
+    bad = [m for m in mask if isinstance(m, bool) or not isinstance(m, int)]
+    if bad:
+        raise ShapespaceError(f"{path}: label {label!r}: mask entry {bad[0]!r} is not a point index")
+    out = sorted(set(mask))         # menpo's 66- and 49-point mouths list their corners twice
+    if out and not (0 <= out[0] and out[-1] < n_points):
+        raise ShapespaceError(f"{path}: label {label!r} points outside the {n_points} points")
+    return out
+
+
+def _ljson_group(path: Path, key: str, group) -> tuple[str, list, list]:
+    """(name, points, [(label, point indices)]) of one version 2 / 3 group."""
+    points = group["landmarks"]["points"]
+    if not isinstance(points, list):
+        raise ShapespaceError(f"{path}: group {key or 'of the file'}: 'points' is not a list")
+    labels = []
+    for lb in group.get("labels") or []:
+        label = str(lb["label"])
+        labels.append((label, _ljson_mask(path, label, lb["mask"], len(points))))
+    return key, points, labels
+
+
+def _ljson_groups(path: Path, obj) -> list:
+    """Every landmark group of an LJSON document, any version: [(group name, points, [(label, indices)])]."""
     if not isinstance(obj, dict):
         raise ShapespaceError(f"{path}: expected an LJSON object with 'version'")
     version = obj.get("version")
@@ -239,28 +284,15 @@ def _ljson_groups(path: Path, obj) -> tuple[str, list, list]:
                 start = len(points)
                 points += [lm["point"] for lm in g["landmarks"]]
                 labels.append((str(g["label"]), list(range(start, len(points)))))
-            return "", points, labels
+            return [("", points, labels)]
         if version == 2:
-            groups = {"": obj}
-        elif version == 3:
+            return [_ljson_group(path, "", obj)]
+        if version == 3:
             groups = obj["groups"]
             if not isinstance(groups, dict) or not groups:
                 raise ShapespaceError(f"{path}: LJSON version 3 without groups")
-        else:
-            raise ShapespaceError(f"{path}: LJSON version {version!r} is not 1, 2 or 3")
-        if len(groups) > 1:
-            named = [k for k in groups if "68" in k] or [k for k in groups
-                                                         if len(groups[k]["landmarks"]["points"]) == 68]
-            if len(named) != 1:
-                raise ShapespaceError(f"{path}: several landmark groups ({', '.join(groups)}); "
-                                      "keep one (e.g. face_ibug_68) in the file")
-            key = named[0]
-        else:
-            key = next(iter(groups))
-        group = groups[key]
-        points = group["landmarks"]["points"]
-        labels = [(str(lb["label"]), sorted(int(i) for i in lb["mask"])) for lb in group.get("labels") or []]
-        return str(key), points, labels
+            return [_ljson_group(path, str(k), g) for k, g in groups.items()]
+        raise ShapespaceError(f"{path}: LJSON version {version!r} is not 1, 2 or 3")
     except ShapespaceError:
         raise
     except (KeyError, TypeError, ValueError, AttributeError) as exc:
@@ -268,29 +300,76 @@ def _ljson_groups(path: Path, obj) -> tuple[str, list, list]:
         raise ShapespaceError(f"{path}: not LJSON version {version} (missing or bad {what})") from None
 
 
+def _part_numbers(path: Path, label: str, count: int) -> list:
+    """The Multi-PIE numbers of the points of one part label of menpo's 68-point markup, in order."""
+    part = MENPO_LABEL_ALIASES.get(label, label)
+    start, full = IBUG68_LABELS[part]
+    if count == full:
+        return list(range(start, start + full))
+    if part == "mouth" and count in MOUTH_VARIANTS:
+        return list(MOUTH_VARIANTS[count])
+    sizes = f"{full}" + (f" (or {', '.join(str(c) for c in MOUTH_VARIANTS)} in its 66-, 65- and 49-point forms)"
+                         if part == "mouth" else "")
+    raise ShapespaceError(f"{path}: label {label!r} has {count} points; menpo's iBUG 68 labelling has {sizes}")
+
+
 def _ljson_names(path: Path, group: str, n_points: int, labels: list) -> list:
-    """A name per point, from the labels: Multi-PIE numbers for iBUG 68, else one-point labels."""
+    """A name per point (None: in no label), from the labels.
+
+    One point per label names it after the label; menpo's part labels (any
+    vocabulary of :data:`MENPO_LABEL_ALIASES`) give the Multi-PIE numbers; a
+    label covering the whole markup (``all``, ``tri``) of 68 points, or no
+    labels in a group named for the 68 points, numbers the points in order.
+    """
     names = [None] * n_points
-    known = {label for label, _ in labels} <= set(IBUG68_LABELS) and labels
-    if known:
-        for label, idx in labels:
-            start, count = IBUG68_LABELS[label]
-            if len(idx) != count:
-                raise ShapespaceError(f"{path}: label {label!r} has {len(idx)} points; menpo's iBUG 68 "
-                                      f"labelling has {count}")
-            for k, i in enumerate(idx):
-                names[i] = str(start + k)
-    elif labels and all(len(idx) == 1 for _, idx in labels):
+    if labels and all(len(idx) == 1 for _, idx in labels):
         for label, idx in labels:
             names[idx[0]] = label
-    elif "ibug_68" in group and n_points == 68:        # the group itself says the order
-        names = [str(i) for i in range(68)]
-    else:
-        raise ShapespaceError(
-            f"{path}: cannot tell which landmarks the points are from the labels "
-            f"({', '.join(lb for lb, _ in labels) or 'none'}): use menpo's iBUG 68 labels "
-            f"({', '.join(IBUG68_LABELS)}) or one point per label named after a model landmark")
-    return names
+        return names
+    parts = [(lb, idx) for lb, idx in labels if lb not in WHOLE_LABELS]
+    if parts and all(lb in MENPO_LABEL_ALIASES for lb, _ in parts):
+        seen = {}
+        for label, idx in parts:
+            part = MENPO_LABEL_ALIASES[label]
+            if part in seen:
+                raise ShapespaceError(f"{path}: labels {seen[part]!r} and {label!r} are both menpo's {part!r}")
+            seen[part] = label
+            for i, number in zip(idx, _part_numbers(path, label, len(idx))):
+                if names[i] is not None:
+                    raise ShapespaceError(f"{path}: point {i} is in two labels")
+                names[i] = str(number)
+        return names
+    whole = not parts and any(lb in WHOLE_LABELS and len(idx) == n_points for lb, idx in labels)
+    if n_points == 68 and (whole or (not labels and "68" in group and "ibug" in group)):
+        return [str(i) for i in range(68)]
+    older = [lb for lb in MENPO_LABEL_ALIASES if lb not in IBUG68_LABELS]
+    raise ShapespaceError(
+        f"{path}: cannot tell which landmarks the points are from the labels "
+        f"({', '.join(lb for lb, _ in labels) or 'none'}): use menpo's iBUG 68 labels "
+        f"({', '.join(IBUG68_LABELS)}, or the older {', '.join(older)}) or one point per label "
+        "named after a model landmark")
+
+
+def _named_group(path: Path, groups: list) -> tuple[list, list]:
+    """The (names, points) of the group to read: the only one, or the groups that can be named, if they agree."""
+    if len(groups) == 1:
+        key, points, labels = groups[0]
+        return _ljson_names(path, key, len(points), labels), points
+    named, first_error = [], None
+    for key, points, labels in groups:
+        try:
+            named.append((key, _ljson_names(path, key, len(points), labels), points))
+        except ShapespaceError as exc:
+            first_error = first_error or exc
+    if not named:
+        raise first_error
+    key, names, points = named[0]
+    for other, names2, points2 in named[1:]:
+        same = {n: p for n, p in zip(names, points) if n} == {n: p for n, p in zip(names2, points2) if n}
+        if not same:
+            raise ShapespaceError(f"{path}: several landmark groups ({', '.join(g[0] for g in groups)}) "
+                                  f"that disagree ({key}, {other}); keep one (e.g. face_ibug_68) in the file")
+    return names, points
 
 
 def _read_ljson_landmarks(path: Path):
@@ -299,11 +378,7 @@ def _read_ljson_landmarks(path: Path):
         obj = json.loads(read_text(path))
     except json.JSONDecodeError as exc:
         raise ShapespaceError(f"{path} line {exc.lineno}: invalid JSON ({exc.msg})") from None
-    group, points, labels = _ljson_groups(path, obj)
-    for label, idx in labels:
-        if any(not 0 <= i < len(points) for i in idx):
-            raise ShapespaceError(f"{path}: label {label!r} points outside the {len(points)} points")
-    names = _ljson_names(path, group, len(points), labels)
+    names, points = _named_group(path, _ljson_groups(path, obj))
     out_names, coords, wheres = [], [], []
     for i, (name, value) in enumerate(zip(names, points)):
         where = f"{path}: point {i}" + (f" ({name!r})" if name else "")
