@@ -493,7 +493,7 @@ def bad_scan_files(folder):
     garbage = folder / "garbage.ply"
     garbage.write_bytes(b"ply\nformat binary_little_endian 1.0\nelement vertex 100\n"
                         b"property float x\nproperty float y\nproperty float z\nend_header\n\x00\x01")
-    cases.append((garbage, "cannot read PLY"))
+    cases.append((garbage, "declares 100 vertices (at least 1200 bytes), the file holds 2 bytes"))
     return cases
 
 

@@ -43,7 +43,11 @@ def scan_colours(args):
     if not args.head or not args.texture:
         return None
     from ..io.scan_colours import read_scan_colours
-    return read_scan_colours(args.scan)
+    args.colour_warnings = []
+    source = read_scan_colours(args.scan, warnings=args.colour_warnings)
+    for line in args.colour_warnings:
+        print(f"shapespace: warning: {line}", file=sys.stderr)
+    return source
 
 
 def fit_options(args, model):
@@ -91,6 +95,9 @@ def cmd_fit(args) -> int:
                      **head.as_dict())
     finally:
         bar.close()
+    if args.head and args.texture and colours is None:
+        from ..fitting.head_stage import no_colour
+        result.head.info["texture"] = no_colour(args.colour_warnings)
     dropped = result.scan.get("dropped_points", 0)
     if dropped:
         print(f"shapespace: warning: {args.scan}: dropped {dropped} of {dropped + result.scan['points']} "
@@ -126,7 +133,8 @@ def cmd_fit(args) -> int:
         h = result.head
         tex = (f"; scan colours baked into {len(h.textures)} textures of {head.texture_size} px in "
                f"{result.timings['texture']:.2f} s" if h.textures else
-               "; no texture (--no-texture)" if not args.texture else "; no texture: the scan has no colour")
+               "; no texture (--no-texture)" if not args.texture else
+               "; no texture: " + h.info["texture"].removeprefix("none: ").split(" (")[0])
         print(f"head: {h.n_vertices} vertices, {len(h.material_names)} materials, "
               f"{len(h.expression_names)} expressions, completed in {result.timings['head']:.2f} s{tex} -> {args.head}")
     return 0

@@ -50,16 +50,34 @@ def bake_texture(result, scan, texture, tau_units: float, size: int) -> None:
         Width and height of each texture, texels.
     """
     t0 = time.perf_counter()
-    source = texture
+    source, warnings = texture, []
     if texture is True:
         from ..io.scan_colours import read_scan_colours
-        source = read_scan_colours(scan) if isinstance(scan, (str, Path)) else None
+        source = read_scan_colours(scan, warnings=warnings) if isinstance(scan, (str, Path)) else None
+    elif texture is not None:
+        warnings = list(getattr(texture, "warnings", None) or [])
     head = result.head
     if source is None:
-        head.info["texture"] = "none: the scan has no colour (vertex colours or a texture)"
+        head.info["texture"] = no_colour(warnings)
         return
     from ..head.texture import bake
     baked = bake(head, source, tau=tau_units, size=size)
     head.textures = baked["images"]
     head.info["texture"] = baked["info"]
+    if warnings:
+        head.info["texture"]["not_read"] = warnings
     result.timings["texture"] = time.perf_counter() - t0
+
+
+def no_colour(warnings=()) -> str:
+    """The head report's ``texture`` line when no scan colour is baked (the skin keeps its flat materials).
+
+    Parameters
+    ----------
+    warnings : list of str
+        What of the scan's colours could not be read
+        (:func:`~shapespace.io.scan_colours.read_scan_colours`); none: the scan has no colour.
+    """
+    if warnings:
+        return "none: the scan's colours could not be read (" + "; ".join(warnings) + ")"
+    return "none: the scan has no colour (vertex colours or a texture)"

@@ -17,7 +17,7 @@ from .files import existing_file
 from .mesh_arrays import as_array, fan_triangles, vertex_colors
 from .trimesh_exchange import trimesh_arrays, trimesh_load
 
-__all__ = ["read_ply", "read_ply_vertex_data", "write_ply"]
+__all__ = ["check_declared_sizes", "read_ply", "read_ply_vertex_data", "write_ply"]
 
 
 _PLY_TYPES = {"char": "i1", "int8": "i1", "uchar": "u1", "uint8": "u1", "short": "i2", "int16": "i2",
@@ -143,8 +143,92 @@ def _read_ply_binary(path: Path):
 
 
 
+def _counts(elements) -> str:
+    """``1000 vertices and 1996 faces``: an element list's declared counts, in words."""
+    plural = {"vertex": "vertices", "face": "faces", "edge": "edges"}
+    words = [f"{count} {plural.get(name, name + ' elements') if count != 1 else name}"
+             for name, count, _ in elements]
+    return " and ".join(words) if words else "no elements"
+
+
+def _body_rows(path: Path, start: int) -> tuple[int, int]:
+    """(rows, blank lines among them) of an ASCII PLY body from byte ``start``: its lines up to the
+    last non-blank one, counted block by block (the file is not held whole)."""
+    import re
+    end = path.stat().st_size
+    with open(path, "rb") as fh:
+        while end > start:                          # trailing blanks (and newlines) are no rows
+            fh.seek(max(start, end - (1 << 16)))
+            tail = fh.read(end - max(start, end - (1 << 16)))
+            end -= len(tail) - len(tail.rstrip())
+            if tail.rstrip():
+                break
+        fh.seek(start)
+        first = fh.read(min(end - start, 1 << 16))
+        sep = b"\r" if b"\n" not in first and b"\r" in first else b"\n"   # old Mac line ends
+        blank = re.compile(rb"(?m)^[ \t\r\f\v]*\n" if sep == b"\n" else rb"(?:^|(?<=\r))[ \t\f\v]*\r")
+        fh.seek(start)
+        rows = blanks = 0
+        left, carry = end - start, b""
+        while left > 0:
+            chunk = fh.read(min(left, 1 << 24))
+            left -= len(chunk)
+            block = carry + chunk
+            cut = block.rfind(sep) + 1 if left > 0 else len(block)
+            done, carry = block[:cut], block[cut:]
+            rows += done.count(sep)
+            blanks += len(blank.findall(done))
+    return rows + (1 if end > start else 0), blanks    # the last row ends at ``end``, unterminated
+
+
+def check_declared_sizes(path) -> None:
+    """Refuse a PLY whose header declares more (or, in ASCII, other) data than the file holds.
+
+    Runs on the header and the file's size (a binary body) or its line count
+    (an ASCII body) before anything is allocated or parsed: a binary body must
+    hold at least the declared elements' fixed-size parts (lists counted
+    empty), an ASCII body exactly one line per declared element, no blank
+    line among them. A header this module does not parse is left to trimesh.
+
+    Raises
+    ------
+    ShapespaceError
+        One line naming the file, the declared counts and what the file holds.
+    """
+    p = Path(path)
+    with open(p, "rb") as fh:
+        head = fh.read(1 << 16)
+    parsed = _ply_header(head)
+    if parsed is None:
+        return
+    fmt, elements, body = parsed
+    if fmt == "ascii":
+        rows, blanks = _body_rows(p, body)
+        declared = sum(count for _, count, _ in elements)
+        if blanks:
+            raise ShapespaceError(f"{p}: {blanks} blank line(s) among the rows of the ASCII body "
+                                  f"(one line per element: {_counts(elements)})")
+        if rows != declared:
+            raise ShapespaceError(f"{p}: the header declares {_counts(elements)} ({declared} rows), "
+                                  f"the ASCII body holds {rows} rows")
+    elif fmt in ("binary_little_endian", "binary_big_endian"):
+        need = 0
+        for _, count, props in elements:
+            row = sum(np.dtype(kind[0] if isinstance(kind, tuple) else kind).itemsize for _, kind in props)
+            need += count * row
+        held = p.stat().st_size - body
+        if need > held:
+            raise ShapespaceError(f"{p}: the header declares {_counts(elements)} (at least {need} bytes), "
+                                  f"the file holds {held} bytes after its header")
+
+
 def read_ply(path: Path) -> tuple[np.ndarray, np.ndarray | None]:
-    """Vertices (file order) and faces of a PLY file (binary PLY read by array reads, else trimesh)."""
+    """Vertices (file order) and faces of a PLY file (binary PLY read by array reads, else trimesh).
+
+    The header's declared sizes are checked against the file first
+    (:func:`check_declared_sizes`).
+    """
+    check_declared_sizes(path)
     try:
         fast = _read_ply_binary(path)
     except (OSError, ValueError):
@@ -169,6 +253,7 @@ def read_ply_vertex_data(path) -> dict[str, np.ndarray]:
         file's dtypes and vertex order.
     """
     p = existing_file(path)
+    check_declared_sizes(p)
     kw = trimesh_load(p, "PLY")
     raw = kw.get("metadata", {}).get("_ply_raw", {})
     data = raw.get("vertex", {}).get("data")
