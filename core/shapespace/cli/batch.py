@@ -128,6 +128,8 @@ class _Progress:
             line = f"[{k}/{self.total}] ok {row['scan']} ({row['seconds'] or 0:.1f} s, median distance {med})"
             if (row.get("quality") or "").startswith("poor"):
                 line += f"; warning: {row['quality']}"
+            if row.get("warning"):
+                line += f"; warning: {row['warning']}"
         else:
             error = row["error"]
             line = f"[{k}/{self.total}] failed " + (error if error.startswith(row["scan"]) else
