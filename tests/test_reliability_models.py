@@ -22,7 +22,7 @@ from shapespace.errors import ShapespaceError
 from shapespace.io import atomic
 from shapespace.io.atomic import OutputSet, atomic_file, clean_stale
 from shapespace.io.modelfile import HEAD_FILE_KINDS, _kinds, describe_model, read_model, save_model
-from shapespace.models import KINDS, model_class
+from shapespace.models import KINDS, file_schema, model_class
 from shapespace.models.pca import PCAModel
 from shapespace.store import list_models
 
@@ -85,10 +85,11 @@ def test_schema_covers_every_array_a_model_writes(model, cli_models):
     """The reader loads only the keys it knows: every array a model writes must be one of them."""
     wavelet = shapespace.load_model(cli_models[1])
     for m in (model, wavelet):
-        assert set(m.to_arrays()) <= set(_kinds(type(m))), type(m)
+        assert set(m.to_arrays()) <= set(_kinds(m.kind)), type(m)
     for kind in KINDS:
-        cls = model_class(kind)
-        assert set(cls.optional_keys) <= set(cls.file_kinds)
+        cls, schema = model_class(kind), file_schema(kind)
+        assert cls.file_kinds is schema.kinds and cls.optional_keys is schema.optional
+        assert set(schema.optional) <= set(schema.kinds)
     from shapespace.head.asset import HeadAsset
     assert set(HEAD_FILE_KINDS) == {f.name for f in dataclasses.fields(HeadAsset)}
 
@@ -129,6 +130,29 @@ def test_a_header_declaring_2_to_the_40_rows_is_one_line(model, tmp_path):
                            lambda old: _npy_header((2 ** 40, 3)) + old[128:])
     text = _one_line_error(path, "mean declares shape (1099511627776, 3)", "holds")
     assert f"({2 ** 40 * 24 + 128} bytes)" in text                # the bytes it declares, against what it holds
+
+
+def test_text_and_memory_are_bounded_before_loading(model, tmp_path, monkeypatch):
+    import shapespace.io.modelfile as modelfile
+    path = _rewrite(model, tmp_path / "t.npz", training=np.array("{" + " " * (5 << 20) + "}"))   # 20 MB of text
+    _one_line_error(path, "training declares 21 MB of text")
+    path = _rewrite(model, tmp_path / "m.npz")
+    monkeypatch.setattr(modelfile, "_free_memory", lambda: 100_000)
+    _one_line_error(path, "its arrays need 0.0 GB, more than the 0.0 GB of memory free")
+    monkeypatch.setattr(modelfile, "_free_memory", lambda: None)
+
+    def no_memory(*args, **kwargs):
+        raise MemoryError
+    monkeypatch.setattr(np.lib.format, "read_array", no_memory)
+    _one_line_error(path, "GB, more memory than is free")
+
+
+def test_free_memory_is_a_number_on_linux():
+    from shapespace.io.modelfile import _free_memory
+    free = _free_memory()
+    assert free is None or free > 0
+    if sys.platform.startswith("linux"):
+        assert free is not None
 
 
 @pytest.mark.parametrize("key, value, needle", [
@@ -397,3 +421,14 @@ def test_disk_full_names_the_target_not_the_staging_file(model, tmp_path, monkey
         monkeypatch.setattr(atomic.os, "fsync", full)
         with atomic_file(tmp_path / "x.bin") as fh:
             fh.write(b"1")
+
+
+def test_listing_a_wavelet_model_loads_no_scipy(cli_models, tmp_path):
+    """The headers and CRCs are checked from the schema, without the wavelet model's class (scipy)."""
+    (tmp_path / "models").mkdir()
+    shutil.copy(cli_models[1], tmp_path / "models" / "local.npz")
+    code = ("import sys\nfrom shapespace.cli import main\nassert main(['models', 'list']) == 0\n"
+            "print(sorted({m.split('.')[0] for m in sys.modules} & {'scipy'}))\n")
+    env = {**os.environ, "PYTHONPATH": str(ROOT / "core"), "SHAPESPACE_HOME": str(tmp_path)}
+    out = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True, check=True).stdout
+    assert "local  wavelet" in out and out.splitlines()[-1] == "[]", out

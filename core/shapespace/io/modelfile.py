@@ -16,6 +16,7 @@ not negative, indices in range) before the model is built.
 from __future__ import annotations
 
 import math
+import tokenize
 import zipfile
 import zlib
 from pathlib import Path
@@ -23,8 +24,9 @@ from pathlib import Path
 import numpy as np
 
 from ..errors import ShapespaceError, one_line
-from ..models import KINDS, model_class
-from ..models.base import COMMON_FILE_KINDS, FORMAT_VERSION, UNITS, training_settings
+from ..models import KINDS, file_schema, model_class
+from ..models.base import FORMAT_VERSION, UNITS, training_settings
+from ..models.schema import COMMON_FILE_KINDS
 from .atomic import atomic_file
 
 COMMON_KEYS = tuple(COMMON_FILE_KINDS)
@@ -39,12 +41,15 @@ HEAD_PREFIX = "head_"
 MAX_ABS = 1e12
 #: largest magnitude of a model's positions ("mm" arrays: a kilometre; a face is a few hundred mm)
 MAX_MM = 1e6
+#: most bytes of one text member (names, the training settings: a few kB in a real model)
+MAX_TEXT_BYTES = 16 << 20
 #: what a damaged file's message suggests
 REBUILD = ("rebuild it ('shapespace models build --from SOURCE' for the stored ict-global / ict-local, "
            "'shapespace train' for others) or copy it again")
-#: what reading a damaged archive can raise (zip structure, deflate stream, CRC, short data, npy header)
+#: what reading a damaged archive can raise (zip structure, deflate stream, CRC, short data, npy header:
+#: numpy tokenizes an old header's text)
 _DAMAGED = (zipfile.BadZipFile, zlib.error, EOFError, OSError, ValueError, NotImplementedError, RuntimeError,
-            OverflowError)
+            OverflowError, tokenize.TokenError, SyntaxError)
 _DTYPE_WORDS = {"f": "floats", "f+": "floats", "f>": "floats", "mm": "floats", "i": "integers", "U": "text",
                 "b": "booleans"}
 
@@ -89,8 +94,9 @@ def read_model(path):
     path = Path(path)
     with _archive(path) as zf:
         kind, headers = _inspect(path, zf)
+        _check_memory(path, headers)
         arrays = {key: _load(path, key, h, zf) for key, h in headers.items()}
-    _check_values(path, arrays, _kinds(model_class(kind)))
+    _check_values(path, arrays, _kinds(kind))
     try:
         return model_class(kind).from_arrays(arrays)
     except ShapespaceError as exc:
@@ -146,9 +152,9 @@ def _archive(path: Path) -> zipfile.ZipFile:
     return zf
 
 
-def _kinds(cls) -> dict:
-    """Every key a model file of class ``cls`` may hold -> its kind of values."""
-    return {**COMMON_FILE_KINDS, **cls.file_kinds, **{HEAD_PREFIX + k: v for k, v in HEAD_FILE_KINDS.items()}}
+def _kinds(kind: str) -> dict:
+    """Every key a model file of ``kind`` may hold -> its kind of values."""
+    return {**COMMON_FILE_KINDS, **file_schema(kind).kinds, **{HEAD_PREFIX + k: v for k, v in HEAD_FILE_KINDS.items()}}
 
 
 def _inspect(path: Path, zf: zipfile.ZipFile):
@@ -163,8 +169,8 @@ def _inspect(path: Path, zf: zipfile.ZipFile):
     kind = str(_scalar(path, "kind", "U", members, zf))
     if kind not in KINDS:
         raise ShapespaceError(f"{path}: unknown model kind {kind!r} (known: {', '.join(KINDS)})")
-    cls = model_class(kind)
-    kinds = _kinds(cls)
+    schema = file_schema(kind)
+    kinds = _kinds(kind)
     for key in COMMON_KEYS:
         if key not in members:
             raise ShapespaceError(f"{path}: missing key {key!r}")
@@ -179,9 +185,9 @@ def _inspect(path: Path, zf: zipfile.ZipFile):
     except ShapespaceError as exc:
         raise ShapespaceError(f"{path}: {exc}") from None
     _check_common(path, headers)
-    for key, shape in cls.array_shapes(headers).items():
+    for key, shape in schema.shapes(headers).items():
         if key not in headers:
-            if key in cls.optional_keys:
+            if key in schema.optional:
                 continue
             raise ShapespaceError(f"{path}: missing key {key!r} for a {kind} model")
         _check_shape(path, key, headers[key], shape)
@@ -220,7 +226,42 @@ def _header(path: Path, key: str, kind: str, info: zipfile.ZipInfo, zf: zipfile.
                               f"{info.file_size} bytes; {REBUILD}")
     if not _dtype_fits(dtype, kind, header.size):
         raise ShapespaceError(f"{path}: {key} must be {_DTYPE_WORDS[kind]}, got {dtype}")
+    if kind == "U" and need > MAX_TEXT_BYTES:
+        raise ShapespaceError(f"{path}: {key} declares {need / 1e6:.0f} MB of text, more than a model's "
+                              f"{MAX_TEXT_BYTES / 1e6:.0f} MB")
     return header
+
+
+def _check_memory(path: Path, headers: dict) -> None:
+    """Refuse, before allocating, a model whose arrays need more memory than this process can get."""
+    need = sum(h.size * h.dtype.itemsize for h in headers.values())
+    free = _free_memory()
+    if free is not None and need > free:
+        raise ShapespaceError(f"{path}: its arrays need {need / 1e9:.1f} GB, more than the {free / 1e9:.1f} GB "
+                              "of memory free")
+
+
+def _free_memory():
+    """Bytes this process can still allocate (Linux: MemAvailable, and the address-space limit), or None."""
+    free = None
+    try:
+        with open("/proc/meminfo", encoding="ascii") as fh:
+            for line in fh:
+                if line.startswith("MemAvailable:"):
+                    free = int(line.split()[1]) * 1024
+                    break
+    except (OSError, ValueError, IndexError):
+        pass
+    try:
+        import resource
+        soft, _ = resource.getrlimit(resource.RLIMIT_AS)
+        if soft != resource.RLIM_INFINITY:
+            with open("/proc/self/statm", encoding="ascii") as fh:
+                used = int(fh.read().split()[0]) * resource.getpagesize()
+            free = max(0, soft - used) if free is None else min(free, max(0, soft - used))
+    except (ImportError, OSError, ValueError, IndexError):
+        pass
+    return free
 
 
 def _dtype_fits(dtype: np.dtype, kind: str, size: int) -> bool:

@@ -15,13 +15,20 @@ KINDS = tuple(_KINDS)
 
 _CLASSES = {"ShapeModel": "base", **{cls: module for module, cls in _KINDS.values()}}
 
-__all__ = ["KINDS", "model_class", *_CLASSES]
+__all__ = ["KINDS", "model_class", "file_schema", *_CLASSES]
 
 
 def model_class(kind: str):
     """The model class of ``kind`` (one of :data:`KINDS`); a KeyError for any other."""
     module, cls = _KINDS[kind]
     return getattr(importlib.import_module(f".{module}", __name__), cls)
+
+
+def file_schema(kind: str):
+    """The :class:`~shapespace.models.schema.FileSchema` of ``kind`` (imports no model class); a KeyError
+    for a kind not in :data:`KINDS`."""
+    from .schema import SCHEMAS
+    return SCHEMAS[kind]
 
 
 def __getattr__(name):

@@ -12,17 +12,12 @@ import json
 import numpy as np
 
 from ..errors import ShapespaceError
+from .schema import COMMON_FILE_KINDS  # noqa: F401  (the common arrays of a model file)
 
 FORMAT_VERSION = 1
 
 #: Length units a model may be in: the fit, its options and its outputs work in millimetres.
 UNITS = ("mm",)
-
-#: What each array of a model file holds, by key (see :attr:`ShapeModel.file_kinds`).
-COMMON_FILE_KINDS = {
-    "format_version": "i", "kind": "U", "units": "U", "mean": "mm", "faces": "i", "landmark_names": "U",
-    "landmark_indices": "i", "std": "f+", "training": "U",
-}
 
 
 class ShapeModel:
@@ -50,9 +45,8 @@ class ShapeModel:
 
     kind = "base"
     head_ = None
-    #: the kind's own arrays of a model file, by key (a key of the common ones overrides it): ``"f"``
-    #: finite floats, ``"f+"`` finite floats >= 0, ``"f>"`` finite floats > 0, ``"mm"`` positions (finite,
-    #: within a kilometre), ``"i"`` integers, ``"U"`` text, ``"b"`` booleans (the reader checks each)
+    #: the kind's own arrays of a model file, by key, and the kind of values of each
+    #: (:mod:`shapespace.models.schema`; the reader checks each before it builds a model)
     file_kinds: dict = {}
     #: keys of :attr:`file_kinds` a model file may lack
     optional_keys: tuple = ()

@@ -8,6 +8,7 @@ import numpy as np
 from ..align.procrustes import generalized_procrustes
 from ..errors import ShapespaceError
 from .base import ShapeModel
+from .schema import SCHEMAS
 
 
 class PCAModel(ShapeModel):
@@ -36,7 +37,8 @@ class PCAModel(ShapeModel):
     """
 
     kind = "pca"
-    file_kinds = {"std": "f>", "components": "f", "all_variance": "f+"}   # a component of no variance: no box
+    file_kinds, optional_keys = SCHEMAS["pca"].kinds, SCHEMAS["pca"].optional
+    array_shapes = staticmethod(SCHEMAS["pca"].shapes)
 
     def __init__(self, n_components=30, scale: bool = True):
         self.n_components = n_components
@@ -175,10 +177,3 @@ class PCAModel(ShapeModel):
         model.scale = bool(model.training_.get("scale", True))
         model._set_head(model.head_, model.n_vertices)
         return model
-
-    @staticmethod
-    def array_shapes(arrays: dict) -> dict:
-        """Expected shape of each kind-specific array (None = any length)."""
-        n = arrays["mean"].shape[0]
-        d = arrays["std"].shape[0]
-        return {"components": (d, n, 3), "all_variance": (None,)}

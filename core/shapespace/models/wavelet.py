@@ -34,6 +34,7 @@ from . import lifting
 from .base import ShapeModel
 from .geometry_image import GeometryImage
 from .pca import PCAModel
+from .schema import SCHEMAS
 
 __all__ = ["WaveletModel", "coefficient_pca", "principal_axes", "nearest_grid_nodes"]
 
@@ -208,15 +209,8 @@ class WaveletModel(ShapeModel):
     """
 
     kind = "wavelet"
-    file_kinds = {
-        "coef_mean": "mm", "rotations": "f", "base": "i", "levels": "i", "template_mean": "mm",
-        "template_faces": "i", "template_landmark_names": "U", "template_landmark_indices": "i",
-        "gi_base": "i", "gi_levels": "i", "gi_uv": "f", "gi_hole_mask": "b",
-        **{f"gi_{m}_{k}": t for m in "RG" for k, t in (("data", "f"), ("indices", "i"), ("indptr", "i"),
-                                                       ("shape", "i"))},
-        "global_components": "f", "global_all_variance": "f+", "global_std": "f>",
-    }
-    optional_keys = ("global_components", "global_all_variance", "global_std")
+    file_kinds, optional_keys = SCHEMAS["wavelet"].kinds, SCHEMAS["wavelet"].optional
+    array_shapes = staticmethod(SCHEMAS["wavelet"].shapes)
 
     def __init__(self, base=(5, 7), levels: int = 6, scale: bool = True, global_components=GLOBAL_COMPONENTS):
         self.base = base
@@ -482,18 +476,3 @@ class WaveletModel(ShapeModel):
         model.global_ = _global_part(arrays, model)
         model.global_components = 0 if model.global_ is None else model.global_.n_params
         return model
-
-    @staticmethod
-    def array_shapes(arrays: dict) -> dict:
-        """Expected shape of each kind-specific array (None = any length)."""
-        n = arrays["mean"].shape[0]
-        tm = arrays.get("template_mean")
-        n_t = tm.shape[0] if tm is not None and tm.ndim == 2 else None
-        return {
-            "std": (3 * n,), "coef_mean": (n, 3), "rotations": (n, 3, 3), "base": (2,), "levels": (),
-            "template_mean": (None, 3), "template_faces": (None, 3),
-            "template_landmark_names": (None,), "template_landmark_indices": (None,),
-            "gi_base": (2,), "gi_levels": (), "gi_uv": (n_t, 2), "gi_hole_mask": (n,),
-            "gi_R_data": (None,), "gi_R_indices": (None,), "gi_R_indptr": (n + 1,), "gi_R_shape": (2,),
-            "gi_G_data": (None,), "gi_G_indices": (None,), "gi_G_indptr": (None,), "gi_G_shape": (2,),
-        }

@@ -100,7 +100,7 @@ class StoredModel:
 
 def _describe(path: Path) -> StoredModel:
     """A model file's entry, never an exception: a file that cannot be used is listed with its problem."""
-    from ..io.modelfile import describe_model
+    from ..io.modelfile import REBUILD, describe_model
     kind, source, date, head, problem = "?", "", "", False, ""
     try:
         facts = describe_model(path)
@@ -108,7 +108,7 @@ def _describe(path: Path) -> StoredModel:
         source = str(training.get("source", "?"))
         date = str(training.get("built", ""))
     except ShapespaceError as exc:
-        problem = str(exc).replace(f"{path}: ", "", 1)
+        problem = str(exc).replace(f"{path}: ", "", 1).replace(f"; {REBUILD}", "")    # the listing says how
     except Exception as exc:          # noqa: BLE001 - one bad file must not break the listing of the others
         problem = f"unreadable ({type(exc).__name__}: {' '.join(str(exc).split())})"
     try:
