@@ -367,7 +367,12 @@ def test_an_old_staging_file_of_a_running_process_is_stale(tmp_path):
     assert clean_stale(tmp_path) == [stale]
 
 
-def test_a_failed_commit_puts_back_the_files_it_replaced(tmp_path, monkeypatch):
+@pytest.mark.parametrize("hard_links", [True, False])
+def test_a_failed_commit_puts_back_the_files_it_replaced(tmp_path, monkeypatch, hard_links):
+    if not hard_links:                      # a folder without hard links (FAT, some network shares): copies
+        def no_link(*args, **kwargs):
+            raise OSError(errno.EPERM, "Operation not permitted")
+        monkeypatch.setattr(atomic.os, "link", no_link)
     a, b, c = tmp_path / "a.npz", tmp_path / "b.npz", tmp_path / "c.txt"
     a.write_text("old a")
     b.write_text("old b")
@@ -384,7 +389,7 @@ def test_a_failed_commit_puts_back_the_files_it_replaced(tmp_path, monkeypatch):
                 outs.staging(p).write_text("new")
             monkeypatch.setattr(atomic.os, "replace", failing)
             outs.commit()
-    monkeypatch.setattr(atomic.os, "replace", real_replace)
+    monkeypatch.undo()
     assert str(info.value) == f"{b}: cannot write (Input/output error)"
     assert a.read_text() == "old a" and b.read_text() == "old b" and not c.exists()
     assert sorted(p.name for p in tmp_path.iterdir()) == ["a.npz", "b.npz"]        # no staging, no backup

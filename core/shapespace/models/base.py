@@ -12,7 +12,6 @@ import json
 import numpy as np
 
 from ..errors import ShapespaceError
-from .schema import COMMON_FILE_KINDS  # noqa: F401  (the common arrays of a model file)
 
 FORMAT_VERSION = 1
 
