@@ -209,7 +209,7 @@ def check_declared_sizes(path) -> None:
             raise ShapespaceError(f"{p}: {blanks} blank line(s) among the rows of the ASCII body "
                                   f"(one line per element: {_counts(elements)})")
         if rows != declared:
-            raise ShapespaceError(f"{p}: the header declares {_counts(elements)} ({declared} rows), "
+            raise ShapespaceError(f"{p}: the PLY header declares {_counts(elements)} ({declared} rows), "
                                   f"the ASCII body holds {rows} rows")
     elif fmt in ("binary_little_endian", "binary_big_endian"):
         need = 0
@@ -218,7 +218,7 @@ def check_declared_sizes(path) -> None:
             need += count * row
         held = p.stat().st_size - body
         if need > held:
-            raise ShapespaceError(f"{p}: the header declares {_counts(elements)} (at least {need} bytes), "
+            raise ShapespaceError(f"{p}: the PLY header declares {_counts(elements)} (at least {need} bytes), "
                                   f"the file holds {held} bytes after its header")
 
 
