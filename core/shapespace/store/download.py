@@ -26,7 +26,7 @@ import urllib.error
 import urllib.request
 from pathlib import Path
 
-from ..errors import ShapespaceError
+from ..errors import ShapespaceError, one_line
 from .build import DOWNLOADED
 from .catalog import sources_folder
 
@@ -74,10 +74,14 @@ def _fetch(url: str, part: Path, size: int, progress, label: str, timeout: float
     except urllib.error.HTTPError as exc:
         if exc.code == 416 and have:             # nothing left to send: the part is complete (or wrong)
             return
-        raise ShapespaceError(f"{url}: HTTP {exc.code} {exc.reason}") from None
+        if exc.code in (301, 302, 303, 307, 308):       # urllib gave up: a redirect loop
+            raise ShapespaceError(f"{url}: the server redirects in a loop (HTTP {exc.code}); "
+                                  f"give a mirror with --url") from None
+        raise ShapespaceError(f"{url}: HTTP {exc.code} {one_line(exc.reason) if exc.reason else ''}".rstrip()) \
+            from None
     except (urllib.error.URLError, OSError) as exc:
         reason = getattr(exc, "reason", None) or exc
-        raise ShapespaceError(f"{url}: cannot download ({reason})") from None
+        raise ShapespaceError(f"{url}: cannot download ({one_line(reason) if isinstance(reason, BaseException) else ' '.join(str(reason).split())})") from None
     with resp:
         append = have and resp.status == 206 and resp.headers.get("Content-Range", "").startswith(f"bytes {have}-")
         done = have if append else 0
@@ -94,13 +98,18 @@ def _fetch(url: str, part: Path, size: int, progress, label: str, timeout: float
                         break
                     done += len(block)
                     if done > size:
-                        raise ShapespaceError(f"{url}: more than the expected {size} bytes")
+                        fh.close()
+                        part.unlink(missing_ok=True)
+                        raise ShapespaceError(f"{url}: the server sends more than the expected {size} bytes "
+                                              f"(pinned to ICT-FaceKit {COMMIT}); nothing was kept")
                     fh.write(block)
                     if progress:
                         progress(label, done, size)
                 if done < size:
                     raise ConnectionError("the connection closed early")
         except (OSError, urllib.error.URLError, http.client.HTTPException) as exc:
+            if part.is_file() and part.stat().st_size == 0:
+                part.unlink(missing_ok=True)
             raise ShapespaceError(f"{url}: download interrupted after {done} of {size} bytes "
                                   f"({type(exc).__name__}); run it again to resume") from None
 
@@ -128,6 +137,36 @@ def download_source(url: str | None = None, dest=None, progress=None, timeout: f
     """
     base = (url or DEFAULT_URL).rstrip("/")
     folder = Path(dest) if dest is not None else sources_folder() / DOWNLOADED
+    created = _missing_folders(folder, files)
+    try:
+        _fetch_all(base, folder, files, progress, timeout)
+    except BaseException:
+        _remove_if_empty(created)           # a failed first download leaves no empty folders
+        raise
+    return folder
+
+
+def _missing_folders(folder: Path, files) -> list:
+    """The folders a download of ``files`` into ``folder`` would create, deepest first."""
+    wanted = {folder, *((folder / rel).parent for rel, _, _ in files)}
+    missing = set()
+    for d in wanted:
+        while not d.exists() and d not in missing:
+            missing.add(d)
+            d = d.parent
+    return sorted(missing, key=lambda d: len(d.parts), reverse=True)
+
+
+def _remove_if_empty(folders) -> None:
+    for d in folders:
+        try:
+            d.rmdir()                       # only empty ones: what was fetched stays
+        except OSError:
+            pass
+
+
+def _fetch_all(base: str, folder: Path, files, progress, timeout: float) -> None:
+    """Fetch, check and move into place each of ``files`` not already in ``folder``."""
     for rel, size, digest in files:
         target = folder / rel
         if target.is_file() and target.stat().st_size == size and _sha256(target) == digest:
@@ -148,7 +187,6 @@ def download_source(url: str | None = None, dest=None, progress=None, timeout: f
             what = f"{have} bytes, expected {size}" if have != size else f"SHA-256 {got[:12]}..., expected {digest[:12]}..."
             raise ShapespaceError(f"{file_url}: {what} (pinned to ICT-FaceKit {COMMIT}); the file was removed")
         os.replace(part, target)
-    return folder
 
 
 def manifest_entries(folder) -> list[tuple[str, int, str]]:
