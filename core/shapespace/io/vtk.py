@@ -139,6 +139,8 @@ def _legacy_cells(path: Path, kw: str, arr: np.ndarray, ncell: int) -> tuple[np.
     """Split a legacy ``[k, i1..ik, k, ...]`` cell array."""
     if ncell == 0:
         return np.zeros(0, dtype=np.int64), np.zeros(0, dtype=np.int64)
+    if ncell > len(arr):                 # each cell takes one value at least: refuse before allocating
+        raise ShapespaceError(f"{path}: {kw}: {ncell} cells announced, the data holds {len(arr)} values")
     k = int(arr[0])
     if k > 0 and len(arr) == ncell * (k + 1) and (arr[:: k + 1] == k).all():
         block = arr.reshape(ncell, k + 1)[:, 1:]
@@ -149,6 +151,8 @@ def _legacy_cells(path: Path, kw: str, arr: np.ndarray, ncell: int) -> tuple[np.
     for c in range(ncell):
         if at >= len(arr):
             raise ShapespaceError(f"{path}: {kw}: {ncell} cells announced, data ends after {c}")
+        if arr[at] < 0:
+            raise ShapespaceError(f"{path}: {kw}: cell {c} has a negative point count {int(arr[at])}")
         counts[c] = arr[at]
         keep[at] = False
         at += int(arr[at]) + 1
