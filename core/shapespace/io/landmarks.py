@@ -468,7 +468,8 @@ def _text_lines(path: Path, names, pts, sep: str) -> str:
     bad = "," if sep == "," else " \t"
     if names is not None:
         for n in names:
-            if any(c in n for c in bad) or n != n.strip():
+            if (any(c in n for c in bad) or n != n.strip() or n.splitlines() != [n]
+                    or (sep != "," and n.split() != [n])):   # the reader splits lines and blanks so
                 raise ShapespaceError(f"{path}: landmark name {n!r} cannot be written to {path.suffix}")
     rows = [sep.join(_num(v) for v in p) for p in pts]
     if names is not None:
