@@ -14,7 +14,7 @@ from __future__ import annotations
 import sys
 
 from ..errors import ShapespaceError
-from .common import _Help, _Parser, add_parser, out_path
+from .common import DeferredInterrupts, _Help, _Parser, add_parser, out_path
 
 __all__ = ["main", "build_parser", "add_parser", "out_path", "model_summary"]
 
@@ -49,9 +49,13 @@ def build_parser() -> _Parser:
 
 def main(argv=None) -> int:
     try:
-        return _main(argv)
+        with DeferredInterrupts():      # Ctrl-C: not inside an import or a thread join
+            return _main(argv)
     except BrokenPipeError:         # help, or a command's output, into a closed pipe
         return _reader_gone()
+    except KeyboardInterrupt:
+        print("shapespace: interrupted", file=sys.stderr)
+        return 130
 
 
 def _main(argv) -> int:
@@ -71,9 +75,6 @@ def _main(argv) -> int:
             raise
         print(f"shapespace: error: {exc}", file=sys.stderr)
         return 1
-    except KeyboardInterrupt:
-        print("shapespace: interrupted", file=sys.stderr)
-        return 130
 
 
 def _reader_gone() -> int:

@@ -10,8 +10,8 @@ from pathlib import Path
 
 from ..errors import ShapespaceError, one_line
 from ..io.formats import formats
-from .common import add_parser
-from .fit import add_fit_options, flag
+from .common import add_parser, same_file
+from .fit import add_fit_options, check_head_flags, flag
 
 EXAMPLE = ("shapespace batch ict_pca.npz scans/ '../more/*.obj' --out fits --workers 2 --resume\n"
            "  shapespace batch ict_pca.npz /shared/scans --out /shared/fits --scheduler tcp://HOST:8786")
@@ -84,6 +84,24 @@ def _check_options(args, model) -> None:
         model.require_head()
     if args.landmarks_dir is not None and not Path(args.landmarks_dir).is_dir():
         raise ShapespaceError(f"{args.landmarks_dir}: --landmarks-dir is not a folder")
+
+
+def _check_model_kept(args, scans, out) -> None:
+    """Refuse, before any work, a scan's output that is the model file (``--params`` of a scan named like it)."""
+    model = Path(args.model)
+    if not same_file(model.parent, out):
+        return                      # every output is in ``out``
+    for scan in scans:
+        for name in _output_names(scan.stem, args).values():
+            if same_file(out / name, model):
+                raise ShapespaceError(f"{out / name}: the output of {scan} would overwrite the model "
+                                      f"({model}); choose another --out folder")
+
+
+def _output_names(stem, args) -> dict:
+    """The output file names of the scan ``stem`` (:func:`shapespace.batch.plan.output_names`)."""
+    from ..batch.plan import output_names
+    return output_names(stem, args.params, args.template, args.head)
 
 
 def _out_dir(path) -> Path:
@@ -169,6 +187,7 @@ def cmd_batch(args) -> int:
     from ..batch.run import default_workers, fit_many
     from ..store.catalog import resolve_model
     t0 = time.perf_counter()
+    check_head_flags(args)
     args.model = str(resolve_model(args.model))       # a store name -> its file, for the workers and the stamp
     model = load_model(args.model)
     options = _fit_options(args, model)
@@ -177,6 +196,7 @@ def cmd_batch(args) -> int:
     out = _out_dir(args.out)
     landmarks = {str(s): plan.find_landmarks(s, args.landmarks_dir) for s in scans}
     plan.check_outputs(scans, out, landmarks.values(), args.params, args.template, args.head)
+    _check_model_kept(args, scans, out)
     model_bytes = Path(args.model).read_bytes()
     model_stamp = {"path": str(Path(args.model).resolve()), "sha256": plan.sha256_bytes(model_bytes)}
     settings = dict(options, coords=args.coords, params=args.params, template=args.template,

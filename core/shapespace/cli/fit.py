@@ -5,7 +5,7 @@ import sys
 
 from ..errors import ShapespaceError
 from ..progress import ProgressBar
-from .common import add_parser
+from .common import Deferred, add_parser, refuse_overwriting
 
 
 def fit_outputs(args, model_kind=None, textured=()):
@@ -30,6 +30,133 @@ def fit_outputs(args, model_kind=None, textured=()):
             raise ShapespaceError(f"{path}: {opt} writes {suffix.upper()[1:]}; name the file *{suffix}")
     head = head_files(args.head, textured) if getattr(args, "head", None) else []
     return OutputSet([args.output, args.report, args.params, args.template_output, *head])
+
+
+def output_labels(args, textured=()) -> list:
+    """Every file the fit command writes, as (flag, path): the mesh, report, parameters, template mesh, head files."""
+    out = [("-o", args.output), ("--report", args.report), ("--params", args.params),
+           ("--template-output", args.template_output)]
+    if getattr(args, "head", None):
+        out += [("--head", p) for p in head_files(args.head, textured)]
+    return out
+
+
+def fit_inputs(args, model_path) -> list:
+    """Every file the fit command reads, as (what, path): the scan, the files it names (an OBJ's MTL and
+    textures, a PLY's texture), the landmark files and the model file."""
+    out = [("the scan", args.scan)]
+    out += [("a file the scan names", p) for p in scan_companions(args.scan)]
+    out += [("the landmarks", args.landmarks), ("the evaluation landmarks", args.eval_landmarks),
+            ("the model", model_path)]
+    return out
+
+
+def check_no_overwrite(args, model_path) -> None:
+    """Refuse, before any work, an output of ``fit`` that is the same file as an input or another output.
+
+    The head's texture PNGs are checked as if the scan had colours (what
+    could be written).
+
+    Raises
+    ------
+    ShapespaceError
+        One line naming the output, the input and its path (nothing is read or written).
+    """
+    textured = ()
+    if getattr(args, "head", None) and args.texture:
+        from ..head.texture import SKIN_MATERIALS
+        textured = SKIN_MATERIALS
+    refuse_overwriting(output_labels(args, textured), fit_inputs(args, model_path))
+
+
+def scan_companions(scan) -> list:
+    """The files a scan file names that a reader also opens: an OBJ's MTL files and their texture
+    maps, a PLY's ``comment TextureFile``, a glTF's buffers and images (paths beside the scan).
+
+    A file that cannot be read names none (its reader reports it later).
+    """
+    import re
+    from pathlib import Path
+    p = Path(scan)
+    folder, suffix = p.parent, p.suffix.lower()
+    names = []
+    try:
+        if suffix == ".obj":
+            for mtl in _obj_mtllibs(p):
+                names.append(mtl)
+                names += _mtl_maps(folder / mtl)
+        elif suffix == ".ply":
+            with open(p, "rb") as fh:
+                header = fh.read(1 << 16).split(b"end_header", 1)[0].decode("latin-1")
+            names += re.findall(r"(?m)^comment\s+TextureFile\s+(.+?)\s*$", header)
+        elif suffix == ".gltf":
+            import json
+            if p.stat().st_size <= 64 << 20:
+                doc = json.loads(p.read_text(encoding="utf-8", errors="replace"))
+                names += [item["uri"] for key in ("buffers", "images") for item in doc.get(key) or []
+                          if isinstance(item, dict) and isinstance(item.get("uri"), str)
+                          and not item["uri"].startswith("data:")]
+    except (OSError, ValueError, AttributeError):
+        pass
+    out = []
+    for name in names:
+        for cand in (folder / name, folder / Path(name.replace("\\", "/")).name):
+            if cand not in out:
+                out.append(cand)
+    return out
+
+
+def _obj_mtllibs(path) -> list:
+    """The ``mtllib`` names of an OBJ (read in blocks; a name may hold spaces, so each word is one too)."""
+    import re
+    pattern = re.compile(rb"(?m)^[ \t]*mtllib[ \t]+([^\r\n]+)")
+    names, tail = [], b""
+    with open(path, "rb") as fh:
+        while True:
+            block = fh.read(1 << 24)
+            data = tail + block
+            cut = data.rfind(b"\n") + 1 if block else len(data)
+            for m in pattern.finditer(data, 0, cut):
+                text = m.group(1).decode("utf-8", errors="replace").strip()
+                names += [text] + [w for w in text.split() if w != text]
+            tail = data[cut:]
+            if not block:
+                return names
+
+
+def _mtl_maps(path) -> list:
+    """The texture files an MTL names (``map_Kd``, ``bump``, ...: the last word of each such line)."""
+    if not path.is_file() or path.stat().st_size > 16 << 20:
+        return []
+    out = []
+    for line in path.read_text(encoding="utf-8", errors="replace").splitlines():
+        words = line.split()
+        if len(words) >= 2 and (words[0].lower().startswith("map_")
+                                or words[0].lower() in ("bump", "disp", "decal", "norm", "refl")):
+            out.append(words[-1])
+    return out
+
+
+def check_head_flags(args) -> None:
+    """The head's options without ``--head``: an error (they would be ignored).
+
+    Raises
+    ------
+    ShapespaceError
+        A head option's value out of range, or ``--arkit``, ``--no-texture``
+        or ``--texture-size`` given without ``--head``.
+    """
+    from ..options import HeadOptions
+    HeadOptions.from_args(args).validate(shown=flag)        # a value out of range says so first
+    if getattr(args, "head", None):
+        return
+    given = [opt.flag if opt.kind is not bool or getattr(args, opt.name) else "--no-" + opt.flag[2:]
+             for opt in HeadOptions.options()
+             if opt.cli and hasattr(args, opt.name) and getattr(args, opt.name) != opt.default_for("cli")]
+    if given:
+        raise ShapespaceError(f"{', '.join(given)} {'applies' if len(given) == 1 else 'apply'} to the "
+                              "whole head only: add --head FILE, or leave "
+                              f"{'it' if len(given) == 1 else 'them'} out")
 
 
 def head_files(path, textured=()) -> list:
@@ -73,12 +200,15 @@ def flag(opt) -> str:
 
 
 def cmd_fit(args) -> int:
-    from ..store import load_model
+    from ..store import load_model, resolve_model
     from ..fitting.api import fit
+    check_head_flags(args)
+    model_path = resolve_model(args.model)
+    check_no_overwrite(args, model_path)
     from ..head.texture import SKIN_MATERIALS
     colours = scan_colours(args)
     outputs = fit_outputs(args, textured=SKIN_MATERIALS if colours is not None else ())
-    model = load_model(args.model)
+    model = load_model(model_path)
     # every input and output is checked before the fit; the outputs are written together
     options, head = fit_options(args, model)
     if options.align == "landmarks" and not args.landmarks:
@@ -169,6 +299,15 @@ def _evaluation_landmarks(args):
     return enames, epts
 
 
+def landmarks_help() -> str:
+    """The help of ``--landmarks``: the suffixes :func:`shapespace.io.landmarks.read_landmarks` reads."""
+    from ..io.formats import or_list
+    from ..io.landmarks import READ_SUFFIXES
+    notes = {".txt": ".txt (x y z or name x y z per line)", ".pp": ".pp (MeshLab picked points)",
+             ".ljson": ".ljson (menpo)", ".json": ".json (names and points)"}
+    return "scan landmarks: " + or_list([notes.get(s, s) for s in READ_SUFFIXES])
+
+
 def add_fit_options(f) -> None:
     """The options a fit takes (shared by ``fit`` and ``batch``): FitOptions' and HeadOptions', then ours."""
     from ..options import FitOptions, HeadOptions, add_arguments
@@ -190,7 +329,7 @@ def add_commands(sub) -> None:
     f.add_argument("-o", "--output", required=True,
                    help="fitted mesh: .ply (with per-vertex distance as quality and error colours), "
                         ".obj or .off (colours), .stl")
-    f.add_argument("--landmarks", help="scan landmarks: .txt (x y z per line), .csv, .json or MeshLab .pp")
+    f.add_argument("--landmarks", help=Deferred(landmarks_help))
     add_fit_options(f)
     f.add_argument("--report", help="JSON report (.json)")
     f.add_argument("--params", help="parameters, transform and vertices (.npz; any model size)")

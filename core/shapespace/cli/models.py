@@ -189,12 +189,12 @@ def add_commands(sub) -> None:
     t.add_argument("-o", "--output", required=True, help="model file (.npz)")
     t.add_argument("--kind", choices=KINDS, default="pca",
                    help="global PCA or local wavelet-PCA model")
-    t.add_argument("--components", type=int, help="PCA: number of components (default 30)")
+    t.add_argument("--components", type=int, help="PCA: number of components (default: 30)")
     t.add_argument("--variance", type=float, help="PCA: fraction of variance to keep, e.g. 0.98")
-    t.add_argument("--base", default="5x7", help="wavelet: base grid WxH (default 5x7)")
-    t.add_argument("--levels", type=int, default=6, help="wavelet: levels (default 6)")
+    t.add_argument("--base", default="5x7", help="wavelet: base grid WxH")
+    t.add_argument("--levels", type=int, default=6, help="wavelet: levels")
     t.add_argument("--no-scale", action="store_true", help="keep scale in the Procrustes alignment")
-    t.add_argument("--samples", type=int, default=100, help="ICT: identities to draw (default 100)")
+    t.add_argument("--samples", type=int, default=100, help="ICT: identities to draw")
     t.add_argument("--seed", type=int, default=0, help="seed for sampled sources")
     t.set_defaults(func=cmd_train)
 
@@ -218,7 +218,7 @@ def add_commands(sub) -> None:
     e.add_argument("model", help="model file (.npz)")
     e.add_argument("--out", required=True, help="output folder")
     e.add_argument("--component", type=int, help="component index")
-    e.add_argument("-k", type=float, default=3.0, help="multiples of sigma (default 3)")
+    e.add_argument("-k", type=float, default=3.0, help="multiples of sigma")
     e.set_defaults(func=cmd_export)
 
     st = add_parser(sub, "stats", "compactness, generalization, specificity (Sec. 3.1)",

@@ -1,6 +1,7 @@
 """``shapespace.fit``: the fit's workflow: the pipeline of stages, then the whole head and its texture."""
 from __future__ import annotations
 
+import os
 import time
 
 from . import pipeline
@@ -17,8 +18,11 @@ def fit(model, scan, landmarks=None, *, options=None, head_options=None, progres
 
     Parameters
     ----------
-    model : PCAModel or WaveletModel
-        A model of a kind with a fitter (:data:`shapespace.fitting.fitters.FITTERS`).
+    model : PCAModel or WaveletModel, or str or path
+        A model of a kind with a fitter (:data:`shapespace.fitting.fitters.FITTERS`),
+        or what the command line takes: a model file (``.npz``) or the name
+        of a stored model (``"ict-local"``), loaded by
+        :func:`shapespace.store.load_model`.
     scan : path, Scan or ndarray (m, 3)
         Point cloud or mesh (PLY, OBJ, OFF, STL, XYZ/TXT, VTK legacy).
     landmarks : path or ndarray (k, 3) or dict, optional
@@ -56,11 +60,13 @@ def fit(model, scan, landmarks=None, *, options=None, head_options=None, progres
     Raises
     ------
     ShapespaceError
-        An option out of range (before any stage runs), a model kind
-        without a fitter, or an input that cannot be fitted.
+        An option out of range (before any stage runs), a model file or
+        name that cannot be loaded, a model kind without a fitter, or an
+        input that cannot be fitted.
     TypeError
         A keyword that is no option.
     """
+    model = resolve_model(model)
     fitter = fitter_for(model)
     opts, head = fit_options(model, options, head_options, settings)
     result, ctx = pipeline.run(fitter, scan, landmarks, opts, progress=progress, name=name)
@@ -72,6 +78,20 @@ def fit(model, scan, landmarks=None, *, options=None, head_options=None, progres
         ctx.report("head", 1, 1)
     result.timings["total"] = time.perf_counter() - ctx.t0
     return result
+
+
+def resolve_model(model):
+    """``model`` itself, or the model a file path or store name (str or path) names.
+
+    Raises
+    ------
+    ShapespaceError
+        No such file or stored model, or a file that is no model (one line).
+    """
+    if isinstance(model, (str, os.PathLike)):
+        from ..store import load_model
+        return load_model(model)
+    return model
 
 
 def fit_options(model, options=None, head_options=None, settings=None):
