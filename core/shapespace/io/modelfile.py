@@ -145,7 +145,7 @@ def _archive(path: Path) -> zipfile.ZipFile:
         with open(path, "rb") as fh:
             magic = fh.read(4)
         zf = zipfile.ZipFile(path)
-    except (zipfile.BadZipFile, OSError, ValueError, EOFError) as exc:
+    except _DAMAGED as exc:                 # NotImplementedError too: a flipped "zip file version"
         if magic == b"PK\x03\x04":          # a zip's start without its end: truncated, or damaged
             raise ShapespaceError(f"{path}: damaged or truncated model file ({one_line(exc)}); {REBUILD}") from None
         raise ShapespaceError(f"{path}: not a shapespace model file (not an .npz archive)") from None
