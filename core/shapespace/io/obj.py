@@ -12,7 +12,7 @@ import numpy as np
 
 from ..errors import ShapespaceError
 from .atomic import write_bytes_atomic
-from .files import bad_number_line, number_rows, read_bytes
+from .files import bad_number_line, is_number, number_rows, read_bytes
 from .mesh_arrays import fan_triangles, writer_arrays
 from .trimesh_exchange import trimesh_export
 
@@ -170,6 +170,11 @@ def _read_obj_lines(path: Path, text: str) -> tuple[np.ndarray, np.ndarray]:
     except ValueError:
         rows = np.split(np.array(ftoks, dtype=object), np.cumsum(counts)[:-1])
         bad_number_line(rows, flines, "face", path, 3, int)
+    except OverflowError:                    # an index beyond 64-bit integers
+        k = next(i for i, t in enumerate(ftoks) if not (is_number(t, True) and -2 ** 63 <= int(t) < 2 ** 63))
+        face = int(np.searchsorted(np.cumsum(counts), k, side="right"))
+        raise ShapespaceError(f"{path} line {flines[face]}: face index {ftoks[k]} out of range "
+                              f"for {len(vertices)} vertices") from None
     nv = np.repeat(np.array(fnv, dtype=np.int64), counts)
     flat = np.where(raw > 0, raw - 1, nv + raw)
     bad = (raw == 0) | (flat < 0) | (flat >= len(vertices))
