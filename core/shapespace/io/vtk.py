@@ -91,6 +91,8 @@ class _VtkCursor:
             raise ShapespaceError(f"{start_where}: {what}: expected {count} values, found {got}")
         try:
             return np.array(toks, dtype=np.float64 if not is_int else np.int64)
+        except OverflowError:        # an integer beyond 64 bits
+            raise ShapespaceError(f"{start_where}: {what}: an integer beyond the 64-bit range") from None
         except ValueError:
             bad = next(t for t in toks if not is_number(t.decode("latin-1"), is_int))
             raise ShapespaceError(
