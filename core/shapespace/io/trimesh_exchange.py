@@ -61,6 +61,14 @@ def trimesh_arrays(path: Path, kind: str) -> tuple[np.ndarray, np.ndarray | None
     Polygons that trimesh leaves as ragged lists are fan-split.
     """
     v, f = _kwargs_arrays(trimesh_load(path, kind))
+    try:                                     # ragged rows (an ASCII PLY row short of a number) -> objects
+        v = np.asarray(v, dtype=np.float64)
+    except (TypeError, ValueError):
+        v = None
+    if v is not None and v.size == 0:
+        v = v.reshape(0, 3)
+    if v is None or v.ndim != 2 or v.shape[1] != 3:
+        raise ShapespaceError(f"{path}: cannot read {kind} file (vertex rows without 3 numbers each)")
     if f is not None and np.asarray(f).size:
         f = np.asarray(f)
         if f.ndim != 2 or f.shape[1] != 3:
