@@ -256,7 +256,9 @@ def _from_trimesh(mesh, path, notes: list, unread: bool) -> ColourSource | None:
     material's flat colour is then no scan colour).
     """
     import trimesh
-    v = np.asarray(mesh.vertices, dtype=np.float64).reshape(-1, 3)
+    v = np.asarray(mesh.vertices, dtype=np.float64)
+    if v.ndim != 2 or v.shape[1] != 3:       # trimesh's reading of a truncated "v" line: (1, 1)
+        raise ShapespaceError(f"{path}: cannot read its colours (vertices of shape {v.shape}, not (n, 3))")
     faces = np.asarray(mesh.faces, dtype=np.int64) if isinstance(mesh, trimesh.Trimesh) else None
     visual = getattr(mesh, "visual", None)
     kind = getattr(visual, "kind", None)
