@@ -15,6 +15,7 @@ Two kinds of strategies:
 """
 from __future__ import annotations
 
+import functools
 import json
 import re
 import struct
@@ -244,11 +245,13 @@ def png_bytes(image: np.ndarray) -> bytes:
     return out.getvalue()
 
 
-def png_declaring(width: int, height: int) -> bytes:
-    """A valid RGB PNG of ``width x height`` black pixels whose file stays small (one zlib stream).
+@functools.lru_cache(maxsize=4)
+def png_declaring(width: int, height: int, rows: int | None = None) -> bytes:
+    """An RGB PNG of ``width x height`` black pixels whose file stays small (one zlib stream).
 
     The compressed rows are streamed, so building a 12000 x 12000 image needs
-    no more memory than one row.
+    no more memory than one row. ``rows`` < ``height`` leaves the data short
+    (a header is all a decompression-bomb check reads).
     """
     import zlib
     row = b"\x00" + b"\x00" * (3 * width)
@@ -256,7 +259,7 @@ def png_declaring(width: int, height: int) -> bytes:
     chunks = []
     block = row * max(1, (1 << 20) // len(row))
     per = len(block) // len(row)
-    left = height
+    left = height if rows is None else rows
     while left > 0:
         k = min(per, left)
         chunks.append(comp.compress(block[: k * len(row)]))

@@ -448,10 +448,10 @@ def test_textures_mutated(work, case, which, mutations):
 
 
 @settings(max_examples=examples(3), deadline=None, derandomize=True, database=None, suppress_health_check=SLOW)
-@given(case=_textured(), size=st.sampled_from([(12000, 12000), (30000, 200), (20000, 20000)]))
+@given(case=_textured(), size=st.sampled_from([(12000, 12000, None), (30000, 200, None), (20000, 20000, 10)]))
 def test_texture_declared_huge(work, case, size):
-    """A small PNG of 12000 x 12000 pixels (or one Pillow calls a bomb) is read within bounded memory,
-    in uint8 at most (an RGB float64 copy of it would take 3.4 GB)."""
+    """A small PNG of 12000 x 12000 pixels (or a 20000 x 20000 one, which Pillow calls a bomb) is read
+    within bounded memory, in uint8 at most (an RGB float64 copy of the first would take 3.4 GB)."""
     from shapespace.io.scan_colours import read_scan_colours
     files = dict(case.companions, **{"scan.png": ff.png_declaring(*size)})
     path = write_case(work("tex-huge"), case, None, files)
@@ -766,3 +766,52 @@ def test_text_landmark_names_that_read_back_only(tmp_path, name):
             continue
         names, back = read_landmarks(path)      # what the writer accepts reads back
         assert names == [name, "b", "c"] and np.array_equal(back, pts)
+
+
+def test_model_file_with_a_flipped_zip_version(tmp_path):
+    """A bit flip in a model file's central directory ("version needed to extract") made zipfile raise
+    NotImplementedError ("zip file version 10.9"), a traceback; now the damaged-file line."""
+    from shapespace.io.modelfile import read_model, save_model
+    from shapespace.models.pca import PCAModel
+    rng = np.random.default_rng(1)
+    model = PCAModel.from_aligned(rng.normal(size=(5, 12, 3)), rng.integers(0, 12, (8, 3)), {"a": 0, "b": 5},
+                                  n_components=3)
+    save_model(model, tmp_path / "m.npz")
+    data = bytearray((tmp_path / "m.npz").read_bytes())
+    at = data.rfind(b"PK\x01\x02")                  # the last central directory entry
+    assert at > 0
+    data[at + 6] ^= 64                              # its "version needed to extract": 4.5 -> 10.9
+    (tmp_path / "bad.npz").write_bytes(bytes(data))
+    with pytest.raises(ShapespaceError, match=r"bad\.npz: damaged or truncated model file") as err:
+        read_model(tmp_path / "bad.npz")
+    assert "\n" not in str(err.value)
+
+
+@pytest.mark.parametrize("name,text,match", [
+    ("big.obj", "v 0 0 0\nv 1 0 0\nv 0 1 0\nf 1 2 9223372036854775808\n",
+     r"big\.obj line 4: face index 9223372036854775808 out of range"),
+    ("big.vtk", "# vtk DataFile Version 3.0\nx\nASCII\nDATASET POLYDATA\nPOINTS 3 float\n0 0 0 1 0 0 0 1 0\n"
+                "POLYGONS 1 4\n3 0 1 9223372036854775808\n", r"big\.vtk line 8: POLYGONS: an integer beyond"),
+    ("short.ply", "ply\nformat ascii 1.0\nelement vertex 2\nproperty float x\nproperty float y\n"
+                  "property float z\nend_header\n0.0 0.0\n0.0 0.0 0.0\n", r"short\.ply: cannot read PLY file"),
+])
+def test_numbers_out_of_range_or_missing(tmp_path, name, text, match):
+    """An index beyond 64 bits (OBJ, VTK: OverflowError) and an ASCII PLY row short of a number (an
+    object array of ragged rows: numpy's ValueError in checked_mesh) were tracebacks; now one line."""
+    from shapespace.io.meshes import read_mesh
+    (tmp_path / name).write_text(text)
+    with pytest.raises(ShapespaceError, match=match) as err:
+        read_mesh(tmp_path / name)
+    assert "\n" not in str(err.value)
+
+
+def test_colours_of_a_truncated_obj(tmp_path):
+    """An OBJ cut inside its first ``v`` line: trimesh gave (1, 1) vertices and the colour reader's
+    reshape raised numpy's ValueError; now one line."""
+    from shapespace.io.scan_colours import read_scan_colours
+    (tmp_path / "scan.obj").write_text("mtllib scan.mtl\nv 0.0")
+    (tmp_path / "scan.mtl").write_text("newmtl skin\nKd 1 1 1\nmap_Kd scan.png\n")
+    (tmp_path / "scan.png").write_bytes(ff.png_bytes(ff.TEXTURE))
+    with pytest.raises(ShapespaceError, match=r"scan\.obj: cannot read its colours") as err:
+        read_scan_colours(tmp_path / "scan.obj")
+    assert "\n" not in str(err.value)
