@@ -275,8 +275,10 @@ def _from_trimesh(mesh, path, notes: list, unread: bool) -> ColourSource | None:
             ok, f = _usable(v, faces)
             if not len(f):
                 return None
-            corner_uvs = np.nan_to_num(np.asarray(uv, dtype=np.float64).reshape(-1, 2)[f], nan=0.0,
-                                       posinf=0.0, neginf=0.0)
+            uv = np.asarray(uv, dtype=np.float64)
+            if uv.ndim != 2 or uv.shape[1] != 2:     # a glTF whose TEXCOORD accessor is no VEC2
+                raise ShapespaceError(f"{path}: cannot read its colours (UVs of shape {uv.shape}, not (n, 2))")
+            corner_uvs = np.nan_to_num(uv[f], nan=0.0, posinf=0.0, neginf=0.0)
             return ColourSource(v[ok], (np.cumsum(ok) - 1)[f], corner_uvs=corner_uvs, image=image,
                                 kind="texture")
         factor = getattr(mat, "baseColorFactor", None)
