@@ -815,3 +815,22 @@ def test_colours_of_a_truncated_obj(tmp_path):
     with pytest.raises(ShapespaceError, match=r"scan\.obj: cannot read its colours") as err:
         read_scan_colours(tmp_path / "scan.obj")
     assert "\n" not in str(err.value)
+
+
+def test_colours_of_a_glb_with_3d_uvs(tmp_path):
+    """A GLB whose TEXCOORD_0 names a VEC3 accessor (here the positions'): trimesh gave (n, 3) UVs and
+    the colour reader's reshape raised numpy's ValueError; now one line."""
+    import trimesh
+    from PIL import Image
+    from shapespace.io.scan_colours import read_scan_colours
+    v = np.array([[0.0, 0, 0], [100, 0, 0], [0, 100, 0]])
+    visual = trimesh.visual.TextureVisuals(uv=np.array([[0.0, 0], [1, 0], [0, 1]]), image=Image.fromarray(ff.TEXTURE))
+    glb = trimesh.Trimesh(v, [[0, 1, 2]], visual=visual, process=False).export(file_type="glb")
+    doc = json.loads(glb[20:20 + int.from_bytes(glb[12:16], "little")])
+    attributes = doc["meshes"][0]["primitives"][0]["attributes"]
+    old = f'"TEXCOORD_0":{attributes["TEXCOORD_0"]}'.encode()
+    assert glb.count(old) == 1 and len(str(attributes["POSITION"])) == len(str(attributes["TEXCOORD_0"]))
+    (tmp_path / "scan.glb").write_bytes(glb.replace(old, f'"TEXCOORD_0":{attributes["POSITION"]}'.encode()))
+    with pytest.raises(ShapespaceError, match=r"scan\.glb: cannot read its colours") as err:
+        read_scan_colours(tmp_path / "scan.glb")
+    assert "\n" not in str(err.value)
