@@ -205,9 +205,12 @@ def cmd_fit(args) -> int:
     check_head_flags(args)
     model_path = resolve_model(args.model)
     check_no_overwrite(args, model_path)
-    from ..head.texture import SKIN_MATERIALS
     colours = scan_colours(args)
-    outputs = fit_outputs(args, textured=SKIN_MATERIALS if colours is not None else ())
+    textured = ()
+    if colours is not None:             # the texture's code (scipy.ndimage) loads only for a head's bake
+        from ..head.texture import SKIN_MATERIALS
+        textured = SKIN_MATERIALS
+    outputs = fit_outputs(args, textured=textured)
     model = load_model(model_path)
     # every input and output is checked before the fit; the outputs are written together
     options, head = fit_options(args, model)
