@@ -80,8 +80,6 @@ def _check_options(args, model) -> None:
         import_distributed()
     if model.kind != "wavelet" and args.template:
         raise ShapespaceError("--template applies to wavelet models only")
-    if args.head:
-        model.require_head()
     if args.landmarks_dir is not None and not Path(args.landmarks_dir).is_dir():
         raise ShapespaceError(f"{args.landmarks_dir}: --landmarks-dir is not a folder")
 

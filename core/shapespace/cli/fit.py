@@ -218,8 +218,6 @@ def cmd_fit(args) -> int:
         raise ShapespaceError("--align landmarks needs --landmarks FILE (or use --align auto)")
     if args.template_output and model.kind != "wavelet":
         raise ShapespaceError("--template-output applies to wavelet models only")
-    if args.head:
-        model.require_head()
     evaluation = _evaluation_landmarks(args) if args.eval_landmarks else None
     head = head.replace(texture=colours if colours is not None else False)
     bar = ProgressBar()

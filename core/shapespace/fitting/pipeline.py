@@ -191,9 +191,7 @@ def fit_points(scan, model, tau, reduce, n_scan_samples, seed):
     elif reduce is True:
         spacing = reduction_spacing(model, tau)
     else:
-        spacing = float(reduce)
-        if not spacing > 0:
-            raise ShapespaceError(f"reduce: the spacing must be > 0 mm, got {reduce}")
+        spacing = float(reduce)             # checked by FitOptions (and by reduce_scan)
     reduced = None if spacing is None else reduce_scan(scan, spacing)
     if reduced is not None:
         return reduced, reduced.report(), reduced.points, reduced.normals
