@@ -416,6 +416,13 @@ class HeadOptions(_Options):
     texture_size: int = option(
         2048, int, "width and height of each baked texture, texels", label="Texture size", unit="px",
         low=1, soft_max=8192)
+    glb_units: str = option(
+        "m", str, "unit of a GLB head's positions: metres (glTF's unit, what other tools expect) or "
+        "millimetres", label="GLB units", choices=("m", "mm"))
+    head_expression: str = option(
+        "neutral", str, "an OBJ or PLY head (no shape keys) written neutral or with the scan's fitted "
+        "expression applied (a GLB is always neutral, its morph weights the fitted ones)",
+        label="Head expression", choices=("neutral", "fitted"))
 
     def _check_model(self, model, shown) -> None:
         if model is not None and self.head:

@@ -30,6 +30,7 @@ def complete_head(ctx, result, head_options) -> None:
     result.head = complete_fit(ctx.model, pose.apply(face), target=ctx.target, to_target=Similarity.identity(),
                                tau=ctx.tau.scan_mm, to_units=ctx.to_units, arkit=head_options.arkit,
                                identity_components=components, units=ctx.scan.units)
+    result.head.glb_units, result.head.head_expression = head_options.glb_units, head_options.head_expression
     result.timings["head"] = time.perf_counter() - t
 
 

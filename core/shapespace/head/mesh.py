@@ -43,6 +43,18 @@ class Head(PolygonLayout):
         The scan's colours baked per skin material (``M_Face``, ``M_BackHead``;
         row 0 at the top, as in PNG), empty when the scan had no colour or
         none was asked for (:mod:`shapespace.head.texture`).
+    expression_weights : dict of str to float
+        The scan's expression: name (of ``expression_names``) -> weight, the
+        values a GLB's ``mesh.weights`` and Blender's shape keys take. The
+        ``vertices`` stay NEUTRAL; :meth:`posed_vertices` applies these.
+    glb_units : str
+        ``"m"`` or ``"mm"``: the unit :func:`~shapespace.io.head_files.write_head`
+        writes a GLB's positions in unless told otherwise (glTF's is metres;
+        ``HeadOptions.glb_units``).
+    head_expression : str
+        ``"neutral"`` or ``"fitted"``: whether an OBJ or PLY head (formats
+        without shape keys) is written neutral or with ``expression_weights``
+        applied, unless told otherwise (``HeadOptions.head_expression``).
     """
 
     vertices: np.ndarray
@@ -60,6 +72,9 @@ class Head(PolygonLayout):
     units: str = "mm"
     info: dict = field(default_factory=dict)
     textures: dict = field(default_factory=dict)
+    expression_weights: dict = field(default_factory=dict)
+    glb_units: str = "m"
+    head_expression: str = "neutral"
 
     @property
     def n_vertices(self) -> int:
@@ -82,6 +97,10 @@ class Head(PolygonLayout):
             v += float(wgt) * self.expression_deltas[self.expression_names.index(name)]
         return v
 
+    def posed_vertices(self) -> np.ndarray:
+        """Vertices (N, 3) with :attr:`expression_weights` applied (the neutral ones when there are none)."""
+        return self.with_expression(self.expression_weights)
+
     def texture_files(self, path) -> dict:
         """The PNG written beside a head file ``path`` for each baked material: material -> path."""
         p = Path(path)
@@ -92,4 +111,6 @@ class Head(PolygonLayout):
         return {"vertices": self.n_vertices, "polygons": int(self.polygon_sizes.size),
                 "materials": list(self.material_names), "parts": {k: list(v) for k, v in self.parts.items()},
                 "expressions": list(self.expression_names), "identity_shape_keys": len(self.identity_names),
-                "units": self.units, **self.info}
+                "units": self.units,
+                **({"expression_weights": {k: float(v) for k, v in self.expression_weights.items()}}
+                   if self.expression_weights else {}), **self.info}

@@ -14,6 +14,7 @@ reads shape-key names.
 """
 from __future__ import annotations
 
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -21,6 +22,9 @@ import numpy as np
 from ..errors import ShapespaceError
 from . import formats
 from .atomic import OutputSet
+
+#: millimetres per unit of a head's ``units``
+_TO_MM = {"mm": 1.0, "cm": 10.0, "m": 1000.0}
 
 #: base colours (linear RGBA) per ICT material; names not listed are grey
 MATERIAL_COLOURS = {
@@ -60,30 +64,100 @@ def head_files(path, textured=()) -> list:
     return files
 
 
-def write_head(path, head, stage=None) -> list:
-    """Write ``head`` to ``path`` (format by suffix); all files or none. Returns the final paths."""
+def write_head(path, head, stage=None, *, animation=None, posed=None, glb_units=None) -> list:
+    """Write ``head`` to ``path`` (format by suffix); all files or none. Returns the final paths.
+
+    Parameters
+    ----------
+    path : path
+        ``.glb``, ``.obj`` (+ ``.mtl``) or ``.ply`` (:mod:`shapespace.io.formats`).
+    head : Head
+        Its ``vertices`` are the neutral head; ``expression_weights`` the scan's expression.
+    stage : callable(final path) -> staging path, optional
+        An OutputSet's ``staging`` when the caller writes other files together with these.
+    animation : dict, optional
+        GLB only: ``times`` (F,) seconds, ``weights`` (F, E) and ``names`` (E
+        expression names): one glTF animation of the morph weights of every
+        mesh that has those targets (linear interpolation).
+    posed : bool, optional
+        OBJ and PLY (no shape keys): write the head with ``expression_weights``
+        applied; default: ``head.head_expression == "fitted"``. A GLB is always
+        neutral, its ``mesh.weights`` the fitted weights.
+    glb_units : str, optional
+        ``"m"`` (glTF's unit) or ``"mm"``: the GLB's positions; default ``head.glb_units``.
+
+    Raises
+    ------
+    ShapespaceError
+        An unknown suffix, an animation for a format other than GLB, or an
+        animation whose arrays do not fit together or name unknown expressions.
+    """
     files = head_files(path, head.textures)
+    fmt = formats.find(files[0], "write-head")
+    settings = {}
+    if fmt.head_embeds_textures:          # the GLB
+        settings["glb_units"] = _glb_units(head.glb_units if glb_units is None else glb_units)
+        if animation is not None:
+            settings["animation"] = check_animation(animation, head, files[0])
+    else:
+        if animation is not None:
+            raise ShapespaceError(f"{files[0]}: an animation is written to a .glb head only")
+        if posed if posed is not None else head.head_expression == "fitted":
+            head = replace(head, vertices=head.posed_vertices())
     if stage is not None:
-        _write(files, head, stage)
+        _write(files, head, stage, settings)
         return files
     with OutputSet(files) as outputs:
-        _write(files, head, outputs.staging)
+        _write(files, head, outputs.staging, settings)
         outputs.commit()
     return files
 
 
-def _write(files, head, stage) -> None:
+def _glb_units(units) -> str:
+    if units not in ("m", "mm"):
+        raise ShapespaceError(f"glb_units must be 'm' or 'mm', got {units!r}")
+    return units
+
+
+def check_animation(animation, head, path) -> dict:
+    """``animation`` as float arrays: times (F,) increasing, weights (F, E), names (E) of the head's expressions.
+
+    Raises
+    ------
+    ShapespaceError
+        One line naming ``path`` and the field.
+    """
+    try:
+        times = np.asarray(animation["times"], dtype=np.float64).reshape(-1)
+        weights = np.asarray(animation["weights"], dtype=np.float64)
+        names = [str(n) for n in animation["names"]]
+    except (KeyError, TypeError, ValueError) as exc:
+        raise ShapespaceError(f"{path}: animation needs times, weights and names ({exc})") from None
+    if weights.ndim == 1:
+        weights = weights.reshape(-1, 1)
+    if times.size == 0 or weights.shape != (times.size, len(names)):
+        raise ShapespaceError(f"{path}: animation weights have shape {weights.shape}, expected "
+                              f"({times.size}, {len(names)}) (frames, names)")
+    if not (np.all(np.isfinite(times)) and np.all(np.isfinite(weights))) or np.any(np.diff(times) <= 0):
+        raise ShapespaceError(f"{path}: animation times must be finite and increasing, weights finite")
+    unknown = [n for n in names if n not in head.expression_names]
+    if unknown:
+        raise ShapespaceError(f"{path}: animation names expression {unknown[0]!r}, which the head has not")
+    return {"times": times, "weights": weights, "names": names}
+
+
+def _write(files, head, stage, settings) -> None:
     """The PNG textures beside the head (unless its format embeds them), then its format's files."""
     fmt = formats.find(files[0], "write-head")
     pngs = {} if fmt.head_embeds_textures else texture_paths(files[0], head.textures)
     for material, png in pngs.items():
         write_png(stage(png), head.textures[material])
-    fmt.function("head_writer")(files, head, stage, {m: p.name for m, p in pngs.items()})
+    fmt.function("head_writer")(files, head, stage, {m: p.name for m, p in pngs.items()}, **settings)
 
 
-def write_glb_head(files, head, stage, textures) -> None:
+def write_glb_head(files, head, stage, textures, *, glb_units="m", animation=None) -> None:
     """The GLB of a head (``files[0]``; the textures are embedded, ``textures`` is empty)."""
-    write_glb(stage(files[0]), head)
+    write_glb(stage(files[0]), head, units=glb_units, animation=animation)
 
 
 def write_obj_head(files, head, stage, textures) -> None:
@@ -131,11 +205,12 @@ def split_by_uv(head):
     return (uniq // (len(head.uvs) + 1)), (uniq % (len(head.uvs) + 1)), corner.ravel()
 
 
-def write_glb(path, head) -> None:
+def write_glb(path, head, units="m", animation=None) -> None:
     """glTF 2.0 binary: one mesh, one primitive per material, the expressions as morph targets."""
     import pygltflib as g
     source, uv_index, corner = split_by_uv(head)
-    positions = head.vertices[source].astype(np.float32)
+    scale = _TO_MM[head.units] * (1e-3 if units == "m" else 1.0)     # head units -> the GLB's
+    positions = (head.vertices[source] * scale).astype(np.float32)
     texcoords = head.uvs[uv_index].astype(np.float32).copy()
     texcoords[:, 1] = 1.0 - texcoords[:, 1]              # glTF's v runs downwards
     tri_corners = head.triangle_corners()
@@ -180,7 +255,7 @@ def write_glb(path, head) -> None:
     pos_acc = add_accessor(positions, g.VEC3, g.FLOAT, g.ARRAY_BUFFER, bounds=True)
     uv_acc = add_accessor(texcoords, g.VEC2, g.FLOAT, g.ARRAY_BUFFER)
     deltas = head.expression_deltas if head.expression_deltas is not None else np.zeros((0, 1, 3))
-    targets = [g.Attributes(POSITION=add_sparse_target(d[source])) for d in deltas]
+    targets = [g.Attributes(POSITION=add_sparse_target(d[source] * scale)) for d in deltas]
     images, textures = [], {}
     for name, image in (head.textures or {}).items():
         images.append(g.Image(bufferView=add_view(np.frombuffer(_png_bytes(image), dtype=np.uint8)),
@@ -204,7 +279,8 @@ def write_glb(path, head) -> None:
                                       indices=idx, material=len(materials) - 1,
                                       targets=[g.Attributes(POSITION=t.POSITION) for t in targets]))
     names = list(head.expression_names)
-    mesh = g.Mesh(name="head", primitives=primitives, weights=[0.0] * len(names),
+    mesh = g.Mesh(name="head", primitives=primitives,
+                  weights=[float(head.expression_weights.get(n, 0.0)) for n in names],
                   extras={"targetNames": names} if names else {})
     gltf = g.GLTF2(asset=g.Asset(generator="shapespace", version="2.0"),
                    scene=0, scenes=[g.Scene(nodes=[0])], nodes=[g.Node(mesh=0, name="head")],
