@@ -27,7 +27,8 @@ APT_COMMAND = f'$([ "$(id -u)" = 0 ] || echo sudo) apt-get install -y cmake g++ 
 #: the fit filter's parameters that are core options (:mod:`shapespace.options`), each with
 #: MeshLab's value for "not given" where the core's default is None (max_level -1: all levels)
 FIT_OPTION_PARAMETERS = {"model_landmarks": "", "tau": None, "box": None, "max_level": -1,
-                         "samples": None, "units": "auto", "head": None}
+                         "samples": None, "expression": "auto", "units": "auto", "head": None,
+                         "head_expression": None}
 
 
 def meshlab_default(name: str):
@@ -43,7 +44,8 @@ def _fit_parameters() -> dict:
     core = {name: meshlab_default(name) for name in FIT_OPTION_PARAMETERS}
     return dict(model="", alignment="automatic", landmarks="", model_landmarks=core["model_landmarks"],
                 tau=core["tau"], box=core["box"], max_level=core["max_level"], samples=core["samples"],
-                units=core["units"], report="", head=core["head"], python="")
+                expression=core["expression"], units=core["units"], report="", head=core["head"],
+                head_expression=core["head_expression"], python="")
 
 
 #: The filters, with their Python parameters and defaults (as the plugin declares them).
@@ -61,14 +63,18 @@ _DOCS = {
         "frame and units) and makes it current. alignment: 'automatic', 'landmarks' (needs "
         "landmarks: a MeshLab .pp picked-points file with the model's landmark names, or "
         "CSV/JSON/TXT) or 'none'; units: 'auto', 'mm', 'cm' or 'm'; max_level -1 = all levels; "
-        "report: also save the JSON report there. head: also add the layer '<layer> head', the fit "
-        "completed to the model's whole head (per-wedge UVs; the scan's colours as textures). "
+        "report: also save the JSON report there. expression: 'auto' (fit the scan's expression when the "
+        "model has expression shapes), 'fit' or 'none'; the weights are in the report "
+        "(expression_weights). head: also add the layer '<layer> head', the fit completed to the "
+        "model's whole head (per-wedge UVs; the scan's colours as textures: its vertex colours, or "
+        "the layer's texture through its UVs, as the command line bakes an OBJ's map_Kd); "
+        "head_expression: 'fitted' (the scan's expression applied, the default) or 'neutral'. "
         "A layer that is itself a fit is refused: "
         "select the scan again (ms.set_current_mesh(id)) before the next fit. "
         "Returns {'median_distance_mm', 'mean_distance_mm', 'max_distance_mm', "
         "'std_distance_mm' (NaN: no value), 'coverage', 'energy', 'seconds', 'scale_to_mm', "
         "'vertices', 'quality' ('ok' or 'poor fit: <reasons>'), 'quality_ok', 'quality_reasons'; with "
-        "head: 'head_vertices', 'head_textures'}."),
+        "head: 'head_vertices', 'head_textures', 'scan_textures' (the layer's textures baked)}."),
     "generate_statistical_shape_model_sample": (
         "Add a layer with a face of the model: the mean face (sigma=0) or a random one "
         "(parameters ~ N(0, (sigma * sigma_i)^2), seed). Returns {'vertices'}."),
@@ -88,10 +94,11 @@ class PluginError(RuntimeError):
 # where things are
 # ---------------------------------------------------------------------------
 def source_dir() -> Path:
-    """The plugin's C++ sources (``meshlab_plugin/``, the folder above this package)."""
+    """The plugin's C++ sources (``meshlab_plugin/`` in a checkout; ``cpp/`` in a wheel, see setup.py)."""
     here = Path(__file__).resolve().parent.parent
-    if (here / "CMakeLists.txt").is_file() and (here / "src" / "filter_shapespace.cpp").is_file():
-        return here
+    for folder in (here, Path(__file__).resolve().parent / "cpp"):
+        if (folder / "CMakeLists.txt").is_file() and (folder / "src" / "filter_shapespace.cpp").is_file():
+            return folder
     raise PluginError(
         f"the plugin's C++ sources are not next to the package ({here}): install shapespace "
         "from a source checkout (pip install -e '.[meshlab]')")
