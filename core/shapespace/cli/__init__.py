@@ -38,11 +38,12 @@ def build_parser() -> _Parser:
     p.add_argument("--version", action="version", version=f"shapespace {__version__}")
     sub = p.add_subparsers(dest="command", metavar="COMMAND", parser_class=_Parser)
 
-    from . import batch, bench, fit, models, store
+    from . import batch, bench, fit, models, sequence, store
     models.add_commands(sub)
     store.add_commands(sub)
     fit.add_commands(sub)
     batch.add_commands(sub)
+    sequence.add_commands(sub)
     bench.add_commands(sub)
     return p
 

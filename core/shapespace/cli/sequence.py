@@ -1,0 +1,90 @@
+"""``shapespace fit-sequence``: the frames of one face, one identity, an expression per frame, an animated head.
+
+A thin layer over :func:`shapespace.batch.sequence.fit_sequence`.
+"""
+from __future__ import annotations
+
+from .batch import _out_dir
+from .common import add_parser
+from .fit import check_head_flags, flag
+
+EXAMPLE = ("shapespace fit-sequence ict-global frames/ --out seq --head seq/head.glb --fps 30\n"
+           "  shapespace fit-sequence model.npz 'take1/*.ply' --out seq --neutral-frame 12 --resume")
+
+
+def add_commands(sub) -> None:
+    """Register ``shapespace fit-sequence``."""
+    from ..options import FitOptions, HeadOptions, add_arguments
+    s = add_parser(sub, "fit-sequence", "fit the frames of a performance: one identity, an expression per "
+                   "frame, the head's expressions animated (resumable)", EXAMPLE)
+    s.add_argument("model", help="model file (.npz) or stored model name (shapespace models list); the "
+                   "expressions need a model trained from an ICT-FaceKit head source")
+    s.add_argument("frames", nargs="+", metavar="FRAME",
+                   help="the frames in order: scan files, folders (their scan files, sorted by name) and quoted "
+                        "glob patterns")
+    s.add_argument("--out", required=True, help="output folder: <stem>.ply and <stem>.json per frame, "
+                   "sequence.json (every frame's weights and timings) and sequence.csv (a column per expression)")
+    s.add_argument("--head", help="the neutral identity's whole head with one animation of its expressions' "
+                   "weights, frame i at i / fps seconds (.glb)")
+    s.add_argument("--neutral-frame", type=int, default=0,
+                   help="the frame the identity is fitted from (0 = the first; -1 = the last) (default: 0)")
+    s.add_argument("--fps", type=float, default=30.0, help="frames per second of the animation (default: 30)")
+    s.add_argument("--resume", action="store_true",
+                   help="skip frames whose outputs are complete and made from the same frame, neutral frame, "
+                        "model and settings")
+    s.add_argument("--params", action="store_true", help="also write <stem>.npz (parameters, transform)")
+    add_arguments(s, FitOptions.options())
+    add_arguments(s, HeadOptions.options(), prefix="head: ")
+    s.add_argument("--coords", choices=("scan", "model"), default="scan",
+                   help="output coordinates: the scan's own frame and units, or the model frame (mm)")
+    s.set_defaults(func=cmd_fit_sequence)
+
+
+def _options(args, model) -> dict:
+    """The fit's options (and the head's with ``--head``), checked once against ``model``; errors name the flag."""
+    from ..options import FitOptions, HeadOptions
+    options = FitOptions.from_args(args).validate(model, shown=flag)
+    out = {opt.name: getattr(options, opt.name) for opt in FitOptions.options() if opt.cli}
+    if args.head:
+        head = HeadOptions.from_args(args, head=True).validate(model, shown=flag)
+        out.update({opt.name: getattr(head, opt.name) for opt in HeadOptions.options() if opt.cli})
+    return out
+
+
+def _frame_line(row) -> str:
+    where = f"frame {row['frame']}" + (" (neutral)" if row.get("neutral") else "")
+    if row["status"] == "ok":
+        med = row.get("distance_median_mm")
+        used = sorted(row["expression_weights"].items(), key=lambda kv: -kv[1])[:3]
+        top = ", ".join(f"{n} {w:.2f}" for n, w in used if w >= 0.05) or "none above 0.05"
+        return (f"{where}: ok {row['scan']} ({row['seconds'] or 0:.1f} s, median distance "
+                f"{'none' if med is None else f'{med:.3f} mm'}; strongest weights: {top})")
+    error = row["error"]
+    return f"{where}: failed " + (error if error.startswith(row["scan"]) else f"{row['scan']}: {error}")
+
+
+def cmd_fit_sequence(args) -> int:
+    from ..batch.sequence import fit_sequence
+    from ..store import load_model, resolve_model
+    check_head_flags(args)
+    model_path = resolve_model(args.model)
+    options = _options(args, load_model(model_path))
+    out = _out_dir(args.out)
+    run = fit_sequence(model_path, args.frames, out, neutral_frame=args.neutral_frame, fps=args.fps,
+                       head=args.head, resume=args.resume, options=options, coords=args.coords,
+                       params=args.params, on_frame=lambda row: print(_frame_line(row), flush=True))
+    counts, t = run.report["counts"], run.report["timings_s"]
+    total = len(run.rows)
+    done = counts["ok"] + counts["skipped"]
+    earlier = f", {counts['skipped']} from an earlier run" if counts["skipped"] else ""
+    timing = ""
+    if t["neutral_frame_s"] is not None:
+        timing = f"; neutral frame {t['neutral_frame_s']:.1f} s"
+        if t["other_frames"]:
+            timing += f", other frames {t['other_frames_mean_s']:.1f} s each (mean)"
+    print(f"fit-sequence: {done} of {total} frames fitted ({counts['failed']} failed{earlier}) in "
+          f"{t['total']:.1f} s{timing} -> {run.paths['report']}")
+    if run.paths.get("head"):
+        print(f"head: {len(run.animation['times'])} frames of {len(run.animation['names'])} expression weights "
+              f"at {args.fps:g} fps -> {args.head}")
+    return 0 if done == total else 1
