@@ -90,8 +90,17 @@ def read_model(path):
     negative standard deviations, indices out of range) raises a
     :class:`ShapespaceError` naming the file, the field and the problem.
     Members the reader does not know are not read.
+
+    A model from elsewhere works here too, recognised by its content, not its name: a statismo,
+    Scalismo or Basel Face Model HDF5 file, or a FLAME npz
+    (:func:`shapespace.io.imported_models.read_foreign`: units inferred from the size); a pickled
+    model is refused in one line.
     """
     path = Path(path)
+    foreign = _foreign(path)
+    if foreign is not None:
+        from .imported_models import read_foreign
+        return read_foreign(path, fmt=foreign)
     with _archive(path) as zf:
         kind, headers = _inspect(path, zf)
         _check_memory(path, headers)
@@ -127,6 +136,11 @@ def describe_model(path, verify: bool = True) -> dict:
         structure (the numbers themselves are checked only when loading).
     """
     path = Path(path)
+    foreign = _foreign(path)
+    if foreign is not None:              # a model from elsewhere: its facts are those of the model it becomes
+        from .imported_models import read_foreign
+        model = read_foreign(path, fmt=foreign)
+        return {"kind": model.kind, "units": model.units_, "training": model.training_, "head": False}
     with _archive(path) as zf:
         kind, headers = _inspect(path, zf)
         small = {k: _load(path, k, headers[k], zf) for k in ("units", "training")}
@@ -135,6 +149,14 @@ def describe_model(path, verify: bool = True) -> dict:
                 _read_through(path, key, h, zf)
     return {"kind": kind, "units": str(small["units"]), "training": training_settings(small["training"]),
             "head": any(k.startswith(HEAD_PREFIX) for k in headers)}
+
+
+def _foreign(path: Path):
+    """:func:`~shapespace.io.imported_models.foreign_format` of an existing file, else None."""
+    if not path.is_file():
+        return None
+    from .imported_models import foreign_format
+    return foreign_format(path)
 
 
 def _archive(path: Path) -> zipfile.ZipFile:

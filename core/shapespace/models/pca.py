@@ -12,7 +12,15 @@ from .schema import SCHEMAS
 
 
 class PCAModel(ShapeModel):
-    """Global PCA model: ``F(s) = mean + sum_i s_i V_i`` with orthonormal ``V_i``.
+    """Global PCA model: ``F(s) = mean + sum_i s_i V_i``, orthonormal ``V_i`` when trained here.
+
+    A model imported from elsewhere (statismo, the Basel Face Model, FLAME:
+    :mod:`shapespace.io.statismo`, :mod:`shapespace.io.flame`) keeps the file's
+    basis as it is, orthonormal or not: with ``s_i = std_i * alpha_i`` an
+    instance is ``mean + basis @ (sqrt(pcaVariance) * alpha)``, statismo's and
+    Scalismo's definition; ``training_["orthonormal"]`` is then False and
+    :meth:`project` solves the least-squares problem instead of taking dot
+    products.
 
     Parameters
     ----------
@@ -25,7 +33,8 @@ class PCAModel(ShapeModel):
     Attributes
     ----------
     components_ : ndarray, shape (d, n, 3)
-        Orthonormal principal directions (as flattened 3n vectors).
+        Principal directions (as flattened 3n vectors): orthonormal unless
+        :attr:`orthonormal` is False (an imported model's basis).
     std_ : ndarray, shape (d,)
         Standard deviation along each component, mm (sample std, 1/(T-1)).
     variance_ : ndarray, shape (d,)
@@ -37,6 +46,9 @@ class PCAModel(ShapeModel):
     """
 
     kind = "pca"
+    #: an imported model's per-vertex colour model (``mean`` (n, 3), ``components`` (c, n, 3), ``std`` (c,),
+    #: RGB in 0..1), or None
+    color_ = None
     file_kinds, optional_keys = SCHEMAS["pca"].kinds, SCHEMAS["pca"].optional
     array_shapes = staticmethod(SCHEMAS["pca"].shapes)
 
@@ -116,6 +128,22 @@ class PCAModel(ShapeModel):
         return nc
 
     @property
+    def orthonormal(self) -> bool:
+        """Whether the components are orthonormal (False for an imported basis that is not)."""
+        return bool((getattr(self, "training_", None) or {}).get("orthonormal", True))
+
+    def colors(self, alpha=None) -> np.ndarray | None:
+        """Per-vertex colours (n, 3), RGB in 0..1, of the colour model at ``alpha`` (c,) standard deviations
+        (the mean colour when None); None for a model without a colour model."""
+        if self.color_ is None:
+            return None
+        rgb = self.color_["mean"]
+        if alpha is not None:
+            alpha = np.asarray(alpha, dtype=np.float64)
+            rgb = rgb + np.tensordot(alpha * self.color_["std"], self.color_["components"], axes=(0, 0))
+        return np.clip(rgb, 0.0, 1.0)
+
+    @property
     def variance_(self) -> np.ndarray:
         return self.std_ ** 2
 
@@ -158,13 +186,20 @@ class PCAModel(ShapeModel):
         if shape.shape[-2:] != self.mean_.shape:
             raise ShapespaceError(f"shape must be {self.mean_.shape}, got {shape.shape}")
         diff = (shape - self.mean_).reshape(*shape.shape[:-2], -1)
-        return diff @ self.components_.reshape(self.n_params, -1).T
+        phi = self.components_.reshape(self.n_params, -1)
+        if self.orthonormal:
+            return diff @ phi.T
+        flat = diff.reshape(-1, diff.shape[-1])
+        params = np.linalg.lstsq(phi.T, flat.T, rcond=None)[0].T
+        return params.reshape(*diff.shape[:-1], self.n_params)
 
     # -- files ----------------------------------------------------------
     def to_arrays(self) -> dict:
         arrays = self._common_arrays()
         arrays["components"] = self.components_.astype(np.float64)
         arrays["all_variance"] = self.all_variance_.astype(np.float64)
+        if getattr(self, "color_", None) is not None:
+            arrays.update({f"color_{k}": np.asarray(v, dtype=np.float64) for k, v in self.color_.items()})
         return arrays
 
     @classmethod
@@ -175,5 +210,23 @@ class PCAModel(ShapeModel):
         model.all_variance_ = np.asarray(arrays["all_variance"], dtype=np.float64)
         model.n_components = int(model.components_.shape[0])
         model.scale = bool(model.training_.get("scale", True))
+        model.color_ = _color_model(arrays, model.n_vertices)
         model._set_head(model.head_, model.n_vertices)
         return model
+
+
+def _color_model(arrays: dict, n: int):
+    """The per-vertex colour model of an imported model's arrays (``mean`` (n, 3), ``components`` (c, n, 3),
+    ``std`` (c,), RGB in 0..1), or None; one line when only some of its arrays are there or they disagree."""
+    keys = ("color_mean", "color_components", "color_std")
+    have = [k for k in keys if k in arrays]
+    if not have:
+        return None
+    if len(have) != len(keys):
+        missing = sorted(set(keys) - set(have))
+        raise ShapespaceError(f"colour model incomplete: {', '.join(have)} without {', '.join(missing)}")
+    mean, comp, std = (np.asarray(arrays[k], dtype=np.float64) for k in keys)
+    if mean.shape != (n, 3) or comp.ndim != 3 or comp.shape[1:] != (n, 3) or std.shape != (comp.shape[0],):
+        raise ShapespaceError(f"colour model shapes disagree: mean {mean.shape}, components {comp.shape}, "
+                              f"std {std.shape} for {n} vertices")
+    return {"mean": mean, "components": comp, "std": std}

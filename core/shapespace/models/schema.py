@@ -43,10 +43,15 @@ class FileSchema:
 
 
 def pca_shapes(arrays: dict) -> dict:
-    """Shapes of a PCA model's arrays: components (d, n, 3), all_variance (T - 1,)."""
+    """Shapes of a PCA model's arrays: components (d, n, 3), all_variance (T - 1,), and the optional
+    per-vertex colour model of an imported model: color_mean (n, 3), color_components (c, n, 3),
+    color_std (c,)."""
     n = arrays["mean"].shape[0]
     d = arrays["std"].shape[0]
-    return {"components": (d, n, 3), "all_variance": (None,)}
+    cs = arrays.get("color_std")
+    c = cs.shape[0] if cs is not None and cs.ndim == 1 else None
+    return {"components": (d, n, 3), "all_variance": (None,), "color_mean": (n, 3), "color_components": (c, n, 3),
+            "color_std": (None,)}
 
 
 def wavelet_shapes(arrays: dict) -> dict:
@@ -65,11 +70,14 @@ def wavelet_shapes(arrays: dict) -> dict:
 
 
 _GLOBAL_PART = ("global_components", "global_all_variance", "global_std")
+_COLOR_PART = ("color_mean", "color_components", "color_std")
 
 #: model kind -> its file's schema
 SCHEMAS = {
     # a PCA component of no variance leaves the fit no box to search: std > 0
-    "pca": FileSchema({"std": "f>", "components": "f", "all_variance": "f+"}, (), pca_shapes),
+    # an imported model (statismo, BFM, FLAME) may carry a per-vertex colour model (RGB in 0..1)
+    "pca": FileSchema({"std": "f>", "components": "f", "all_variance": "f+", "color_mean": "f",
+                       "color_components": "f", "color_std": "f>"}, _COLOR_PART, pca_shapes),
     # a wavelet coefficient of no variance is legitimate (one the training faces share): std >= 0
     "wavelet": FileSchema({
         "coef_mean": "mm", "rotations": "f", "base": "i", "levels": "i", "template_mean": "mm",
