@@ -16,7 +16,11 @@ installed in this interpreter), ``--models-from SOURCE`` (an ICT-FaceKit
 ``ict-global`` and ``ict-local`` are built from it, as ``shapespace models
 build`` does, and go into the zip's ``models/`` folder with ICT-FaceKit's
 licence notice, so that the panel offers them right after installing;
-Blender's extension rules ask for no functional downloads).
+Blender's extension rules ask for no functional downloads; such a zip is named
+``shapespace-<version>-<platform>-with-models.zip``, beside the plain ones).
+Needs setuptools (>= 77) and wheel in that interpreter to build the core's wheel without
+network, else pip's isolated build fetches them; ``--platforms`` other than this machine's
+download their wheels from PyPI once (then the cache serves them).
 """
 from __future__ import annotations
 
@@ -157,6 +161,11 @@ def build_models(source: Path, dest: Path, python: str) -> list[Path]:
     return files + [notice]
 
 
+def zip_name(version: str, platform: str, with_models: bool = False) -> str:
+    """``shapespace-<version>-<platform>.zip``; ``...-<platform>-with-models.zip`` with bundled models."""
+    return f"shapespace-{version}-{platform.replace('-', '_')}{'-with-models' if with_models else ''}.zip"
+
+
 def write_zip(path: Path, platform: str, wheels: list[Path], models: list[Path] = ()) -> None:
     tmp = path.with_suffix(".zip.tmp")
     with zipfile.ZipFile(tmp, "w", compression=zipfile.ZIP_DEFLATED) as zf:
@@ -222,7 +231,7 @@ def main(argv=None) -> int:
                 models = build_models(args.models_from, Path(tmp) / "models", args.python)
             for platform in platforms:
                 wheels = [core] + download_wheels(platform, requirements, args.cache, args.python)
-                path = args.out / f"shapespace-{version}-{platform.replace('-', '_')}.zip"
+                path = args.out / zip_name(version, platform, bool(models))
                 write_zip(path, platform, wheels, models)
                 log(f"{path}: {', '.join(w.name for w in wheels)}")
                 if args.validate:

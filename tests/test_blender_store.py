@@ -41,7 +41,7 @@ def zip_with_models(bpy_python, tmp_path_factory):  # noqa: F811
     if proc.returncode != 0 and "download" in proc.stderr and os.environ.get("SHAPESPACE_CI") != "1":
         pytest.skip(f"build.py could not get the wheels (offline?): {proc.stderr.strip()[-300:]}")
     assert proc.returncode == 0, proc.stderr
-    (path,) = out.glob("shapespace-*-linux_x64.zip")
+    (path,) = out.glob("shapespace-*-linux_x64-with-models.zip")
     print(proc.stderr.strip().splitlines()[-3:], f"zip {path.stat().st_size / 1e6:.1f} MB")
     return path
 
