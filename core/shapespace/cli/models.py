@@ -73,14 +73,66 @@ def cmd_info(args) -> int:
         print(f"  landmarks    {len(lms)}: {', '.join(lms[:12])}{' ...' if len(lms) > 12 else ''}"
               f"{'  (all: --landmarks)' if len(lms) > 12 else ''}")
     tr = info["training"]
-    print(f"  trained on   {tr.get('n_shapes')} shapes from {tr.get('source')}")
+    if tr.get("imported"):
+        _print_imported(model, tr)
+    else:
+        print(f"  trained on   {tr.get('n_shapes')} shapes from {tr.get('source')}")
     head = info.get("head")
     if head:
         print(f"  head         {head['vertices']} vertices ({head['quads']} quads of {head['polygons']} polygons), "
               f"{len(head['materials'])} materials, {len(head['parts'])} parts, {head['expressions']} expressions, "
               f"{head['identity_modes']} identity modes (--head on fit)")
+    elif tr.get("imported"):
+        print("  head         none (an imported model has no ICT head: --head needs a model trained from ICT-FaceKit)")
     else:
         print("  head         none (train from an ICT-FaceKit head source for whole heads)")
+    return 0
+
+
+def _print_imported(model, tr: dict) -> None:
+    """What ``info`` says of a model from elsewhere: source format, units, parts, basis, colour model."""
+    print(f"  imported     {tr.get('source_format')} from {tr.get('source_file')}")
+    print(f"  file units   {tr.get('source_units')} ({tr.get('units_from')}), converted to mm")
+    parts = tr.get("parts") or {}
+    print(f"  parts        {', '.join(f'{k} {v}' for k, v in parts.items())}"
+          + ("  (expression parameters follow the identity's)" if "expression" in parts else ""))
+    if tr.get("orthonormal", True):
+        print("  basis        orthonormal")
+    else:
+        print(f"  basis        not orthonormal (max |B^T B - I| = {tr.get('orthonormality_error', float('nan')):.3g}), "
+              "kept as the file defines it: instance = mean + basis @ (sqrt(variance) * alpha)")
+    if model.color_ is not None:
+        print(f"  colour       per-vertex colour model, {len(model.color_['std'])} components "
+              "(sample and export write its colours)")
+    lms = tr.get("landmarks_from")
+    if lms:
+        print(f"  landmarks    from {lms['file']} (snapped to the mean, at most {lms['max_snap_mm']:.2f} mm away)")
+
+
+def _vertex_colors(model, alpha=None):
+    """An imported colour model's per-vertex colours as uint8 RGB (n, 3), or None."""
+    rgb = model.colors(alpha) if hasattr(model, "colors") else None
+    return None if rgb is None else (rgb * 255.0 + 0.5).astype("uint8")
+
+
+def cmd_convert(args) -> int:
+    from ..io.modelfile import save_model
+    from ..store import load_model
+    out = out_path(args.output)
+    model = load_model(args.model)
+    suffix = out.suffix.lower()
+    if suffix in (".h5", ".hdf5"):
+        from ..io.statismo import write_statismo
+        write_statismo(out, model)
+        what = "a statismo 0.9 file (Scalismo reads it)"
+    elif suffix == ".npz":
+        save_model(model, out)
+        what = "a shapespace model"
+    else:
+        raise ShapespaceError(f"{out}: unknown model format {suffix or '(no suffix)'} (.h5 for statismo, "
+                              ".npz for shapespace)")
+    print(f"wrote {model.kind} model {args.model} ({model.n_vertices} vertices, {model.n_params} parameters) as "
+          f"{what} -> {out}")
     return 0
 
 
@@ -92,8 +144,11 @@ def cmd_sample(args) -> int:
     out = out_path(args.output)
     if args.sigma < 0:
         raise ShapespaceError(f"--sigma must be >= 0, got {args.sigma}")
-    shape = model.sample(np.random.default_rng(args.seed), sigma=args.sigma)
-    write_ply(out, shape, model.faces_)
+    rng = np.random.default_rng(args.seed)
+    shape = model.sample(rng, sigma=args.sigma)
+    color = getattr(model, "color_", None)
+    alpha = None if color is None else rng.standard_normal(len(color["std"])) * args.sigma
+    write_ply(out, shape, model.faces_, colors=_vertex_colors(model, alpha))
     print(f"wrote a random face (seed {args.seed}, sigma {args.sigma}) -> {out}")
     return 0
 
@@ -105,7 +160,7 @@ def cmd_export(args) -> int:
     model = load_model(args.model)
     folder = Path(args.out)
     folder.mkdir(parents=True, exist_ok=True)
-    write_ply(folder / "mean.ply", model.mean_, model.faces_)
+    write_ply(folder / "mean.ply", model.mean_, model.faces_, colors=_vertex_colors(model))
     written = ["mean.ply"]
     if args.component is not None:
         i = args.component
@@ -115,13 +170,47 @@ def cmd_export(args) -> int:
             params = np.zeros(model.n_params)
             params[i] = sign * args.k * model.std_[i]
             name = f"component{i}_{tag}{args.k:g}sigma.ply"
-            write_ply(folder / name, model.reconstruct(params), model.faces_)
+            write_ply(folder / name, model.reconstruct(params), model.faces_, colors=_vertex_colors(model))
             written.append(name)
     print(f"wrote {', '.join(written)} -> {folder}")
     return 0
 
 
+def _stats_model(source):
+    """The model file ``source`` names (a model path, store name, statismo / FLAME file), or None for a
+    training source."""
+    from ..io.modelfile import describe_model
+    from ..store import resolve_model
+    try:
+        path = resolve_model(source)
+        facts = describe_model(path, verify=False)
+    except ShapespaceError:
+        return None
+    return path if facts["kind"] == "pca" else None
+
+
+def cmd_stats_model(args, path) -> int:
+    """``stats`` of a global model file (e.g. an imported one): its compactness, from its variances."""
+    from ..store import load_model
+    if args.figure:
+        raise ShapespaceError(f"--figure: a model file has no training shapes for generalization and specificity "
+                              f"({args.source}); give a training source, or leave --figure out for compactness")
+    model = load_model(path)
+    comp = model.compactness()
+    ds = sorted({d for d in (1, 2, 3, 5, 10, 20, 30, 50, 100, 200, 300, len(comp)) if 1 <= d <= len(comp)})
+    for d in ds:
+        print(f"d={d:3d}  compactness {100 * comp[d - 1]:6.2f} %")
+    print("(a model file: generalization and specificity need its training shapes)")
+    if args.json:
+        Path(args.json).write_text(json.dumps({"compactness": {"d": ds, "mean": [float(comp[d - 1]) for d in ds]},
+                                               "model": str(path)}, indent=2))
+    return 0
+
+
 def cmd_stats(args) -> int:
+    model_path = _stats_model(args.source)
+    if model_path is not None:
+        return cmd_stats_model(args, model_path)
     if args.kind == "wavelet":
         return cmd_stats_wavelet(args)
     from ..data import load_training_set
@@ -199,7 +288,7 @@ def add_commands(sub) -> None:
     t.set_defaults(func=cmd_train)
 
     i = add_parser(sub, "info", "describe a model file", "shapespace info ict_pca.npz --landmarks")
-    i.add_argument("model", help="model file (.npz)")
+    i.add_argument("model", help="model file (.npz; statismo .h5 or FLAME .npz too) or store name")
     i.add_argument("--json", action="store_true", help="print JSON")
     i.add_argument("--landmarks", action="store_true", help="list every landmark with its vertex")
     i.set_defaults(func=cmd_info)
@@ -223,7 +312,8 @@ def add_commands(sub) -> None:
 
     st = add_parser(sub, "stats", "compactness, generalization, specificity (Sec. 3.1)",
                     "shapespace stats synthetic:40 --figure fig8.png")
-    st.add_argument("source", help="training source, as for train")
+    st.add_argument("source", help="training source, as for train (or a global model file or store name, "
+                    "e.g. an imported one: its compactness)")
     st.add_argument("--kind", choices=KINDS, default="pca", help="model kind")
     st.add_argument("--base", default="5x7", help="wavelet: base grid WxH")
     st.add_argument("--levels", type=int, default=6, help="wavelet: levels")
@@ -235,6 +325,13 @@ def add_commands(sub) -> None:
     st.add_argument("--figure", help="PNG: like the paper's Figure 8 (pca) or Figure 3 (wavelet)")
     st.add_argument("--json", help="write the curves as JSON")
     st.set_defaults(func=cmd_stats)
+
+    c = add_parser(sub, "convert", "write a model in another format: statismo 0.9 HDF5 (.h5, Scalismo reads it) or "
+                   "shapespace (.npz); a statismo / BFM / FLAME file converts to .npz", "shapespace convert ict-global "
+                   "ict-global.h5")
+    c.add_argument("model", help="model file (.npz, .h5, FLAME .npz) or store name")
+    c.add_argument("output", help="the file to write: .h5 (statismo) or .npz (shapespace)")
+    c.set_defaults(func=cmd_convert)
 
     d = add_parser(sub, "demo", "train on synthetic faces, fit a noisy occluded scan, write results",
                    "shapespace demo --out demo")

@@ -5,8 +5,8 @@ Formats, chosen by suffix:
 * ``.pp`` -- MeshLab picked points (XML ``<point x= y= z= active= name=/>``;
   inactive points are skipped);
 * ``.json`` -- ``{"name": [x, y, z], ...}``, ``[{"name": .., "x": .., "y": ..,
-  "z": ..}, ...]``, ``[[x, y, z], ...]``, or any of them under a
-  ``"landmarks"`` key;
+  "z": ..}, ...]``, ``[[x, y, z], ...]``, Scalismo's ``[{"id": .., "coordinates":
+  [x, y, z]}, ...]``, or any of them under a ``"landmarks"`` key;
 * ``.ljson`` -- menpo's landmark JSON (versions 1 to 3, as menpo and
   menpo3d write it): labelled groups of points. Points are named by their
   labels: menpo's iBUG 68 labelling (``jaw``, ``left_eyebrow``,
@@ -158,7 +158,7 @@ def _json_entry(where: str, entry) -> tuple:
         return None, _xyz(where, entry)
     if not isinstance(entry, dict):
         raise ShapespaceError(f"{where}: expected an object or [x, y, z], got {type(entry).__name__}")
-    name = entry.get("name")
+    name = entry.get("name", entry.get("id"))          # Scalismo's landmarks: {"id": .., "coordinates": [..]}
     if name is not None:
         name = str(name)
         where = f"{where} ({name!r})"
