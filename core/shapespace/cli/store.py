@@ -71,6 +71,20 @@ def cmd_download(args) -> int:
     return _build(folder)
 
 
+def cmd_import(args) -> int:
+    from ..store.imports import import_model
+    model, target = import_model(args.file, name=args.name, units=args.units, landmarks=args.landmarks)
+    tr = model.training_
+    lms = tr.get("landmarks_from")
+    print(f"imported {tr['source_format']} {args.file} -> {target.stem} ({target}): {model.n_vertices} vertices, "
+          f"{model.n_params} parameters ({', '.join(f'{k} {v}' for k, v in tr['parts'].items())}), "
+          f"units {tr['source_units']} ({tr['units_from']}) -> mm, basis "
+          f"{'orthonormal' if tr['orthonormal'] else 'not orthonormal (kept as the file defines it)'}, "
+          f"{len(model.landmarks_)} landmarks"
+          + (f" (snapped to the mean's vertices, at most {lms['max_snap_mm']:.2f} mm away)" if lms else ""))
+    return 0
+
+
 def add_commands(sub) -> None:
     """Register ``models`` and its subcommands."""
     m = add_parser(sub, "models", "manage the per-user model store (SHAPESPACE_HOME, else the user data folder)",
@@ -90,3 +104,13 @@ def add_commands(sub) -> None:
                    "pinned commit)")
     d.add_argument("--no-build", action="store_true", help="only download")
     d.set_defaults(func=cmd_download)
+    im = add_parser(msub, "import", "add a model from elsewhere to the store, converted: a statismo / Scalismo / "
+                    "Basel Face Model HDF5 file or a FLAME npz", "shapespace models import model2017-1_bfm_nomouth.h5 "
+                    "--name bfm2017")
+    im.add_argument("file", help="the model file (.h5 statismo / BFM, .npz FLAME; recognised by its content)")
+    im.add_argument("--name", help="its store name (default: the file's stem)")
+    im.add_argument("--units", choices=("mm", "m"), help="the file's length unit (default: inferred from the size: "
+                    "a face or head about 0.2 across is in metres)")
+    im.add_argument("--landmarks", help="landmarks to attach, in the file's units (Scalismo .json, .pp, .csv, ...): "
+                    "each becomes the nearest vertex of the mean")
+    im.set_defaults(func=cmd_import)
