@@ -25,7 +25,8 @@
 # Needs: the project installed in $PYTHON (default: python on PATH), cmake, g++, Debian's
 # qtbase5-dev libqt5opengl5-dev libglew-dev libeigen3-dev, and xvfb xdotool imagemagick.
 # Environment: GUI_CHECK_MODEL=FILE uses that model instead of training the ICT PCA model;
-# GUI_CHECK_KEEP=1 keeps the temporary folder.
+# GUI_CHECK_KEEP=1 keeps the temporary folder; GUI_CHECK_PLUGIN_ARCHIVE=FILE installs the plugin of that
+# release archive (shapespace-meshlab-plugin-2025.07-linux.tar.gz) instead of the one built in step 1.
 set -euo pipefail
 
 OUT_ARG=${1:?usage: meshlab_plugin/tests/gui_check.sh OUT_DIR}
@@ -71,9 +72,20 @@ export LANG=C.UTF-8 LC_ALL=C.UTF-8
 # the update check at start is marked done for today (MeshLab checks once a day)
 printf '[General]\nlastTimeMeshLabVersionCheckedOnStart=%s\n' "$(LC_ALL=C date '+%a %b %-d %Y')" \
   > "$HOME/.config/VCG/MeshLab_64bit_fp.conf"
-step "install-gui (checks that the plugin loads first)"
-"$PY" -m shapespace_meshlab install-gui --precision float
 PLUGIN_DIR=$HOME/.local/share/VCG/MeshLab_64bit_fp/MeshLabExtraPlugins/2025.07
+if [ -n "${GUI_CHECK_PLUGIN_ARCHIVE:-}" ]; then
+  # the release archive's plugin (python -m shapespace_release), installed as a user installs a download
+  step "install-gui --plugin from $(basename "$GUI_CHECK_PLUGIN_ARCHIVE") (checks that it loads first)"
+  mkdir -p "$WORK/archive"
+  tar -xzf "$GUI_CHECK_PLUGIN_ARCHIVE" -C "$WORK/archive"
+  ARCHIVED=$(find "$WORK/archive" -name libfilter_shapespace.so | head -1)
+  [ -n "$ARCHIVED" ] || fail "no libfilter_shapespace.so in $GUI_CHECK_PLUGIN_ARCHIVE"
+  "$PY" -m shapespace_meshlab install-gui --precision float --plugin "$ARCHIVED"
+  cmp -s "$ARCHIVED" "$PLUGIN_DIR/libfilter_shapespace.so" || fail "install-gui did not install the archive's plugin"
+else
+  step "install-gui (checks that the plugin loads first)"
+  "$PY" -m shapespace_meshlab install-gui --precision float
+fi
 [ -f "$PLUGIN_DIR/libfilter_shapespace.so" ] || fail "install-gui did not install into $PLUGIN_DIR"
 
 if [ -n "${GUI_CHECK_MODEL:-}" ]; then
