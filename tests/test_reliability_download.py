@@ -77,3 +77,51 @@ def test_a_good_download_keeps_its_files(serve, tmp_path):
     assert download_source(serve("ok"), dest=dest, files=FILES, timeout=10) == dest
     assert (dest / "LICENSE").read_bytes() == BODY and (dest / "FaceXModel" / "identity000.obj").is_file()
     assert not list(dest.rglob("*.part"))
+
+
+def test_progress_is_in_bytes_over_the_whole_download(serve, tmp_path):
+    """The callback counts the bytes of all files together, files already here included."""
+    calls = []
+    download_source(serve("ok"), dest=tmp_path / "src", files=FILES, timeout=10, progress=lambda *a: calls.append(a))
+    total = 2 * len(BODY)
+    assert calls[-1] == ("identity000.obj", total, total)
+    assert all(t == total for _, _, t in calls) and [d for _, d, _ in calls] == sorted(d for _, d, _ in calls)
+    calls.clear()
+    download_source(serve("ok"), dest=tmp_path / "src", files=FILES, timeout=10, progress=lambda *a: calls.append(a))
+    assert calls == [("LICENSE", len(BODY), total), ("identity000.obj", total, total)]     # verified, not fetched
+
+
+def test_byte_progress_plain_lines_off_a_terminal_and_a_bar_on_one():
+    import io
+    from shapespace.progress import ByteProgress
+    plain = io.StringIO()
+    bar = ByteProgress(plain)
+    for done in [*range(0, 404_800_000, 1_000_000), 404_800_000]:
+        bar("identity000.obj", done, 404_800_000)
+    bar.close()
+    lines = plain.getvalue().splitlines()
+    assert len(lines) == 10 and lines[0] == "downloaded 41.0 MB of 404.8 MB (10 %)"
+    assert lines[-1] == "downloaded 404.8 MB of 404.8 MB (100 %)"
+
+    class Tty(io.StringIO):
+        def isatty(self):
+            return True
+    tty = Tty()
+    bar = ByteProgress(tty)
+    bar("identity042.obj", 212_000_000, 404_800_000)
+    shown = tty.getvalue()
+    bar.close()
+    assert "identity042.obj" in shown and "212M" in shown and "405M" in shown and "52%" in shown
+
+
+def test_models_download_offline_says_what_to_do(tmp_path, monkeypatch, capsys):
+    """No network: one line naming --url and the clone at the pinned commit; the store is left as it was."""
+    from shapespace.cli import main
+    from shapespace.store import download as dl
+    monkeypatch.setenv("SHAPESPACE_HOME", str(tmp_path / "home"))
+    assert main(["models", "download", "--url", "http://127.0.0.1:9"]) == 1
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and err.startswith("shapespace: error: http://127.0.0.1:9/LICENSE: cannot download")
+    assert f"clone {dl.UPSTREAM} at commit {dl.COMMIT}" in err and "'shapespace models build --from CLONE'" in err
+    assert "give a mirror with --url URL" in err
+    assert not (tmp_path / "home").exists()

@@ -140,6 +140,13 @@ def upstream_copy(root: Path) -> Path:
     return root
 
 
+def real_pins(root: Path) -> tuple:
+    """The pinned entries of :data:`dl.FILES` for the untouched upstream files in ``../shared`` (10 of 161)."""
+    pins = tuple(f for f in dl.FILES if (root / f[0]).is_file())
+    assert len(pins) == 10
+    return pins
+
+
 class _RangeHandler(http.server.SimpleHTTPRequestHandler):
     """Serves files with ``Range: bytes=N-`` support; records requests; can cut a file short."""
 
@@ -193,11 +200,14 @@ def server(tmp_path):
 
 def test_download_resumes_checks_and_builds(server, tmp_path, monkeypatch, capsys):
     monkeypatch.setenv("SHAPESPACE_HOME", str(tmp_path / "home"))
-    url, log, _ = server(support_range=True, cut={"identity001.obj": 1_000_000})
+    url, log, root = server(support_range=True, cut={"identity001.obj": 1_000_000})
+    monkeypatch.setattr(dl, "FILES", real_pins(root))      # what ../shared holds (the full list: test_store_download_full)
     dest = tmp_path / "home" / "sources" / "ict-facekit"
     # the connection drops in the middle of one file: a one-line error, the part kept for resuming
     assert main(["models", "download", "--url", url]) == 1
-    assert "identity001.obj: download interrupted after 1000000 of 2558978 bytes" in err_line(capsys)
+    err = capsys.readouterr().err.splitlines()          # the plain progress lines, then the error's one line
+    assert err[-1].startswith("shapespace: error: ") and all(e.startswith("downloaded ") for e in err[:-1])
+    assert "identity001.obj: download interrupted after 1000000 of 2558978 bytes" in err[-1]
     part = dest / "FaceXModel" / "identity001.obj.part"
     assert part.stat().st_size == 1_000_000 and not (dest / "FaceXModel" / "identity001.obj").exists()
     log.clear()
@@ -210,8 +220,9 @@ def test_download_resumes_checks_and_builds(server, tmp_path, monkeypatch, capsy
         assert f.stat().st_size == size and hashlib.sha256(f.read_bytes()).hexdigest() == digest
     assert not list(dest.rglob("*.part"))
     out = capsys.readouterr().out
+    assert "resuming: " in out and "already here" in out                 # the resume says so
     assert f"downloaded and verified {len(dl.FILES)} ICT-FaceKit files" in out and "built 2 models" in out
-    # exactly what the manifest lists was fetched: no extra file (the .mtl is not needed)
+    # exactly what the manifest lists was fetched: no extra file
     assert sorted(p.relative_to(dest).as_posix() for p in dest.rglob("*") if p.is_file()) == \
         sorted(rel for rel, _, _ in dl.FILES)
     model = shapespace.load_model("ict-local")
@@ -227,8 +238,10 @@ def test_download_without_range_support_and_hash_mismatch(server, tmp_path, caps
     part = dest / "FaceXModel" / "identity002.obj.part"
     part.parent.mkdir(parents=True)
     part.write_bytes(root.joinpath("FaceXModel", "identity002.obj").read_bytes()[:5000])
-    assert dl.download_source(url, dest) == dest        # the server sent whole files: restarted, verified
-    assert hashlib.sha256((dest / "FaceXModel" / "identity002.obj").read_bytes()).hexdigest() == dl.FILES[5][2]
+    pins = real_pins(root)
+    assert dl.download_source(url, dest, files=pins) == dest     # the server sent whole files: restarted, verified
+    assert hashlib.sha256((dest / "FaceXModel" / "identity002.obj").read_bytes()).hexdigest() == \
+        dict((f[0], f[2]) for f in pins)["FaceXModel/identity002.obj"]
     # a changed file upstream: one line, the bad file removed, the good ones kept
     shutil.rmtree(dest)
     bad = root / "FaceXModel" / "jawOpen.obj"
@@ -236,7 +249,7 @@ def test_download_without_range_support_and_hash_mismatch(server, tmp_path, caps
     data[100] ^= 1
     bad.write_bytes(bytes(data))
     with pytest.raises(ShapespaceError) as err:
-        dl.download_source(url, dest)
+        dl.download_source(url, dest, files=pins)
     msg = str(err.value)
     assert "\n" not in msg and "jawOpen.obj: SHA-256" in msg and "the file was removed" in msg
     assert not (dest / "FaceXModel" / "jawOpen.obj").exists() and not list(dest.rglob("*.part"))
@@ -246,4 +259,8 @@ def test_download_without_range_support_and_hash_mismatch(server, tmp_path, caps
 def test_download_unreachable_server_is_one_line(tmp_path, monkeypatch, capsys):
     monkeypatch.setenv("SHAPESPACE_HOME", str(tmp_path / "home"))
     assert main(["models", "download", "--url", "http://127.0.0.1:9"]) == 1
-    assert "LICENSE: cannot download" in err_line(capsys)
+    line = err_line(capsys)
+    assert "LICENSE: cannot download" in line
+    # what to do instead: a mirror, or a clone at the pinned commit and build --from
+    assert "--url URL" in line and f"ICT-FaceKit at commit {dl.COMMIT}" in line and "models build --from CLONE" in line
+    assert not (tmp_path / "home").exists()                # no empty folders left

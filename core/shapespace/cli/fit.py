@@ -32,6 +32,13 @@ def fit_outputs(args, model_kind=None, textured=()):
     return OutputSet([args.output, args.report, args.params, args.template_output, *head])
 
 
+def default_output(scan) -> str:
+    """``-o``'s default: ``<scan stem>_fit.ply`` beside the scan."""
+    from pathlib import Path
+    scan = Path(scan)
+    return str(scan.with_name(f"{scan.stem}_fit.ply"))
+
+
 def output_labels(args, textured=()) -> list:
     """Every file the fit command writes, as (flag, path): the mesh, report, parameters, template mesh, head files."""
     out = [("-o", args.output), ("--report", args.report), ("--params", args.params),
@@ -203,6 +210,7 @@ def cmd_fit(args) -> int:
     from ..store import load_model, resolve_model
     from ..fitting.api import fit
     check_head_flags(args)
+    args.output = args.output or default_output(args.scan)      # checked below like a given -o
     model_path = resolve_model(args.model)
     check_no_overwrite(args, model_path)
     colours = scan_colours(args)
@@ -327,9 +335,9 @@ def add_commands(sub) -> None:
                    "--report fran_fit.json")
     f.add_argument("model", help="model file (.npz) or stored model name (shapespace models list)")
     f.add_argument("scan", help="scan: PLY, OBJ, OFF, STL, XYZ/TXT/PTS/CSV or VTK legacy")
-    f.add_argument("-o", "--output", required=True,
+    f.add_argument("-o", "--output",
                    help="fitted mesh: .ply (with per-vertex distance as quality and error colours), "
-                        ".obj or .off (colours), .stl")
+                        ".obj or .off (colours), .stl (default: <scan stem>_fit.ply beside the scan)")
     f.add_argument("--landmarks", help=Deferred(landmarks_help))
     add_fit_options(f)
     f.add_argument("--report", help="JSON report (.json)")

@@ -55,16 +55,26 @@ def cmd_list(args) -> int:
 
 
 def cmd_download(args) -> int:
-    from ..progress import ProgressBar
-    from ..store.download import COMMIT, FILES, download_source
-    bar = ProgressBar()
+    import sys
+    from ..progress import ByteProgress
+    from ..store import download as dl
+    from ..store.build import DOWNLOADED
+    from ..store.catalog import sources_folder
+    folder = sources_folder() / DOWNLOADED
+    n, total = len(dl.FILES), sum(size for _, size, _ in dl.FILES)
+    print(f"downloading {n} ICT-FaceKit files ({_size(total)}, commit {dl.COMMIT[:8]}) from "
+          f"{args.url or dl.DEFAULT_URL} into {folder}", flush=True)
+    have, complete = dl.bytes_here(folder)
+    if have:
+        print(f"resuming: {_size(have)} of {_size(total)} already here ({complete} of {n} files complete; "
+              "their SHA-256 is checked again)", flush=True)
+    bar = ByteProgress(sys.stderr)
     t0 = time.perf_counter()
     try:
-        folder = download_source(args.url, progress=bar)
+        folder = dl.download_source(args.url, dest=folder, progress=bar)
     finally:
         bar.close()
-    total = sum(size for _, size, _ in FILES)
-    print(f"downloaded and verified {len(FILES)} ICT-FaceKit files ({_size(total)}, commit {COMMIT}) -> {folder} "
+    print(f"downloaded and verified {n} ICT-FaceKit files ({_size(total)}, commit {dl.COMMIT[:8]}) -> {folder} "
           f"in {time.perf_counter() - t0:.1f} s")
     if args.no_build:
         return 0

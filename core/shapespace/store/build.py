@@ -53,7 +53,7 @@ def ict_source(source=None) -> Path:
             raise ShapespaceError(f"no ICT-FaceKit source in the store ({folder}): run 'shapespace models "
                                   "download', or give --from FOLDER_OR_NPZ")
         return folder
-    path = Path(source).expanduser()
+    path = Path(source).expanduser().resolve()        # recorded in the models: absolute
     if not path.exists():
         raise ShapespaceError(f"{path}: no such file or folder (expected an ICT-FaceKit FaceXModel folder or "
                               "ict_head_mm.npz)")

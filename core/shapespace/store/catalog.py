@@ -27,10 +27,10 @@ _NAME = re.compile(r"[A-Za-z0-9][A-Za-z0-9._-]*")
 
 
 def home() -> Path:
-    """The store folder: ``$SHAPESPACE_HOME``, else the platform's user data folder for shapespace."""
+    """The store folder (absolute): ``$SHAPESPACE_HOME``, else the platform's user data folder for shapespace."""
     env = os.environ.get("SHAPESPACE_HOME", "").strip()
     if env:
-        return Path(env).expanduser()
+        return Path(os.path.abspath(Path(env).expanduser()))     # absolute: the sources recorded are
     import platformdirs
     return Path(platformdirs.user_data_dir("shapespace", appauthor=False))
 
