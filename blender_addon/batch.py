@@ -19,6 +19,18 @@ missing file, or an output folder that cannot be written is an argument
 error found before any fit (exit status 2). Each fit's quality verdict
 (``ok`` or ``poor fit: <reasons>``) is printed and kept in the summary.
 
+With ``--sequence`` the scans are the frames of one performance, in order
+(``--neutral-frame K``: the frame the identity comes from, default the
+first): the core fits them with one identity and an expression per frame
+(:func:`shapespace.batch.sequence.fit_sequence`: ``DIR/<frame>.ply`` and
+``.json`` per frame, ``DIR/sequence.json`` and ``.csv`` with every frame's
+weights, ``DIR/head.glb`` with the animation), and Blender gets the neutral
+head ``<name>_head`` whose shape keys carry one action, a keyframe per frame
+at ``--fps`` (the scene's frame rate and range set to match), saved as
+``--blend`` (default ``DIR/sequence.blend``). The model must carry the ICT
+head. A frame that cannot be fitted is reported and left out of the action;
+a neutral frame that cannot be fitted stops the run (exit status 1).
+
 The add-on is used when it is already enabled; an installed extension that
 is not enabled in this process (pip's bpy enables none by itself) is enabled
 for the run; otherwise the add-on next to this script is registered for the
@@ -69,6 +81,12 @@ def parse_args(argv):
     options = core_options()              # --tau, --box, ... as the core declares them
     options.add_arguments(ap, [options.FitOptions.get(name) for name in CORE_OPTIONS])
     ap.add_argument("--shape-keys", type=int, default=0, help="global model: components as shape keys (default 0)")
+    ap.add_argument("--sequence", action="store_true",
+                    help="the scans are the frames of one performance: one identity, an expression per frame, "
+                         "the head's shape keys animated")
+    ap.add_argument("--fps", type=float, default=30.0, help="--sequence: frames per second (default 30)")
+    ap.add_argument("--neutral-frame", type=int, default=0,
+                    help="--sequence: the frame the identity is fitted from (default 0, the first)")
     if "--" in argv:
         argv = argv[argv.index("--") + 1:]
     return ap.parse_args(argv)
@@ -277,6 +295,51 @@ def run(args, scans) -> int:
     return 1 if failed else 0
 
 
+def addon_package() -> str:
+    """The Python package of the add-on whose fit operator is registered (local, or an extension's)."""
+    return bpy.types.SHAPESPACE_OT_fit_model.__module__.rpartition(".")[0]
+
+
+def sequence_options(args) -> dict:
+    """The core's options of a ``--sequence`` run (alignment and units as the fit operator maps them)."""
+    align = {"LANDMARKS_OR_AUTO": None, "LANDMARKS": "landmarks", "AUTO": "auto", "NONE": "none"}[args.alignment]
+    units = {"AUTO": None, "MM": "mm", "CM": "cm", "M": "m"}.get(args.units)
+    if args.units == "SCENE":
+        scale = bpy.context.scene.unit_settings.scale_length
+        if scale != 1.0:
+            raise ArgumentError(f"--units SCENE with a unit scale of {scale:g}: name the frames' units "
+                                "(MM, CM, M) for --sequence")
+        units = "m"
+    return dict({name: getattr(args, name) for name in CORE_OPTIONS}, align=align, units=units)
+
+
+def run_sequence(args, frames) -> int:
+    """``--sequence``: the core's sequence fit, then the neutral head with an action on its shape keys."""
+    import importlib
+    from shapespace.batch.sequence import fit_sequence
+    from shapespace.errors import ShapespaceError
+    clear_startup_scene()
+    sequence = importlib.import_module(addon_package() + ".sequence")
+    try:
+        run = fit_sequence(args.model, frames, args.out, neutral_frame=args.neutral_frame, fps=args.fps,
+                           head=args.out / "head.glb", options=sequence_options(args),
+                           on_frame=lambda row: print(f"frame {row['frame']}: {row['status']} {row['scan']}"
+                                                      + (f": {row['error']}" if row["error"] else ""),
+                                                      file=sys.stderr if row["error"] else sys.stdout,
+                                                      flush=True))
+    except ShapespaceError as exc:
+        print(f"batch.py: error: {exc}", file=sys.stderr, flush=True)
+        return 1
+    name = Path(str(frames[run.report["neutral_frame"]["index"]])).stem
+    obj = sequence.create_sequence_head(bpy.context, run.head, run.animation, args.fps, name)
+    blend = args.blend or args.out / "sequence.blend"
+    bpy.ops.wm.save_as_mainfile(filepath=str(blend.resolve()), copy=True)
+    counts = run.report["counts"]
+    print(f"{counts['ok']} of {len(run.rows)} frames fitted; {obj.name}: {len(run.animation['times'])} keyframes "
+          f"of {len(run.animation['names'])} shape keys at {args.fps:g} fps -> {blend}", flush=True)
+    return 1 if run.failed else 0
+
+
 def main(argv=None) -> int:
     args = parse_args(sys.argv[1:] if argv is None else argv)
     try:         # every argument and output is checked before the first fit
@@ -291,6 +354,12 @@ def main(argv=None) -> int:
         return 2
     unregister = ensure_addon()
     try:
+        if args.sequence:
+            try:
+                return run_sequence(args, scans)
+            except ArgumentError as exc:
+                print(f"batch.py: error: {exc}", file=sys.stderr)
+                return 2
         return run(args, scans)
     finally:
         if unregister is not None:

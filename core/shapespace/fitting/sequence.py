@@ -23,6 +23,9 @@ from ..errors import ShapespaceError, one_line
 
 #: frames per second of a sequence's animation unless told otherwise
 DEFAULT_FPS = 30.0
+#: Multi-PIE 68 landmarks that expressions barely move (the jaw line by the ears, the nose, the eye
+#: corners): a frame is aligned by the previous frame's fitted ones
+STABLE_LANDMARKS = tuple(str(i) for i in (0, 1, 15, 16, 27, 28, 29, 30, 31, 33, 35, 36, 39, 42, 45))
 
 
 @dataclass
@@ -114,7 +117,13 @@ def fit_frames(model, frames, *, neutral_frame: int = 0, skip=(), options=None, 
         is fitted even when listed (the others need its identity); its item
         then comes with the others' order unchanged.
     options : FitOptions, optional
-        How each frame is fitted (as for :func:`shapespace.fit`).
+        How each frame is fitted (as for :func:`shapespace.fit`). With
+        ``align`` automatic (the default), the neutral frame is aligned
+        automatically and every other frame by the fitted landmarks of the
+        last frame fitted well before it (:func:`tracking_landmarks`: no
+        search, so a frame costs less than a plain fit; a poor fit from
+        there is aligned again automatically); ``"none"``: every frame is in
+        model coordinates.
     head_options : HeadOptions, optional
         The neutral frame's head (``head=True``): the neutral identity whose
         shape keys the frames' weights animate. The other frames get no head.
@@ -141,6 +150,9 @@ def fit_frames(model, frames, *, neutral_frame: int = 0, skip=(), options=None, 
     k = check_neutral_frame(neutral_frame, len(frames))
     model = resolve_model(model)
     opts, head = fit_options(model, options, head_options, settings)
+    if opts.align == "landmarks":
+        raise ShapespaceError("a sequence is aligned automatically (the neutral frame) and then frame by "
+                              "frame; align='landmarks' needs landmark files (use 'auto' or 'none')")
     skip = {int(i) % len(frames) for i in skip}
 
     def report(i, item=None):
@@ -153,14 +165,41 @@ def fit_frames(model, frames, *, neutral_frame: int = 0, skip=(), options=None, 
     if first.status != "ok":
         raise ShapespaceError(f"{first.error} (the neutral frame {k}: the other frames need its identity)")
     yield first
-    frame_opts = opts
+    track = opts.align in (None, "auto")
+    start = first
     for i, frame in enumerate(frames):
         if i == k or i in skip:
             continue
         report(i)
-        item = _attempt(i, frame, lambda: fit(model, frame, options=frame_opts, identity=first.result))
+        item = _attempt(i, frame, lambda: _held_fit(fit, model, frame, opts, first, start if track else None))
         report(i, item)
+        if item.status == "ok" and (item.result.quality or {}).get("verdict") != "poor":
+            start = item
         yield item
+
+
+def tracking_landmarks(model, result) -> dict:
+    """A fit's landmarks that align the next frame: :data:`STABLE_LANDMARKS` (all, for a model without
+    them), name -> point (3,) in the scan's units."""
+    names = [n for n in STABLE_LANDMARKS if n in result.landmarks and n in model.landmarks_]
+    if len(names) < 4:
+        names = [n for n in result.landmarks if n in model.landmarks_]
+    return {n: np.asarray(result.landmarks[n], dtype=np.float64) for n in names}
+
+
+def _held_fit(fit, model, frame, opts, first, start):
+    """A frame's fit with the neutral frame's identity held, aligned by ``start``'s (an earlier frame's)
+    fitted landmarks when given; a poor fit from there is fitted again with the automatic alignment."""
+    if start is None:
+        return fit(model, frame, options=opts, identity=first.result)
+    result = fit(model, frame, landmarks=tracking_landmarks(model, start.result),
+                 options=opts.replace(align="landmarks", model_landmarks=None), identity=first.result)
+    if (result.quality or {}).get("verdict") == "poor":
+        result = fit(model, frame, options=opts.replace(align="auto"), identity=first.result)
+        result.settings["alignment"]["tracking"] = f"frame {start.index}'s pose gave a poor fit: aligned again"
+    else:
+        result.settings["alignment"]["tracked_from"] = start.index
+    return result
 
 
 def expression_weights(result) -> dict:
