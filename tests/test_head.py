@@ -59,7 +59,7 @@ def test_models_record_the_head_and_keep_it_in_their_file(head_models, head_npz)
         np.testing.assert_array_equal(head.neutral, neutral)
         np.testing.assert_array_equal(head.expression_deltas, deltas)
         assert head.part_names[:2] == ["face", "head_and_neck"] and len(head.part_names) == 17
-        assert len(head.material_names) == 12
+        assert len(head.material_names) == 14 and head.material_names[-2:] == ["M_CorneaLeft", "M_CorneaRight"]
         info = head_models[kind].summary()["head"]
         assert info["quads"] == 25836 and info["expressions"] == 57
 
@@ -237,18 +237,19 @@ def test_head_files(demo_fit, tmp_path):
     scene = trimesh.load(tmp_path / "h.glb")
     geoms = list(scene.geometry.values())
     assert sum(len(g.faces) for g in geoms) == len(head.triangles())
-    assert len(geoms) == 12 and all(g.visual.uv is not None for g in geoms)
-    names = sorted(g.visual.material.name for g in geoms)
-    assert names == sorted(head.material_names)
+    assert all(g.visual.uv is not None for g in geoms)
+    names = {g.visual.material.name for g in geoms}
+    assert names == set(head.material_names)
     gltf = json.loads(_glb_json(tmp_path / "h.glb"))
-    assert gltf["meshes"][0]["extras"]["targetNames"] == head.expression_names
-    assert len(gltf["meshes"][0]["primitives"][0]["targets"]) == 57
+    skin = next(m for m in gltf["meshes"] if m["name"] == "face_and_head")     # the parts: tests/test_head_outputs.py
+    assert set(skin["extras"]["targetNames"]) <= set(head.expression_names) and len(skin["extras"]["targetNames"]) > 40
+    assert len(skin["primitives"][0]["targets"]) == len(skin["extras"]["targetNames"])
 
     demo_fit.save_head(tmp_path / "h.obj")
     text = (tmp_path / "h.obj").read_text()
     assert text.count("\nv ") == 26719 and text.count("\nvt ") == 28911
-    assert text.count("\nf ") == 26384 and text.count("\nusemtl ") == 12
-    assert "mtllib h.mtl" in text and (tmp_path / "h.mtl").read_text().count("newmtl") == 12
+    assert text.count("\nf ") == 26384 and text.count("\ng ") == 13 and text.count("\ns 1\n") == 13
+    assert "mtllib h.mtl" in text and (tmp_path / "h.mtl").read_text().count("newmtl") == 14
     quad = next(line for line in text.splitlines() if line.startswith("f "))
     assert len(quad.split()) == 5 and "/" in quad
 

@@ -144,6 +144,9 @@ class HeadAsset(PolygonLayout):
             if self.face_gram.shape != (k, k):
                 raise ShapespaceError(f"head asset: face_gram has shape {self.face_gram.shape}, expected ({k}, {k})")
         self._validate()
+        from .eyes import split_cornea         # the cornea: the sclera shell's front, transparent
+        self.material_names, self.polygon_material = split_cornea(
+            self.material_names, self.polygon_material, self.polygon_sizes, self.polygon_uvs, self.uvs)
 
     def face_modes(self) -> np.ndarray:
         """The modes on the face vertices as a (3 n_face, K) float64 matrix."""

@@ -20,21 +20,15 @@ from pathlib import Path
 import numpy as np
 
 from ..errors import ShapespaceError
+from ..head.eyes import LOOKS, look
 from . import formats
 from .atomic import OutputSet
 
 #: millimetres per unit of a head's ``units``
 _TO_MM = {"mm": 1.0, "cm": 10.0, "m": 1000.0}
 
-#: base colours (linear RGBA) per ICT material; names not listed are grey
-MATERIAL_COLOURS = {
-    "M_Face": (0.80, 0.56, 0.45, 1.0), "M_BackHead": (0.80, 0.56, 0.45, 1.0),
-    "M_GumsTongue": (0.70, 0.25, 0.25, 1.0), "M_Teeth": (0.92, 0.90, 0.82, 1.0),
-    "M_ScleraLeft": (0.95, 0.95, 0.93, 1.0), "M_ScleraRight": (0.95, 0.95, 0.93, 1.0),
-    "M_IrisLeft": (0.20, 0.28, 0.35, 1.0), "M_IrisRight": (0.20, 0.28, 0.35, 1.0),
-    "M_LacrimalFluid": (0.90, 0.90, 0.95, 0.15), "M_EyeBlend": (0.50, 0.40, 0.35, 0.15),
-    "M_EyeOcclusion": (0.30, 0.25, 0.22, 0.15), "M_EyeLashes": (0.05, 0.04, 0.03, 1.0),
-}
+#: base colours (linear RGBA) per ICT material (their looks: :data:`shapespace.head.eyes.LOOKS`)
+MATERIAL_COLOURS = {name: lk.colour for name, lk in LOOKS.items()}
 
 
 def texture_paths(path, materials) -> dict:
@@ -43,9 +37,10 @@ def texture_paths(path, materials) -> dict:
     return {m: p.with_name(f"{p.stem}_{m}.png") for m in materials}
 
 
-def head_files(path, textured=()) -> list:
+def head_files(path, textured=(), eyes=True) -> list:
     """Every file a head output ``path`` writes, for an OutputSet: the main file, its companions (an
-    OBJ's MTL), and the PNG textures of the materials ``textured`` unless the format embeds them (GLB).
+    OBJ's MTL), and the PNG textures of the materials ``textured`` unless the format embeds them (GLB),
+    with those of the eyes (:data:`~shapespace.head.eyes.EYE_TEXTURED`) when ``eyes``.
 
     Raises
     ------
@@ -60,6 +55,8 @@ def head_files(path, textured=()) -> list:
                               f"got {p.suffix.lower() or 'no suffix'!r}")
     files = [p] + [p.with_suffix(s) for s in fmt.head_companions]
     if not fmt.head_embeds_textures:
+        from ..head.eyes import EYE_TEXTURED
+        textured = list(textured) + [m for m in (EYE_TEXTURED if eyes else ()) if m not in textured]
         files += list(texture_paths(p, textured).values())
     return files
 
@@ -92,7 +89,10 @@ def write_head(path, head, stage=None, *, animation=None, posed=None, glb_units=
         An unknown suffix, an animation for a format other than GLB, or an
         animation whose arrays do not fit together or name unknown expressions.
     """
-    files = head_files(path, head.textures)
+    from ..head.eyes import eye_textures
+    head_files(path, eyes=False)                      # the suffix first
+    head = replace(head, textures={**eye_textures(head), **head.textures})
+    files = head_files(path, head.textures, eyes=False)
     fmt = formats.find(files[0], "write-head")
     settings = {}
     if fmt.head_embeds_textures:          # the GLB
@@ -188,8 +188,14 @@ def _png_bytes(image) -> bytes:
 # ---------------------------------------------------------------------------
 # glTF 2.0 binary
 # ---------------------------------------------------------------------------
-def split_by_uv(head):
+def split_by_uv(head, corners=None):
     """One glTF vertex per distinct (vertex, UV) corner pair.
+
+    Parameters
+    ----------
+    head : Head
+    corners : ndarray (C,), optional
+        The polygon corners to split (default: all).
 
     Returns
     -------
@@ -198,99 +204,188 @@ def split_by_uv(head):
     uv : ndarray (V,)
         UV index of each glTF vertex.
     corner : ndarray (C,)
-        glTF vertex of each polygon corner.
+        glTF vertex of each corner.
     """
-    key = head.polygon_vertices.astype(np.int64) * (len(head.uvs) + 1) + head.polygon_uvs
+    pv = head.polygon_vertices if corners is None else head.polygon_vertices[corners]
+    pu = head.polygon_uvs if corners is None else head.polygon_uvs[corners]
+    key = pv.astype(np.int64) * (len(head.uvs) + 1) + pu
     uniq, corner = np.unique(key, return_inverse=True)
     return (uniq // (len(head.uvs) + 1)), (uniq % (len(head.uvs) + 1)), corner.ravel()
 
 
-def write_glb(path, head, units="m", animation=None) -> None:
-    """glTF 2.0 binary: one mesh, one primitive per material, the expressions as morph targets."""
-    import pygltflib as g
-    source, uv_index, corner = split_by_uv(head)
-    scale = _TO_MM[head.units] * (1e-3 if units == "m" else 1.0)     # head units -> the GLB's
-    positions = (head.vertices[source] * scale).astype(np.float32)
-    texcoords = head.uvs[uv_index].astype(np.float32).copy()
-    texcoords[:, 1] = 1.0 - texcoords[:, 1]              # glTF's v runs downwards
-    tri_corners = head.triangle_corners()
-    tri = corner[tri_corners].astype(np.uint32)
-    tri_material = np.repeat(head.polygon_material, head.polygon_sizes - 2)
+def vertex_normals(head, vertices=None) -> np.ndarray:
+    """Unit normals (N, 3) float64 of the head's vertices: area-weighted over the fan triangles
+    (one surface across the UV seams and the skin's parts); (0, 0, 1) for a vertex on no triangle."""
+    v = np.asarray(head.vertices if vertices is None else vertices, dtype=np.float64)
+    tri = head.triangles()
+    n = np.cross(v[tri[:, 1]] - v[tri[:, 0]], v[tri[:, 2]] - v[tri[:, 0]])
+    out = np.zeros_like(v)
+    for k in range(3):
+        np.add.at(out, tri[:, k], n)
+    length = np.linalg.norm(out, axis=1)[:, None]
+    return np.where(length > 0, out / np.maximum(length, 1e-300), (0.0, 0.0, 1.0))
 
-    blob = bytearray()
-    views, accessors = [], []
 
-    def add_view(data: np.ndarray, target=None) -> int:
-        while len(blob) % 4:
-            blob.append(0)
-        views.append(g.BufferView(buffer=0, byteOffset=len(blob), byteLength=data.nbytes, target=target))
-        blob.extend(data.tobytes())
-        return len(views) - 1
+def node_groups(head) -> list:
+    """The GLB's nodes (and the OBJ's groups): ``(name, vertex ranges, polygon indices)``.
 
-    def add_accessor(data: np.ndarray, kind: str, component: int, target=None, bounds=False) -> int:
-        view = add_view(np.ascontiguousarray(data), target)
-        acc = g.Accessor(bufferView=view, componentType=component, count=int(data.shape[0]), type=kind)
+    The skin parts (:data:`~shapespace.head.asset.SKIN_PARTS`: face, head and
+    neck, the mouth and eye sockets) are one surface and one node,
+    ``face_and_head`` (split, their normals would crease at the parts'
+    borders); every other part of the head is its own node. A polygon belongs
+    to the part of its first vertex.
+    """
+    from ..head.asset import SKIN_PARTS
+    first = head.polygon_vertices[head.polygon_offsets()]
+    skin = [p for p in head.parts if p in SKIN_PARTS]
+    groups = ([("face_and_head", skin)] if skin else []) + [(p, [p]) for p in head.parts if p not in SKIN_PARTS]
+    out, taken = [], np.zeros(len(first), bool)
+    for name, members in groups:
+        ranges = [head.parts[m] for m in members]
+        sel = np.zeros(len(first), bool)
+        for lo, hi in ranges:
+            sel |= (first >= lo) & (first < hi)
+        if sel.any():
+            out.append((name, ranges, np.flatnonzero(sel)))
+            taken |= sel
+    if not taken.all():                      # polygons of no part (a head without part records)
+        out.append(("rest", [], np.flatnonzero(~taken)))
+    return out
+
+
+class _Blob:
+    """The GLB's binary chunk, its buffer views and accessors (pygltflib objects)."""
+
+    def __init__(self, g):
+        self.g, self.data, self.views, self.accessors = g, bytearray(), [], []
+
+    def view(self, data: np.ndarray, target=None) -> int:
+        while len(self.data) % 4:
+            self.data.append(0)
+        data = np.ascontiguousarray(data)
+        self.views.append(self.g.BufferView(buffer=0, byteOffset=len(self.data), byteLength=data.nbytes,
+                                            target=target))
+        self.data.extend(data.tobytes())
+        return len(self.views) - 1
+
+    def accessor(self, data: np.ndarray, kind: str, component: int, target=None, bounds=False) -> int:
+        acc = self.g.Accessor(bufferView=self.view(data, target), componentType=component,
+                              count=int(data.shape[0]), type=kind)
         if bounds:
-            acc.min = data.min(axis=0).tolist()
-            acc.max = data.max(axis=0).tolist()
-        accessors.append(acc)
-        return len(accessors) - 1
+            acc.min = np.atleast_1d(data.min(axis=0)).tolist()
+            acc.max = np.atleast_1d(data.max(axis=0)).tolist()
+        self.accessors.append(acc)
+        return len(self.accessors) - 1
 
-    def add_sparse_target(delta: np.ndarray) -> int:
+    def sparse_target(self, delta: np.ndarray) -> int:
+        """A morph target's POSITION: a sparse accessor (the rows that move) without a base bufferView
+        (zeros), so no byteOffset either (glTF 2.0, 3.6.2.3)."""
+        g = self.g
+        delta = delta.astype(np.float32)
         rows = np.flatnonzero(np.abs(delta).max(axis=1) > 0).astype(np.uint32)
         if rows.size == 0:
             rows = np.array([0], np.uint32)
-        vals = np.ascontiguousarray(delta[rows].astype(np.float32))
-        iv = add_view(rows)
-        vv = add_view(vals)
-        full = delta.astype(np.float32)
-        acc = g.Accessor(componentType=g.FLOAT, count=int(delta.shape[0]), type=g.VEC3,
-                         min=full.min(axis=0).tolist(), max=full.max(axis=0).tolist(),
+        acc = g.Accessor(componentType=g.FLOAT, count=int(delta.shape[0]), type=g.VEC3, byteOffset=None,
+                         min=delta.min(axis=0).tolist(), max=delta.max(axis=0).tolist(),
                          sparse=g.Sparse(count=int(rows.size),
-                                         indices=g.AccessorSparseIndices(bufferView=iv, componentType=g.UNSIGNED_INT),
-                                         values=g.AccessorSparseValues(bufferView=vv)))
-        accessors.append(acc)
-        return len(accessors) - 1
+                                         indices=g.AccessorSparseIndices(bufferView=self.view(rows),
+                                                                         componentType=g.UNSIGNED_INT),
+                                         values=g.AccessorSparseValues(bufferView=self.view(delta[rows]))))
+        self.accessors.append(acc)
+        return len(self.accessors) - 1
 
-    pos_acc = add_accessor(positions, g.VEC3, g.FLOAT, g.ARRAY_BUFFER, bounds=True)
-    uv_acc = add_accessor(texcoords, g.VEC2, g.FLOAT, g.ARRAY_BUFFER)
-    deltas = head.expression_deltas if head.expression_deltas is not None else np.zeros((0, 1, 3))
-    targets = [g.Attributes(POSITION=add_sparse_target(d[source] * scale)) for d in deltas]
-    images, textures = [], {}
-    for name, image in (head.textures or {}).items():
-        images.append(g.Image(bufferView=add_view(np.frombuffer(_png_bytes(image), dtype=np.uint8)),
-                              mimeType="image/png", name=name))
-        textures[name] = len(textures)
-    materials, primitives = [], []
-    for m, name in enumerate(head.material_names):
-        sel = tri[tri_material == m]
-        if len(sel) == 0:
-            continue
-        colour = MATERIAL_COLOURS.get(name, (0.6, 0.6, 0.6, 1.0))
-        pbr = g.PbrMetallicRoughness(baseColorFactor=list(colour), metallicFactor=0.0, roughnessFactor=0.6)
-        if name in textures:      # the scan's colours; UV tiles beyond 0..1 wrap (the default sampler)
-            pbr.baseColorFactor = [1.0, 1.0, 1.0, 1.0]
-            pbr.baseColorTexture = g.TextureInfo(index=textures[name], texCoord=0)
-        materials.append(g.Material(
-            name=name, doubleSided=name in ("M_EyeLashes",),
-            alphaMode=g.BLEND if colour[3] < 1 else g.OPAQUE, pbrMetallicRoughness=pbr))
-        idx = add_accessor(sel.reshape(-1), g.SCALAR, g.UNSIGNED_INT, g.ELEMENT_ARRAY_BUFFER)
-        primitives.append(g.Primitive(attributes=g.Attributes(POSITION=pos_acc, TEXCOORD_0=uv_acc),
-                                      indices=idx, material=len(materials) - 1,
-                                      targets=[g.Attributes(POSITION=t.POSITION) for t in targets]))
+
+def write_glb(path, head, units="m", animation=None) -> None:
+    """glTF 2.0 binary: a node per part (:func:`node_groups`) under a root ``head`` node, each with its
+    mesh (POSITION, NORMAL, TEXCOORD_0; a primitive per material), the expressions that move the
+    part as its morph targets (named in ``extras.targetNames``, ``weights`` the fitted ones), the
+    textures embedded (the scan's and the eyes'), and ``animation``'s morph weights when given."""
+    import pygltflib as g
+    scale = _TO_MM[head.units] * (1e-3 if units == "m" else 1.0)     # head units -> the GLB's
+    blob = _Blob(g)
+    normals = vertex_normals(head)
+    deltas = head.expression_deltas if head.expression_deltas is not None else np.zeros((0,) + head.vertices.shape)
     names = list(head.expression_names)
-    mesh = g.Mesh(name="head", primitives=primitives,
-                  weights=[float(head.expression_weights.get(n, 0.0)) for n in names],
-                  extras={"targetNames": names} if names else {})
-    gltf = g.GLTF2(asset=g.Asset(generator="shapespace", version="2.0"),
-                   scene=0, scenes=[g.Scene(nodes=[0])], nodes=[g.Node(mesh=0, name="head")],
-                   meshes=[mesh], materials=materials, accessors=accessors, bufferViews=views,
-                   buffers=[g.Buffer(byteLength=len(blob))],
-                   images=images, samplers=[g.Sampler()] if images else [],
+    moves = np.abs(deltas).max(axis=2) * scale > 1e-9 if len(deltas) else np.zeros((0, head.n_vertices), bool)
+    images, texture_of = [], {}
+    for name, image in (head.textures or {}).items():
+        images.append(g.Image(bufferView=blob.view(np.frombuffer(_png_bytes(image), dtype=np.uint8)),
+                              mimeType="image/png", name=name))
+        texture_of[name] = len(texture_of)
+    materials = []
+    for name in head.material_names:
+        lk = look(name, textured=name in texture_of)
+        pbr = g.PbrMetallicRoughness(baseColorFactor=list(lk.colour), metallicFactor=0.0,
+                                     roughnessFactor=lk.roughness)
+        if name in texture_of:    # UV tiles beyond 0..1 wrap (the default sampler repeats)
+            pbr.baseColorTexture = g.TextureInfo(index=texture_of[name], texCoord=0)
+        materials.append(g.Material(name=name, doubleSided=lk.double_sided, alphaMode=lk.alpha,
+                                    alphaCutoff=0.5 if lk.alpha == "MASK" else None, pbrMetallicRoughness=pbr))
+    offsets = head.polygon_offsets()
+    sel_tri = head.triangle_corners()
+    tri_poly = np.repeat(np.arange(len(head.polygon_sizes)), head.polygon_sizes - 2)
+    tri_material = head.polygon_material[tri_poly]
+    meshes, nodes, mesh_targets = [], [], []
+    for group, _, polys in node_groups(head):
+        sizes = head.polygon_sizes[polys]
+        corners = np.repeat(offsets[polys], sizes) + np.arange(int(sizes.sum())) - np.repeat(np.cumsum(sizes) - sizes,
+                                                                                          sizes)
+        source, uv_index, corner_vertex = split_by_uv(head, corners)
+        local = np.full(int(head.polygon_sizes.sum()), -1, np.int64)
+        local[corners] = corner_vertex
+        texcoords = head.uvs[uv_index].astype(np.float32).copy()
+        texcoords[:, 1] = 1.0 - texcoords[:, 1]              # glTF's v runs downwards
+        attrs = dict(POSITION=blob.accessor((head.vertices[source] * scale).astype(np.float32), g.VEC3, g.FLOAT,
+                                            g.ARRAY_BUFFER, bounds=True),
+                     NORMAL=blob.accessor(normals[source].astype(np.float32), g.VEC3, g.FLOAT, g.ARRAY_BUFFER),
+                     TEXCOORD_0=blob.accessor(texcoords, g.VEC2, g.FLOAT, g.ARRAY_BUFFER))
+        moving = np.flatnonzero(moves[:, source].any(axis=1)).tolist()
+        targets = [blob.sparse_target(deltas[k][source] * scale) for k in moving]
+        in_group = np.isin(tri_poly, polys)
+        primitives = []
+        for m in np.unique(head.polygon_material[polys]):
+            tri = local[sel_tri[in_group & (tri_material == m)]].astype(np.uint32)
+            idx = blob.accessor(tri.reshape(-1), g.SCALAR, g.UNSIGNED_INT, g.ELEMENT_ARRAY_BUFFER)
+            primitives.append(g.Primitive(attributes=g.Attributes(**attrs), indices=idx, material=int(m),
+                                          targets=[g.Attributes(POSITION=t) for t in targets]))
+        target_names = [names[k] for k in moving]
+        mesh = g.Mesh(name=group, primitives=primitives,
+                      extras={"targetNames": target_names} if target_names else {})
+        if target_names:
+            mesh.weights = [float(head.expression_weights.get(n, 0.0)) for n in target_names]
+        meshes.append(mesh)
+        mesh_targets.append(target_names)
+        nodes.append(g.Node(mesh=len(meshes) - 1, name=group))
+    root = g.Node(name="head", children=list(range(len(nodes))))
+    gltf = g.GLTF2(asset=g.Asset(generator="shapespace", version="2.0"), scene=0,
+                   scenes=[g.Scene(nodes=[len(nodes)])], nodes=nodes + [root], meshes=meshes,
+                   materials=materials, images=images, samplers=[g.Sampler()] if images else [],
                    textures=[g.Texture(source=i, sampler=0) for i in range(len(images))])
-    gltf.set_binary_blob(bytes(blob))
-    data = b"".join(gltf.save_to_bytes())
-    Path(path).write_bytes(data)
+    if animation is not None:
+        gltf.animations = [_weights_animation(g, blob, animation, mesh_targets, head.expression_weights)]
+    gltf.accessors, gltf.bufferViews = blob.accessors, blob.views
+    gltf.buffers = [g.Buffer(byteLength=len(blob.data))]
+    gltf.set_binary_blob(bytes(blob.data))
+    Path(path).write_bytes(b"".join(gltf.save_to_bytes()))
+
+
+def _weights_animation(g, blob, animation, mesh_targets, static) -> object:
+    """One glTF animation of the morph weights: a LINEAR sampler per node whose mesh has any of the
+    animated targets (its other targets keep their ``static`` weight)."""
+    times = animation["times"].astype(np.float32)
+    column = {n: k for k, n in enumerate(animation["names"])}
+    t_acc = blob.accessor(times, g.SCALAR, g.FLOAT, bounds=True)
+    samplers, channels = [], []
+    for node, targets in enumerate(mesh_targets):
+        if not any(n in column for n in targets):
+            continue
+        w = np.stack([animation["weights"][:, column[n]] if n in column
+                      else np.full(len(times), float(static.get(n, 0.0))) for n in targets], axis=1)
+        out = blob.accessor(w.astype(np.float32).reshape(-1), g.SCALAR, g.FLOAT)
+        samplers.append(g.AnimationSampler(input=t_acc, output=out, interpolation="LINEAR"))
+        channels.append(g.AnimationChannel(sampler=len(samplers) - 1,
+                                           target=g.AnimationChannelTarget(node=node, path="weights")))
+    return g.Animation(name="expressions", samplers=samplers, channels=channels)
 
 
 # ---------------------------------------------------------------------------
@@ -305,37 +400,41 @@ def _format_rows(fmt: str, rows: np.ndarray) -> str:
 
 
 def write_obj(path, head, mtl_name: str) -> None:
-    """OBJ with ``v``, ``vt`` and ``f v/vt`` polygons grouped by ``usemtl``."""
+    """OBJ with ``v``, ``vt`` and ``f v/vt`` polygons: a group (``g``) per part as the GLB's nodes
+    (:func:`node_groups`), smooth-shaded (``s 1``), its polygons by ``usemtl``."""
     offsets = head.polygon_offsets()
     out = [f"# shapespace fitted head ({head.units}), {head.n_vertices} vertices\n", f"mtllib {mtl_name}\n",
            _format_rows("v %.6g %.6g %.6g", head.vertices), _format_rows("vt %.6f %.6f", head.uvs)]
     corners = np.char.add(np.char.add((head.polygon_vertices + 1).astype(str), "/"),
                           (head.polygon_uvs + 1).astype(str))
-    for m, name in enumerate(head.material_names):
-        polys = np.flatnonzero(head.polygon_material == m)
-        if polys.size == 0:
-            continue
-        out.append(f"usemtl {name}\n")
-        for size in np.unique(head.polygon_sizes[polys]):
-            sel = polys[head.polygon_sizes[polys] == size]
-            idx = offsets[sel][:, None] + np.arange(size)
-            rows = corners[idx]
-            out.append("\n".join("f " + " ".join(r) for r in rows.tolist()) + "\n")
+    for group, _, group_polys in node_groups(head):
+        out.append(f"g {group}\ns 1\n")
+        for m in np.unique(head.polygon_material[group_polys]):
+            polys = group_polys[head.polygon_material[group_polys] == m]
+            out.append(f"usemtl {head.material_names[m]}\n")
+            for size in np.unique(head.polygon_sizes[polys]):
+                sel = polys[head.polygon_sizes[polys] == size]
+                idx = offsets[sel][:, None] + np.arange(size)
+                rows = corners[idx]
+                out.append("\n".join("f " + " ".join(r) for r in rows.tolist()) + "\n")
     Path(path).write_text("".join(out), encoding="utf-8")
 
 
 def write_mtl(path, material_names, textures=None) -> None:
-    """The MTL of :func:`write_obj`: diffuse colour and opacity per material, ``map_Kd`` for the
-    baked textures (``textures``: material -> PNG file name beside the MTL)."""
+    """The MTL of :func:`write_obj`: diffuse colour and opacity (``d``) per material, ``map_Kd`` for
+    the textures (``textures``: material -> PNG file name beside the MTL), ``map_d`` for those whose
+    alpha cuts them out or blends them (the lashes, the eye occlusion)."""
     textures = textures or {}
     lines = ["# shapespace fitted head materials\n"]
     for name in material_names:
-        r, gr, b, a = MATERIAL_COLOURS.get(name, (0.6, 0.6, 0.6, 1.0))
+        lk = look(name, textured=name in textures)
+        r, gr, b, a = lk.colour
+        maps = ""
         if name in textures:
-            r = gr = b = 1.0
+            maps = f"map_Kd {textures[name]}\n" + (f"map_d {textures[name]}\n" if lk.alpha != "OPAQUE" else "")
+        ns = 1000.0 * (1.0 - lk.roughness) ** 2 + 4.0
         lines.append(f"newmtl {name}\nKa 0 0 0\nKd {r:.3f} {gr:.3f} {b:.3f}\nKs 0.05 0.05 0.05\n"
-                     f"Ns 18\nd {a:.2f}\nillum 2\n" + (f"map_Kd {textures[name]}\n" if name in textures else "")
-                     + "\n")
+                     f"Ns {ns:.0f}\nd {a:.2f}\nillum 2\n" + maps + "\n")
     Path(path).write_text("".join(lines), encoding="utf-8")
 
 
