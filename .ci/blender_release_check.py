@@ -3,7 +3,8 @@
 Run with the bpy interpreter (.ci-venv-np1) and ``BLENDER_USER_RESOURCES`` set to an empty
 folder (.ci/run does both). Installs ZIP with ``bpy.ops.extensions.package_install_files``
 (enabled on install), then checks: the add-on is enabled, its operators are registered, the
-wheels listed in the zip's manifest were installed into the extension's site-packages, and,
+wheels listed in the zip's manifest were installed into the extension's site-packages (and
+shapespace is imported from there, not from an install beside bpy), and,
 for a ``-with-models`` zip, the panel's drop-down offers the bundled models. Disables the
 add-on before exit (a bpy process that ends with registered classes hangs). Prints what it
 found as JSON; exit status 1 and ``blender_release_check: FAIL: ...`` lines when a check failed.
@@ -53,6 +54,10 @@ def check(zip_path: Path) -> tuple[dict, list[str]]:
     missing = [w for w in wheels if w not in installed]
     if missing:
         problems.append(f"wheels of the manifest not installed into {site}: {missing}")
+    import shapespace
+    facts["shapespace_from"] = str(Path(shapespace.__file__).parent)
+    if site.resolve() not in Path(shapespace.__file__).resolve().parents:
+        problems.append(f"the add-on imports shapespace from {facts['shapespace_from']}, not the zip's wheel in {site}")
     if bundled:
         scene = bpy.context.scene.shapespace
         props = import_module(type(scene).__module__)
