@@ -24,6 +24,8 @@ from ..head.eyes import LOOKS, look
 from . import formats
 from .atomic import OutputSet
 
+#: an expression is a morph target of a part (a GLB node) when it moves a vertex of it farther (mm)
+MOVES_MM = 0.01
 #: millimetres per unit of a head's ``units``
 _TO_MM = {"mm": 1.0, "cm": 10.0, "m": 1000.0}
 
@@ -306,7 +308,10 @@ def write_glb(path, head, units="m", animation=None) -> None:
     normals = vertex_normals(head)
     deltas = head.expression_deltas if head.expression_deltas is not None else np.zeros((0,) + head.vertices.shape)
     names = list(head.expression_names)
-    moves = np.abs(deltas).max(axis=2) * scale > 1e-9 if len(deltas) else np.zeros((0, head.n_vertices), bool)
+    # a part's morph targets: the expressions that move it by more than 0.01 mm (ICT's shapes carry
+    # 0.001 mm of rounding noise everywhere)
+    moves = np.abs(deltas).max(axis=2) * _TO_MM[head.units] > MOVES_MM if len(deltas) else \
+        np.zeros((0, head.n_vertices), bool)
     images, texture_of = [], {}
     for name, image in (head.textures or {}).items():
         images.append(g.Image(bufferView=blob.view(np.frombuffer(_png_bytes(image), dtype=np.uint8)),
