@@ -371,6 +371,10 @@ class FitOptions(_Options):
         "global", str, "wavelet: start from a fit of the model's global part and stay near it where the "
         "scan says nothing, or from the mean (the paper's fit)", label="Start",
         choices=("global", "mean"))
+    expression: str | None = option(
+        None, str, "fit the scan's facial expression (the model's ICT expression shapes, weights 0..1) "
+        "together with the identity, or none (the scan is taken as neutral); default: fit when the model "
+        "has expressions, else none", label="Expression", choices=("fit", "none"), optional=True)
     seed: int = option(0, int, "seed of the surface sampling and RANSAC", label="Seed")
     n_scan_samples: int = option(
         80000, int, "a mesh scan that is not reduced is represented by this many surface samples plus its "
@@ -381,6 +385,10 @@ class FitOptions(_Options):
         label="Reduce dense scans", cli=False, convert=_spacing_or_bool)
 
     def _check_model(self, model, shown) -> None:
+        if model is not None and self.expression == "fit" and \
+                not len(getattr(getattr(model, "head_", None), "expression_names", ()) or ()):
+            raise ShapespaceError(f"{shown(self.get('expression'))} fit needs a model with expression shapes "
+                                  "(trained from an ICT-FaceKit head source); this model has none")
         if model is None or self.max_level is None:
             return
         levels = getattr(model, "levels_of_coef_", None)

@@ -13,7 +13,7 @@ from .result import FitResult
 
 
 def fit(model, scan, landmarks=None, *, options=None, head_options=None, progress=None, name=None,
-        **settings) -> FitResult:
+        identity=None, **settings) -> FitResult:
     """Fit a shape model to a scan (paper Sec. 4), and complete it to the whole head when asked.
 
     Parameters
@@ -47,6 +47,12 @@ def fit(model, scan, landmarks=None, *, options=None, head_options=None, progres
     name : str, optional
         What error messages and the report call an array scan (default
         ``"<array>"``; a file is named by its path).
+    identity : FitResult, optional
+        An earlier fit of the same model (e.g. a sequence's first or neutral
+        frame): its identity (``params``) is held and only the pose and the
+        expression (``expression="fit"``, the default for a model with
+        expressions) are fitted, which costs less than a plain fit. The
+        detail stage and the outputs are as usual.
     **settings
         Any field of :class:`FitOptions` or :class:`HeadOptions` by name
         (``tau=5.0``, ``head=True``), over ``options`` and ``head_options``.
@@ -55,7 +61,11 @@ def fit(model, scan, landmarks=None, *, options=None, head_options=None, progres
     -------
     FitResult
         Fitted mesh, landmarks and transform in the scan's own frame and
-        units (``result.units``); distances and energies in millimetres.
+        units (``result.units``); distances and energies in millimetres;
+        ``expression_weights`` the scan's expression (name -> weight in
+        [0, 1], empty with ``expression="none"``). The fitted mesh shows
+        the expression; ``result.head`` is the neutral head with the weights
+        as its ``expression_weights``.
 
     Raises
     ------
@@ -69,7 +79,13 @@ def fit(model, scan, landmarks=None, *, options=None, head_options=None, progres
     model = resolve_model(model)
     fitter = fitter_for(model)
     opts, head = fit_options(model, options, head_options, settings)
+    fitter.use_expression(opts.expression)
+    fitter.identity = held_identity(model, identity)
     result, ctx = pipeline.run(fitter, scan, landmarks, opts, progress=progress, name=name)
+    result.expression_weights = fitter.weights_dict()
+    result.settings["expression"] = "fit" if fitter.expression is not None else "none"
+    if identity is not None:
+        result.settings["identity"] = "held"
     if head.head:
         ctx.report("head", 0, 1)
         complete_head(ctx, result, head)
@@ -78,6 +94,26 @@ def fit(model, scan, landmarks=None, *, options=None, head_options=None, progres
         ctx.report("head", 1, 1)
     result.timings["total"] = time.perf_counter() - ctx.t0
     return result
+
+
+def held_identity(model, identity):
+    """``identity`` checked as an earlier fit of ``model`` whose identity a fit may hold (None passes).
+
+    Raises
+    ------
+    ShapespaceError
+        Not a FitResult, or a fit of another kind or parameter count.
+    """
+    if identity is None:
+        return None
+    from ..errors import ShapespaceError
+    params = getattr(identity, "params", None)
+    if not isinstance(identity, FitResult) or params is None:
+        raise ShapespaceError(f"identity must be an earlier FitResult, got {type(identity).__name__}")
+    if identity.kind != model.kind or params.size != model.n_params:
+        raise ShapespaceError(f"identity is a fit of a {identity.kind} model with {params.size} parameters; "
+                              f"this {model.kind} model has {model.n_params}")
+    return identity
 
 
 def resolve_model(model):

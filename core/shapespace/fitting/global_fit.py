@@ -18,7 +18,7 @@ TANGENTIAL = 0.1
 
 
 def fit_global(model, target, tau: float, box: float | None, gaussian: float, max_evals: int, init=None,
-               weights=None, pose=None, tangential: float = TANGENTIAL):
+               weights=None, pose=None, tangential: float = TANGENTIAL, offset=None):
     """Minimise the truncated energy over the PCA parameters.
 
     Parameters
@@ -46,6 +46,9 @@ def fit_global(model, target, tau: float, box: float | None, gaussian: float, ma
     tangential : float
         Weight of the tangential part of the distance (see the module
         docstring); 1 minimises Eq. 12 itself.
+    offset : ndarray (n, 3), optional
+        A fixed displacement of every vertex added to the shape, model frame
+        (mm): the fitted expression (:mod:`shapespace.fitting.expression`).
 
     Returns
     -------
@@ -57,6 +60,8 @@ def fit_global(model, target, tau: float, box: float | None, gaussian: float, ma
     d = model.n_params
     phi = model.components_.reshape(d, -1)          # (d, 3n)
     mean = model.mean_.ravel()
+    if offset is not None:
+        mean = mean + np.asarray(offset, dtype=np.float64).ravel()
     std = model.std_
     x0 = np.zeros(d) if init is None else np.asarray(init, dtype=np.float64).copy()
     w = None if weights is None else np.asarray(weights, dtype=np.float64)
@@ -107,7 +112,9 @@ def fit_global(model, target, tau: float, box: float | None, gaussian: float, ma
     if last is not None and np.array_equal(last[0], params):
         final = last[1]                                  # the last evaluation was at the answer
     else:
-        final = target.energy(place(model.reconstruct(params)), tau, w)
+        shape = model.reconstruct(params)
+        final = target.energy(place(shape if offset is None else shape + np.asarray(offset).reshape(-1, 3)),
+                              tau, w)
     return params, {"energy": final, "model_energy": float(res.fun), "evaluations": evals["n"],
                     "iterations": int(res.nit), "message": str(res.message)}
 
@@ -180,7 +187,8 @@ def _skew_rows(y):
                       np.stack([-y[:, 1], y[:, 0], z], 1)], 1)
 
 
-def _gauss_newton_step(basis, wk, keep, r, nrm, rn, f, s, pose, bound, tangential, fit_pose):
+def _gauss_newton_step(basis, wk, keep, r, nrm, rn, f, s, pose, bound, tangential, fit_pose, prior=None,
+                       move_scale=None, extra=None):
     """One bounded Gauss-Newton step from the parameters ``s`` (d,) and ``pose``.
 
     Parameters
@@ -194,8 +202,16 @@ def _gauss_newton_step(basis, wk, keep, r, nrm, rn, f, s, pose, bound, tangentia
         residuals (n,).
     f : ndarray (n, 3)
         The placed vertices.
-    bound : ndarray (d,)
-        The box: ``|s_i| <= bound_i``.
+    bound : ndarray (d,) or tuple (lo, hi) of them
+        The box: ``|s_i| <= bound_i``, or ``lo_i <= s_i <= hi_i``.
+    prior : tuple (h_diag (d,), g (d,)), optional
+        A quadratic prior's additions to the normal equations' diagonal and
+        right-hand side (:func:`~shapespace.fitting.expression.prior_terms`).
+    move_scale : ndarray (d,), optional
+        A bound of the largest vertex move per unit of each parameter (default 1).
+    extra : tuple (w2 (n,), r2 (n, 3)), optional
+        A further point-to-point term ``sum_i w2_i |f_i + J_i x - (f_i - r2_i)|^2``
+        (the scan-to-model term of :func:`_scan_to_model`).
 
     Returns
     -------
@@ -210,28 +226,41 @@ def _gauss_newton_step(basis, wk, keep, r, nrm, rn, f, s, pose, bound, tangentia
     centre = (wk[:, None] * f).sum(axis=0) / wk.sum()
     y = f - centre
     h, g = _normal_equations(phi, flat_phi, gram_all, w, wk, keep, r, nrm, rn, y, pose, tangential)
-    lo = np.r_[-bound - s, np.full(7, -np.inf)]
-    hi = np.r_[bound - s, np.full(7, np.inf)]
+    if extra is not None:
+        w2, r2 = extra
+        keep2 = w2 > 0
+        if keep2.any():
+            block = phi[keep2].reshape(-1, d)
+            gram2 = np.dot(block.T, block * np.repeat(w2[keep2], 3)[:, None])
+            zero = np.zeros_like(r2)
+            h2, g2 = _normal_equations(phi, flat_phi, gram2, w2, w2, keep2, r2, zero, zero[:, 0], y, pose, 1.0)
+            h, g = h + h2, g + g2
+    if prior is not None:
+        h[np.arange(d), np.arange(d)] += prior[0]
+        g[:d] += prior[1]
+    lo_s, hi_s = bound if isinstance(bound, tuple) else (-bound, bound)
+    lo = np.r_[lo_s - s, np.full(7, -np.inf)]
+    hi = np.r_[hi_s - s, np.full(7, np.inf)]
     lo[d:d + 3], hi[d:d + 3] = -0.2, 0.2
     lo[d + 6], hi[d + 6] = -0.2, 0.2
     if not fit_pose:
         lo[d:], hi[d:] = -1e-12, 1e-12
     step = _bounded_normal_solve(h, -g, lo, hi)
-    s = np.clip(s + step[:d], -bound, bound)
+    s = np.clip(s + step[:d], lo_s, hi_s)
     omega, t, sig = step[d:d + 3], step[d + 3:d + 6], step[d + 6]
     angle = float(np.linalg.norm(omega))
     rot = axis_angle_matrix(omega / angle, angle) if angle > 0 else np.eye(3)
     delta = Similarity(1.0 + sig, rot, centre + t - (1.0 + sig) * rot @ centre)
     pose = delta.compose(pose)
     radius = float(np.sqrt((y[keep] ** 2).sum(1).max()))
-    moved = np.abs(step[:d]).sum() + radius * (angle + abs(sig)) + np.linalg.norm(t)
+    moved = (np.abs(step[:d]).sum() if move_scale is None else (move_scale * np.abs(step[:d])).sum()) + radius * (angle + abs(sig)) + np.linalg.norm(t)
     return s, pose, moved
 
 
 def fit_global_gauss_newton(model, target, pose, tau: float, box: float, iterations: int,
                             tangential: float = TANGENTIAL, init=None,
                             weights=None, tol: float = 1e-3, rel_tol: float = 1e-3,
-                            fit_pose: bool = True):
+                            fit_pose: bool = True, expression=None, expression_init=None):
     """Shape and pose by bounded Gauss-Newton steps on re-linearised correspondences.
 
     Each iteration takes every model vertex's nearest scan point and the scan
@@ -271,12 +300,19 @@ def fit_global_gauss_newton(model, target, pose, tau: float, box: float, iterati
         fell by less than this fraction in the last iteration.
     fit_pose : bool
         Also correct the pose (else only the shape moves).
+    expression : ExpressionBasis, optional
+        Fit the expression weights too (:mod:`shapespace.fitting.expression`):
+        its deltas on the model's vertices are more columns of the same
+        bounded problem, each weight in [0, 1], with the basis's prior.
+    expression_init : ndarray (E,), optional
+        Starting weights (default 0).
 
     Returns
     -------
     params : ndarray (d,)
     pose : Similarity
     info : dict
+        ``expression``: the weights (E,), or None without ``expression``;
         ``iterations``; ``energy``: Eq. 12 (mm^2, weighted) at the
         returned parameters and pose when the last iteration measured it
         there, else None, and ``nearest``: that measurement's nearest scan
@@ -287,10 +323,13 @@ def fit_global_gauss_newton(model, target, pose, tau: float, box: float, iterati
     d = model.n_params
     n = model.n_vertices
     phi = np.ascontiguousarray(model.components_.transpose(1, 2, 0))   # (n, 3, d)
-    flat_phi = phi.reshape(-1, d)                                        # (3n, d), a view
     std = model.std_
     s = np.zeros(d) if init is None else np.clip(np.asarray(init, float), -box * std, box * std)
     w = np.ones(n) if weights is None else np.asarray(weights, float)
+    if expression is not None:
+        return _joint_gauss_newton(model, target, pose, tau, box, iterations, tangential, s, w, tol, rel_tol,
+                                   fit_pose, expression, expression_init, phi)
+    flat_phi = phi.reshape(-1, d)                                        # (3n, d), a view
     # sum_i w_i phi_i^T phi_i (d, d) over every vertex, once: the shape block of J^T J is
     # scale^2 times it (the rotation cancels), less the vertices an iteration leaves out
     gram_all = np.dot(flat_phi.T, flat_phi * np.repeat(w, 3)[:, None])
@@ -332,4 +371,119 @@ def fit_global_gauss_newton(model, target, pose, tau: float, box: float, iterati
         energy = nearest = None                    # (s, pose) moved since they were measured
         if moved < tol:
             break
-    return s, pose, {"iterations": it, "energy": energy, "nearest": nearest, "initial_energy": first_energy}
+    return s, pose, {"iterations": it, "energy": energy, "nearest": nearest, "initial_energy": first_energy,
+                     "expression": None}
+
+
+def _joint_gauss_newton(model, target, pose, tau, box, iterations, tangential, s, w, tol, rel_tol, fit_pose,
+                        expression, expression_init, phi):
+    """:func:`fit_global_gauss_newton` with the expression weights: identity and expression in one bounded problem.
+
+    The unknowns are ``theta = [s (d), e (E)]``: the identity in its box
+    (``|s_i| <= box sigma_i``), the weights in [0, 1]; the expression's
+    deltas are further shape columns, its prior is added to the normal
+    equations (:func:`~shapespace.fitting.expression.prior_terms`).
+    """
+    from .expression import prior_terms
+    d, n = model.n_params, model.n_vertices
+    cols = expression.columns()                                          # (n, 3, E)
+    k = cols.shape[2]
+    phi = np.ascontiguousarray(np.concatenate([phi, cols], axis=2))      # (n, 3, d + E)
+    flat_phi = phi.reshape(-1, d + k)
+    e = np.zeros(k) if expression_init is None else np.clip(np.asarray(expression_init, float), 0.0, 1.0)
+    theta = np.r_[s, e]
+    lo_x, hi_x = np.r_[-box * model.std_, np.zeros(k)], np.r_[box * model.std_, np.ones(k)]
+    move_scale = np.r_[np.ones(d), np.sqrt((cols ** 2).sum(axis=1)).max(axis=0)]
+    gram_all = np.dot(flat_phi.T, flat_phi * np.repeat(w, 3)[:, None])
+    it, last, previous = 0, np.inf, None
+    energy = nearest = first_energy = None
+    for it in range(1, iterations + 1):
+        x = model.mean_ + np.einsum("i,nji->nj", theta, phi)
+        f = pose.apply(x)
+        d2, idx = target.nearest(f, bound=tau)
+        nearest = (d2, idx)
+        energy = float((w * np.minimum(d2, tau * tau)).sum())
+        if first_energy is None:
+            first_energy = energy
+        keep = (d2 < tau * tau) & (w > 0)
+        if keep.sum() < d + 7:
+            break
+        wk = np.where(keep, w, 0.0)
+        r = np.zeros((n, 3))
+        r[keep] = f[keep] - target.points[idx[keep]]
+        nrm = np.zeros((n, 3))
+        nrm[keep] = target.normals_at(idx[keep])
+        rn = np.einsum("ni,ni->n", nrm, r)
+        value, h_diag, g_prior = prior_terms(theta[d:], expression.prior)
+        extra, value_s2m = _scan_to_model(expression, target, f, w, keep, tau)
+        objective = float(tangential * np.einsum("n,ni,ni->", wk, r, r)
+                          + (1.0 - tangential) * np.einsum("n,n,n->", wk, rn, rn)) + value + value_s2m
+        if it > 1 and objective > (1.0 - rel_tol) * last:
+            if objective > last:
+                theta, pose, energy, nearest = previous
+            break
+        last = objective
+        previous = (theta.copy(), pose, energy, nearest)
+        prior = (np.r_[np.zeros(d), h_diag], np.r_[np.zeros(d), g_prior])
+        theta, pose, moved = _gauss_newton_step((phi, flat_phi, gram_all, w), wk, keep, r, nrm, rn, f, theta,
+                                                pose, (lo_x, hi_x), tangential, fit_pose, prior, move_scale,
+                                                extra)
+        energy = nearest = None
+        if moved < tol:
+            break
+    return theta[:d], pose, {"iterations": it, "energy": energy, "nearest": nearest,
+                             "initial_energy": first_energy, "expression": theta[d:].copy()}
+
+
+def _scan_to_model(expression, target, f, w, keep, tau):
+    """The scan-to-model term of the joint fit: each scan point near the face pulls its nearest vertex.
+
+    Eq. 12 measures from the model to the scan, which cannot see a scan
+    that covers more than the model: closed lids over the eye openings of
+    an open-eyed model, closed lips over its mouth opening. Each scan point
+    whose nearest vertex (of weight > 0, not on the model's outer rim, where
+    the scan goes on beyond the face) is within ``tau`` but farther than
+    :attr:`ExpressionBasis.scan_reach` adds ``(|f_j - q| - reach)^2`` (point
+    to point, linearised towards ``q`` moved ``reach`` to ``f_j``); summed per vertex that is
+    ``c_j |f_j - qbar_j|^2 + const``, with ``c_j`` the vertex's points and
+    ``qbar_j`` their mean, scaled so that the term weighs
+    :attr:`ExpressionBasis.scan_weight` times a vertex of the model-to-scan term.
+
+    Returns
+    -------
+    extra : tuple (w2 (n,), r2 (n, 3)) or None
+        For :func:`_gauss_newton_step` (None: no such term or no points).
+    value : float
+        The term's value.
+    """
+    rim, beta = expression.rim, float(expression.scan_weight)
+    if rim is None or beta <= 0 or len(rim) != len(f):
+        return None, 0.0
+    from scipy.spatial import cKDTree
+    lo, hi = f.min(axis=0) - tau, f.max(axis=0) + tau
+    pts = target.points
+    near = np.flatnonzero(np.all((pts >= lo) & (pts <= hi), axis=1))
+    dq, jq = cKDTree(f).query(pts[near], distance_upper_bound=tau)
+    ok = np.isfinite(dq)
+    ok[ok] = ~rim[jq[ok]] & (w[jq[ok]] > 0)
+    if not ok.any():
+        return None, 0.0
+    jq, q, dq = jq[ok], pts[near[ok]], dq[ok]
+    # a hinge: a point pulls only by how much farther than `reach` from its vertex it is (within a
+    # vertex's share of the surface a point is up to about an edge away, and that is no evidence)
+    reach = float(expression.scan_reach)
+    far = dq > reach
+    if not far.any():
+        return None, 0.0
+    jq, q, dq = jq[far], q[far], dq[far]
+    q = q + (reach / dq)[:, None] * (f[jq] - q)           # the point moved `reach` towards its vertex
+    dq = dq - reach
+    n = len(f)
+    count = np.bincount(jq, minlength=n).astype(np.float64)
+    qsum = np.stack([np.bincount(jq, q[:, c], minlength=n) for c in range(3)], axis=1)
+    scale = beta * max(int(keep.sum()), 1) / int(ok.sum())
+    w2 = scale * count
+    r2 = np.zeros_like(f)
+    has = count > 0
+    r2[has] = f[has] - qsum[has] / count[has, None]
+    return (w2, r2), float(scale * (dq * dq).sum())

@@ -12,7 +12,10 @@ def complete_head(ctx, result, head_options) -> None:
 
     The fitted face (on the template mesh when the model has one, with its
     detail) is completed in the scan frame (mm), following the scan's points
-    (the reduced ones for a dense scan) beyond the face within tau.
+    (the reduced ones for a dense scan) beyond the face within tau. With a
+    fitted expression the face is made neutral first (the expression's
+    deltas taken off): the head is the neutral identity, and the fitted
+    weights are its ``expression_weights``.
 
     Parameters
     ----------
@@ -25,11 +28,15 @@ def complete_head(ctx, result, head_options) -> None:
     from ..head.build import complete_fit
     t = time.perf_counter()
     face = ctx.template if ctx.template is not None else ctx.fitted
+    offset = ctx.fitter.template_offset()          # the fitted expression: the head is the neutral identity
+    if offset is not None:
+        face = face - offset
     pose = ctx.shape.pose
     components = ctx.fitter.head_components(head_options.head_components, pose)
     result.head = complete_fit(ctx.model, pose.apply(face), target=ctx.target, to_target=Similarity.identity(),
                                tau=ctx.tau.scan_mm, to_units=ctx.to_units, arkit=head_options.arkit,
-                               identity_components=components, units=ctx.scan.units)
+                               identity_components=components, units=ctx.scan.units,
+                               expression_weights=ctx.fitter.weights_dict())
     result.head.glb_units, result.head.head_expression = head_options.glb_units, head_options.head_expression
     result.timings["head"] = time.perf_counter() - t
 

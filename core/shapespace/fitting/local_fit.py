@@ -119,7 +119,7 @@ class _State:
     """Current parameters, shape, nearest neighbours of the fit."""
 
     def __init__(self, model, target, tau, weights, init, tangential=1.0, plane_cos=PLANE_COS,
-                 plane_mm=np.inf):
+                 plane_mm=np.inf, offset=None):
         self.model = model
         self.tangential = float(tangential)
         self.use_normals = self.tangential != 1.0      # point-to-point needs no scan normals
@@ -129,7 +129,8 @@ class _State:
         self.tau2 = tau * tau
         n = model.n_vertices
         self.r = np.zeros((n, 3)) if init is None else np.asarray(init, float).reshape(n, 3).copy()
-        self.shape = model.reconstruct(self.r.ravel())
+        self.offset_shape = None if offset is None else np.asarray(offset, dtype=np.float64).reshape(n, 3)
+        self.shape = self.reconstruct()
         self.w = np.ones(n) if weights is None else np.asarray(weights, float)
         self.offset = np.empty((n, 3))
         self.normal = np.empty((n, 3)) if self.use_normals else None
@@ -141,6 +142,11 @@ class _State:
         self.start_weight, self.start_shape = 0.0, None     # the pull to the start (fit_local's anchor)
         self.update_model_normals()
         self.refresh(np.arange(n))
+
+    def reconstruct(self) -> np.ndarray:
+        """The shape (n, 3) of the current parameters, with the fixed offset (an expression) when there is one."""
+        shape = self.model.reconstruct(self.r.ravel())
+        return shape if self.offset_shape is None else shape + self.offset_shape
 
     def update_model_normals(self):
         """Unit normals (n, 3) of the current fit (the grid's triangles), for the plane's reliability test."""
@@ -212,7 +218,7 @@ COARSE_SWEEPS = 4
 def fit_local(model, target, tau: float, box: float, samples: int, max_level=None, weights=None, init=None,
               progress=None, sweeps: int = COARSE_SWEEPS, coarse_levels: int = 3, tangential: float = TANGENTIAL,
               refresh_mm: float = 0.2, support_points: int = 200, plane_cos: float = PLANE_COS, plane_mm=None,
-              anchor: float = 0.0):
+              anchor: float = 0.0, offset=None):
     """Coarse-to-fine sampling of the wavelet model's parameters (fast sampler).
 
     Parameters
@@ -288,6 +294,11 @@ def fit_local(model, target, tau: float, box: float, samples: int, max_level=Non
         surface along its normal and the start keeps it from sliding along
         itself, where the data's planes say nothing. 0 (the default): no
         pull, the paper's sampler. The reported energies stay Eq. 12's.
+    offset : ndarray (n, 3), optional
+        A fixed displacement of every grid point, model frame (mm), added to
+        the model's shape throughout: the fitted expression
+        (:mod:`shapespace.fitting.expression`); the parameters stay the
+        neutral identity's.
 
     Returns
     -------
@@ -299,7 +310,7 @@ def fit_local(model, target, tau: float, box: float, samples: int, max_level=Non
     """
     if plane_mm is None:
         plane_mm = max(PLANE_MM, PLANE_SPACINGS * target.spacing()) if plane_cos > 0 else np.inf
-    st = _State(model, target, tau, weights, init, tangential, plane_cos, plane_mm)
+    st = _State(model, target, tau, weights, init, tangential, plane_cos, plane_mm, offset)
     if not anchor >= 0:
         raise ShapespaceError(f"anchor must be >= 0, got {anchor}")
     st.start_weight = float(anchor)
@@ -350,7 +361,7 @@ def _sample_levels(st, csc, plan, top, box, samples, refresh_mm, support_points,
             if progress is not None:
                 progress(done, total, lv, top)
         if active is not None:                     # the unscored vertices follow their coefficients
-            st.shape = model.reconstruct(st.r.ravel())
+            st.shape = st.reconstruct()
         info["seconds_per_level"].append(time.perf_counter() - t0)
         info["energy_per_level"].append(st.exact_energy())
 

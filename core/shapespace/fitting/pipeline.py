@@ -261,7 +261,7 @@ def fit_model(ctx: FitContext, pose) -> None:
 
 def detail(ctx: FitContext) -> None:
     """The model's shape (``ctx.fitted``, ``ctx.template``), with the fitter's detail stage when asked for."""
-    fitted = ctx.model.reconstruct(ctx.shape.params)
+    fitted = ctx.fitter.reconstruct(ctx.shape)           # with the fitted expression, when there is one
     if not ctx.options.detail:
         ctx.fitted, ctx.template = fitted, ctx.fitter.template(fitted)
         return

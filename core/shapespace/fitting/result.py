@@ -63,6 +63,10 @@ class FitResult:
     quality : dict or None
         The fit-quality verdict (:func:`shapespace.fitting.quality.assess`):
         ``verdict`` ``"ok"`` or ``"poor"``, ``reasons`` in words, ``measures``.
+    expression_weights : dict of str to float
+        The scan's expression (``expression="fit"``): the ICT expression
+        name -> weight in [0, 1] that the fitted mesh shows; empty when the
+        expression was not fitted (:mod:`shapespace.fitting.expression`).
     """
 
     kind: str
@@ -86,6 +90,7 @@ class FitResult:
     coverage_tau_mm: float = DEFAULT_TAU_MM
     head: object = None
     quality: dict | None = None
+    expression_weights: dict = field(default_factory=dict)
 
     @property
     def vertices_mm(self) -> np.ndarray:
@@ -205,6 +210,7 @@ class FitResult:
             "n_params": int(self.params.size),
             "params": [float(x) for x in self.params] if self.params.size <= 200 else None,
             "quality": self.quality,
+            "expression_weights": {k: float(v) for k, v in self.expression_weights.items()},
             **({"head": self.head.summary()} if self.head is not None else {}),
         })
 

@@ -11,7 +11,7 @@ from .mesh import Head
 
 
 def complete_fit(model, face_mm, target=None, to_target=None, *, tau: float, to_units=1.0, arkit=False,
-                 identity_components=None, units="mm") -> Head:
+                 identity_components=None, units="mm", expression_weights=None) -> Head:
     """The whole head of a fit.
 
     The completion works in the scan's frame in millimetres, where the fitted
@@ -40,6 +40,10 @@ def complete_fit(model, face_mm, target=None, to_target=None, *, tau: float, to_
         versions become ``identity_deltas`` (the global model's components).
     units : str
         The scan's unit.
+    expression_weights : dict of str to float, optional
+        The scan's fitted expression (ICT names); the head's
+        ``expression_weights`` (ARKit's names with ``arkit``: see
+        :func:`expression_weight_set`). ``face_mm`` is the neutral face.
     """
     t0 = time.perf_counter()
     asset = model.require_head()
@@ -56,10 +60,50 @@ def complete_fit(model, face_mm, target=None, to_target=None, *, tau: float, to_
         id_deltas = np.stack([completer.complete_delta(done, step) * to_units for step in steps]).astype(np.float32)
         id_names = list(id_names)
     info = dict(done.info)
+    fv = np.asarray(asset.face_vertices)
+    if len(fv) and np.array_equal(fv, np.arange(fv[0], fv[0] + len(fv))):
+        info["face_vertex_range"] = [int(fv[0]), int(fv[0] + len(fv))]     # the fitted face's vertices
     info["seconds"] = time.perf_counter() - t0
-    return Head(vertices=vertices, polygon_sizes=asset.polygon_sizes, polygon_vertices=asset.polygon_vertices,
+    head = Head(vertices=vertices, polygon_sizes=asset.polygon_sizes, polygon_vertices=asset.polygon_vertices,
                 uvs=asset.uvs, polygon_uvs=asset.polygon_uvs, polygon_material=asset.polygon_material,
                 material_names=list(asset.material_names),
                 parts={n: (int(a), int(b)) for n, (a, b) in zip(asset.part_names, asset.part_ranges)},
                 expression_names=names, expression_deltas=expr.astype(np.float32),
                 identity_names=id_names, identity_deltas=id_deltas, units=units, info=info)
+    head.expression_weights = expression_weight_set(expression_weights or {}, arkit=arkit)
+    return head
+
+
+def expression_weight_set(weights: dict, arkit: bool = False) -> dict:
+    """Fitted expression weights (ICT names) as the head's shapes name them (:func:`expression_set`).
+
+    With ``arkit`` the split pairs ``browInnerUp_L/R`` and ``cheekPuff_L/R``
+    become ARKit's one shape at the pair's mean weight (its delta is the
+    pair's sum, so a symmetric expression is kept exactly), and the shapes
+    ARKit has not (``cheekRaiser_L/R``, ``PupilDilate_L/R``) are left out.
+
+    Parameters
+    ----------
+    weights : dict of str to float
+    arkit : bool
+
+    Returns
+    -------
+    dict of str to float
+    """
+    from .asset import ARKIT_EXTRAS, ARKIT_MERGED
+    weights = {str(k): float(v) for k, v in weights.items()}
+    if not arkit:
+        return weights
+    out = {}
+    for name, w in weights.items():
+        if name in ARKIT_EXTRAS:
+            continue
+        target = next((m for m, pair in ARKIT_MERGED.items() if name in pair), None)
+        if target is None:
+            out[name] = w
+        elif all(p in weights for p in ARKIT_MERGED[target]):
+            out[target] = float(np.mean([weights[p] for p in ARKIT_MERGED[target]]))
+        else:
+            out[name] = w
+    return out

@@ -27,12 +27,44 @@ class ShapeFit:
     nearest : tuple of ndarray, optional
         ``(d2, idx)``: the fit's last nearest scan points at its answer, in
         ``target``, when it measured them there (the detail stage reuses them).
+    expression : ndarray (E,), optional
+        The fitted expression weights (:mod:`shapespace.fitting.expression`),
+        None when the expression was not fitted; ``params`` is then the
+        neutral identity.
     """
 
     params: np.ndarray
     pose: object
     target: object
     nearest: tuple | None = None
+    expression: np.ndarray | None = None
+
+
+class HeldShape:
+    """A fixed shape posing as a model without parameters, for a fit of pose and expression only.
+
+    :func:`~shapespace.fitting.global_fit.fit_global_gauss_newton` fits it
+    like a PCA model with no components (``fit(..., identity=RESULT)``).
+
+    Parameters
+    ----------
+    shape : ndarray (n, 3)
+        The held (neutral) shape, model frame, mm.
+    """
+
+    n_params = 0
+
+    def __init__(self, shape):
+        self.mean_ = np.asarray(shape, dtype=np.float64)
+        self.components_ = np.zeros((0,) + self.mean_.shape)
+        self.std_ = np.zeros(0)
+
+    @property
+    def n_vertices(self) -> int:
+        return int(self.mean_.shape[0])
+
+    def reconstruct(self, params=None) -> np.ndarray:
+        return self.mean_.copy()
 
 
 class Fitter:
@@ -65,6 +97,36 @@ class Fitter:
 
     def __init__(self, model):
         self.model = model
+        #: the expression basis the fit uses (set by :meth:`use_expression`), None: a neutral fit
+        self.expression = None
+        #: the weights the fit found (set by :meth:`fit_shape`), None without an expression
+        self.expression_weights = None
+        #: an earlier FitResult whose identity is held (``fit(..., identity=RESULT)``), or None
+        self.identity = None
+
+    def use_expression(self, option) -> None:
+        """Fit the expression or not: ``FitOptions.expression`` (None: when the model has expressions)."""
+        from ..expression import expression_basis, resolved
+        self.expression = expression_basis(self.model) if resolved(option, self.model) == "fit" else None
+
+    def reconstruct(self, shape: "ShapeFit") -> np.ndarray:
+        """The fitted shape (n, 3), model frame: the model at ``shape.params`` with the expression when fitted."""
+        fitted = self.model.reconstruct(shape.params)
+        if shape.expression is None or self.expression is None:
+            return fitted
+        return fitted + self.expression.offset(shape.expression)
+
+    def template_offset(self) -> np.ndarray | None:
+        """The fitted expression on the template (n_template, 3), model frame, or None."""
+        if self.expression is None or self.expression_weights is None:
+            return None
+        return self.expression.offset(self.expression_weights, on="template")
+
+    def weights_dict(self) -> dict:
+        """The fitted expression as ``{name: weight}``, empty without one."""
+        if self.expression is None or self.expression_weights is None:
+            return {}
+        return self.expression.as_dict(self.expression_weights)
 
     def weights(self) -> np.ndarray | None:
         """Per-vertex energy weights (n,) of the fit (0: a vertex the data must not move), or None for all 1."""

@@ -89,13 +89,17 @@ class GlobalFitter(Fitter):
         and ``evaluations``. Progress: ``"global fit"``, 0 to 2.
         """
         from ..global_fit import fit_global, fit_global_gauss_newton
+        if self.identity is not None:
+            return self._fit_held_identity(ctx, pose)
         model, opts, target, weights = self.model, ctx.options, ctx.target, ctx.weights
         tau = ctx.tau.scan_mm
         energy = ctx.energy
         ctx.report("global fit", 0, 2)
         params, fitted, gn = fit_global_gauss_newton(
             model, target, pose, tau=tau, box=opts.box, weights=weights,
-            iterations=opts.gauss_newton, fit_pose=ctx.align != "none")
+            iterations=opts.gauss_newton, fit_pose=ctx.align != "none", expression=self.expression)
+        self.expression_weights = gn["expression"]
+        offset = None if self.expression_weights is None else self.expression.offset(self.expression_weights)
         # Eq. 12 at the mean and the alignment: the Gauss-Newton stage's first measurement
         energy["initial"] = gn["initial_energy"] if gn["initial_energy"] is not None else \
             target.energy(pose.apply(model.mean_), tau, weights)
@@ -104,17 +108,44 @@ class GlobalFitter(Fitter):
         nearest = None
         if evals > 0:
             params, info = fit_global(model, target, tau=tau, box=opts.box, gaussian=opts.gaussian,
-                                      max_evals=evals, weights=weights, init=params, pose=fitted)
+                                      max_evals=evals, weights=weights, init=params, pose=fitted, offset=offset)
             energy["lbfgsb"] = energy["final"] = info["energy"]
         else:
             info = {"evaluations": 0}
             nearest = gn["nearest"]
             e = gn["energy"]
+            shape = model.reconstruct(params)
             energy["gauss_newton"] = energy["final"] = (
-                e if e is not None else target.energy(fitted.apply(model.reconstruct(params)), tau, weights))
+                e if e is not None else target.energy(fitted.apply(shape if offset is None else shape + offset),
+                                                      tau, weights))
         ctx.stats.update(gauss_newton_iterations=gn["iterations"], evaluations=info["evaluations"])
         ctx.report("global fit", 2, 2)
-        return ShapeFit(params, fitted, target, nearest)
+        return ShapeFit(params, fitted, target, nearest, self.expression_weights)
+
+    def _fit_held_identity(self, ctx, pose) -> ShapeFit:
+        """Pose and expression only, the identity of :attr:`identity` (an earlier FitResult) held.
+
+        Bounded Gauss-Newton on the held shape (:class:`~.base.HeldShape`):
+        the rigid pose and scale, and the expression weights when fitted.
+        """
+        from ..global_fit import fit_global_gauss_newton
+        from .base import HeldShape
+        params = np.asarray(self.identity.params, dtype=np.float64)
+        held = HeldShape(self.model.reconstruct(params))
+        tau = ctx.tau.scan_mm
+        ctx.report("global fit", 0, 1)
+        _, fitted, gn = fit_global_gauss_newton(
+            held, ctx.target, pose, tau=tau, box=ctx.options.box, weights=ctx.weights,
+            iterations=max(int(ctx.options.gauss_newton), 1), fit_pose=ctx.align != "none",
+            expression=self.expression)
+        self.expression_weights = gn["expression"]
+        shape = held.mean_ if self.expression is None else held.mean_ + self.expression.offset(gn["expression"])
+        final = gn["energy"] if gn["energy"] is not None else ctx.target.energy(fitted.apply(shape), tau, ctx.weights)
+        ctx.energy["initial"] = gn["initial_energy"] if gn["initial_energy"] is not None else final
+        ctx.energy["gauss_newton"] = ctx.energy["final"] = final
+        ctx.stats.update(gauss_newton_iterations=gn["iterations"], evaluations=0, identity="held")
+        ctx.report("global fit", 1, 1)
+        return ShapeFit(params, fitted, ctx.target, gn["nearest"], self.expression_weights)
 
     def detail(self, ctx, shape: ShapeFit, fitted):
         """The detail stage on the model's mesh, placed in the scan frame; no template."""

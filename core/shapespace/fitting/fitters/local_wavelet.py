@@ -47,10 +47,13 @@ class LocalFitter(Fitter):
         ``final`` (scan mm^2). Progress: ``"level k of 0..L"``, by batches.
         """
         from ..local_fit import COARSE_SWEEPS, fit_local
+        if self.identity is not None:
+            return self._fit_held_identity(ctx, pose)
         model, opts, stats = self.model, ctx.options, ctx.stats
         init, anchor, sweeps = None, 0.0, COARSE_SWEEPS
+        basis, weights_e = self.expression, None
         if opts.start == "global" and getattr(model, "global_", None) is not None:
-            init, pose = self._global_start(ctx, pose)
+            init, pose, weights_e = self._global_start(ctx, pose)
             anchor, sweeps = START_ANCHOR, START_SWEEPS
             stats["start"]["coarse_sweeps"] = sweeps
         else:
@@ -61,18 +64,57 @@ class LocalFitter(Fitter):
         ctx.energy["initial"] = target.energy(model.mean_, tau, ctx.weights) * scale ** 2
         cb = None if ctx.progress is None else (
             lambda done, total, lv, top: ctx.progress(f"level {lv} of 0..{top}", done, total))
+        if basis is not None and weights_e is None:
+            weights_e = np.zeros(basis.count)
+        offset = None if basis is None else basis.offset(weights_e)
         params, info = fit_local(model, target, tau=tau, box=opts.box, samples=int(opts.samples),
                                  max_level=opts.max_level, weights=ctx.weights, progress=cb, init=init,
-                                 anchor=anchor, sweeps=sweeps)
+                                 anchor=anchor, sweeps=sweeps, offset=offset)
         stats.update(batches=info["batches"], sampled_values=info["sampled_values"],
                      seconds_per_level=info["seconds_per_level"])
         for lv, e in enumerate(info["energy_per_level"]):
             ctx.energy[f"level{lv}"] = e * scale ** 2
         ctx.energy["final"] = info["energy"] * scale ** 2
-        return ShapeFit(params, pose, target)
+        if basis is not None:
+            # the alternation's second half: the weights with the wavelet shape held
+            from ..expression import solve_weights
+            weights_e = solve_weights(basis.on_template(), model.to_template(model.reconstruct(params)), target,
+                                      tau, init=weights_e)
+            ctx.energy["final"] = target.energy(model.reconstruct(params) + basis.offset(weights_e), tau,
+                                                ctx.weights) * scale ** 2
+        self.expression_weights = weights_e
+        return ShapeFit(params, pose, target, expression=weights_e)
+
+    def _fit_held_identity(self, ctx, pose) -> ShapeFit:
+        """Pose and expression only, the identity of :attr:`identity` (an earlier FitResult) held.
+
+        Bounded Gauss-Newton of the pose (and the expression weights when
+        fitted) on the held identity's template shape (no wavelet sampling).
+        """
+        from ..global_fit import fit_global_gauss_newton
+        from .base import HeldShape
+        model = self.model
+        params = np.asarray(self.identity.params, dtype=np.float64)
+        held = HeldShape(model.to_template(model.reconstruct(params)))
+        basis = self.expression
+        on_template = None if basis is None else basis.on_template()
+        _, pose, gn = fit_global_gauss_newton(
+            held, ctx.target, pose, tau=ctx.tau.scan_mm, box=ctx.options.box, weights=None,
+            iterations=max(int(ctx.options.gauss_newton), 1), fit_pose=ctx.align != "none",
+            expression=on_template)
+        self.expression_weights = gn["expression"]
+        scale = pose.scale
+        target = ctx.target.in_frame(pose.inverse())
+        tau = ctx.tau.in_frame(scale)
+        fitted = ShapeFit(params, pose, target, expression=self.expression_weights)
+        e = target.energy(self.reconstruct(fitted), tau, ctx.weights) * scale ** 2
+        ctx.energy["initial"] = gn["initial_energy"] if gn["initial_energy"] is not None else e
+        ctx.energy["final"] = e
+        ctx.stats.update(gauss_newton_iterations=gn["iterations"], identity="held")
+        return fitted
 
     def _global_start(self, ctx, pose):
-        """The local fit's start from the global part: parameters (3N,) and the pose.
+        """The local fit's start from the global part: parameters (3N,), the pose, the expression weights.
 
         The global part (a PCA of the template, in the model frame) is fitted
         by the global model's bounded Gauss-Newton stage in the scan frame
@@ -80,26 +122,41 @@ class LocalFitter(Fitter):
         at ``START_TAU`` times tau, so that an occluder in front of the face
         does not pull the start. Its shape is resampled to the grid and
         projected on the wavelet parameters (exact: the transform has full
-        rank). Records ``stats["start"]``.
+        rank). Records ``stats["start"]``; with the expression fitted, its
+        weights are fitted with the global part's identity (returned, else None).
         """
         from ..global_fit import fit_global_gauss_newton
         t0 = time.perf_counter()
         model, target = self.model, ctx.target
         part = model.global_
         q0 = target.n_queries
+        basis = self.expression
+        on_template = None if basis is None else basis.on_template()
         params, pose, gn = fit_global_gauss_newton(
             part, target, pose, tau=ctx.tau.fraction(START_TAU), box=ctx.options.box, weights=None,
-            iterations=max(int(ctx.options.gauss_newton), 1), fit_pose=ctx.align != "none")
+            iterations=max(int(ctx.options.gauss_newton), 1), fit_pose=ctx.align != "none",
+            expression=on_template)
         init = model.project(model.resample(part.reconstruct(params)))
         ctx.stats["start"] = {"from": "global", "components": int(part.n_params),
                               "gauss_newton_iterations": int(gn["iterations"]),
                               "nn_queries": int(target.n_queries - q0),
                               "seconds": time.perf_counter() - t0}
-        return init, pose
+        return init, pose, gn["expression"]
 
     def template(self, fitted):
-        """The grid fit mapped to the template mesh (:meth:`WaveletModel.to_template`)."""
-        return self.model.to_template(fitted)
+        """The grid fit mapped to the template mesh (:meth:`WaveletModel.to_template`).
+
+        With a fitted expression the neutral grid is mapped and the
+        expression added on the template itself: its eyelids and lip line are
+        finer than the grid.
+        """
+        return self._to_template(fitted)
+
+    def _to_template(self, grid):
+        offset = self.template_offset()
+        if offset is None:
+            return self.model.to_template(grid)
+        return self.model.to_template(grid - self.expression.offset(self.expression_weights)) + offset
 
     def detail(self, ctx, shape: ShapeFit, fitted):
         """The detail stage on the grid, then on the template mesh.
@@ -120,7 +177,7 @@ class LocalFitter(Fitter):
                                           weights=weights, smoother=smoother, **kw)
         out = fitted + moved
         ctx.energy["detail"] = target.energy(out, ctx.tau.in_frame(s), weights) * s ** 2
-        template = model.to_template(fitted + info.pop("smoother"))
+        template = self._to_template(fitted + info.pop("smoother"))
         moved_t, info_t = detail_displacement(template, model.template_faces_, target, **kw)
         info["template"] = info_t
         info["nn_queries"] += info_t["nn_queries"]
