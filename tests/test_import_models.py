@@ -228,7 +228,8 @@ def test_round_trip_ours_statismo_ours(cli_models, tmp_path, capsys):
     for _ in range(5):
         params = rng.standard_normal(ours.n_params) * ours.std_
         worst = max(worst, float(np.abs(again.reconstruct(params) - ours.reconstruct(params)).max()))
-    print(f"round trip ours -> statismo -> ours: largest instance difference {worst:.2e} mm (float32 file)")
+    with capsys.disabled():
+        print(f"round trip ours -> statismo -> ours: largest instance difference {worst:.2e} mm (float32 file)")
     assert worst < 1e-3
     assert again.landmarks_ == ours.landmarks_ and np.array_equal(again.faces_, ours.faces_)
     assert again.training_["orthonormal"] is True
@@ -292,7 +293,8 @@ def test_import_with_landmarks_then_fit_by_landmarks(face, statismo_file, tmp_pa
                  "-o", str(out_ply)]) == 0
     import trimesh
     err = np.linalg.norm(np.asarray(trimesh.load(out_ply, process=False).vertices) - moved, axis=1)
-    print(f"landmark-aligned fit of the imported model: median {np.median(err):.4f} mm, max {err.max():.4f} mm")
+    with capsys.disabled():
+        print(f"landmark-aligned fit of the imported model: median {np.median(err):.4f} mm, max {err.max():.4f} mm")
     assert np.median(err) < 0.1
     # the whole head needs the ICT head
     assert main(["fit", "scal", str(tmp_path / "moved.ply"), "-o", str(tmp_path / "h.ply"),
@@ -313,5 +315,30 @@ def test_sample_stats_and_batch_of_an_imported_model(bfm_file, tmp_path, capsys)
     assert main(["batch", str(path), str(tmp_path / "s.ply"), "--out", str(tmp_path / "fits"), "--workers", "0",
                  "--align", "none"]) == 0
     summary = json.loads((tmp_path / "fits" / "summary.json").read_text())
-    print(summary if isinstance(summary, dict) else summary[:1])
+    assert summary["counts"]["ok"] == 1 and summary["scans"][0]["distance_median_mm"] < 0.1
     assert (tmp_path / "fits" / "s.ply").is_file()
+
+
+@pytest.mark.data
+def test_flame_layout_whole_head_fits_a_real_head_scan(tmp_path):
+    """ICT-FaceKit's whole head written in FLAME's layout (metres, sigma-scaled directions, barycentric
+    Multi-PIE landmarks) fits the real head-and-shoulders scan by its landmarks."""
+    from conftest import shared_data
+    import shapespace
+    from shapespace.geometry.polygons import fan_triangles
+    z = np.load(shared_data("ict-facekit", "ict_head_mm.npz"), allow_pickle=False)
+    faces = fan_triangles(z["face_vertex_indices"].astype(np.int64), z["face_vertex_counts"].astype(np.int64))
+    lm = z["landmarks_multipie68"].astype(np.int64)
+    tri = np.array([int(np.nonzero((faces == v).any(axis=1))[0][0]) for v in lm])
+    path = tmp_path / "ict_head_flame.npz"
+    np.savez(path, v_template=z["neutral"] / 1000.0, shapedirs=z["identity_modes"][:40].transpose(1, 2, 0) / 1000.0,
+             f=faces, lmk_face_idx=tri, lmk_b_coords=(faces[tri] == lm[:, None]).astype(float))
+    model = read_model(path)
+    assert model.training_["source_units"] == "m" and model.n_vertices == 26719
+    assert [model.landmarks_[str(i)] for i in range(68)] == lm.tolist()
+    result = shapespace.fit(model, shared_data("scans", "meshmonk", "DemoFace_10K.obj"),
+                            landmarks=shared_data("scans", "meshmonk", "DemoFaceLandmarks.csv"),
+                            model_landmarks=("39", "42", "30", "48", "54"), align="landmarks")
+    d = result.distance_stats()
+    print(f"FLAME-layout whole head on DemoFace_10K (landmarks): median {d['median']:.2f} mm, mean {d['mean']:.2f} mm")
+    assert result.quality["verdict"] == "ok" and d["median"] < 6.0
