@@ -80,6 +80,8 @@ def add_commands(sub) -> None:
     bh.add_argument("--json", help="write every number as JSON")
     bh.set_defaults(func=cmd_bench_head)
     _add_report(bsub)
+    from .sequence import add_bench as _add_sequence_bench
+    _add_sequence_bench(bsub)
 
 
 def _add_report(bsub) -> None:

@@ -88,3 +88,55 @@ def cmd_fit_sequence(args) -> int:
         print(f"head: {len(run.animation['times'])} frames of {len(run.animation['names'])} expression weights "
               f"at {args.fps:g} fps -> {args.head}")
     return 0 if done == total else 1
+
+
+# ------------------------------------------------------------------ bench sequence
+def add_bench(bsub) -> None:
+    """Register ``shapespace bench sequence`` under the ``bench`` subparsers."""
+    b = add_parser(bsub, "sequence", "a synthesised take (one held-out ICT identity, a random sparse expression "
+                   "per frame, 0.3 mm noise, a slowly moving head) fitted as a sequence and frame by frame: "
+                   "weight errors, one identity, seconds per frame",
+                   "shapespace bench sequence ict-global --frames 30 --json sequence.json")
+    b.add_argument("models", nargs="+", help="model files or stored names with the ICT head")
+    b.add_argument("--frames", type=int, default=30, help="frames of the take (default: 30)")
+    b.add_argument("--noise", type=float, default=0.3, help="scan noise, mm (default: 0.3)")
+    b.add_argument("--seed", type=int, default=0, help="seed of the expressions, sampling and noise (default: 0)")
+    b.add_argument("--no-plain", dest="plain", action="store_false",
+                   help="skip the plain fit of every frame (no timing comparison)")
+    b.add_argument("--max-level", type=int, help="wavelet: finest level fitted (default: all)")
+    b.add_argument("--json", help="write every number as JSON")
+    b.set_defaults(func=cmd_bench_sequence)
+
+
+def cmd_bench_sequence(args) -> int:
+    """Print :func:`shapespace.evaluate.sequences.sequence_errors` per model."""
+    from ..errors import ShapespaceError
+    from ..evaluate.sequences import sequence_errors
+    from ..io.atomic import atomic_file, check_writable
+    from ..io.jsontext import dumps
+    from ..store import load_model
+    if args.frames < 2:
+        raise ShapespaceError(f"--frames must be >= 2, got {args.frames}")
+    if args.json:
+        check_writable(args.json)
+    rows = {}
+    print(f"{'model':<22} {'frames':>6} {'worst used':>10} {'mean':>7} {'one identity':>12} {'first s':>8} "
+          f"{'frame s':>8} {'plain s':>8} {'ratio':>6}")
+    for spec in args.models:
+        model = load_model(spec)
+        model.require_head()
+        kw = {"max_level": args.max_level} if model.kind == "wavelet" and args.max_level is not None else {}
+        r = sequence_errors(model, n_frames=args.frames, noise=args.noise, rng=args.seed, plain=args.plain,
+                            fit_kw=kw)
+        rows[spec] = r
+        s = r["summary"]
+        num = (lambda v, f: "-" if v is None else format(v, f))
+        print(f"{str(spec)[-22:]:<22} {s['fitted']:>3}/{s['frames']:<2} {s['worst_used']:10.3f} {s['mean']:7.3f} "
+              f"{'yes' if s['same_identity'] else 'NO':>12} {s['neutral_frame_s']:8.2f} "
+              f"{num(s['sequence_frame_s'], '8.2f'):>8} {num(s['plain_frame_s'], '8.2f'):>8} {num(s['ratio'], '6.2f'):>6}")
+    print("weights: the worst error among the shapes each frame used, the mean over all shapes and frames; "
+          "seconds: the neutral frame, then the mean of the others in the sequence and fitted alone")
+    if args.json:
+        with atomic_file(args.json, "w") as fh:
+            fh.write(dumps(rows, indent=2))
+    return 0
