@@ -202,7 +202,9 @@ def _read_open(path, f, units):
     model = build_model(path, mean=mean, faces=cells, components=np.concatenate(comps),
                         std=np.sqrt(np.concatenate(var)), source_format=fmt,
                         units=units or info.get("units"), parts=parts, landmarks=info.get("landmarks"),
-                        color=color, extra={"noise_variance": shape["noise"]})
+                        color=color, extra={"noise_variance": shape["noise"],
+                                            **({"units_from": "written in the file (modelinfo/shapespace/units)"}
+                                               if units is None and info.get("units") else {})})
     if info.get("training"):
         model.training_["written_from"] = info["training"]
     return model
