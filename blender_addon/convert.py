@@ -267,11 +267,15 @@ class HeadOutput:
     parts: dict                     # name -> (start, stop) vertex range
     shape_keys: list                # [(name, (N, 3) world, slider_min, slider_max)]
     info: dict
-    textures: dict = field(default_factory=dict)    # material -> (h, w, 3) uint8, row 0 at the top
+    textures: dict = field(default_factory=dict)    # material -> (h, w, 3 or 4) uint8, row 0 at the top
+    weights: dict = field(default_factory=dict)     # shape key -> its value: the scan's expression
 
 
 def head_output(head, r: float) -> HeadOutput:
-    """The core's :class:`~shapespace.head.mesh.Head` in world coordinates (``r``: BU per scan unit)."""
+    """The core's :class:`~shapespace.head.mesh.Head` in world coordinates (``r``: BU per scan unit),
+    with the eyes' textures (iris, lashes, occlusion) beside the scan's and the fitted expression's
+    weights as the shape keys' values."""
+    from shapespace.head.eyes import eye_textures
     vertices = np.asarray(head.vertices, dtype=np.float64) * r
     keys = [(name, vertices + np.asarray(d, dtype=np.float64) * r, 0.0, 1.0)
             for name, d in zip(head.expression_names, head.expression_deltas)]
@@ -283,7 +287,9 @@ def head_output(head, r: float) -> HeadOutput:
                       loop_uvs=np.asarray(head.uvs)[np.asarray(head.polygon_uvs)],
                       polygon_material=np.asarray(head.polygon_material),
                       material_names=list(head.material_names), parts=dict(head.parts),
-                      shape_keys=keys, info=dict(head.info), textures=dict(head.textures))
+                      shape_keys=keys, info=dict(head.info),
+                      textures={**eye_textures(head), **head.textures},
+                      weights={k: float(v) for k, v in getattr(head, "expression_weights", {}).items()})
 
 
 def error_colors(distances, error_range_mm: float = DEFAULT_ERROR_RANGE_MM) -> np.ndarray:

@@ -291,40 +291,66 @@ def create_fit_object(context, out: convert.FitOutput, scan_name: str, matrix, c
 HEAD_MATERIAL_PREFIX = "Shape Space head "
 
 
+def apply_look(mat, look) -> None:
+    """A head material's transparency and sides as the core's look says (:mod:`shapespace.head.eyes`):
+    EEVEE's render method (BLENDED for smooth transparency, DITHERED for cut-outs and opaque),
+    transparent shadows, backface culling off for double-sided cards."""
+    mat.use_backface_culling = not look.double_sided
+    if hasattr(mat, "surface_render_method"):              # Blender 4.2+ (EEVEE Next)
+        mat.surface_render_method = "BLENDED" if look.alpha == "BLEND" else "DITHERED"
+    elif hasattr(mat, "blend_method"):                      # before 4.2
+        mat.blend_method = {"BLEND": "BLEND", "MASK": "CLIP"}.get(look.alpha, "OPAQUE")
+    if look.alpha != "OPAQUE":
+        if hasattr(mat, "use_transparent_shadow"):
+            mat.use_transparent_shadow = True
+        elif hasattr(mat, "shadow_method"):
+            mat.shadow_method = "HASHED"
+        if hasattr(mat, "alpha_threshold"):
+            mat.alpha_threshold = 0.5
+
+
 def head_material(name: str) -> bpy.types.Material:
-    """The material of one head material name (reused when it exists): base colour and alpha."""
-    from shapespace.io.head_files import MATERIAL_COLOURS
+    """The material of one head material name (reused when it exists): base colour, roughness and
+    alpha as the core's look of it says."""
+    from shapespace.head.eyes import look
     full = HEAD_MATERIAL_PREFIX + name
     mat = bpy.data.materials.get(full)
     if mat is not None:
         return mat
     mat = bpy.data.materials.new(full)
-    rgba = MATERIAL_COLOURS.get(name, (0.6, 0.6, 0.6, 1.0))
+    lk = look(name)
+    rgba = lk.colour
     mat.diffuse_color = rgba
     mat.use_nodes = True
     bsdf = next((n for n in mat.node_tree.nodes if n.type == "BSDF_PRINCIPLED"), None)
     if bsdf is not None:
         bsdf.inputs["Base Color"].default_value = rgba
         bsdf.inputs["Alpha"].default_value = rgba[3]
-        bsdf.inputs["Roughness"].default_value = 0.6
-    if rgba[3] < 1.0 and hasattr(mat, "surface_render_method"):
-        mat.surface_render_method = "BLENDED"
+        bsdf.inputs["Roughness"].default_value = lk.roughness
+    apply_look(mat, lk)
     return mat
 
 
-def textured_material(name: str, pixels) -> bpy.types.Material:
-    """A material showing a baked texture (``pixels``: (h, w, 3) uint8, row 0 at the top), packed
-    into the .blend so that it travels with it."""
+def textured_material(name: str, pixels, material: str = "") -> bpy.types.Material:
+    """A material showing a texture (``pixels``: (h, w, 3 or 4) uint8, row 0 at the top), packed
+    into the .blend so that it travels with it; an alpha channel drives the BSDF's alpha (the lashes,
+    the eye occlusion) with the look of head material ``material``."""
+    from shapespace.head.eyes import look
     h, w = pixels.shape[:2]
-    img = bpy.data.images.new(name, width=w, height=h, alpha=False)
+    has_alpha = pixels.ndim == 3 and pixels.shape[2] == 4
+    img = bpy.data.images.new(name, width=w, height=h, alpha=has_alpha)
     rgba = np.ones((h, w, 4), dtype=np.float32)
-    rgba[:, :, :3] = pixels[::-1].astype(np.float32) / 255.0          # Blender's rows start at the bottom
+    rgba[:, :, :pixels.shape[2]] = pixels[::-1].astype(np.float32) / 255.0      # Blender's rows start at the bottom
     img.pixels.foreach_set(rgba.ravel())
     img.pack()
     mat, tex, bsdf = colour_node_material(name, "ShaderNodeTexImage")
     tex.image = img
+    lk = look(material, textured=True)
     if bsdf is not None:
-        bsdf.inputs["Roughness"].default_value = 0.6
+        bsdf.inputs["Roughness"].default_value = lk.roughness
+        if has_alpha:
+            mat.node_tree.links.new(tex.outputs["Alpha"], bsdf.inputs["Alpha"])
+    apply_look(mat, lk)
     return mat
 
 
@@ -352,7 +378,7 @@ def create_head_object(context, head: convert.HeadOutput, scan_name: str, matrix
     uv.data.foreach_set("uv", head.loop_uvs.astype(np.float32).ravel())
     for mname in head.material_names:
         if mname in head.textures:
-            me.materials.append(textured_material(f"{name} {mname}", head.textures[mname]))
+            me.materials.append(textured_material(f"{name} {mname}", head.textures[mname], mname))
         else:
             me.materials.append(head_material(mname))
     me.polygons.foreach_set("material_index", head.polygon_material.astype(np.int32))
@@ -369,6 +395,7 @@ def create_head_object(context, head: convert.HeadOutput, scan_name: str, matrix
             key = obj.shape_key_add(name=key_name, from_mix=False)
             key.data.foreach_set("co", convert.local_points(world, matrix).astype(np.float32).ravel())
             key.slider_min, key.slider_max = lo, hi
+            key.value = float(head.weights.get(key_name, 0.0))       # the scan's expression (issue 30)
     obj["fit_scan"] = scan_name
     obj["head_info"] = json.dumps(head.info)
     return obj

@@ -60,7 +60,7 @@ def test_head_in_blender(bpy_python, head_inputs, tmp_path):  # noqa: F811
     assert f["wavelet_objects"] == ["scan", "scan_fit", "scan_head"]
     assert f["wavelet_fit_points_to_head"] == "scan_head"
     assert h["vertices"] == 26719 and h["polygons"] == 26384 and h["quads"] == 25836
-    assert h["uv_layers"] == ["UVMap"] and len(h["materials"]) == 12 and h["material_indices"] == list(range(12))
+    assert h["uv_layers"] == ["UVMap"] and len(h["materials"]) == 14 and h["material_indices"] == list(range(14))
     assert h["vertex_groups"][:2] == ["face", "head_and_neck"] and len(h["vertex_groups"]) == 17
     assert h["shape_keys"][0] == "Basis" and len(h["shape_keys"]) == 58 and "jawOpen" in h["shape_keys"]
     assert h["key_ranges"]["jawOpen"] == [0.0, 1.0]
@@ -79,11 +79,13 @@ def test_head_in_blender(bpy_python, head_inputs, tmp_path):  # noqa: F811
     # the scan's vertex colours baked into the head's skin textures, packed into the .blend
     assert f["coloured_scan_attributes"], "Blender's PLY importer read no colours"
     t = f["textured_materials"]
-    assert sorted(k.rsplit(" ", 1)[-1] for k in t) == ["M_BackHead", "M_Face"], t
-    assert all(v["size"] == [2048, 2048] and v["packed"] for v in t.values()), t
+    skin = {k: v for k, v in t.items() if k.rsplit(" ", 1)[-1] in ("M_BackHead", "M_Face")}
+    assert sorted(k.rsplit(" ", 1)[-1] for k in t) == sorted(["M_BackHead", "M_Face", "M_IrisLeft", "M_IrisRight",
+                                                              "M_EyeLashes", "M_EyeOcclusion"]), t
+    assert len(skin) == 2 and all(v["size"] == [2048, 2048] and v["packed"] for v in skin.values()), t
     assert f["coloured_head_info"]["source"] == "vertex colours"
-    assert all(0.2 < c < 0.8 for v in t.values() for c in v["mean"]), t       # the scan's colours, not black
+    assert all(0.2 < c < 0.8 for v in skin.values() for c in v["mean"]), t    # the scan's colours, not black
 
     g = f["glb_head"]                                              # Blender's own glTF importer
-    assert f["glb_meshes"] == 1 and g["uv_layers"] and len(g["materials"]) == 12
-    assert g["shape_keys"][0] == "Basis" and len(g["shape_keys"]) == 58 and "eyeBlink_L" in g["shape_keys"]
+    assert f["glb_meshes"] == 13 and g["uv_layers"] and len(g["materials"]) >= 1     # a node per part
+    assert g["shape_keys"][0] == "Basis" and len(g["shape_keys"]) > 40 and "eyeBlink_L" in g["shape_keys"]

@@ -130,7 +130,8 @@ try:
     bpy.ops.import_scene.gltf(filepath=cfg["glb"])
     meshes = [o for o in bpy.data.objects if o.type == "MESH"]
     facts["glb_meshes"] = len(meshes)
-    facts["glb_head"] = describe(meshes[0]) if meshes else None
+    skin = next((o for o in meshes if o.name.startswith("face_and_head")), meshes[0] if meshes else None)
+    facts["glb_head"] = describe(skin) if skin else None
 except Exception:
     facts["crash"] = traceback.format_exc()
 finally:
