@@ -20,6 +20,8 @@ OUTPUT_OPTIONS = {"-o", "--output", "--out", "--report", "--json", "--figure", "
                   "--template-output", "--head", "--ply-prefix"}
 #: commands cheap enough to run for real (seconds each)
 RUN = {("demo",), ("train",), ("fit",), ("info",), ("sample",), ("export",), ("models", "list")}
+#: commands of the real-data run, against a local server of ICT-FaceKit's upstream layout (tests/ict_upstream.py)
+SERVED = {("models", "download")}
 
 
 def _sh_commands(path: Path) -> list[str]:
@@ -84,7 +86,7 @@ def test_every_command_parses(doc):
         _parse(line)
 
 
-def _run_readme_commands(tmp_path, monkeypatch, real_data: bool) -> list[str]:
+def _run_readme_commands(tmp_path, monkeypatch, real_data: bool, url=None) -> list[str]:
     """Run, in order and in ``tmp_path``, the README's cheap commands whose inputs exist.
 
     ``real_data`` picks those that read ``../shared`` (or what such a command wrote); otherwise
@@ -97,11 +99,13 @@ def _run_readme_commands(tmp_path, monkeypatch, real_data: bool) -> list[str]:
         argv = _argv(line)
         inputs, outputs = _inputs_and_outputs(argv)
         shared = any(a.startswith("../shared/") for a in argv) or any(a in made for a in inputs)
-        if _subcommand(argv) not in RUN or shared != real_data:
+        shared = shared or _subcommand(argv) in SERVED
+        if _subcommand(argv) not in RUN | SERVED or shared != real_data:
             continue
         argv = _localise(argv)
         if not all(Path(a).exists() for a in _inputs_and_outputs(argv)[0]):
             continue                       # a placeholder input (scan.obj): parsed, not run
+        argv += ["--url", url] if _subcommand(argv) in SERVED else []
         assert main(argv) == 0, f"failed: {line}"
         for out in outputs:
             assert (tmp_path / out).exists(), f"{line}: wrote no {out}"
@@ -120,12 +124,22 @@ def test_readme_commands_run(tmp_path, monkeypatch):
 
 
 @pytest.mark.data
-def test_readme_real_data_commands_run(tmp_path, monkeypatch):
-    """The README's commands on ``../shared/data`` run (skipped without it, failed under CI)."""
+def test_readme_real_data_commands_run(tmp_path, tmp_path_factory, monkeypatch):
+    """The README's commands on ``../shared/data`` run (skipped without it, failed under CI); ``models
+    download`` fetches every pinned file from a local server (the served files' own pins: see ict_upstream)."""
+    from ict_upstream import layout_manifest, serve, upstream_layout
+    from shapespace.store import download as dl
     shared_data("ict-facekit", "ict_narrow_face_mm.npz")
     shared_data("scans", "meshmonk", "DemoFace_10K.obj")
-    ran = _run_readme_commands(tmp_path, monkeypatch, real_data=True)
-    assert [_subcommand(_argv(line)) for line in ran].count(("fit",)) >= 2, ran
+    root = upstream_layout(tmp_path_factory.getbasetemp())
+    monkeypatch.setattr(dl, "FILES", layout_manifest(root))
+    url, log, stop = serve(root)
+    try:
+        ran = _run_readme_commands(tmp_path, monkeypatch, real_data=True, url=url)
+    finally:
+        stop()
+    assert ("models", "download") in [_subcommand(_argv(line)) for line in ran] and len(log) == 161, ran
+    assert [_subcommand(_argv(line)) for line in ran].count(("fit",)) >= 3, ran
     assert (tmp_path / "demoface_fit.json").is_file() and (tmp_path / "fran_fit.ply").is_file()
 
 
