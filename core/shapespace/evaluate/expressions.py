@@ -95,24 +95,34 @@ def _mouth_loop(asset) -> np.ndarray:
     return mouth
 
 
-def lip_gap(asset, head, half_width: float = 8.0) -> float:
-    """The gap between the lips (mm) of ``head`` (N, 3), asset-like frame, in the middle of the mouth.
+def lip_gap(asset, head, half_width: float = 4.0, depth: float = 4.0) -> float:
+    """The gap between the lips (mm) of ``head`` (N, 3) in the middle of the mouth; near 0: closed lips.
 
-    Over the mouth opening's vertices within ``half_width`` mm of the
-    mouth's centre (left to right, by the neutral asset), the median
-    distance from an upper lip vertex to the nearest lower lip vertex;
-    upper and lower split by the asset's neutral. Near 0: closed lips.
+    ICT's lips curl inwards to the narrow face's mouth opening; where they
+    meet is in front of it. The lips are the narrow face's vertices within
+    ``half_width`` mm of the mouth's centre (left to right), within
+    ``depth`` mm above or below the opening's centre and in front of the
+    opening, split into upper and lower at that centre (all by the asset's
+    neutral, so the same vertices for any head in correspondence); the gap
+    is the smallest distance between an upper and a lower one.
     """
-    loop = _mouth_loop(asset)
-    neutral = asset.neutral.astype(np.float64)[loop]
-    centre = neutral.mean(axis=0)
-    mid = np.abs(neutral[:, 0] - centre[0]) <= half_width
-    upper, lower = loop[mid & (neutral[:, 1] >= centre[1])], loop[mid & (neutral[:, 1] < centre[1])]
-    if not len(upper) or not len(lower):
-        raise ShapespaceError("head asset: the mouth opening has no upper or lower lip in its middle")
+    key = ("_lips", float(half_width), float(depth))
+    lips = asset.__dict__.get(key)
+    if lips is None:
+        loop = _mouth_loop(asset)
+        neutral = asset.neutral.astype(np.float64)
+        centre = neutral[loop].mean(axis=0)
+        fv = asset.face_vertices
+        v = neutral[fv]
+        near = (np.abs(v[:, 0] - centre[0]) <= half_width) & (np.abs(v[:, 1] - centre[1]) <= depth) & \
+            (v[:, 2] > neutral[loop, 2].max())
+        lips = fv[near & (v[:, 1] >= centre[1])], fv[near & (v[:, 1] < centre[1])]
+        if not len(lips[0]) or not len(lips[1]):
+            raise ShapespaceError("head asset: no upper or lower lip in front of the mouth opening")
+        asset.__dict__[key] = lips
     h = np.asarray(head, dtype=np.float64)
-    d = np.linalg.norm(h[upper][:, None, :] - h[lower][None, :, :], axis=2).min(axis=1)
-    return float(np.median(d))
+    upper, lower = h[lips[0]], h[lips[1]]
+    return float(np.linalg.norm(upper[:, None, :] - lower[None, :, :], axis=2).min())
 
 
 def _landmark_vertices(model, asset):

@@ -122,6 +122,30 @@ class Fitter:
             return None
         return self.expression.offset(self.expression_weights, on="template")
 
+    def template_detail_weights(self) -> np.ndarray | None:
+        """Weights (n_template,) of the detail stage on the template: 0 on the hidden inner lips, or None.
+
+        With the expression fitted, on a model that carries the ICT head:
+        ICT's lips curl inwards from where they meet to the template's mouth
+        opening; that inner surface is not seen by a scan of closed lips,
+        whose nearest points lie on the outer lips, and the detail stage's
+        pull along the normal there pushes the lips apart (3.5 mm on
+        DemoFace with the local model, 0.9 mm without the stage). Those
+        vertices (:func:`inner_lip_vertices`) follow their neighbours instead.
+        """
+        if self.expression is None:
+            return None
+        template = getattr(self.model, "template_mean_", None)
+        faces = getattr(self.model, "template_faces_", None)
+        if template is None:
+            template, faces = self.model.mean_, self.model.faces_
+        cache = self.model.__dict__.get("_template_detail_weights")
+        if cache is None:
+            cache = np.ones(len(template))
+            cache[inner_lip_vertices(template, faces)] = 0.0
+            self.model.__dict__["_template_detail_weights"] = cache
+        return cache
+
     def weights_dict(self) -> dict:
         """The fitted expression as ``{name: weight}``, empty without one."""
         if self.expression is None or self.expression_weights is None:
@@ -169,3 +193,44 @@ class Fitter:
     def head_components(self, count: int, pose):
         """``(steps, names)``: the face's displacement (k, n_face, 3), scan mm, along ``count`` components, or None."""
         return None
+
+
+#: a template vertex near the mouth opening is on the hidden inner lip when its normal's forward
+#: (+z) part is below this
+INNER_LIP_COS = 0.3
+
+
+def inner_lip_vertices(template, faces, margin: float = 2.0) -> np.ndarray:
+    """Template vertices (indices) of the inner lips: near the mouth opening and not facing forward.
+
+    The mouth opening is the template's boundary loop (other than the outer
+    rim) lowest in the face (+y up); the inner lips are the vertices within
+    the opening's box (``margin`` mm beyond it up and down) in front of its
+    deepest point whose normal faces up, down or back (forward part below
+    :data:`INNER_LIP_COS`). Empty when the template has no such loop.
+    """
+    from scipy.sparse import coo_matrix
+    from scipy.sparse.csgraph import connected_components
+    from ...geometry.surface import vertex_normals
+    v = np.asarray(template, dtype=np.float64)
+    f = np.asarray(faces, dtype=np.int64)
+    n = len(v)
+    edges = np.sort(np.concatenate([f[:, [0, 1]], f[:, [1, 2]], f[:, [2, 0]]]), axis=1)
+    uniq, counts = np.unique(edges, axis=0, return_counts=True)
+    border = uniq[counts == 1]
+    if not len(border):
+        return np.zeros(0, np.int64)
+    _, label = connected_components(coo_matrix((np.ones(len(border)), (border[:, 0], border[:, 1])),
+                                               shape=(n, n)), directed=False)
+    on = np.unique(border)
+    loops = [on[label[on] == lb] for lb in np.unique(label[on])]
+    loops.sort(key=len)
+    inner = loops[:-1]                                   # the longest is the outer rim
+    if not inner:
+        return np.zeros(0, np.int64)
+    mouth = min(inner, key=lambda lp: v[lp, 1].mean())
+    lo, hi = v[mouth].min(axis=0), v[mouth].max(axis=0)
+    box = (v[:, 0] >= lo[0]) & (v[:, 0] <= hi[0]) & (v[:, 1] >= lo[1] - margin) & \
+        (v[:, 1] <= hi[1] + margin) & (v[:, 2] >= lo[2])
+    normals = vertex_normals(v, f)
+    return np.flatnonzero(box & (normals[:, 2] < INNER_LIP_COS))

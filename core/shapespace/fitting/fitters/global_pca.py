@@ -152,9 +152,14 @@ class GlobalFitter(Fitter):
         from ..detail import detail_displacement
         lengths = ctx.tau.detail(1.0)            # the scan frame
         placed = shape.pose.apply(fitted)
+        weights, lips = ctx.weights, self.template_detail_weights()
+        if lips is not None:                 # the hidden inner lips follow their neighbours
+            weights = lips if weights is None else weights * lips
         moved, info = detail_displacement(placed, self.model.faces_, shape.target, tau=lengths["tau"],
                                           smoothing=lengths["smoothing"], noise_mm=lengths["noise_mm"],
-                                          weights=ctx.weights, bound=lengths["bound"], nearest=shape.nearest)
+                                          weights=weights, bound=lengths["bound"], nearest=shape.nearest)
+        if lips is not None:                 # ... and keep the model fit's shape, as the scan does not see them
+            moved[lips == 0] = 0.0
         ctx.energy["detail"] = shape.target.energy(placed + moved, ctx.tau.scan_mm, ctx.weights)
         ctx.stats["detail"] = info
         return shape.pose.inverse().apply(placed + moved), None

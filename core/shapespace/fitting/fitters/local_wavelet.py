@@ -173,17 +173,26 @@ class LocalFitter(Fitter):
         s = shape.pose.scale
         kw = ctx.tau.detail(s)
         smoother = kw.pop("grid_smoothing")
+        lips = self.template_detail_weights()
+        if lips is not None:                 # the hidden inner lips, resampled to the grid, are not pulled
+            on_grid = np.asarray(model.resample(np.repeat(1.0 - lips[:, None], 3, axis=1)))[:, 0] < 0.5
+            weights = on_grid.astype(np.float64) if weights is None else weights * on_grid
         moved, info = detail_displacement(fitted, model.geometry_image_.grid_faces(), target,
                                           weights=weights, smoother=smoother, **kw)
         out = fitted + moved
         ctx.energy["detail"] = target.energy(out, ctx.tau.in_frame(s), weights) * s ** 2
         template = self._to_template(fitted + info.pop("smoother"))
-        moved_t, info_t = detail_displacement(template, model.template_faces_, target, **kw)
+        moved_t, info_t = detail_displacement(template, model.template_faces_, target,
+                                              weights=self.template_detail_weights(), **kw)
         info["template"] = info_t
         info["nn_queries"] += info_t["nn_queries"]
         info["seconds"] += info_t["seconds"]
         ctx.stats["detail"] = info
-        return out, template + moved_t
+        template = template + moved_t
+        if lips is not None:                 # ... and keep the model fit's shape, as the scan does not see them
+            hidden = lips == 0
+            template[hidden] = self._to_template(fitted)[hidden]
+        return out, template
 
     def template_topology(self):
         """The template mesh's triangles and landmarks."""
