@@ -79,7 +79,7 @@ endfunction()
 
 add_library(filter_shapespace MODULE
   src/filter_shapespace.cpp src/filter_shapespace.h
-  src/ply_io.cpp src/ply_io.h)
+  src/ply_io.cpp src/ply_io.h src/textured_obj.cpp src/textured_obj.h)
 shapespace_meshlab_target(filter_shapespace)
 # DT_NEEDED on libmeshlab-common.so and Qt by soname: the host (pymeshlab or
 # the GUI) has them loaded already, so no RPATH. --no-undefined proves that

@@ -109,6 +109,48 @@ def test_filters_are_listed_and_bound(pymeshlab, capfd):
     assert sig.parameters["tau"].default == 10.0
 
 
+def _cpp_fit_enums() -> dict:
+    """The fit filter's enum parameters as the C++ plugin declares them: name -> (choices, default)."""
+    import re
+    text = (ROOT / "meshlab_plugin" / "src" / "filter_shapespace.cpp").read_text()
+    names = dict(re.findall(r'const char\* (P_\w+) = "(\w+)";', text))
+    lists = {k: re.findall(r'"([^"]*)"', v) for k, v in re.findall(r"const QStringList (\w+) = \{([^}]*)\};", text)}
+    body = text[text.index("case FP_FIT:", text.index("initParameterList")):]
+    body = body[:body.index("break;")]
+    return {names[p]: (lists[lst], lists[lst][int(i)])
+            for p, i, lst in re.findall(r"RichEnum\((P_\w+), (\d+), (\w+),", body)}
+
+
+def test_cpp_enums_are_the_options():
+    """The plugin's enums (units, expression, head_expression) are the core's choices, with its MeshLab defaults.
+
+    An option whose core default is None (decided by the fit) has a first
+    choice "auto" that passes nothing to the command line.
+    """
+    from shapespace.options import FitOptions, HeadOptions
+    spec = importlib.util.spec_from_file_location("shapespace_enum_test_plugin",
+                                                  ROOT / "meshlab_plugin" / "shapespace_meshlab" / "_plugin.py")
+    plugin = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(plugin)
+    fit = plugin.FILTERS["fit_statistical_shape_model"]
+    enums = _cpp_fit_enums()
+    assert {"units", "expression", "head_expression", "alignment"} <= set(enums), enums
+    for name in ("units", "expression", "head_expression"):
+        opt = (HeadOptions if name in HeadOptions.names() else FitOptions).get(name)
+        choices, default = enums[name]
+        want = opt.default_for("meshlab")
+        if want is None:
+            assert choices[0] == "auto" and sorted(choices[1:]) == sorted(opt.choices), name
+            assert default == "auto" == fit[name], name
+        else:
+            assert sorted(choices) == sorted(opt.choices) and default == want == fit[name], name
+    assert enums["head_expression"][1] == "fitted"            # MeshLab shows the scan's expression
+    text = (ROOT / "meshlab_plugin" / "src" / "filter_shapespace.cpp").read_text()
+    for name in ("expression", "head_expression"):       # the help texts say the default
+        choices, default = enums[name]
+        assert f"Default: {default}." in text, name
+
+
 def test_fit_by_method_and_by_apply_filter(pymeshlab, model, tmp_path):
     """Landmark alignment from MeshLab's .pp: the layer, quality = the core's distances, colours, the dict."""
     ms = pymeshlab.MeshSet()

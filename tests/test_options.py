@@ -158,7 +158,8 @@ def test_meshlab_python_tables_are_the_options():
     assert {k: fit[k] for k in cpp} == cpp
     for name in plugin.FIT_OPTION_PARAMETERS:
         opt = (HeadOptions if name in HeadOptions.names() else FitOptions).get(name)
-        assert fit[name] == (plugin.FIT_OPTION_PARAMETERS[name] if opt.default is None else opt.default)
+        default = opt.default_for("meshlab")
+        assert fit[name] == (plugin.FIT_OPTION_PARAMETERS[name] if default is None else default)
     project = _load(MESHLAB / "project.py", "shapespace_options_test_project")
     sig = inspect.signature(project.fit_to_project).parameters
     for name in project.FIT_OPTIONS:

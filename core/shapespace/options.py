@@ -429,8 +429,9 @@ class HeadOptions(_Options):
         "millimetres", label="GLB units", choices=("m", "mm"))
     head_expression: str = option(
         "neutral", str, "an OBJ or PLY head (no shape keys) written neutral or with the scan's fitted "
-        "expression applied (a GLB is always neutral, its morph weights the fitted ones)",
-        label="Head expression", choices=("neutral", "fitted"))
+        "expression applied (a GLB is always neutral, its morph weights the fitted ones; MeshLab's head "
+        "layer: fitted by default)", label="Head expression", choices=("neutral", "fitted"),
+        host_default={"meshlab": "fitted"})
 
     def _check_model(self, model, shown) -> None:
         if model is not None and self.head:

@@ -7,6 +7,7 @@
 // any later version. See LICENSE in this folder.
 #include "filter_shapespace.h"
 #include "ply_io.h"
+#include "textured_obj.h"
 
 #include <common/mlexception.h>
 #include <vcg/complex/algorithms/update/bounding.h>
@@ -48,6 +49,8 @@ const char* P_LEVELS = "levels";
 const char* P_PYTHON = "python";
 const char* P_HEAD = "head";
 const char* P_REPORT = "report";
+const char* P_EXPRESSION = "expression";
+const char* P_HEAD_EXPRESSION = "head_expression";
 
 // marks a layer made by the fit filter (the fit layer becomes current: fitting it again is a mistake)
 const char* FIT_LAYER_ATTRIBUTE = "shapespace_fit";
@@ -56,6 +59,10 @@ const double NO_VALUE = std::numeric_limits<double>::quiet_NaN();
 const QStringList ALIGNMENTS = {"automatic", "landmarks", "none"};
 const QStringList ALIGN_ARGS = {"auto", "landmarks", "none"};
 const QStringList UNITS = {"auto", "mm", "cm", "m"};
+// the core's FitOptions.expression (auto: not given, the core decides) and HeadOptions.head_expression
+// (MeshLab's default: fitted, its host_default); tests/test_meshlab_plugin.py compares them with the records
+const QStringList EXPRESSIONS = {"auto", "fit", "none"};
+const QStringList HEAD_EXPRESSIONS = {"fitted", "neutral"};
 const QStringList KINDS = {"global", "wavelet"};
 const QStringList KIND_ARGS = {"pca", "wavelet"};
 
@@ -92,7 +99,7 @@ QString requireModel(const RichParameterList& par)
 	const QString text = par.getString(P_MODEL).trimmed();
 	if (!text.isEmpty() && !QFileInfo(text).exists() && !text.contains('/') && !text.contains('\\'))
 		return text;
-	return requireFile(par, P_MODEL, "a shapespace model file (.npz) or a stored model's name");
+	return requireFile(par, P_MODEL, "a model file (.npz, statismo .h5) or a stored model's name");
 }
 
 QJsonObject readJson(const QString& path)
@@ -258,9 +265,11 @@ RichParameterList FilterShapespacePlugin::initParameterList(const QAction* a, co
 	RichParameterList p;
 	switch (ID(a)) {
 	case FP_FIT:
-		p.addParam(RichFileOpen(P_MODEL, "", {"*.npz"}, "Model file (.npz)",
+		p.addParam(RichFileOpen(P_MODEL, "", {"*.npz", "*.h5"}, "Model file (.npz, .h5)",
 			"The statistical shape model to fit: a shapespace .npz file from 'shapespace train' or "
-			"the Train Statistical Shape Model filter (global PCA or local wavelet-PCA). "
+			"the Train Statistical Shape Model filter (global PCA or local wavelet-PCA), a statismo / "
+			"Scalismo / Basel Face Model .h5 or FLAME .npz file, or the name of a stored model "
+			"('shapespace models list'; 'shapespace models import FILE' adds one). "
 			"Required; no default."));
 		p.addParam(RichEnum(P_ALIGNMENT, 0, ALIGNMENTS, "Initial alignment",
 			"How the model is first placed on the scan (a similarity: rotation, translation, "
@@ -289,6 +298,11 @@ RichParameterList FilterShapespacePlugin::initParameterList(const QAction* a, co
 		p.addParam(RichInt(P_SAMPLES, 50, "Samples per coefficient",
 			"Wavelet (local) models only: values sampled per coefficient and sweep (more: slower, "
 			"slightly more accurate). Default: 50."));
+		p.addParam(RichEnum(P_EXPRESSION, 0, EXPRESSIONS, "Expression",
+			"Fit the scan's facial expression (the model's ICT expression shapes, weights 0 to 1) together "
+			"with the identity (fit), or take the scan as neutral (none); auto: fit when the model has "
+			"expression shapes (models trained from an ICT-FaceKit head source), else none. The weights are "
+			"in the report file (expression_weights). Default: auto."));
 		p.addParam(RichEnum(P_UNITS, 0, UNITS, "Scan units",
 			"Units of the scan's coordinates (mm, cm or m). auto infers them from the scan's size; "
 			"the fit is added in the scan's units and the figures are reported in mm (scale_to_mm). "
@@ -299,12 +313,17 @@ RichParameterList FilterShapespacePlugin::initParameterList(const QAction* a, co
 		p.addParam(RichBool(P_HEAD, false, "Whole head",
 			"Also add the layer '<layer> head': the fit completed to the model's whole ICT-FaceKit head "
 			"(models trained from an ICT head source), with per-wedge UVs and, for a coloured scan, the "
-			"scan's colours baked into its textures. Default: off."));
+			"scan's colours (vertex colours, or the layer's texture through its UVs) baked into its "
+			"textures. Default: off."));
+		p.addParam(RichEnum(P_HEAD_EXPRESSION, 0, HEAD_EXPRESSIONS, "Head expression",
+			"The head layer with the scan's fitted expression applied (fitted: it overlays the scan) or the "
+			"neutral identity (neutral: the expression taken out). Whole head only. Default: fitted."));
 		pythonParam(p);
 		break;
 	case FP_SAMPLE:
-		p.addParam(RichFileOpen(P_MODEL, "", {"*.npz"}, "Model file (.npz)",
-			"A shapespace model (.npz). Required; no default."));
+		p.addParam(RichFileOpen(P_MODEL, "", {"*.npz", "*.h5"}, "Model file (.npz, .h5)",
+			"A shapespace model (.npz), a statismo .h5 or FLAME .npz file, or a stored model's name. "
+			"Required; no default."));
 		p.addParam(RichInt(P_SEED, 0, "Random seed",
 			"Seed of the random parameters: the same seed gives the same face. Default: 0."));
 		p.addParam(RichFloat(P_SIGMA, 1.0, "Sigma (standard deviations)",
@@ -427,6 +446,12 @@ std::map<std::string, QVariant> FilterShapespacePlugin::fit(
 	const int units = par.getEnum(P_UNITS);
 	if (units < 0 || units >= UNITS.size())
 		throw MLException("parameter 'units': must be auto, mm, cm or m");
+	const int expression = par.getEnum(P_EXPRESSION);
+	if (expression < 0 || expression >= EXPRESSIONS.size())
+		throw MLException("parameter 'expression': must be auto, fit or none");
+	const int headExpression = par.getEnum(P_HEAD_EXPRESSION);
+	if (headExpression < 0 || headExpression >= HEAD_EXPRESSIONS.size())
+		throw MLException("parameter 'head_expression': must be fitted or neutral");
 	const QString reportParam = par.getString(P_REPORT).trimmed();
 	if (!reportParam.isEmpty() && !QFileInfo(reportParam).absoluteDir().exists())
 		throw MLException(QString("parameter 'report': folder %1 does not exist")
@@ -440,9 +465,25 @@ std::map<std::string, QVariant> FilterShapespacePlugin::fit(
 	const QString report = tmp.filePath("fit.json");
 	if (cb) cb(5, "shapespace: writing the scan");
 	const bool wantHead = par.getBool(P_HEAD);
-	shapespace_ply::write(src->cm, scanPly, wantHead && src->hasDataMask(MeshModel::MM_VERTCOLOR));
+	// the scan goes as PLY (with its vertex colours for a head), or, when a head is asked for and the
+	// layer has a texture, as OBJ + MTL + texture files with its UVs per corner (the core bakes it)
+	QString scanFile = scanPly;
+	int scanTextures = 0;
+	if (wantHead) {
+		const shapespace_obj::TextureCheck tex = shapespace_obj::check(*src);
+		if (tex.usable) {
+			scanFile = shapespace_obj::write(*src, tmp.path(), "scan");
+			scanTextures = tex.textures;
+			log("shapespace fit: the layer's %d texture(s) go to the head's bake", scanTextures);
+		} else if (tex.textures > 0 || src->hasDataMask(MeshModel::MM_WEDGTEXCOORD)) {
+			log(GLLogStream::WARNING, "shapespace fit: the layer's texture is not used for the head: %s",
+			    qUtf8Printable(tex.why));
+		}
+	}
+	if (scanFile == scanPly)
+		shapespace_ply::write(src->cm, scanPly, wantHead && src->hasDataMask(MeshModel::MM_VERTCOLOR));
 
-	QStringList args = {"fit", model, scanPly, "-o", fitPly, "--report", report,
+	QStringList args = {"fit", model, scanFile, "-o", fitPly, "--report", report,
 	                    "--align", ALIGN_ARGS[align],
 	                    "--tau", QString::number(double(par.getFloat(P_TAU)), 'g', 17),
 	                    "--box", QString::number(double(par.getFloat(P_BOX)), 'g', 17),
@@ -452,11 +493,12 @@ std::map<std::string, QVariant> FilterShapespacePlugin::fit(
 	if (!modelLms.isEmpty()) args << "--model-landmarks" << modelLms;
 	if (par.getInt(P_MAX_LEVEL) >= 0) args << "--max-level" << QString::number(par.getInt(P_MAX_LEVEL));
 	if (units > 0) args << "--units" << UNITS[units];
+	if (expression > 0) args << "--expression" << EXPRESSIONS[expression];
 	const QString headPly = tmp.filePath("head.ply");
-	if (wantHead) args << "--head" << headPly;
+	if (wantHead) args << "--head" << headPly << "--head-expression" << HEAD_EXPRESSIONS[headExpression];
 
 	if (cb) cb(10, "shapespace: fitting");
-	runCore(par.getString(P_PYTHON), args, {{scanPly, QString("layer '%1'").arg(src->label())}});
+	runCore(par.getString(P_PYTHON), args, {{scanFile, QString("layer '%1'").arg(src->label())}});
 
 	if (cb) cb(90, "shapespace: reading the fit");
 	CMeshO fitted;
@@ -523,6 +565,7 @@ std::map<std::string, QVariant> FilterShapespacePlugin::fit(
 		vcg::tri::Allocator<CMeshO>::AddPerMeshAttribute<int>(hl->cm, FIT_LAYER_ATTRIBUTE);
 		out["head_vertices"] = int(hl->cm.vn);
 		out["head_textures"] = int(headTextures.size());
+		out["scan_textures"] = scanTextures;
 		md.setCurrentMesh(fitId);
 		fit = md.getMesh(fitId);
 		log("shapespace fit: head layer '%s': %d vertices, %d textures", qUtf8Printable(hl->label()),
