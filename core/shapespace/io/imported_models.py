@@ -172,7 +172,9 @@ def build_model(path, *, mean, faces, components, std, source_format: str, units
     }
     model = PCAModel.__new__(PCAModel)
     std_mm = std[keep] * factor
-    model._set_parts(mean * factor, faces, landmarks or {}, "mm", components[keep], std_mm, std_mm ** 2)
+    # compactness from the variance of the shape along each component: std^2 |B_i|^2 (std^2 for a unit basis)
+    spread = std_mm ** 2 * (components[keep].reshape(int(keep.sum()), -1) ** 2).sum(axis=1)
+    model._set_parts(mean * factor, faces, landmarks or {}, "mm", components[keep], std_mm, spread)
     model.n_components, model.scale, model.training_, model.head_ = int(keep.sum()), False, training, None
     model.color_ = _checked_color(path, color, n)
     return model
