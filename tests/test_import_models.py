@@ -342,3 +342,34 @@ def test_flame_layout_whole_head_fits_a_real_head_scan(tmp_path):
     d = result.distance_stats()
     print(f"FLAME-layout whole head on DemoFace_10K (landmarks): median {d['median']:.2f} mm, mean {d['mean']:.2f} mm")
     assert result.quality["verdict"] == "ok" and d["median"] < 6.0
+
+
+def _one_line_error(path, match):
+    with pytest.raises(ShapespaceError) as exc:
+        read_model(path)
+    msg = str(exc.value)
+    assert "\n" not in msg and str(path) in msg and match in msg, msg
+
+
+def test_damaged_or_wrong_files_are_one_line(face, statismo_file, tmp_path, monkeypatch):
+    mean, faces, basis = face
+    cut = tmp_path / "cut.h5"
+    cut.write_bytes(statismo_file.read_bytes()[:4000])                       # truncated
+    _one_line_error(cut, "damaged or unreadable HDF5")
+    wrong = tmp_path / "wrong.h5"
+    with h5py.File(wrong, "w") as f:
+        _statismo_group(f, "", mean / 1000.0, basis[:-3], VAR_MM2 * 1e-6, faces)   # basis one point short
+    _one_line_error(wrong, "pcaBasis has shape")
+    future = tmp_path / "future.h5"
+    with h5py.File(future, "w") as f:
+        _statismo_group(f, "", mean / 1000.0, basis, VAR_MM2 * 1e-6, faces, version=(2, 0))
+    _one_line_error(future, "version 2.0 is not read")
+    bad_cells = tmp_path / "cells.h5"
+    with h5py.File(bad_cells, "w") as f:
+        _statismo_group(f, "", mean / 1000.0, basis, VAR_MM2 * 1e-6, np.where(faces == 0, len(mean), faces))
+    _one_line_error(bad_cells, "outside")
+    no_dirs = tmp_path / "no_dirs.npz"
+    np.savez(no_dirs, v_template=mean / 1000.0, shapedirs=np.zeros((len(mean), 3, 2)))     # no faces
+    _one_line_error(no_dirs, "no 'f' array")
+    monkeypatch.setitem(__import__("sys").modules, "h5py", None)           # h5py not installed
+    _one_line_error(statismo_file, "shapespace[statismo]")

@@ -37,11 +37,12 @@ VERSIONS = ((0, 8), (0, 9))
 _OLD_REPRESENTERS = ("vtkPolyDataRepresenter", "itkMeshRepresenter")
 
 
-def _h5py():
+def _h5py(path=None):
     try:
         import h5py
     except ImportError:
-        raise ShapespaceError("statismo / Basel Face Model HDF5 files need h5py: "
+        where = f"{path}: " if path is not None else ""
+        raise ShapespaceError(f"{where}statismo / Basel Face Model HDF5 files need h5py: "
                               "pip install \"shapespace[statismo]\" (or pip install h5py)") from None
     return h5py
 
@@ -167,8 +168,8 @@ def read_statismo(path, units: str | None = None):
     ShapespaceError
         One line naming the file and the field.
     """
-    h5py = _h5py()
     path = Path(path)
+    h5py = _h5py(path)
     try:
         with h5py.File(path, "r") as f:
             return _read_open(path, f, units)
@@ -246,8 +247,8 @@ def write_statismo(path, model) -> None:
     if model.kind != "pca":
         raise ShapespaceError(f"a {model.kind} (local) model has no statismo form: statismo holds one global "
                               "PCA basis; convert a global (pca) model, e.g. ict-global")
-    h5py = _h5py()
     path = Path(path)
+    h5py = _h5py(path)
     with OutputSet([path]) as outs:
         staging = outs.staging(path)
         with h5py.File(staging, "w") as f:
