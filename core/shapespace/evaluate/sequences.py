@@ -125,10 +125,9 @@ def sequence_errors(model, n_frames: int = 30, noise: float = 0.3, samples=None,
     identity = held_out_identities(asset, 1, samples, seed)[0]
     frames, truth = sequence_frames(asset, identity, n_frames, rng=rng, noise=noise)
     kw = dict(fit_kw or {}, units="mm")
-    items = sorted(fit_frames(model, frames, **kw), key=lambda it: it.index)
-    first = items[0].result
-    rows = []
-    for it in items:
+    rows, first = [], None
+    for it in fit_frames(model, frames, **kw):        # each frame's plain fit right after it: the same load
+        first = it.result if first is None else first
         row = {"frame": it.index, "status": it.status, "error": it.error, "seconds": it.seconds}
         if it.status == "ok":
             row.update(weight_errors(asset, truth[it.index], expression_weights(it.result)))
@@ -138,6 +137,7 @@ def sequence_errors(model, n_frames: int = 30, noise: float = 0.3, samples=None,
             fit(model, frames[it.index], **kw)
             row["plain_seconds"] = time.perf_counter() - t0
         rows.append(row)
+    rows.sort(key=lambda r: r["frame"])
     ok = [r for r in rows if r["status"] == "ok"]
     later = [r for r in rows if r["frame"] > 0]
     seq_s = float(np.mean([r["seconds"] for r in later])) if later else None
