@@ -6,8 +6,8 @@ from __future__ import annotations
 
 from ..options import FitOptions
 from .common import add_parser
-from .bench_commands import (cmd_bench_accuracy, cmd_bench_clean, cmd_bench_fit, cmd_bench_head,
-                             cmd_bench_occlusion, cmd_bench_report)
+from .bench_commands import (cmd_bench_accuracy, cmd_bench_clean, cmd_bench_expression, cmd_bench_fit,
+                             cmd_bench_head, cmd_bench_occlusion, cmd_bench_report)
 
 #: the fit's default hyper-box size (FitOptions), the benchmarks' default too
 _BOX = FitOptions.get("box").default
@@ -29,6 +29,9 @@ def add_commands(sub) -> None:
     bf.add_argument("--units", choices=("mm", "cm", "m"), help="units of --scan (default: inferred)")
     bf.add_argument("--no-reduce", action="store_true", help="fit every point of a dense scan "
                     "(default: reduce it to the density the fit can use; see docs/method.md, Big scans)")
+    bf.add_argument("--head", action="store_true", help="also complete the head and bake the texture (a model "
+                    "with a head; default scan: a synthetic face with a two-photograph texture atlas)")
+    bf.add_argument("--texture-size", type=int, default=2048, help="with --head: texture width and height, texels")
     _add_fit_bench_options(bf)
     bf.set_defaults(func=cmd_bench_fit)
     ba = add_parser(bsub, "accuracy", "held-out ICT face (v2v) and a real scan (surface distance)", "shapespace bench accuracy ict_pca.npz --ict ../shared/data/ict-facekit/ict_narrow_face_mm.npz")
@@ -79,6 +82,15 @@ def add_commands(sub) -> None:
     bh.add_argument("--box", type=float, default=_BOX, help="hyper-box prior of the face fits, multiples of sigma")
     bh.add_argument("--json", help="write every number as JSON")
     bh.set_defaults(func=cmd_bench_head)
+    bx = add_parser(bsub, "expression", "expressive scans of held-out ICT identities (random sparse "
+                    "expressions, closed eyes, neutral): weight errors, the neutral head, lip gap, fit vs none",
+                    "shapespace bench expression ict_pca.npz ict_wavelet.npz --faces 3")
+    bx.add_argument("models", nargs="+", help="model files with a head (trained from an ICT head source)")
+    bx.add_argument("--faces", type=int, default=3, help="held-out identities (the rows after the training ones)")
+    bx.add_argument("--noise", type=float, default=0.3, help="scan noise, mm")
+    bx.add_argument("--max-level", type=int, help="wavelet: finest level fitted (default: all)")
+    bx.add_argument("--json", help="write every number as JSON")
+    bx.set_defaults(func=cmd_bench_expression)
     _add_report(bsub)
     from .sequence import add_bench as _add_sequence_bench
     _add_sequence_bench(bsub)

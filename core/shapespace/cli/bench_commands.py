@@ -15,7 +15,7 @@ from pathlib import Path
 from ..errors import ShapespaceError
 
 __all__ = ["model_fit_options", "fit_flags", "cmd_bench_fit", "cmd_bench_accuracy", "cmd_bench_occlusion",
-           "cmd_bench_clean", "cmd_bench_head", "cmd_bench_report"]
+           "cmd_bench_clean", "cmd_bench_head", "cmd_bench_expression", "cmd_bench_report"]
 
 
 def model_fit_options(args) -> dict:
@@ -55,6 +55,7 @@ def cmd_bench_fit(args) -> int:
     settings = dict(scan=args.scan, points=args.points, seed=args.seed, repeat=args.repeat,
                     max_level=args.max_level, samples=args.samples, box=args.box,
                     reduce=not getattr(args, "no_reduce", False), units=getattr(args, "units", None),
+                    head=getattr(args, "head", False), texture_size=getattr(args, "texture_size", 2048),
                     **model_fit_options(args))
     ctx = multiprocessing.get_context("spawn")
     rows = []
@@ -62,6 +63,9 @@ def cmd_bench_fit(args) -> int:
         for path in args.models:
             row = pool.apply(fit_timing_row, (str(path), settings))
             rows.append(row)
+            if "head" in row:
+                _print_head_row(row)
+                continue
             st = row["stages_s"]
             print(f"{row['kind']:8s} n={row['vertices']:6d} d={row['params']:6d} scan={row['scan_points']} "
                   f"({row['align']}): fit {row['fit_s']:.2f} s (median of {len(row['fit_s_runs'])}) = "
@@ -74,6 +78,16 @@ def cmd_bench_fit(args) -> int:
     if args.json:
         _write_json(args.json, rows)
     return 0
+
+
+def _print_head_row(row) -> None:
+    """``bench fit --head``'s lines: the stages, the head and texture against the fit stage, the texture measures."""
+    h, e = row["head"], row["head"]["face_colour_errors"] or {"share_off": float("nan"), "points": 0}
+    print(f"{row['kind']:8s} {row['scan']}: whole fit {row['fit_s']:.2f} s (median of {len(row['fit_s_runs'])}); "
+          "stages: " + ", ".join(f"{k} {v:.2f}" for k, v in row["stages_s"].items()) + " s")
+    print(f"         head {h['head_s']:.2f} s + texture {h['texture_s']:.2f} s = {h['head_and_texture_over_fit']:.2f}"
+          f" x the fit stage ({h['texture_size']} px); back head {100 * (h['back_head_flat_share'] or 0):.1f} % "
+          f"one flat colour; face points off by > 60/255: {100 * e['share_off']:.2f} % of {e['points']}")
 
 
 def _reduction_words(red: dict) -> str:
@@ -281,6 +295,42 @@ def cmd_bench_head(args) -> int:
                   f"{k['head_seconds']:7.2f} {k['fit_seconds']:6.2f}")
     print(f"errors in mm on '{args.part}', {args.faces} held-out identities per row; 'generic': the neutral "
           "head rigidly placed on the true face; 'pose-free': each head aligned on the true face first")
+    if args.json:
+        with atomic_file(args.json, "w") as fh:
+            fh.write(dumps(rows, indent=2))
+    return 0
+
+
+def cmd_bench_expression(args) -> int:
+    """Print the expressive-scan rows of :func:`shapespace.evaluate.expressions.expression_errors`."""
+    from ..evaluate.expressions import expression_errors
+    from ..io.atomic import atomic_file, check_writable
+    from ..io.jsontext import dumps
+    from ..store import load_model
+    if args.json:
+        check_writable(args.json)
+    rows = {}
+    print(f"{'model':<22} {'mode':<5} {'faces':<12} {'worst used':>10} {'mean err':>9} {'face med':>9} "
+          f"{'face p90':>9} {'blink min':>10} {'mean w':>7} {'lip gap':>12} {'fit s':>6}")
+    for path in args.models:
+        model = load_model(path)
+        model.require_head()
+        kw = {"max_level": args.max_level} if model.kind == "wavelet" and args.max_level is not None else {}
+        r = expression_errors(model, n_faces=args.faces, noise=args.noise, fit_kw=kw)
+        rows[path] = r
+        for mode in ("fit", "none"):
+            for kind, row in r[mode].items():
+                worst = row["worst_used_weight_error"]
+                gap = "/".join(f"{g:.1f}" for g in row["lip_gap_mm"])
+                print(f"{Path(path).name:<22} {mode:<5} {kind:<12} "
+                      f"{'' if worst is None else f'{worst:.3f}':>10} {row['mean_weight_error']:9.4f} "
+                      f"{row['neutral_face_median_mm']:9.2f} {row['neutral_face_p90_mm']:9.2f} "
+                      f"{row.get('blink_weights_min', float('nan')):10.2f} "
+                      f"{row.get('mean_weight', float('nan')):7.4f} {gap:>12} {row['seconds']:6.1f}")
+    print(f"{args.faces} held-out identities per row, {args.noise} mm noise, face and head-and-neck visible; "
+          "weight errors over the 57 shapes ('worst used': among the shapes of the true expression); "
+          "'face': the neutral head's narrow face against the true identity (mm); 'lip gap': the neutral "
+          "head's, mm, per face")
     if args.json:
         with atomic_file(args.json, "w") as fh:
             fh.write(dumps(rows, indent=2))

@@ -21,9 +21,9 @@ from dataclasses import dataclass
 import numpy as np
 
 #: weight ``mu`` of the prior's quadratic part, per unit weight^2, times the shape's size (mm^2)
-PRIOR_QUADRATIC = 0.05
+PRIOR_QUADRATIC = 0.01
 #: weight ``lam`` of the prior's linear (L1) part, per unit weight, times the shape's size (mm^2)
-PRIOR_LINEAR = 0.05
+PRIOR_LINEAR = 0.01
 #: Gauss-Newton iterations of :func:`solve_weights`
 WEIGHT_ITERATIONS = 6
 #: weight of the scan-to-model term (all its points against all the vertices of the model-to-scan term)

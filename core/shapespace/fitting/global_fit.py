@@ -15,6 +15,9 @@ from scipy.optimize import minimize
 
 #: weight of the tangential part of the distance model of both stages
 TANGENTIAL = 0.1
+#: the joint fit of identity and expression stops when an iteration lowers its objective by less than
+#: this fraction (its scan-to-model term keeps changing by a little as the correspondences do)
+JOINT_REL_TOL = 1e-3
 
 
 def fit_global(model, target, tau: float, box: float | None, gaussian: float, max_evals: int, init=None,
@@ -209,9 +212,10 @@ def _gauss_newton_step(basis, wk, keep, r, nrm, rn, f, s, pose, bound, tangentia
         right-hand side (:func:`~shapespace.fitting.expression.prior_terms`).
     move_scale : ndarray (d,), optional
         A bound of the largest vertex move per unit of each parameter (default 1).
-    extra : tuple (w2 (n,), r2 (n, 3)), optional
+    extra : tuple (w2 (n,), r2 (n, 3), columns (d,) bool), optional
         A further point-to-point term ``sum_i w2_i |f_i + J_i x - (f_i - r2_i)|^2``
-        (the scan-to-model term of :func:`_scan_to_model`).
+        (the scan-to-model term of :func:`_scan_to_model`) in the parameters
+        ``columns`` only (the others and the pose do not see it).
 
     Returns
     -------
@@ -227,14 +231,19 @@ def _gauss_newton_step(basis, wk, keep, r, nrm, rn, f, s, pose, bound, tangentia
     y = f - centre
     h, g = _normal_equations(phi, flat_phi, gram_all, w, wk, keep, r, nrm, rn, y, pose, tangential)
     if extra is not None:
-        w2, r2 = extra
-        keep2 = w2 > 0
-        if keep2.any():
-            block = phi[keep2].reshape(-1, d)
-            gram2 = np.dot(block.T, block * np.repeat(w2[keep2], 3)[:, None])
-            zero = np.zeros_like(r2)
-            h2, g2 = _normal_equations(phi, flat_phi, gram2, w2, w2, keep2, r2, zero, zero[:, 0], y, pose, 1.0)
-            h, g = h + h2, g + g2
+        w2, r2, columns = extra
+        rows = np.flatnonzero(w2 > 0)           # the term's few vertices only: the sums are over vertices
+        if rows.size:
+            sub = np.ascontiguousarray(phi[rows])
+            block = sub.reshape(-1, d)
+            ws = w2[rows]
+            gram2 = np.dot(block.T, block * np.repeat(ws, 3)[:, None])
+            zero = np.zeros((rows.size, 3))
+            h2, g2 = _normal_equations(sub, block, gram2, ws, ws, np.ones(rows.size, bool), r2[rows], zero,
+                                       zero[:, 0], y[rows], pose, 1.0)
+            only = np.r_[columns, np.zeros(7, bool)]
+            h[np.ix_(only, only)] += h2[np.ix_(only, only)]
+            g[only] += g2[only]
     if prior is not None:
         h[np.arange(d), np.arange(d)] += prior[0]
         g[:d] += prior[1]
@@ -327,8 +336,8 @@ def fit_global_gauss_newton(model, target, pose, tau: float, box: float, iterati
     s = np.zeros(d) if init is None else np.clip(np.asarray(init, float), -box * std, box * std)
     w = np.ones(n) if weights is None else np.asarray(weights, float)
     if expression is not None:
-        return _joint_gauss_newton(model, target, pose, tau, box, iterations, tangential, s, w, tol, rel_tol,
-                                   fit_pose, expression, expression_init, phi)
+        return _joint_gauss_newton(model, target, pose, tau, box, iterations, tangential, s, w, tol,
+                                   max(rel_tol, JOINT_REL_TOL), fit_pose, expression, expression_init, phi)
     flat_phi = phi.reshape(-1, d)                                        # (3n, d), a view
     # sum_i w_i phi_i^T phi_i (d, d) over every vertex, once: the shape block of J^T J is
     # scale^2 times it (the rotation cancels), less the vertices an iteration leaves out
@@ -416,6 +425,8 @@ def _joint_gauss_newton(model, target, pose, tau, box, iterations, tangential, s
         rn = np.einsum("ni,ni->n", nrm, r)
         value, h_diag, g_prior = prior_terms(theta[d:], expression.prior)
         extra, value_s2m = _scan_to_model(expression, target, f, w, keep, tau)
+        if extra is not None:            # it moves the expression only: the identity and pose are Eq. 12's
+            extra = extra + (np.r_[np.zeros(d, bool), np.ones(k, bool)],)
         objective = float(tangential * np.einsum("n,ni,ni->", wk, r, r)
                           + (1.0 - tangential) * np.einsum("n,n,n->", wk, rn, rn)) + value + value_s2m
         if it > 1 and objective > (1.0 - rel_tol) * last:

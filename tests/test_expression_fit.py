@@ -1,0 +1,182 @@
+"""The joint fit of identity and expression (issue 30) and closed lips (issue 29, item 4).
+
+Everything here runs on the real ICT-FaceKit data (``../shared/data/ict-facekit``): the
+expression shapes exist only in its head asset.
+"""
+import copy
+import json
+
+import numpy as np
+import pytest
+
+from conftest import shared_data
+
+import shapespace
+from shapespace.errors import ShapespaceError
+
+
+@pytest.fixture(scope="module")
+def models():
+    """PCA (20 components) and wavelet (6 levels) models of 40 ICT identities, with the head."""
+    ts = shapespace.load_training_set(shared_data("ict-facekit", "ict_head_mm.npz"), samples=40, seed=0)
+    return {"pca": shapespace.PCAModel(n_components=20).fit(ts),
+            "wavelet": shapespace.WaveletModel(base=(5, 7), levels=6).fit(ts)}
+
+
+def _expressive_scan(model, weights: dict, n_points=30000, seed=0):
+    """Points (m, 3) sampled on the model's mean template with an expression, model frame, and the weights (E,)."""
+    from shapespace.fitting.expression import expression_basis
+    from shapespace.geometry.surface import sample_triangles
+    basis = expression_basis(model)
+    e = np.zeros(basis.count)
+    for name, w in weights.items():
+        e[basis.names.index(name)] = w
+    template = getattr(model, "template_mean_", model.mean_)
+    faces = getattr(model, "template_faces_", model.faces_)
+    points, _ = sample_triangles(template + basis.offset(e, on="template"), faces, n_points,
+                                 np.random.default_rng(seed))
+    return points, e, basis
+
+
+def _weights(result, names):
+    return np.array([result.expression_weights.get(n, 0.0) for n in names])
+
+
+KW = {"pca": {}, "wavelet": {"max_level": 3}}
+SMILE_JAW = {"mouthSmile_L": 0.6, "mouthSmile_R": 0.6, "jawOpen": 0.4}
+
+
+@pytest.mark.parametrize("kind", ["pca", "wavelet"])
+def test_an_expressive_face_gives_its_weights_a_face_that_shows_them_and_a_neutral_head(models, kind):
+    model = models[kind]
+    points, truth, basis = _expressive_scan(model, SMILE_JAW)
+    fit = shapespace.fit(model, points, align="none", units="mm", head=True, **KW[kind])
+    none = shapespace.fit(model, points, align="none", units="mm", expression="none", **KW[kind])
+    got = _weights(fit, basis.names)
+    assert set(fit.expression_weights) == set(basis.names) and none.expression_weights == {}
+    assert fit.settings["expression"] == "fit" and none.settings["expression"] == "none"
+    # the smile is found, as a smile or as the dimples beside it: a scan's surface shows much the same for
+    # both (the skin slides along itself), and the prior does not know which
+    smile = sum(got[basis.names.index(n)] for n in ("mouthSmile_L", "mouthSmile_R", "mouthDimple_L",
+                                                     "mouthDimple_R"))
+    assert smile > 0.6, fit.expression_weights
+    assert np.abs(got - truth).mean() < 0.05, fit.expression_weights
+    # the fitted face overlays the expressive scan better than a neutral fit can
+    assert np.median(fit.distances) < np.median(none.distances)
+    # the head is the neutral identity (its face near the model's mean face, which the scan's identity is),
+    # with the weights to pose it; posed, it is the scan's face
+    head = fit.head
+    assert head.expression_weights == pytest.approx(fit.expression_weights)
+    template = getattr(model, "template_mean_", model.mean_)
+    face = head.vertices[model.head_.face_vertices]
+    posed = head.with_expression(head.expression_weights)[model.head_.face_vertices]
+    expressive = template + basis.offset(truth, on="template")
+    moved = np.linalg.norm(expressive - template, axis=1) > 1.0          # where the expression shows
+    assert np.median(np.linalg.norm(face - template, axis=1)[moved]) < \
+        0.5 * np.median(np.linalg.norm(expressive - template, axis=1)[moved])
+    assert np.median(np.linalg.norm(posed - expressive, axis=1)[moved]) < \
+        np.median(np.linalg.norm(face - expressive, axis=1)[moved])
+    report = json.loads(json.dumps(fit.to_report()))
+    assert report["expression_weights"] == pytest.approx(fit.expression_weights)
+    assert report["head"]["expression_weights"] == pytest.approx(fit.expression_weights)
+
+
+def test_closed_eyes_are_found(models):
+    model = models["pca"]
+    points, truth, basis = _expressive_scan(model, {"eyeBlink_L": 1.0, "eyeBlink_R": 1.0})
+    fit = shapespace.fit(model, points, align="none", units="mm")
+    assert fit.expression_weights["eyeBlink_L"] >= 0.6 and fit.expression_weights["eyeBlink_R"] >= 0.6, \
+        fit.expression_weights
+    others = [w for n, w in fit.expression_weights.items() if not n.startswith("eyeBlink")]
+    assert max(others) < 0.2, fit.expression_weights
+
+
+def test_a_neutral_face_gets_weights_near_zero(models):
+    model = models["pca"]
+    points, _, _ = _expressive_scan(model, {})
+    fit = shapespace.fit(model, points, align="none", units="mm")
+    w = np.array(list(fit.expression_weights.values()))
+    assert w.mean() < 0.01 and w.max() < 0.1, fit.expression_weights
+
+
+@pytest.mark.parametrize("kind", ["pca", "wavelet"])
+def test_none_is_the_fit_of_a_model_without_expressions(models, kind):
+    """expression="none" changes nothing: the same numbers as the model with its head taken away."""
+    model = models[kind]
+    bare = copy.copy(model)
+    bare.head_ = None
+    points, _, _ = _expressive_scan(model, SMILE_JAW, n_points=8000)
+    a = shapespace.fit(model, points, units="mm", expression="none", **KW[kind])
+    b = shapespace.fit(bare, points, units="mm", **KW[kind])
+    assert b.settings["expression"] == "none" and b.expression_weights == {}
+    assert np.array_equal(a.vertices, b.vertices) and np.array_equal(a.params, b.params)
+    assert a.energy == b.energy
+
+
+@pytest.mark.parametrize("kind", ["pca", "wavelet"])
+def test_identity_held_fits_pose_and_expression_only(models, kind):
+    model = models[kind]
+    neutral, _, basis = _expressive_scan(model, {}, n_points=15000, seed=1)
+    first = shapespace.fit(model, neutral, align="none", units="mm", **KW[kind])
+    points, truth, _ = _expressive_scan(model, SMILE_JAW, n_points=15000, seed=2)
+    frame = shapespace.fit(model, points, align="none", units="mm", identity=first, **KW[kind])
+    assert np.array_equal(frame.params, first.params)
+    assert frame.settings["identity"] == "held" and frame.stats["identity"] == "held"
+    assert "batches" not in frame.stats                   # no wavelet sampling: cheaper than a plain fit
+    got = _weights(frame, basis.names)
+    assert np.abs(got - truth).mean() < 0.05, got
+    assert sum(frame.expression_weights.values()) > 0.6, frame.expression_weights
+    with pytest.raises(ShapespaceError, match="identity"):
+        shapespace.fit(models["wavelet" if kind == "pca" else "pca"], points, align="none", units="mm",
+                       identity=first)
+    with pytest.raises(ShapespaceError, match="identity must be"):
+        shapespace.fit(model, points, align="none", units="mm", identity={"params": first.params})
+
+
+def test_expression_fit_needs_expression_shapes(models):
+    bare = copy.copy(models["pca"])
+    bare.head_ = None
+    points, _, _ = _expressive_scan(models["pca"], {}, n_points=2000)
+    with pytest.raises(ShapespaceError, match="expression") as err:
+        shapespace.fit(bare, points, units="mm", expression="fit")
+    assert "\n" not in str(err.value)
+
+
+def test_arkit_maps_the_weights_as_it_maps_the_shapes():
+    from shapespace.head.build import expression_weight_set
+    ict = {"browInnerUp_L": 0.2, "browInnerUp_R": 0.6, "cheekRaiser_L": 0.5, "jawOpen": 0.3,
+           "PupilDilate_L": 0.1, "cheekPuff_L": 0.4}
+    assert expression_weight_set(ict) == ict
+    arkit = expression_weight_set(ict, arkit=True)
+    assert arkit == pytest.approx({"browInnerUp": 0.4, "jawOpen": 0.3, "cheekPuff_L": 0.4})
+
+
+def test_closed_lips_stay_closed_on_a_real_scan(models):
+    """DemoFace's lips are closed: the detail stage parted them (3.5 mm); with the expression fitted they stay."""
+    from shapespace.evaluate.expressions import lip_gap
+    model = models["wavelet"]
+    scan = shared_data("scans", "meshmonk", "DemoFace_10K.obj")
+    lms = shared_data("scans", "meshmonk", "DemoFaceLandmarks.csv")
+    kw = dict(landmarks=lms, max_level=4, head=True,
+              model_landmarks=["right_eye_inner", "left_eye_inner", "nose_tip", "mouth_right", "mouth_left"])
+    fit = shapespace.fit(model, scan, **kw)
+    none = shapespace.fit(model, scan, expression="none", **kw)
+    asset = model.head_
+    assert lip_gap(asset, asset.neutral) < 1.0                  # ICT's own lips are closed
+    gap_fit, gap_none = lip_gap(asset, fit.head.vertices), lip_gap(asset, none.head.vertices)
+    assert gap_fit < 2.0 and gap_fit < 0.6 * gap_none, (gap_fit, gap_none)
+
+
+def test_bench_expression_command(models, tmp_path, capsys):
+    from shapespace.cli import main
+    path = tmp_path / "pca.npz"
+    shapespace.save_model(models["pca"], path)
+    out = tmp_path / "expr.json"
+    assert main(["bench", "expression", str(path), "--faces", "1", "--json", str(out)]) == 0
+    text = capsys.readouterr().out
+    assert "closed_eyes" in text and "worst used" in text
+    rows = json.loads(out.read_text())[str(path)]
+    for mode in ("fit", "none"):
+        assert set(rows[mode]) == {"random", "closed_eyes", "neutral"}
+        assert rows[mode]["random"]["worst_used_weight_error"] is not None
+    assert rows["none"]["neutral"]["mean_weight"] == 0.0
