@@ -6,6 +6,7 @@ from conftest import shared_data
 
 import shapespace
 from shapespace.evaluate.head_completion import held_out_identities, true_head
+from shapespace.evaluate.texture_measures import colour_errors, dark_share, flat_share, skin_texels
 
 NAMES8 = ["right_eye_outer", "right_eye_inner", "left_eye_inner", "left_eye_outer", "nose_tip",
           "mouth_right", "mouth_left", "chin"]
@@ -88,7 +89,9 @@ def _baked_error(result, asset):
 
 
 @pytest.mark.parametrize("kind", ["vertex colours", "texture"])
-def test_baked_colours_match_the_scan(setup, kind):
+def test_baked_colours_match_the_scan(setup, kind, monkeypatch):
+    from shapespace.head import texture
+    monkeypatch.setattr(texture, "SKIN_GATE", 1e9)        # colour_of is a rainbow, not skin: nothing gated
     tmp, model, asset, truth, landmarks = setup
     scan = _vertex_colour_scan(tmp, asset, truth) if kind == "vertex colours" else _textured_obj_scan(tmp, asset, truth)
     r = shapespace.fit(model, scan, landmarks=landmarks, model_landmarks=NAMES8, units="mm", head=True,
@@ -97,17 +100,20 @@ def test_baked_colours_match_the_scan(setup, kind):
     assert info["source"] == kind and set(r.head.textures) == {"M_Face", "M_BackHead"}
     assert r.head.textures["M_Face"].shape == (1024, 1024, 3)
     err = _baked_error(r, asset)
-    print(f"{kind}: mean colour error per channel {np.round(err, 4)}, baked in {info['seconds']:.2f} s "
-          f"(query {info['query_size']} px)")
+    print(f"{kind}: mean colour error per channel {np.round(err, 4)}, baked in {info['seconds']:.2f} s")
     assert np.all(err < 0.04), err
     # no black texels: every texel is scan colour, a neighbour's, the mean, or island padding
     assert r.head.textures["M_Face"].max(axis=2).min() > 10 and r.head.textures["M_BackHead"].max(axis=2).min() > 10
     if kind == "vertex colours":
         assert info["materials"]["M_BackHead"]["share_with_scan_colour"] > 0.5
-    else:                                  # a face-only scan: the back of the head takes the face's mean colour
-        mean = np.round(np.asarray(info["mean_colour"]) * 255)
-        back = r.head.textures["M_BackHead"].reshape(-1, 3).astype(float)
-        assert np.median(np.abs(back - mean).max(axis=1)) <= 2
+    else:             # a face-only scan: the back of the head continues the face's skin, not one flat colour
+        # (here the "skin" is a rainbow: the fill continues its border's colours, and invents none)
+        mask = skin_texels(r.head, "M_BackHead", 1024)
+        back = r.head.textures["M_BackHead"][mask].astype(float)
+        face = r.head.textures["M_Face"][skin_texels(r.head, "M_Face", 1024)].astype(float)
+        lo, hi = np.percentile(face, 1, axis=0), np.percentile(face, 99, axis=0)
+        assert np.all(np.median(back, axis=0) >= lo - 5) and np.all(np.median(back, axis=0) <= hi + 5)
+        assert flat_share(r.head.textures["M_BackHead"], mask) <= 0.15
 
 
 def test_texture_files_and_no_colour(setup, tmp_path):
@@ -127,7 +133,9 @@ def test_texture_files_and_no_colour(setup, tmp_path):
     # --no-texture and a scan without colour: no PNG, and the report says why
     assert main(["fit", "--align", "auto", str(_save(model, tmp)), str(scan), "-o", str(tmp_path / "g.ply"),
                  "--head", str(tmp_path / "g.obj"), "--no-texture"]) == 0
-    assert not (tmp_path / "g_M_Face.png").exists() and "map_Kd" not in (tmp_path / "g.mtl").read_text()
+    g_mtl = (tmp_path / "g.mtl").read_text()         # (the eyes have textures of their own)
+    assert not (tmp_path / "g_M_Face.png").exists() and "map_Kd g_M_Face" not in g_mtl
+    assert "map_Kd g_M_BackHead" not in g_mtl
     r = shapespace.fit(model, shared_data("scans", "fran", "fran_cut.vtk"), align="auto", head=True)
     assert r.head.textures == {} and r.head.info["texture"].startswith("none: the scan has no colour")
 
@@ -137,3 +145,114 @@ def _save(model, tmp):
     if not path.exists():
         shapespace.save_model(model, path)
     return path
+
+
+# ------------------------------------------------------------------ a two-photograph atlas (UV seams)
+@pytest.fixture(scope="module")
+def atlas(tmp_path_factory):
+    from shapespace.synth.textured import two_photograph_scan
+    return two_photograph_scan(tmp_path_factory.mktemp("atlas"), size=768, gap=40)
+
+
+def test_uvs_are_read_per_corner(atlas):
+    """Every triangle's corners keep their own UV: on the seam a vertex has one in each photograph."""
+    from shapespace.io.scan_colours import read_scan_colours
+    src = read_scan_colours(atlas["obj"])
+    assert src.kind == "texture" and len(src.faces) == len(atlas["faces"])
+    u = src.corner_uvs[:, :, 0]
+    middle = 0.5
+    # no triangle reaches across the black gap between the photographs
+    assert np.all((u.max(axis=1) < middle) | (u.min(axis=1) > middle))
+    # the seam: a corner position with UVs in both photographs
+    pos = np.round(src.vertices[src.faces].reshape(-1, 3), 4)
+    left = {tuple(p) for p in pos[u.ravel() < middle]}
+    right = {tuple(p) for p in pos[u.ravel() > middle]}
+    assert len(left & right) == len(atlas["seam_vertices"]) > 50
+
+
+def _fit_atlas(setup, scan, texture=True, size=1024):
+    tmp, model, asset, truth, _ = setup
+    lm = np.array([scan["landmarks"][n] for n in NAMES8])
+    return shapespace.fit(model, scan["obj"], landmarks=lm, model_landmarks=NAMES8, units="mm", head=True,
+                          texture=texture, texture_size=size)
+
+
+def test_two_photograph_atlas_bakes_without_a_crack(setup, atlas):
+    """The seam down the face's midline gives no dark texels; the face keeps the scan's colours; no flat back."""
+    from shapespace.head.texture import bake
+    from shapespace.io.scan_colours import read_scan_colours
+    r = _fit_atlas(setup, atlas)
+    head, size = r.head, 1024
+    face = head.textures["M_Face"]
+    band = skin_texels(head, "M_Face", size)
+    band[:, : int(0.47 * size)] = False                      # the face's middle: the seam runs down u = 0.5
+    band[:, int(0.53 * size):] = False
+    dark = dark_share(face, band)
+    errors = colour_errors(head, read_scan_colours(atlas["obj"]), tau=r.settings["tau_mm"])
+    back = flat_share(head.textures["M_BackHead"], skin_texels(head, "M_BackHead", size))
+    print(f"two-photograph atlas: dark share {dark:.5f} in the face's middle band, {errors}, "
+          f"back head flat share {back:.3f}, baked in {head.info['texture']['seconds']:.2f} s")
+    assert dark < 1e-3
+    assert errors["points"] > 3000 and errors["share_off"] <= 0.005
+    assert back <= 0.15
+    # the mouth and eye sockets are the dark inside of the head, not the lips' colour smeared in
+    inside = np.asarray(head.textures["M_BackHead"])[_part_texels(head, "M_BackHead", "mouth_socket", size)]
+    assert inside.size and inside.max(axis=1).mean() < 90
+    # the reading before: one UV per vertex (trimesh's maintain_order=True) makes the seam's triangles reach
+    # across the atlas' black gap: the same bake then shows the crack
+    import trimesh
+    old = trimesh.load(atlas["obj"], process=False, maintain_order=True)
+    from shapespace.io.scan_colours import ColourSource
+    src = read_scan_colours(atlas["obj"])
+    collapsed = ColourSource(np.asarray(old.vertices), np.asarray(old.faces),
+                             corner_uvs=np.asarray(old.visual.uv)[np.asarray(old.faces)], image=src.image,
+                             kind="texture")
+    cracked = bake(head, collapsed, tau=r.settings["tau_mm"], size=size)["images"]["M_Face"]
+    print(f"with one UV per vertex: dark share {dark_share(cracked, band):.5f}")
+    assert dark_share(cracked, band) > 0.005
+
+
+def _part_texels(head, material, part, size):
+    """Texels (size, size) bool of one part's triangles in a material."""
+    from shapespace.head.texture import triangle_ids
+    corners = head.triangle_corners()
+    tri_material = np.repeat(head.polygon_material, head.polygon_sizes - 2)
+    a, b = head.parts[part]
+    first = head.polygon_vertices[corners[:, 0]]
+    sel = corners[(tri_material == head.material_names.index(material)) & (first >= a) & (first < b)]
+    uv = head.uvs[head.polygon_uvs[sel]].astype(np.float64)
+    tile = np.floor(np.median(uv[:, :, 0]))
+    p = np.stack([(uv[:, :, 0] - tile) * size - 0.5, (1.0 - uv[:, :, 1]) * size - 0.5], axis=2)
+    return triangle_ids(p, size) >= 0
+
+
+def test_clothing_on_the_neck_is_not_baked_as_skin(setup, tmp_path, monkeypatch):
+    """DemoFace with its shirt painted blue: the neck of the head stays skin-coloured."""
+    from shapespace.head import texture
+    from shapespace.head.texture import bake
+    from shapespace.io.meshes import read_mesh, write_ply
+    from shapespace.io.scan_colours import read_scan_colours
+    tmp, model, asset, truth, _ = setup
+    v, f = read_mesh(shared_data("scans", "meshmonk", "DemoFace_10K.obj"))
+    col = np.array([0.80, 0.60, 0.50]) + 0.04 * np.sin(v[:, [0]] / 25.0) * np.array([1.0, 0.6, 0.5])
+    shirt = v[:, 1] < -118 + 25 * np.clip((60 - v[:, 2]) / 100, 0, 1)      # below the collar
+    col[shirt] = [0.15, 0.25, 0.55]
+    path = tmp_path / "painted.ply"
+    write_ply(path, v, f, colors=np.round(col * 255).astype(np.uint8))
+    r = shapespace.fit(model, path, landmarks=shared_data("scans", "meshmonk", "DemoFaceLandmarks.csv"),
+                       model_landmarks=["right_eye_inner", "left_eye_inner", "nose_tip", "mouth_right",
+                                        "mouth_left"], head=True, texture_size=512)
+
+    def blue(images):
+        share = []
+        for m in ("M_Face", "M_BackHead"):
+            px = images[m][skin_texels(r.head, m, 512)].astype(int)
+            share.append(float((px[:, 2] > px[:, 0]).mean()))
+        return share
+
+    assert max(blue(r.head.textures)) < 0.002
+    assert r.head.info["texture"]["materials"]["M_BackHead"]["not_skin_nodes"] > 0
+    # the test can fail: without the skin gate the shirt lies on the neck
+    monkeypatch.setattr(texture, "SKIN_GATE", 1e9)
+    ungated = bake(r.head, read_scan_colours(path), tau=r.settings["tau_mm"], size=512)["images"]
+    assert max(blue(ungated)) > 0.01

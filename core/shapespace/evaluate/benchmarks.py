@@ -14,6 +14,7 @@ prints and writes the JSON; nothing here reads an argument namespace.
 from __future__ import annotations
 
 import time
+from pathlib import Path
 
 import numpy as np
 
@@ -31,7 +32,9 @@ def fit_timing_row(path: str, settings: dict) -> dict:
     settings : dict
         ``scan`` (a scan file, or None for a noisy sample of the model),
         ``points``, ``seed``, ``repeat``, ``max_level``, ``samples``, ``box``,
-        ``reduce``, ``units``, ``detail`` and ``start``.
+        ``reduce``, ``units``, ``detail`` and ``start``; ``head`` (complete the
+        head and bake the texture, at ``texture_size``; without a scan, the
+        synthetic two-photograph atlas scan of :mod:`shapespace.synth.textured`).
 
     Returns
     -------
@@ -40,7 +43,9 @@ def fit_timing_row(path: str, settings: dict) -> dict:
         fit seconds (``fit_s``, all runs in ``fit_s_runs``), CPU seconds,
         median stage seconds, peak memory (MB), the reduction entry, one
         NN pass (``nn_pass_s``) and ``ratio_to_nn_pass``, the NN queries,
-        the surface median (mm) and, on a sampled scan, ``v2v_mean_mm``.
+        the surface median (mm) and, on a sampled scan, ``v2v_mean_mm``; with
+        ``head``, ``head``: the head and texture seconds, their ratio to the
+        fit stage and the texture measures (:mod:`shapespace.evaluate.texture_measures`).
     """
     import resource
     from ..fitting.api import fit, fit_points
@@ -49,6 +54,9 @@ def fit_timing_row(path: str, settings: dict) -> dict:
     from .speed import nn_pass
     model = load_model(path)
     read_s = None
+    head = settings.get("head", False)
+    if head:
+        return _head_timing_row(path, model, settings)
     if settings["scan"]:
         from ..io.scans import read_scan
         t = time.perf_counter()
@@ -90,6 +98,50 @@ def fit_timing_row(path: str, settings: dict) -> dict:
     if truth is not None:
         row["v2v_mean_mm"] = float(np.linalg.norm(res.vertices_mm - truth, axis=1).mean())
     return row
+
+
+def _head_timing_row(path, model, settings) -> dict:
+    """:func:`fit_timing_row` with the head and its texture: a textured scan file fitted as the command line does."""
+    import tempfile
+    from ..fitting.api import fit
+    from ..head.colour_lookup import ColourLookup  # noqa: F401  (loaded before timing, as the fit's imports are)
+    from ..io.scan_colours import read_scan_colours
+    from .texture_measures import colour_errors, flat_share, skin_texels
+    model.require_head()
+    size = int(settings.get("texture_size", 2048))
+    with tempfile.TemporaryDirectory() as tmp:
+        if settings["scan"]:
+            scan, kw = settings["scan"], {"align": "auto", "units": settings["units"]}
+        else:
+            from ..synth.textured import two_photograph_scan
+            made = two_photograph_scan(tmp)
+            names = [n for n in made["landmarks"] if n in model.landmarks_]
+            scan = str(made["obj"])
+            kw = {"landmarks": {n: made["landmarks"][n] for n in names}, "units": "mm"}
+        times, stages, res = [], [], None
+        for _ in range(settings["repeat"]):
+            t = time.perf_counter()
+            res = fit(model, scan, max_level=settings["max_level"] if model.kind == "wavelet" else None,
+                      samples=settings["samples"], seed=settings["seed"], box=settings["box"],
+                      reduce=settings["reduce"], detail=settings["detail"], start=settings["start"],
+                      head=True, texture_size=size, **kw)
+            times.append(time.perf_counter() - t)
+            stages.append(res.timings)
+        source = read_scan_colours(scan)
+        scan_name = Path(scan).name
+    st = {k: float(np.median([s.get(k, 0.0) for s in stages]))
+          for k in ("read", "reduce", "align", "fit", "detail", "outputs", "head", "texture")}
+    h = res.head
+    back = flat_share(h.textures["M_BackHead"], skin_texels(h, "M_BackHead", size)) if h.textures else None
+    errors = colour_errors(h, source, tau=res.settings["tau_mm"] / res.scale_to_mm) \
+        if h.textures else None
+    return {"model": path, "kind": model.kind, "vertices": model.n_vertices, "params": model.n_params,
+            "scan": scan_name, "fit_s": float(np.median(times)), "fit_s_runs": times, "stages_s": st,
+            "head": {"texture_size": size, "head_s": st["head"], "texture_s": st["texture"],
+                     "fit_stage_s": st["fit"],
+                     "head_and_texture_over_fit": (st["head"] + st["texture"]) / max(st["fit"], 1e-9),
+                     "back_head_flat_share": back, "face_colour_errors": errors,
+                     "texture": h.info.get("texture")}}
 
 
 def _bench_scan(model, n_points, seed):

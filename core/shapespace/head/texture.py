@@ -1,32 +1,63 @@
-"""Bake a scan's colours onto the fitted head's UV layout.
+"""Bake a scan's colours onto the fitted head's UV layout, at the texture's own resolution.
 
-For each texel of the skin materials' UV tiles (ICT keeps the face in tile
-0 and the back of the head in tile 1, UDIM-like), its point on the fitted
-head takes the colour of the closest colour sample of the scan within tau
-(:class:`~shapespace.io.scan_colours.ColourSource`: dense surface samples
-coloured from the scan's vertex colours or texture). Texels without scan
-data near are filled from their neighbours outward (up to ``grow`` texels)
-and then with the face's mean colour; texels outside the UV islands take
-the colour of the nearest island texel, so that texture filtering at island
-borders shows no black seams.
+ICT keeps the face in UV tile 0 (``M_Face``) and the back of the head, the
+neck and the mouth and eye sockets in tile 1 (``M_BackHead``), UDIM-like.
+For each tile:
+
+1. **Texels.** The tile's triangles are drawn into a texel map of the output
+   size (Pillow's polygon fill): each texel knows its triangle, so its point
+   on the fitted head (the posed head, matching the scan) is exact.
+2. **The scan at every texel.** The nearest point of the scan's surface
+   (:class:`~shapespace.head.colour_lookup.ColourLookup`) is found exactly for
+   every ``STEP``-th texel in each direction (the nodes); a texel between
+   four nodes whose scan points are all within tau and continuous on the
+   scan (no UV seam of the scan's atlas between them) interpolates their
+   colour coordinates (the scan's UV, or its colour) and looks its colour up
+   at its own UV, at the scan texture's full resolution; every other texel
+   near scan data (at seams, at the data's border, at the islands' borders)
+   is looked up from its own point. Where the mapping is smooth (it is linear
+   within a head triangle and changes slowly with the scan's surface) this is
+   the per-texel lookup, at a sixteenth of the nearest-point searches.
+3. **Skin only.** Outside the fitted face, scan colours far from the face's
+   skin (a Mahalanobis distance in YCbCr over :data:`SKIN_GATE`, luma
+   allowed twice the spread for shading) are clothing, hair or background:
+   they count as unseen.
+4. **What the scan did not see** continues the seen skin: a push-pull fill
+   (a pyramid: averages down, interpolated back up; no radial smears) of
+   the seen skin, with the skin's own low- and high-frequency variation
+   added (measured on the seen face), feathered into the seen colours over
+   a few texels at the border. The mouth and eye sockets are the head's
+   inside: they get a dark interior colour, never the lips' colour.
+5. Texels outside the UV islands take the fill, so that texture filtering at
+   island borders shows no black seams.
 """
 from __future__ import annotations
 
 import time
 
 import numpy as np
-from scipy import ndimage
-from scipy.spatial import cKDTree
 
 from ..errors import ShapespaceError
-from ..threads import kdtree_workers
 
 #: the head materials that get the scan's colours (the skin); the others keep their colour
 SKIN_MATERIALS = ("M_Face", "M_BackHead")
+#: head parts of the skin materials that lie inside the head: never scan colour, :data:`INTERIOR_COLOUR`
+INTERIOR_PARTS = ("mouth_socket", "eye_socket_left", "eye_socket_right")
+#: the colour of the mouth and eye sockets (a dark, reddish inside), RGB 0..1
+INTERIOR_COLOUR = (0.22, 0.09, 0.09)
+#: the head part whose seen colours are the skin's statistics and are never gated, when the head does
+#: not say which vertices are the fitted face (``info["face_vertex_range"]``)
+FACE_PART = "face"
+#: texels between the nodes whose nearest scan point is searched
+STEP = 4
+#: Mahalanobis distance (YCbCr, luma spread doubled) from the face's skin beyond which a colour is not skin
+SKIN_GATE = 4.5
+#: YCbCr (ITU-R BT.601, full range) of RGB in 0..1, rows Y, Cb, Cr
+_YCBCR = np.array([[0.299, 0.587, 0.114], [-0.168736, -0.331264, 0.5], [0.5, -0.418688, -0.081312]])
 
 
 def rasterize(texel_tris, size: int, max_candidates: int = 4_000_000):
-    """Texels covered by triangles in texel coordinates.
+    """Texels covered by triangles in texel coordinates (every covered texel listed).
 
     Parameters
     ----------
@@ -82,104 +113,142 @@ def rasterize(texel_tris, size: int, max_candidates: int = 4_000_000):
     return np.concatenate(out_t), np.concatenate(out_tri), np.concatenate(out_b)
 
 
-def bake(head, source, tau: float, size: int, grow: int = 8, max_query: int = 512) -> dict:
-    """Textures of the skin materials from a coloured scan.
+def triangle_ids(texel_tris, size: int) -> np.ndarray:
+    """The triangle of each texel: triangles in texel coordinates drawn by Pillow's polygon fill.
 
-    A scan's colour has a finest detail: its vertex spacing (vertex colours)
-    or the surface size of one texture pixel. Texels are queried at the
-    coarsest resolution (a power-of-two fraction of ``size``) whose texel is
-    still at most half that detail on the head, and the filled image is then
-    resampled bilinearly to ``size``: the same picture as querying every
-    texel, at a fraction of the cost.
+    Parameters
+    ----------
+    texel_tris : ndarray (T, 3, 2)
+        Triangle corners as (x, y) in texels (texel centres at integers).
+    size : int
+
+    Returns
+    -------
+    ndarray (size, size) int32
+        Triangle index per texel (row 0 at the top), -1 where none.
+    """
+    from PIL import Image, ImageDraw
+    img = Image.new("I", (size, size), 0)
+    draw = ImageDraw.Draw(img)
+    p = np.asarray(texel_tris, dtype=np.float64)
+    e1, e2 = p[:, 1] - p[:, 0], p[:, 2] - p[:, 0]
+    drawable = np.abs(e1[:, 0] * e2[:, 1] - e1[:, 1] * e2[:, 0]) > 1e-12
+    for t, corners in zip(np.flatnonzero(drawable).tolist(), p[drawable].reshape(-1, 6).tolist()):
+        draw.polygon(corners, fill=t + 1)
+    return np.asarray(img, dtype=np.int32) - 1
+
+
+class _Tile:
+    """One UV tile of the skin: its triangles, texel map, the head point of any texel."""
+
+    def __init__(self, head, verts, tris, size, interior_tri, face_tri):
+        self.size = size
+        uv = head.uvs[head.polygon_uvs[tris]].astype(np.float64)                 # (T, 3, 2)
+        tile = np.floor(np.median(uv[:, :, 0]))
+        p = np.stack([(uv[:, :, 0] - tile) * size - 0.5, (1.0 - uv[:, :, 1]) * size - 0.5], axis=2)
+        self.ids = triangle_ids(p, size)
+        self.corners_xy = p
+        self.corners_3d = verts[head.polygon_vertices[tris]]                     # (T, 3, 3)
+        self.interior = interior_tri
+        self.face = face_tri
+
+    def points(self, y, x):
+        """Head points (k, 3) of texels (y, x) (k,), each inside its texel's triangle."""
+        t = self.ids[y, x]
+        p = self.corners_xy[t]
+        e1, e2 = p[:, 1] - p[:, 0], p[:, 2] - p[:, 0]
+        det = e1[:, 0] * e2[:, 1] - e1[:, 1] * e2[:, 0]
+        dx, dy = x - p[:, 0, 0], y - p[:, 0, 1]
+        u = np.clip((dx * e2[:, 1] - dy * e2[:, 0]) / det, 0.0, 1.0)
+        v = np.clip((e1[:, 0] * dy - e1[:, 1] * dx) / det, 0.0, 1.0)
+        s = np.maximum(u + v, 1.0)
+        u, v = u / s, v / s
+        c = self.corners_3d[t]
+        return c[:, 0] + u[:, None] * (c[:, 1] - c[:, 0]) + v[:, None] * (c[:, 2] - c[:, 0])
+
+
+def bake(head, source, tau: float, size: int, seed: int = 0) -> dict:
+    """Textures of the skin materials from a coloured scan, at ``size`` texels a side.
 
     Parameters
     ----------
     head : Head
-        The fitted head (scan frame and units).
+        The fitted head (scan frame and units); its posed vertices
+        (:meth:`~shapespace.head.mesh.Head.posed_vertices`) are where the scan is.
     source : ColourSource
         The scan's colour (scan frame and units).
     tau : float
-        Texels farther than this from every colour sample get no scan colour (scan units).
+        Texels farther than this from the scan's surface get no scan colour (scan units).
     size : int
-        Width and height of each material's texture, texels.
-    grow : int
-        Texels without scan data take the colour of the nearest texel with data up to this
-        far (texels of ``size``); farther ones the face's mean colour.
-    max_query : int
-        The finest query resolution.
+        Width and height of each material's texture, texels (16..16384).
+    seed : int
+        Seed of the fill's variation (the same inputs give the same texture).
 
     Returns
     -------
     dict
         ``images``: material name -> ndarray (size, size, 3) uint8 (row 0 at the top, as
-        PNG); ``info``: texel counts, the share with scan data, the mean colour, the
-        query resolution, seconds.
+        PNG); ``info``: texel counts, the share with scan colour, the share treated as not
+        skin, the skin's mean colour, seconds.
     """
+    from .colour_lookup import ColourLookup
     t0 = time.perf_counter()
     size = int(size)
     if not 16 <= size <= 16384:
         raise ShapespaceError(f"texture size must be within 16..16384 texels, got {size}")
+    verts = np.asarray(head.posed_vertices() if hasattr(head, "posed_vertices") else head.vertices,
+                       dtype=np.float64)
     corners = head.triangle_corners()
     tri_material = np.repeat(head.polygon_material, head.polygon_sizes - 2)
+    tri_part = _triangle_parts(head, head.polygon_vertices[corners[:, 0]])
+    names = list(head.parts)
+    interior = np.isin(tri_part, [names.index(n) for n in INTERIOR_PARTS if n in names])
+    narrow = head.info.get("face_vertex_range") if isinstance(head.info, dict) else None
+    if narrow is not None:            # the fitted face (the face part reaches down the neck)
+        tv = head.polygon_vertices[corners]
+        face = ((tv >= narrow[0]) & (tv < narrow[1])).all(axis=1)
+    else:
+        face = tri_part == (names.index(FACE_PART) if FACE_PART in names else -2)
     tiles = {}
     for name in SKIN_MATERIALS:
         if name in head.material_names:
-            tris = corners[tri_material == head.material_names.index(name)]
-            if len(tris):
-                tiles[name] = tris
+            sel = np.flatnonzero(tri_material == head.material_names.index(name))
+            if len(sel):
+                tiles[name] = _Tile(head, verts, corners[sel], size, interior[sel], face[sel])
     if not tiles:
         raise ShapespaceError(f"the head has none of the skin materials {', '.join(SKIN_MATERIALS)}")
-    detail = source.detail()
-    spacing = _texel_spacing(head, tiles.get("M_Face", next(iter(tiles.values()))), size)
-    query = size
-    while query >= 256 and (query > max_query or 2 * spacing * (size / query) <= 0.5 * detail):
-        query //= 2
-    q_spacing = spacing * size / query
-    area = source.area()
-    n_samples = int(np.clip(2 * area / max(q_spacing, 1e-9) ** 2, 50_000, 2_000_000)) if area else 0
-    points, colours = source.samples(n=n_samples)
-    tree = cKDTree(points)
-    info = {"size": size, "query_size": query, "source": source.kind, "source_detail": float(detail),
-            "texel_spacing": float(spacing), "colour_samples": int(len(points)), "materials": {}}
-    baked = {}
-    for name, tris in tiles.items():
-        uv = head.uvs[head.polygon_uvs[tris]].astype(np.float64)            # (T, 3, 2)
-        tile = np.floor(np.median(uv[:, :, 0]))
-        texel = np.stack([(uv[:, :, 0] - tile) * query - 0.5, (1.0 - uv[:, :, 1]) * query - 0.5], axis=2)
-        idx, tri, bary = rasterize(texel, query)
-        xyz = np.einsum("kc,kcj->kj", bary, head.vertices[head.polygon_vertices[tris[tri]]])
-        d, nn = tree.query(xyz, distance_upper_bound=tau, workers=kdtree_workers())
-        hit = np.isfinite(d)
-        img = np.zeros((query * query, 3))
-        has = np.zeros(query * query, bool)
-        island = np.zeros(query * query, bool)
-        island[idx] = True
-        img[idx[hit]] = colours[nn[hit]]
-        has[idx[hit]] = True
-        baked[name] = (img, has, island)
-        info["materials"][name] = {"texels": int(island.sum()), "with_scan_colour": int(has.sum()),
-                                   "share_with_scan_colour": float(has.sum() / max(island.sum(), 1))}
-    face = baked.get("M_Face")
-    if face is not None and face[1].any():
-        mean = face[0][face[1]].mean(axis=0)
-    else:
-        found = [b[0][b[1]] for b in baked.values() if b[1].any()]
-        if not found:
-            raise ShapespaceError("the scan's colours reach no texel of the head within tau "
-                                  "(are they the same scan, in the same frame?)")
-        mean = np.concatenate(found).mean(axis=0)
+    spacing = _texel_spacing(head, verts, corners[tri_material == head.material_names.index(next(iter(tiles)))],
+                             size)
+    lo, hi = verts.min(axis=0) - tau, verts.max(axis=0) + tau
+    lookup = ColourLookup(source, spacing=STEP * spacing, bounds=(lo, hi))
+    nodes = {name: _node_lookup(tile, lookup, tau) for name, tile in tiles.items()}
+    stats = _skin_statistics([(n, tiles[n]) for n in tiles], nodes)
+    if stats is None:
+        raise ShapespaceError("the scan's colours reach no texel of the head within tau "
+                              "(are they the same scan, in the same frame?)")
+    rng = np.random.default_rng(seed)
+    info = {"size": size, "node_step": STEP, "source": source.kind, "source_detail": float(source.detail()),
+            "texel_spacing": float(spacing), "colour_samples": int(lookup.tree.n), "materials": {}}
     images = {}
-    for name, (img, has, island) in baked.items():
-        filled = _fill(img, has, island, query, mean, max(1, grow * query // size))
-        images[name] = _resample(filled, size)
-    info["mean_colour"] = [float(c) for c in mean]
+    for name, tile in tiles.items():
+        images[name], info["materials"][name] = _bake_tile(tile, nodes[name], lookup, tau, stats, spacing, rng)
+    info["mean_colour"] = [float(c) for c in stats["mean_rgb"]]
+    info["skin_variation"] = {"low": float(stats["low"]), "high": float(stats["high"])}
     info["seconds"] = time.perf_counter() - t0
     return {"images": images, "info": info}
 
 
-def _texel_spacing(head, tris, size) -> float:
+def _triangle_parts(head, first_vertex) -> np.ndarray:
+    """Index into ``head.parts`` of the part of each triangle (by its first vertex), -1 for none."""
+    out = np.full(len(first_vertex), -1)
+    for k, (a, b) in enumerate(head.parts.values()):
+        out[(first_vertex >= a) & (first_vertex < b)] = k
+    return out
+
+
+def _texel_spacing(head, verts, tris, size) -> float:
     """Surface length (scan units) of one texel of a ``size`` texture over the triangles' UV tile."""
-    v = head.vertices[head.polygon_vertices[tris]]
+    v = verts[head.polygon_vertices[tris]]
     area3 = 0.5 * np.linalg.norm(np.cross(v[:, 1] - v[:, 0], v[:, 2] - v[:, 0]), axis=1).sum()
     uv = head.uvs[head.polygon_uvs[tris]].astype(np.float64)
     e1, e2 = uv[:, 1] - uv[:, 0], uv[:, 2] - uv[:, 0]
@@ -187,33 +256,252 @@ def _texel_spacing(head, tris, size) -> float:
     return float(np.sqrt(area3 / max(area_uv * size * size, 1e-12)))
 
 
-def _resample(img, size) -> np.ndarray:
-    """Bilinear resampling (Pillow's) of a (q, q, 3) float image in 0..1 to (size, size, 3) uint8."""
-    from PIL import Image
-    small = np.clip(np.round(img * 255.0), 0, 255).astype(np.uint8)
-    if small.shape[0] == size:
-        return small
-    return np.asarray(Image.fromarray(small).resize((size, size), Image.BILINEAR))
+def _node_lookup(tile, lookup, tau) -> dict:
+    """The scan at the tile's nodes (every STEP-th texel): island, interior, face, hit, coordinates, colour.
 
-
-def _fill(img, has, island, size, mean, grow) -> np.ndarray:
-    """Fill texels without data: nearest data texel within ``grow``, else ``mean``; then pad the islands.
-
-    Returns the (size, size, 3) float image.
+    Arrays are (n, n) with ``n = size // STEP + 1`` (the last row and column lie beyond the tile).
     """
-    img = img.reshape(size, size, 3)
-    has = has.reshape(size, size)
-    island = island.reshape(size, size)
-    if has.any():
-        dist, (iy, ix) = ndimage.distance_transform_edt(~has, return_indices=True)
-        near = island & ~has & (dist <= grow)
-        img[near] = img[iy[near], ix[near]]
-        far = island & ~has & (dist > grow)
+    n = -(-tile.size // STEP) + 1
+    yy, xx = np.mgrid[0:n, 0:n] * STEP
+    inside = (yy < tile.size) & (xx < tile.size)
+    tri = np.full((n, n), -1, np.int32)
+    tri[inside] = tile.ids[yy[inside], xx[inside]]
+    island = tri >= 0
+    interior = np.zeros((n, n), bool)
+    interior[island] = tile.interior[tri[island]]
+    face = np.zeros((n, n), bool)
+    face[island] = tile.face[tri[island]]
+    ask = island & ~interior
+    hit = np.zeros((n, n), bool)
+    coords = np.zeros((n, n, 2 if lookup.kind == "uv" else 3), np.float32)
+    colour = np.zeros((n, n, 3), np.float32)
+    if ask.any():
+        h, c = lookup.find(tile.points(yy[ask], xx[ask]), tau)
+        hit[ask] = h
+        coords[ask] = c
+        colour[ask] = np.where(h[:, None], lookup.colour(c), 0.0)
+    return {"island": island, "interior": interior, "face": face, "hit": hit, "coords": coords,
+            "colour": colour}
+
+
+def _ycbcr(rgb) -> np.ndarray:
+    """YCbCr (..., 3) float32 of RGB (..., 3) in 0..1."""
+    return np.asarray(rgb, dtype=np.float32) @ _YCBCR.T.astype(np.float32)
+
+
+def _skin_statistics(tiles, nodes) -> dict | None:
+    """The face's skin colour: YCbCr mean and covariance (trimmed), RGB mean, its variation; None: no colour.
+
+    From the seen nodes of the face part (all seen nodes when the face part
+    saw none); the 10 % farthest (lips, brows, stray hair) are trimmed twice.
+    ``low`` and ``high`` are the luma's standard deviation above and below a
+    scale of about 3 nodes (0..1 units), the fill's variation.
+    """
+    from scipy import ndimage
+    seen = [nodes[n]["colour"][nodes[n]["hit"] & nodes[n]["face"]] for n, _ in tiles]
+    col = np.concatenate(seen)
+    if len(col) < 10:
+        col = np.concatenate([nodes[n]["colour"][nodes[n]["hit"]] for n, _ in tiles])
+    if not len(col):
+        return None
+    z = _ycbcr(col).astype(np.float64)
+    keep = np.ones(len(z), bool)
+    for _ in range(2):
+        mu = z[keep].mean(axis=0)
+        cov = np.cov(z[keep].T) + np.eye(3) * 1e-6
+        d = _mahalanobis(z, mu, cov)
+        keep = d <= np.quantile(d, 0.9)
+    mu, cov = z[keep].mean(axis=0), np.cov(z[keep].T) + np.eye(3) * 1e-6
+    cov[0, :] *= 2.0
+    cov[:, 0] *= 2.0
+    mean_rgb = col[keep].mean(axis=0)
+    # the luma's variation, from the best-covered tile's face nodes
+    name = max((n for n, _ in tiles), key=lambda n: int((nodes[n]["hit"] & nodes[n]["face"]).sum()))
+    nd = nodes[name]
+    m = (nd["hit"] & nd["face"]).astype(np.float64)
+    y = _ycbcr(nd["colour"])[..., 0] * m
+    if m.sum() >= 10:
+        w = ndimage.gaussian_filter(m, 3.0)
+        smooth = ndimage.gaussian_filter(y, 3.0) / np.maximum(w, 1e-9)
+        inner = m.astype(bool) & (w > 0.8)
+        if inner.sum() >= 10:
+            high = float(np.std((y - smooth)[inner]))
+            low = float(np.std(smooth[inner]))
+        else:
+            high, low = 0.01, 0.02
     else:
-        far = island & ~has
-    img[far] = mean
-    outside = ~island
-    if island.any() and outside.any():
-        _, (iy, ix) = ndimage.distance_transform_edt(outside, return_indices=True)
-        img[outside] = img[iy[outside], ix[outside]]
-    return img
+        high, low = 0.01, 0.02
+    return {"mu": mu, "icov": np.linalg.inv(cov), "mean_rgb": mean_rgb,
+            "low": float(np.clip(0.5 * low, 2 / 255, 5 / 255)), "high": float(np.clip(high, 1 / 255, 6 / 255))}
+
+
+def _mahalanobis(z, mu, cov) -> np.ndarray:
+    d = z - mu
+    return np.sqrt(np.einsum("ni,ij,nj->n", d, np.linalg.inv(cov), d))
+
+
+def _is_skin(colour, stats) -> np.ndarray:
+    """Whether colours (..., 3) are within :data:`SKIN_GATE` of the face's skin."""
+    shape = colour.shape[:-1]
+    d = _ycbcr(colour.reshape(-1, 3)) - stats["mu"].astype(np.float32)
+    return (((d @ stats["icov"].astype(np.float32)) * d).sum(axis=1) <= SKIN_GATE ** 2).reshape(shape)
+
+
+def _bake_tile(tile, nd, lookup, tau, stats, spacing, rng):
+    """One tile's texture (size, size, 3) uint8 and its info entry."""
+    size = tile.size
+    seen_node = nd["hit"] & (nd["face"] | _is_skin(nd["colour"], stats))
+    gated_nodes = int((nd["hit"] & ~seen_node).sum())
+    # cells between four seen nodes whose colour coordinates are continuous: interpolated
+    cell = seen_node[:-1, :-1] & seen_node[1:, :-1] & seen_node[:-1, 1:] & seen_node[1:, 1:]
+    if lookup.kind == "uv":
+        c = nd["coords"]
+        limit = max(8.0 * STEP * spacing * lookup.uv_per_length(), 4.0 / max(lookup._hw))
+        h, w = cell.shape
+        jump = np.zeros(cell.shape, np.float32)
+        for a, b in (((0, 0), (0, 1)), ((0, 0), (1, 0)), ((1, 1), (0, 1)), ((1, 1), (1, 0)), ((0, 0), (1, 1))):
+            diff = c[a[0]:a[0] + h, a[1]:a[1] + w] - c[b[0]:b[0] + h, b[1]:b[1] + w]
+            jump = np.maximum(jump, np.abs(diff).max(axis=2))
+        cell &= jump <= limit
+    near = seen_node[:-1, :-1] | seen_node[1:, :-1] | seen_node[:-1, 1:] | seen_node[1:, 1:]
+    ids = tile.ids
+    island = ids >= 0
+    skin = island.copy()
+    skin[island] = ~tile.interior[ids[island]]
+    interior = island & ~skin
+    colour = np.zeros((3, size * size), np.float32)                    # planes: R, G, B
+    seen = np.zeros(size * size, bool)
+    # 1. texels inside interpolable cells: the four nodes' coordinates, bilinearly, looked up at the texel
+    interp = skin & _cells_to_texels(cell, size)
+    flat = np.flatnonzero(interp)
+    if len(flat):
+        planes = _resize(nd["coords"], size)
+        coords = np.stack([pl.ravel()[flat] for pl in planes], axis=1)
+        colour[:, flat] = lookup.colour(coords).T
+        seen[flat] = True
+    # 2. the other skin texels near seen nodes: each from its own point
+    y, x = np.nonzero(skin & ~interp & _cells_to_texels(near, size))
+    own = len(y)
+    if own:
+        hit, coords = lookup.find(tile.points(y, x), tau)
+        col = lookup.colour(coords)
+        ok = hit & (tile.face[ids[y, x]] | _is_skin(col, stats))
+        colour[:, (y * size + x)[ok]] = col[ok].T
+        seen[(y * size + x)[ok]] = True
+    seen = seen.reshape(size, size)
+    # 3. the fill: push-pull of the seen nodes with the skin's variation, feathered into the seen colours;
+    #    outside the islands too (their padding)
+    fill = _push_pull(nd["colour"], seen_node.astype(np.float32), stats["mean_rgb"])
+    fill = _resize(fill * (1.0 + _variation(fill.shape[0], stats, rng) / max(float(stats["mu"][0]), 0.05)), size)
+    alpha = _resize(_feather(seen_node)[..., None], size)[0]
+    alpha *= seen
+    out = colour.reshape(3, size, size)
+    out -= fill
+    out *= alpha
+    out += fill
+    if interior.any():
+        shade = fill[:, interior].mean(axis=0) / max(float(np.mean(stats["mean_rgb"])), 0.05)
+        for ch in range(3):
+            out[ch][interior] = INTERIOR_COLOUR[ch] * np.clip(shade, 0.7, 1.3)
+    out *= 255.0
+    out += 0.5
+    np.clip(out, 0, 255, out=out)
+    image = np.stack([pl.astype(np.uint8) for pl in out], axis=2)
+    return image, {"texels": int(island.sum()), "with_scan_colour": int(seen.sum()),
+                   "share_with_scan_colour": float(seen.sum() / max(int(skin.sum()), 1)),
+                   "own_lookups": own, "not_skin_nodes": gated_nodes,
+                   "interior_texels": int(interior.sum())}
+
+
+def _cells_to_texels(cell, size) -> np.ndarray:
+    """A (n - 1, n - 1) mask of node cells as the (size, size) mask of their texels."""
+    return np.repeat(np.repeat(cell, STEP, axis=0), STEP, axis=1)[:size, :size]
+
+
+def _resize(grid, size) -> np.ndarray:
+    """Node values (n, n, c) bilinearly at every texel, as planes: (c, size, size) float32.
+
+    Node ``j`` lies on texel ``STEP * j``: texel ``STEP * j + k`` is
+    ``(1 - k / STEP) * node[j] + (k / STEP) * node[j + 1]``, in each direction.
+    """
+    g = np.asarray(grid, dtype=np.float32)
+    n = g.shape[0] - 1
+    out = np.empty((g.shape[2], n * STEP, n * STEP), np.float32)
+    rows = np.empty((n * STEP, n + 1), np.float32)
+    for c in range(g.shape[2]):
+        plane = np.ascontiguousarray(g[:, :, c])
+        for k in range(STEP):
+            f = np.float32(k / STEP)
+            np.multiply(plane[:-1], 1 - f, out=rows[k::STEP])
+            rows[k::STEP] += f * plane[1:]
+        for k in range(STEP):
+            f = np.float32(k / STEP)
+            np.multiply(rows[:, :-1], 1 - f, out=out[c][:, k::STEP])
+            out[c][:, k::STEP] += f * rows[:, 1:]
+    return out[:, :size, :size]
+
+
+def _push_pull(colour, weight, mean) -> np.ndarray:
+    """Fill (n, n, 3) where ``weight`` (n, n) is 0 from the weighted colours around: a push-pull pyramid.
+
+    Down: 2 x 2 weighted averages (weights summed, at most 1); up: each
+    level keeps its own colour in proportion to its weight and takes the
+    rest from the coarser level, interpolated. Where there is no colour at
+    all, ``mean``.
+    """
+    levels = []
+    c = np.asarray(colour, np.float32) * weight[..., None]
+    w = weight.astype(np.float32)
+    while True:
+        levels.append((c, w))
+        if max(w.shape) <= 1:
+            break
+        h, wd = w.shape
+        ph, pw = h % 2, wd % 2
+        cp = np.pad(c, ((0, ph), (0, pw), (0, 0)))
+        wp = np.pad(w, ((0, ph), (0, pw)))
+        c = cp.reshape(cp.shape[0] // 2, 2, cp.shape[1] // 2, 2, 3).sum(axis=(1, 3))
+        w = wp.reshape(wp.shape[0] // 2, 2, wp.shape[1] // 2, 2).sum(axis=(1, 3))
+    c, w = levels[-1]
+    value = np.where(w[..., None] > 0, c / np.maximum(w, 1e-12)[..., None], np.asarray(mean, np.float32))
+    for c, w in reversed(levels[:-1]):
+        up = _upsample2(value, w.shape)
+        own = np.where(w[..., None] > 0, c / np.maximum(w, 1e-12)[..., None], 0.0)
+        a = np.minimum(w, 1.0)[..., None]
+        value = a * own + (1.0 - a) * up
+    return value
+
+
+def _upsample2(value, shape) -> np.ndarray:
+    """A pyramid level (h, w, 3) interpolated to the next finer level of ``shape`` (2h or 2h - 1 ...)."""
+    def axis(v, n, ax):
+        v = np.moveaxis(v, ax, 0)
+        prev = np.concatenate([v[:1], v[:-1]])
+        nxt = np.concatenate([v[1:], v[-1:]])
+        out = np.empty((2 * len(v),) + v.shape[1:], v.dtype)
+        out[0::2] = 0.75 * v + 0.25 * prev
+        out[1::2] = 0.75 * v + 0.25 * nxt
+        return np.moveaxis(out[:n], 0, ax)
+    return axis(axis(value, shape[0], 0), shape[1], 1)
+
+
+def _variation(n, stats, rng) -> np.ndarray:
+    """The skin's variation for the fill: (n, n, 1) float32 luma offsets (0..1 units) at the nodes.
+
+    Low frequency: smooth blotches about 20 nodes (about a centimetre) across
+    with the face's low-frequency spread; high frequency: grain about a node
+    across with the face's high-frequency spread.
+    """
+    from scipy import ndimage
+    low = ndimage.gaussian_filter(rng.standard_normal((n, n)).astype(np.float32), 10.0, mode="wrap")
+    low *= stats["low"] / max(float(low.std()), 1e-9)
+    high = ndimage.gaussian_filter(rng.standard_normal((n, n)).astype(np.float32), 0.7, mode="wrap")
+    high *= stats["high"] / max(float(high.std()), 1e-9)
+    return (low + high)[..., None]
+
+
+def _feather(seen_node) -> np.ndarray:
+    """Weight (n, n) float32 of the seen colour at the nodes: 1 well inside the seen nodes, 0 at their border."""
+    from scipy import ndimage
+    blur = ndimage.gaussian_filter(seen_node.astype(np.float32), 2.0)
+    return np.clip(2.0 * blur - 1.0, 0.0, 1.0) ** 0.5

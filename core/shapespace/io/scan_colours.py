@@ -2,9 +2,14 @@
 
 Read through trimesh (PLY and OBJ vertex colours, OBJ + MTL ``map_Kd``,
 glTF/GLB base colour), whose image loading is Pillow's. A scan is a colour
-source when it has either; :class:`ColourSource` then samples its surface
-densely with a colour per sample, which the head's texture baking queries
-(:mod:`shapespace.head.texture`).
+source when it has either. UVs are read per triangle corner: an OBJ whose
+texture atlas holds several photographs has seams where one vertex has a
+different ``vt`` in each triangle around it (trimesh splits such vertices
+unless told to keep the file's vertex order, which would keep one UV per
+vertex and make the triangles on a seam reach across the atlas).
+:class:`~shapespace.head.colour_lookup.ColourLookup` finds the nearest point
+of a source's surface for query points and its colour, for the head's
+texture baking (:mod:`shapespace.head.texture`).
 """
 from __future__ import annotations
 
@@ -25,9 +30,9 @@ COLOUR_SUFFIXES = formats.suffixes("colours")
 #: twice its ``Image.MAX_IMAGE_PIXELS``, about 179 megapixels)
 TEXTURE_PIXEL_LIMIT = 160_000_000
 #: the most pixels of a scan's texture that are kept (a 4096 px square, 48 MB in uint8): the bake
-#: (:func:`shapespace.head.texture.bake`) takes at most 2,000,000 colour samples and queries at most
-#: 512 x 512 texels a tile, so finer detail is never seen; a larger texture is read reduced by a
-#: whole-pixel factor (JPEGs decoded at that scale)
+#: (:func:`shapespace.head.texture.bake`) writes at most 4096 x 4096 texels a tile and its texels lie
+#: about as densely on the head as a 4096 px texture's pixels on a face scan; a larger texture is read
+#: reduced by a whole-pixel factor (JPEGs decoded at that scale)
 TEXTURE_READ_PIXELS = 4096 * 4096
 #: what a scan names besides its textures (read as they are, not checked as images)
 _NOT_IMAGES = (".mtl", ".bin", ".gltf")
@@ -386,7 +391,8 @@ def read_scan_colours(path, warnings: list | None = None) -> ColourSource | None
     problems = {}
     try:
         with _quiet_trimesh():
-            loaded = trimesh.load(p, process=False, maintain_order=True, resolver=_resolver(p, problems))
+            # maintain_order=False: vertices split at UV seams, so that every triangle corner keeps its own UV
+            loaded = trimesh.load(p, process=False, maintain_order=False, resolver=_resolver(p, problems))
     except Exception as exc:       # trimesh and Pillow raise many kinds
         raise ShapespaceError(f"{p}: cannot read its colours ({one_line(exc)})") from None
     geoms = list(loaded.geometry.values()) if isinstance(loaded, trimesh.Scene) else [loaded]
