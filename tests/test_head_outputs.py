@@ -117,6 +117,25 @@ def test_iris_texture_pupil_iris_sclera_by_angle(head):
     assert eyes.eye_textures(head)["M_IrisLeft"][..., 0].mean() > eyes.eye_textures(head)["M_IrisLeft"][..., 2].mean()
 
 
+def test_iris_colour_from_the_scan_where_plausible(head):
+    """The scan's colour over the corneas becomes the iris's; a bright one (lids, a flash) does not."""
+    rng = np.random.default_rng(0)
+    offsets = head.polygon_offsets()
+    polys = np.flatnonzero(np.isin(head.polygon_material, [head.material_names.index("M_CorneaLeft"),
+                                                           head.material_names.index("M_CorneaRight")]))
+    eye = np.concatenate([head.polygon_vertices[offsets[q]:offsets[q] + 4] for q in polys])
+    skin = np.arange(*head.parts["face"])
+    points = np.concatenate([head.vertices[eye], head.vertices[skin]]) + rng.normal(0, 0.2, (len(eye) + len(skin), 3))
+    colours = np.concatenate([np.tile([0.2, 0.3, 0.5], (len(eye), 1)), np.tile([0.8, 0.6, 0.5], (len(skin), 1))])
+    got = eyes.scan_iris_colour(head, points, colours, near=2.0, skin=(0.8, 0.6, 0.5))
+    np.testing.assert_allclose(got, [0.2, 0.3, 0.5], atol=0.02)
+    assert eyes.scan_iris_colour(head, points, np.full_like(colours, 0.8), near=2.0, skin=(0.8, 0.6, 0.5)) is None
+    assert eyes.scan_iris_colour(head, head.vertices[skin][:50] + 40.0, colours[:50], near=2.0) is None
+    from dataclasses import replace
+    blue = eyes.eye_textures(replace(head, info={"iris_colour": got}))["M_IrisLeft"]
+    assert blue[..., 2].mean() > blue[..., 0].mean()
+
+
 def test_lash_cards_have_alpha_strands_root_opaque_tips_clear(head):
     img = eyes.lash_texture(head, size=512)
     assert img.shape == (512, 512, 4)

@@ -72,6 +72,9 @@ def bake_texture(result, scan, texture, tau_units: float, size: int) -> None:
     baked = bake(head, source, tau=tau_units, size=size)
     head.textures = baked["images"]
     head.info["texture"] = baked["info"]
+    from ..head.eyes import scan_iris_colour           # the iris's colour, where the scan shows one
+    head.info["iris_colour"] = scan_iris_colour(head, *source.samples(n=200_000), near=0.2 * tau_units,
+                                                skin=baked["info"].get("mean_colour"))
     if warnings:
         head.info["texture"]["not_read"] = warnings
     result.timings["texture"] = time.perf_counter() - t0

@@ -262,6 +262,53 @@ def occlusion_texture(size: int = 128) -> np.ndarray:
     return np.clip(np.round(img * 255), 0, 255).astype(np.uint8)
 
 
+def scan_iris_colour(head, points, colours, near: float, skin=None):
+    """The scan's iris colour (sRGB 0..1, 3 floats), or None where the scan does not show a plausible one.
+
+    The scan's coloured points within ``near`` of the corneas' front over the
+    iris (12-25 degrees from each eye's axis: beside the pupil, inside the
+    limbus) vote; their median is taken when there are at least 30 of them
+    and it is darker than the skin (an iris is; a scan that has the lids,
+    glasses or a flash there is not): its luminance below 0.5 and below
+    0.85 x the skin's ``skin`` colour when given.
+
+    Parameters
+    ----------
+    head : Head
+    points, colours : ndarray (m, 3)
+        The scan's colour samples (:meth:`~shapespace.io.scan_colours.ColourSource.samples`), head frame.
+    near : float
+        How far a sample may lie from the cornea (head units).
+    skin : sequence of 3 float, optional
+        The skin's mean colour.
+    """
+    from scipy.spatial import cKDTree
+    front = []
+    for sclera, cornea in CORNEA_OF.items():
+        if cornea not in head.material_names:
+            continue
+        centre, axis = eye_axis(head, sclera)
+        polys = np.flatnonzero(head.polygon_material == head.material_names.index(cornea))
+        offsets = head.polygon_offsets()
+        verts = np.unique(np.concatenate([head.polygon_vertices[offsets[q]:offsets[q] + head.polygon_sizes[q]]
+                                          for q in polys]))
+        d = head.vertices[verts] - centre
+        angle = np.degrees(np.arccos(np.clip(d @ axis / np.linalg.norm(d, axis=1), -1, 1)))
+        front.append(head.vertices[verts[(angle > 12) & (angle < 25)]])
+    if not front or not len(points):
+        return None
+    tree = cKDTree(np.asarray(points, dtype=np.float64))
+    hits = np.unique(np.concatenate([np.concatenate(tree.query_ball_point(f, near)) for f in front if len(f)]
+                                    or [np.zeros(0)]).astype(np.int64))
+    if hits.size < 30:
+        return None
+    colour = np.median(np.asarray(colours, dtype=np.float64)[hits], axis=0)
+    lum = float(colour @ (0.2126, 0.7152, 0.0722))
+    if lum >= 0.5 or (skin is not None and lum >= 0.85 * float(np.asarray(skin) @ (0.2126, 0.7152, 0.0722))):
+        return None
+    return [float(c) for c in colour]
+
+
 def eye_textures(head, iris_colour=None) -> dict:
     """The procedural textures of the head's eye materials: material -> (h, w, 3 or 4) uint8.
 
@@ -272,7 +319,7 @@ def eye_textures(head, iris_colour=None) -> dict:
         sRGB 0..1; default ``head.info["iris_colour"]`` (the scan's, when the
         bake found it), else :data:`DEFAULT_IRIS`.
     """
-    colour = iris_colour if iris_colour is not None else head.info.get("iris_colour", DEFAULT_IRIS)
+    colour = iris_colour if iris_colour is not None else head.info.get("iris_colour") or DEFAULT_IRIS
     out = {}
     for iris, sclera in SCLERA_OF.items():
         if iris in head.material_names and sclera in head.material_names:
