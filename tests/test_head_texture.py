@@ -256,3 +256,19 @@ def test_clothing_on_the_neck_is_not_baked_as_skin(setup, tmp_path, monkeypatch)
     monkeypatch.setattr(texture, "SKIN_GATE", 1e9)
     ungated = bake(r.head, read_scan_colours(path), tau=r.settings["tau_mm"], size=512)["images"]
     assert max(blue(ungated)) > 0.01
+
+
+def test_bench_fit_head_reports_times_and_texture_measures(setup, tmp_path, capsys):
+    """``bench fit --head``: the head and texture seconds against the fit stage, and both texture measures."""
+    import json
+    from shapespace.cli import main
+    tmp, model, *_ = setup
+    out = tmp_path / "bench.json"
+    assert main(["bench", "fit", str(_save(model, tmp)), "--head", "--repeat", "1", "--texture-size", "512",
+                 "--json", str(out)]) == 0
+    printed = capsys.readouterr().out
+    assert "x the fit stage (512 px)" in printed and "one flat colour" in printed
+    row = json.loads(out.read_text())[0]["head"]
+    assert row["texture_size"] == 512 and row["head_s"] > 0 and row["texture_s"] > 0
+    assert row["head_and_texture_over_fit"] == pytest.approx((row["head_s"] + row["texture_s"]) / row["fit_stage_s"])
+    assert row["back_head_flat_share"] <= 0.15 and row["face_colour_errors"]["share_off"] <= 0.005
