@@ -36,6 +36,14 @@ def test_fit_writes_a_meshlab_project(model, tmp_path):  # noqa: F811
     assert (tmp_path / "result_fit.json").is_file()
 
 
+def test_fit_to_project_passes_the_expression_option(model, tmp_path):  # noqa: F811
+    """--expression reaches the core: 'fit' with a model without expression shapes is its one-line error."""
+    proc = ml("fit", SCAN, "--model", model, "-o", tmp_path / "result.mlp", "--alignment", "landmarks",
+              "--landmarks", PP, "--expression", "fit")
+    assert proc.returncode != 0 and "needs a model with expression shapes" in proc.stderr.strip().splitlines()[-1]
+    assert not (tmp_path / "result.mlp").exists()
+
+
 def test_project_loads_back_into_pymeshlab(pymeshlab, model, tmp_path):  # noqa: F811
     proc = ml("fit", SCAN, "--model", model, "-o", tmp_path / "result.mlp", "--alignment", "landmarks",
               "--landmarks", PP)

@@ -20,7 +20,7 @@ MESHLAB_FORMATS = {".ply", ".obj", ".off", ".stl"}
 
 ALIGN_ARGS = {"automatic": "auto", "landmarks": "landmarks", "none": "none"}
 #: the core's fit options a project fit takes, passed on to ``shapespace fit`` by their flags
-FIT_OPTIONS = ("model_landmarks", "tau", "box", "max_level", "samples", "units")
+FIT_OPTIONS = ("model_landmarks", "tau", "box", "max_level", "samples", "units", "expression")
 
 _IDENTITY = "1 0 0 0 0 1 0 0 0 0 1 0 0 0 0 1 \n"
 
@@ -65,10 +65,10 @@ def _scan_for_meshlab(scan: Path, out_prefix: Path, units: str | None) -> Path:
 
 def fit_to_project(scan, model, output, alignment="automatic", landmarks=None, model_landmarks=None,
                    tau=FitOptions.tau, box=FitOptions.box, max_level=None, samples=FitOptions.samples,
-                   units=None) -> dict:
+                   units=None, expression=None) -> dict:
     """Fit ``model`` to ``scan`` and write ``output`` (.mlp) with ``<stem>_fit.ply`` and ``<stem>_fit.json``.
 
-    ``model_landmarks`` ... ``units`` are the core's fit options
+    ``model_landmarks`` ... ``expression`` are the core's fit options
     (:class:`shapespace.options.FitOptions`, whose defaults these are;
     ``max_level`` < 0: all levels). Returns the fit report (the core's JSON).
     Raises ProjectError with the core's one-line message on failure; then no
@@ -90,6 +90,7 @@ def fit_to_project(scan, model, output, alignment="automatic", landmarks=None, m
     if landmarks:
         cmd += ["--landmarks", str(landmarks)]
     values = dict(model_landmarks=model_landmarks, tau=tau, box=box, samples=samples, units=units,
+                  expression=expression,
                   max_level=None if max_level is None or max_level < 0 else max_level)
     for name in FIT_OPTIONS:             # the command line checks them (one-line errors)
         cmd += FitOptions.get(name).argv(values[name])
