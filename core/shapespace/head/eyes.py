@@ -255,7 +255,7 @@ def occlusion_texture(size: int = 128) -> np.ndarray:
     """The lids' soft shadow on the eye: dark, most opaque at the strip's edges (the lids, v = 0 and
     1 of ICT's occlusion strip), clear in the middle (the open eye): (size, size, 4) uint8."""
     v = 1.0 - (np.arange(size) + 0.5) / size
-    alpha = 0.55 * np.abs(2.0 * v - 1.0) ** 3
+    alpha = 0.3 * np.abs(2.0 * v - 1.0) ** 4
     img = np.zeros((size, size, 4))
     img[..., :3] = (0.12, 0.07, 0.06)
     img[..., 3] = alpha[:, None]
