@@ -73,7 +73,8 @@ _DOCS = {
         "select the scan again (ms.set_current_mesh(id)) before the next fit. "
         "Returns {'median_distance_mm', 'mean_distance_mm', 'max_distance_mm', "
         "'std_distance_mm' (NaN: no value), 'coverage', 'energy', 'seconds', 'scale_to_mm', "
-        "'vertices', 'quality' ('ok' or 'poor fit: <reasons>'), 'quality_ok', 'quality_reasons'; with "
+        "'vertices', 'quality' ('ok' or 'poor fit: <reasons>'), 'quality_ok', 'quality_reasons', "
+        "'expression_weights' (name -> weight, when the expression was fitted); with "
         "head: 'head_vertices', 'head_textures', 'scan_textures' (the layer's textures baked)}."),
     "generate_statistical_shape_model_sample": (
         "Add a layer with a face of the model: the mean face (sigma=0) or a random one "
@@ -334,7 +335,8 @@ def load(build: bool | None = None, precision: str = "double") -> Path:
 
 
 def _with_quality_text(fit):
-    """The fit filter, returning also the verdict in words (``quality``): pymeshlab returns numbers only.
+    """The fit filter, returning also the verdict in words (``quality``) and ``expression_weights``
+    (name -> weight, when the scan's expression was fitted): pymeshlab returns numbers only.
 
     The filter saves its report where ``report`` says (a temporary file when
     not given); the verdict's reasons are read from it.
@@ -348,11 +350,14 @@ def _with_quality_text(fit):
             path = given or os.path.join(tmp, "fit.json")
             out = fit(self, **dict(kwargs, report=path)) or {}
             try:
-                quality = json.loads(Path(path).read_text(encoding="utf-8")).get("quality") or {}
+                report = json.loads(Path(path).read_text(encoding="utf-8"))
             except (OSError, ValueError):
-                quality = {}
+                report = {}
+        quality = report.get("quality") or {}
         reasons = quality.get("reasons") or []
         out["quality"] = "poor fit: " + "; ".join(reasons) if quality.get("verdict") == "poor" else "ok"
+        if report.get("expression_weights"):
+            out["expression_weights"] = dict(report["expression_weights"])
         return out
 
     return fit_statistical_shape_model

@@ -13,7 +13,10 @@
 #include <vcg/complex/algorithms/update/bounding.h>
 #include <vcg/complex/algorithms/update/normal.h>
 
+#include <algorithm>
 #include <limits>
+#include <utility>
+#include <vector>
 
 #include <QDir>
 #include <QFile>
@@ -574,6 +577,19 @@ std::map<std::string, QVariant> FilterShapespacePlugin::fit(
 	log("shapespace fit: median %.3f mm, mean %.3f mm, max %.3f mm, %.0f %% within tau, %.1f s",
 	    out["median_distance_mm"].toDouble(), out["mean_distance_mm"].toDouble(),
 	    out["max_distance_mm"].toDouble(), 100 * out["coverage"].toDouble(), out["seconds"].toDouble());
+	const QJsonObject weights = rep.value("expression_weights").toObject();
+	if (!weights.isEmpty()) {
+		// the scan's fitted expression, strongest first (all of them are in the report file)
+		std::vector<std::pair<double, QString>> ws;
+		for (auto it = weights.constBegin(); it != weights.constEnd(); ++it)
+			ws.emplace_back(it.value().toDouble(0.0), it.key());
+		std::sort(ws.begin(), ws.end(), [](const auto& a, const auto& b) { return a.first > b.first; });
+		QStringList strongest;
+		for (const auto& w : ws)
+			if (w.first >= 0.1 && strongest.size() < 8) strongest << QString("%1 %2").arg(w.second).arg(w.first, 0, 'f', 2);
+		log("shapespace fit: expression (%d shapes): %s", int(ws.size()),
+		    strongest.isEmpty() ? "neutral (no weight above 0.1)" : qUtf8Printable(strongest.join(", ")));
+	}
 	if (poor)
 		log(GLLogStream::WARNING, "shapespace fit: poor fit: %s", qUtf8Printable(reasons.join("; ")));
 	if (cb) cb(100, "shapespace: done");
