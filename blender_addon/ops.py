@@ -398,6 +398,7 @@ def create_head_object(context, head: convert.HeadOutput, scan_name: str, matrix
             key.value = float(head.weights.get(key_name, 0.0))       # the scan's expression (issue 30)
     obj["fit_scan"] = scan_name
     obj["head_info"] = json.dumps(head.info)
+    obj["expression_weights"] = json.dumps(head.weights)        # the fitted expression (the keys' values)
     return obj
 
 

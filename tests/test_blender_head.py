@@ -64,6 +64,12 @@ def test_head_in_blender(bpy_python, head_inputs, tmp_path):  # noqa: F811
     assert h["vertex_groups"][:2] == ["face", "head_and_neck"] and len(h["vertex_groups"]) == 17
     assert h["shape_keys"][0] == "Basis" and len(h["shape_keys"]) == 58 and "jawOpen" in h["shape_keys"]
     assert h["key_ranges"]["jawOpen"] == [0.0, 1.0]
+    looks = h["looks"]                                             # the eyes: a clear cornea, alpha lashes
+    assert looks["M_CorneaLeft"]["render_method"] == "BLENDED" and looks["M_CorneaLeft"]["transparent_shadow"]
+    assert looks["M_EyeLashes"]["render_method"] == "DITHERED" and not looks["M_EyeLashes"]["backface_culling"]
+    assert looks["M_Face"]["render_method"] == "DITHERED" and looks["M_Face"]["backface_culling"]
+    weights = f["wavelet_head_info_weights"]                       # the shape keys at the fitted expression
+    assert h["key_values"] == pytest.approx({k: v for k, v in weights.items() if v}), (h["key_values"], weights)
     assert 0.005 < f["jaw_open_moves"] < 0.05                     # metres: fran is a metre scan
     assert 0.2 < f["head_extent"] < 0.5                            # a head, in metres
     assert f["head_info"]["skin_vertices_beyond_face"] > 0

@@ -52,6 +52,11 @@ def describe(obj):
         "vertex_groups": [g.name for g in obj.vertex_groups],
         "shape_keys": [k.name for k in keys],
         "key_ranges": {k.name: [k.slider_min, k.slider_max] for k in keys},
+        "key_values": {k.name: float(k.value) for k in keys if k.value},
+        "looks": {m.name.rsplit(" ", 1)[-1]: {"render_method": getattr(m, "surface_render_method", None),
+                                              "backface_culling": m.use_backface_culling,
+                                              "transparent_shadow": getattr(m, "use_transparent_shadow", None)}
+                  for m in me.materials if m},
     }
 
 
@@ -78,6 +83,7 @@ try:
     facts["wavelet_fit_points_to_head"] = bpy.data.objects["scan_fit"].get("fit_head_object")
     facts["jaw_open_moves"] = key_offset(head, "jawOpen")
     facts["head_info"] = json.loads(head["head_info"])
+    facts["wavelet_head_info_weights"] = json.loads(head["expression_weights"])
     # the scan's units: the head overlays the scan (metres for a metre scan)
     v = np.empty(len(head.data.vertices) * 3, dtype=np.float32)
     head.data.vertices.foreach_get("co", v)
