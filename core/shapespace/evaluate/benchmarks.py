@@ -104,7 +104,6 @@ def _head_timing_row(path, model, settings) -> dict:
     """:func:`fit_timing_row` with the head and its texture: a textured scan file fitted as the command line does."""
     import tempfile
     from ..fitting.api import fit
-    from ..head.colour_lookup import ColourLookup  # noqa: F401  (loaded before timing, as the fit's imports are)
     from ..io.scan_colours import read_scan_colours
     from .texture_measures import colour_errors, flat_share, skin_texels
     model.require_head()
