@@ -95,7 +95,7 @@ def test_the_cornea_is_split_off_the_sclera_in_front_of_the_iris(asset, head):
         # nothing opaque of the outer shell in front of the iris disc (30 degrees), no cornea beyond the limbus
         assert cornea[angle < eyes.IRIS_DEGREES].all()
         assert not cornea[angle > 45].any()
-        assert 250 < cornea.sum() < 330
+        assert 200 < cornea.sum() < 330
     assert eyes.LOOKS["M_CorneaLeft"].alpha == "BLEND" and eyes.LOOKS["M_CorneaLeft"].colour[3] < 0.2
 
 

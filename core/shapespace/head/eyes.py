@@ -6,8 +6,8 @@ sclera *and* the cornea's bulge in front of the iris, the inner one
 eye's centre) and the inside of the eye. An opaque outer shell hides the iris;
 here its front, the cornea, is its own transparent material (``M_Cornea*``,
 split by UVs: the sclera's UVs are polar around the cornea's apex at
-(0.5, 0.5), the limbus lies at a UV radius of 0.14, 36-40 degrees from the
-eye's axis). The inner shell gets a procedural iris texture (pupil, fibres,
+(0.5, 0.5); the cornea is cut at the UV radius 0.125, the vertex ring 32 degrees
+from the eye's axis, just beyond the iris disc's edge at 31). The inner shell gets a procedural iris texture (pupil, fibres,
 limbal ring) laid out by geometry (each texel's angle from the eye's axis);
 the lash cards get dark strands on an alpha texture; the eye occlusion
 (the lids' shadow on the eye), the eye blend and the tear film are thin and
@@ -24,8 +24,9 @@ import numpy as np
 CORNEA_OF = {"M_ScleraLeft": "M_CorneaLeft", "M_ScleraRight": "M_CorneaRight"}
 #: the iris material of each eye -> its sclera material (the eye's axis comes from the sclera)
 SCLERA_OF = {"M_IrisLeft": "M_ScleraLeft", "M_IrisRight": "M_ScleraRight"}
-#: UV radius of the limbus around the sclera shell's UV centre (the cornea lies inside)
-CORNEA_UV_RADIUS = 0.14
+#: UV radius of the cornea around the sclera shell's UV centre: the vertex ring at 32 degrees from the
+#: eye's axis, just beyond the iris disc (an opaque sclera from there hides the recessed shell behind)
+CORNEA_UV_RADIUS = 0.125
 #: the iris's outer edge and the pupil's, degrees from the eye's axis (ICT's iris disc ends at ~31)
 IRIS_DEGREES, PUPIL_DEGREES = 30.0, 9.0
 #: a neutral brown iris (sRGB 0..1) when the scan says nothing about the eyes
