@@ -221,7 +221,8 @@ def test_glb_animation_of_the_weights(head, tmp_path):
     with pytest.raises(ShapespaceError, match="noSuchShape"):
         write_head(tmp_path / "b.glb", head, animation={"times": [0], "weights": [[1]], "names": ["noSuchShape"]})
     with pytest.raises(ShapespaceError, match="to a .glb head only"):
-        write_head(tmp_path / "b.obj", head, animation={"times": times, "weights": w, "names": ["eyeBlink_L", "jawOpen"]})
+        write_head(tmp_path / "b.obj", head,
+                   animation={"times": times, "weights": w, "names": ["eyeBlink_L", "jawOpen"]})
     assert not list(tmp_path.glob("b*"))
 
 

@@ -7,8 +7,9 @@ eye's centre) and the inside of the eye. An opaque outer shell hides the iris;
 here its front, the cornea, is its own transparent material (``M_Cornea*``,
 split by UVs: the sclera's UVs are polar around the cornea's apex at
 (0.5, 0.5); the cornea is cut at the UV radius 0.125, the vertex ring 32 degrees
-from the eye's axis, just beyond the iris disc's edge at 31). The inner shell gets a procedural iris texture (pupil, fibres,
-limbal ring) laid out by geometry (each texel's angle from the eye's axis);
+from the eye's axis, just beyond the iris disc's edge at 31). The inner shell
+gets a procedural iris texture (pupil, fibres, limbal ring) laid out by
+geometry (each texel's angle from the eye's axis);
 the lash cards get dark strands on an alpha texture; the eye occlusion
 (the lids' shadow on the eye), the eye blend and the tear film are thin and
 transparent. :data:`LOOKS` holds every head material's look for the writers
