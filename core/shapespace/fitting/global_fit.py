@@ -18,6 +18,8 @@ TANGENTIAL = 0.1
 #: the joint fit of identity and expression stops when an iteration lowers its objective by less than
 #: this fraction (its scan-to-model term keeps changing by a little as the correspondences do)
 JOINT_REL_TOL = 1e-3
+#: ... and halves a step that made it worse up to this many times before it undoes it and stops
+JOINT_HALVINGS = 2
 
 
 def fit_global(model, target, tau: float, box: float | None, gaussian: float, max_evals: int, init=None,
@@ -404,7 +406,7 @@ def _joint_gauss_newton(model, target, pose, tau, box, iterations, tangential, s
     lo_x, hi_x = np.r_[-box * model.std_, np.zeros(k)], np.r_[box * model.std_, np.ones(k)]
     move_scale = np.r_[np.ones(d), np.sqrt((cols ** 2).sum(axis=1)).max(axis=0)]
     gram_all = np.dot(flat_phi.T, flat_phi * np.repeat(w, 3)[:, None])
-    it, last, previous = 0, np.inf, None
+    it, last, previous, halvings = 0, np.inf, None, 0
     energy = nearest = first_energy = None
     for it in range(1, iterations + 1):
         x = model.mean_ + np.einsum("i,nji->nj", theta, phi)
@@ -429,10 +431,19 @@ def _joint_gauss_newton(model, target, pose, tau, box, iterations, tangential, s
             extra = extra + (np.r_[np.zeros(d, bool), np.ones(k, bool)],)
         objective = float(tangential * np.einsum("n,ni,ni->", wk, r, r)
                           + (1.0 - tangential) * np.einsum("n,n,n->", wk, rn, rn)) + value + value_s2m
+        if it > 1 and objective > last and halvings < JOINT_HALVINGS:
+            # a step that made it worse: half of it (the scan-to-model term's pairs change fast
+            # when lids or lips move a lot, and a full step can overshoot)
+            halvings += 1
+            theta = 0.5 * (previous[0] + theta)
+            pose = previous[1]
+            energy = nearest = None
+            continue
         if it > 1 and objective > (1.0 - rel_tol) * last:
             if objective > last:
                 theta, pose, energy, nearest = previous
             break
+        halvings = 0
         last = objective
         previous = (theta.copy(), pose, energy, nearest)
         prior = (np.r_[np.zeros(d), h_diag], np.r_[np.zeros(d), g_prior])
