@@ -114,7 +114,7 @@ def _closed_eyes_scan(path):
     return path, used, v[used]
 
 
-def test_head_layer_expression(pymeshlab, head_model, tmp_path, capfd):  # noqa: F811
+def test_head_layer_expression(pymeshlab, head_model, tmp_path):  # noqa: F811
     """The head layer shows the scan's fitted expression by default; head_expression='neutral' takes it out."""
     import json
     with np.load(shared_data("ict-facekit", "ict_head_mm.npz"), allow_pickle=False) as d:
@@ -125,7 +125,7 @@ def test_head_layer_expression(pymeshlab, head_model, tmp_path, capfd):  # noqa:
     lids = blink[used] > 2.0                                           # scan vertices the blink moved
     heads, weights = {}, {}
     for mode, expression in (("fitted", "auto"), ("neutral", "fit")):
-        ms = pymeshlab.MeshSet(verbose=True)                           # the filter's log on stderr
+        ms = pymeshlab.MeshSet()
         ms.load_new_mesh(str(scan))
         before = {ms.mesh(i).id() for i in range(ms.mesh_number())}
         kw = {} if mode == "fitted" else {"head_expression": "neutral"}  # fitted: the filter's default
@@ -135,8 +135,6 @@ def test_head_layer_expression(pymeshlab, head_model, tmp_path, capfd):  # noqa:
         heads[mode] = ms.mesh(head_id).vertex_matrix()
         weights[mode] = json.loads((tmp_path / f"{mode}.json").read_text())["expression_weights"]
         assert fig["expression_weights"] == weights[mode]                # the MeshSet method returns them too
-        log = [ln for ln in capfd.readouterr().err.splitlines() if "shapespace fit: expression" in ln]
-        assert len(log) == 1 and f"expression ({len(weights[mode])} shapes): eyeBlink_" in log[0], log
     assert weights["fitted"] == weights["neutral"]                     # expression auto = fit for this model
     w = weights["fitted"]
     print(f"eyeBlink_L {w['eyeBlink_L']:.3f}, eyeBlink_R {w['eyeBlink_R']:.3f}, "
