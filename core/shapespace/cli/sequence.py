@@ -120,8 +120,8 @@ def cmd_bench_sequence(args) -> int:
     if args.json:
         check_writable(args.json)
     rows = {}
-    print(f"{'model':<22} {'frames':>6} {'worst used':>10} {'mean':>7} {'one identity':>12} {'first s':>8} "
-          f"{'frame s':>8} {'plain s':>8} {'ratio':>6}")
+    print(f"{'model':<22} {'frames':>6} {'worst used':>10} {'mean':>7} {'alone: worst':>12} {'mean':>7} "
+          f"{'one identity':>12} {'first s':>8} {'frame s':>8} {'plain s':>8} {'ratio':>6}")
     for spec in args.models:
         model = load_model(spec)
         model.require_head()
@@ -132,10 +132,12 @@ def cmd_bench_sequence(args) -> int:
         s = r["summary"]
         num = (lambda v, f: "-" if v is None else format(v, f))
         print(f"{str(spec)[-22:]:<22} {s['fitted']:>3}/{s['frames']:<2} {s['worst_used']:10.3f} {s['mean']:7.3f} "
+              f"{num(s['plain_worst_used'], '12.3f'):>12} {num(s['plain_mean'], '7.3f'):>7} "
               f"{'yes' if s['same_identity'] else 'NO':>12} {s['neutral_frame_s']:8.2f} "
               f"{num(s['sequence_frame_s'], '8.2f'):>8} {num(s['plain_frame_s'], '8.2f'):>8} {num(s['ratio'], '6.2f'):>6}")
-    print("weights: the worst error among the shapes each frame used, the mean over all shapes and frames; "
-          "seconds: the neutral frame, then the mean of the others in the sequence and fitted alone")
+    print("weights: the worst error among the shapes each frame used, the mean over all shapes and frames, in the "
+          "sequence and with each frame fitted alone; seconds: the neutral frame, then the mean of the others in "
+          "the sequence and fitted alone")
     if args.json:
         with atomic_file(args.json, "w") as fh:
             fh.write(dumps(rows, indent=2))

@@ -109,7 +109,9 @@ def sequence_errors(model, n_frames: int = 30, noise: float = 0.3, samples=None,
         ``frames``: per frame ``worst_used``, ``mean``, ``seconds`` (in the
         sequence) and ``plain_seconds``; ``summary``: the worst of
         ``worst_used`` over the frames, the mean of ``mean``, whether every
-        frame has the neutral frame's identity (``same_identity``), the mean
+        frame has the neutral frame's identity (``same_identity``), the
+        frames aligned again after a poor tracked fit (``realigned``), the
+        plain fits' ``plain_worst_used`` and ``plain_mean``, the mean
         seconds of the frames after the first in the sequence and alone, and
         their ratio.
     """
@@ -132,10 +134,13 @@ def sequence_errors(model, n_frames: int = 30, noise: float = 0.3, samples=None,
         if it.status == "ok":
             row.update(weight_errors(asset, truth[it.index], expression_weights(it.result)))
             row["identity_change"] = float(np.abs(np.asarray(it.result.params) - first.params).max())
+            row["realigned"] = "tracking" in it.result.settings.get("alignment", {})
         if plain and it.index > 0:
             t0 = time.perf_counter()
-            fit(model, frames[it.index], **kw)
+            alone = fit(model, frames[it.index], **kw)
             row["plain_seconds"] = time.perf_counter() - t0
+            errors = weight_errors(asset, truth[it.index], expression_weights(alone))
+            row.update(plain_worst_used=errors["worst_used"], plain_mean=errors["mean"])
         rows.append(row)
     rows.sort(key=lambda r: r["frame"])
     ok = [r for r in rows if r["status"] == "ok"]
@@ -145,6 +150,9 @@ def sequence_errors(model, n_frames: int = 30, noise: float = 0.3, samples=None,
     summary = {"frames": n_frames, "fitted": len(ok),
                "worst_used": max(r["worst_used"] for r in ok), "mean": float(np.mean([r["mean"] for r in ok])),
                "same_identity": all(r["identity_change"] == 0.0 for r in ok),
+               "realigned": sum(r["realigned"] for r in ok),
+               "plain_worst_used": max((r["plain_worst_used"] for r in later if "plain_worst_used" in r), default=None),
+               "plain_mean": float(np.mean([r["plain_mean"] for r in later])) if plain and later else None,
                "neutral_frame_s": rows[0]["seconds"], "sequence_frame_s": seq_s, "plain_frame_s": plain_s,
                "ratio": seq_s / plain_s if seq_s and plain_s else None, "noise_mm": noise}
     return {"frames": rows, "summary": summary}
