@@ -160,13 +160,13 @@ def fit_sequence(model, frames, out_dir, *, neutral_frame: int = 0, fps: float =
         colliding outputs, an option out of range; after: a neutral frame
         that cannot be fitted (nothing else can be).
     """
-    from ..fitting.sequence import animation, check_neutral_frame, fit_frames, frame_seconds
+    from ..fitting.sequence import animation, check_neutral_frame, fit_frames, frame_seconds, sequence_options
     from ..store import load_model
     from ..store.catalog import resolve_model
     t0 = time.perf_counter()
     fps = float(fps)
     if not fps > 0 or fps == float("inf"):
-        raise ShapespaceError(f"--fps must be > 0, got {fps:g}")
+        raise ShapespaceError(f"fps must be > 0, got {fps:g}")
     frames = plan.find_scans(frames)
     k = check_neutral_frame(neutral_frame, len(frames))
     out_dir = Path(out_dir)
@@ -182,6 +182,7 @@ def fit_sequence(model, frames, out_dir, *, neutral_frame: int = 0, fps: float =
         head_files(head)                                   # a head format, or one line
         if find(head, "write-head").name != "glb":
             raise ShapespaceError(f"{head}: a sequence's head carries an animation: name it *.glb")
+    sequence_options(loaded, settings=options)          # every option checked before any fit
     model_stamp = {"path": str(model_path.resolve()), "sha256": plan.sha256_bytes(model_path.read_bytes())}
     fit_settings = {n: v for n, v in options.items() if n != "head"}
     settings = dict(fit_settings, coords=coords, params=params,

@@ -98,6 +98,23 @@ def _attempt(index, frame, fit_one, neutral=False) -> FrameFit:
     return FrameFit(index, name, "failed", error=error, seconds=time.perf_counter() - t0, neutral=neutral)
 
 
+def sequence_options(model, options=None, head_options=None, settings=None):
+    """The validated options of a sequence's fits (:func:`shapespace.fitting.api.fit_options`).
+
+    Raises
+    ------
+    ShapespaceError
+        A value out of range, or ``align="landmarks"`` (a sequence is
+        aligned automatically, then frame by frame).
+    """
+    from .api import fit_options
+    opts, head = fit_options(model, options, head_options, settings)
+    if opts.align == "landmarks":
+        raise ShapespaceError("a sequence is aligned automatically (the neutral frame) and then frame by "
+                              "frame; align='landmarks' needs landmark files (use 'auto' or 'none')")
+    return opts, head
+
+
 def fit_frames(model, frames, *, neutral_frame: int = 0, skip=(), options=None, head_options=None,
                progress=None, **settings):
     """Fit a sequence: the neutral frame first (its identity), then every other frame with that identity held.
@@ -145,14 +162,11 @@ def fit_frames(model, frames, *, neutral_frame: int = 0, skip=(), options=None, 
         or a neutral frame that cannot be fitted (one line naming it: no
         other frame can be fitted without its identity).
     """
-    from .api import fit, fit_options, resolve_model
+    from .api import fit, resolve_model
     frames = list(frames)
     k = check_neutral_frame(neutral_frame, len(frames))
     model = resolve_model(model)
-    opts, head = fit_options(model, options, head_options, settings)
-    if opts.align == "landmarks":
-        raise ShapespaceError("a sequence is aligned automatically (the neutral frame) and then frame by "
-                              "frame; align='landmarks' needs landmark files (use 'auto' or 'none')")
+    opts, head = sequence_options(model, options, head_options, settings)
     skip = {int(i) % len(frames) for i in skip}
 
     def report(i, item=None):
