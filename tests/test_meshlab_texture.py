@@ -75,7 +75,7 @@ def _atlas_scan(folder, asset, truth):
         sub = has[:, region]
         _, (iy, ix) = ndimage.distance_transform_edt(~sub, return_indices=True)
         img[:, region] = img[:, region][iy, ix]
-    img[:, (cols >= GAP[0]) & (cols <= GAP[1])] = 0.0               # the black gap
+    # the gap stays black (zeros) but where a seam triangle's own corners reach into it
     Image.fromarray(np.round(img * 255).astype(np.uint8)).save(folder / "atlas.png")
     (folder / "atlas.mtl").write_text("newmtl skin\nKd 1 1 1\nmap_Kd atlas.png\n")
     k = np.arange(3 * len(f)).reshape(-1, 3) + 1
@@ -153,7 +153,8 @@ def test_head_layer_gets_the_scan_texture(pymeshlab, setup, tmp_path):  # noqa: 
     print(f"face: mean error {err.mean(axis=0).round(4)}; off by > 60/255: {far.mean():.4%} of all, "
           f"{far[seam].mean():.4%} of {seam.sum()} corners within 6 mm of the seam")
     assert np.all(err.mean(axis=0) < 0.04)
-    # a scan read with one UV per vertex collapses the seam: 16 % of the seam's corners were off, 5 % overall
+    # a scan read with one UV per vertex collapses the seam: 16 % of the seam's corners were off, 5 % overall;
+    # now 2.3 % and 0.63 %, the rest a dotted dark line along the head's own UV midline (the core's bake)
     assert far.mean() <= 0.02 and far[seam].mean() <= 0.05
 
 
