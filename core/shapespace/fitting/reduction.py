@@ -197,9 +197,9 @@ class VoxelIndex:
         elsewhere anything not below it).
     tree : cKDTree, optional
         Of ``centres`` (the fit's tree, when the fit uses the centres).
-    extra : callable(points (q, 3)) -> ndarray (q,), optional
-        Exact distance to items kept outside the voxels (a mesh's large
-        triangles); the result is the smaller of the two.
+    extra : callable(points (q, 3), bound (q,)) -> ndarray (q,), optional
+        ``min(bound, exact distance)`` to items kept outside the voxels (a
+        mesh's large triangles); the result is the smaller of the two.
     """
 
     def __init__(self, groups, centres, reach, item_distance, tree=None, extra=None):
@@ -235,7 +235,8 @@ class VoxelIndex:
         best = np.full(len(q), np.inf)
         np.minimum.at(best, owner, self.item_distance(q[owner], items))
         if self.extra is not None:
-            best = np.minimum(best, self.extra(q))
+            # only where an outside item may beat the nearest voxel's: the same minimum
+            best = self.extra(q, best)
         lists = self.tree.query_ball_point(q, best + self.max_reach, workers=workers)
         n = np.fromiter((len(x) for x in lists), np.int64, len(lists))
         vox = np.fromiter(itertools.chain.from_iterable(lists), np.int64, int(n.sum()))

@@ -274,13 +274,18 @@ class TriangleDistance:
         # slack for rounding in the bounds, relative to the mesh size
         self._slack = 1e-9 * (extent + self.cover) + 1e-12
 
-    def distance(self, points) -> np.ndarray:
+    def distance(self, points, bound=None) -> np.ndarray:
         """Distance of each point to the nearest triangle.
 
         Parameters
         ----------
         points : array_like, shape (q, 3)
             Query points, mm; rows with NaN give NaN.
+        bound : ndarray (q,), optional
+            Known upper bounds (mm, finite): the answer is then
+            ``min(distance, bound)``, the same value, found without the
+            triangles that cannot beat the bound (rows far from the mesh
+            cost one nearest-sample query).
 
         Returns
         -------
@@ -293,6 +298,8 @@ class TriangleDistance:
         if ok.size == 0:
             return out
         q = p[ok]
+        if bound is not None:
+            return self._bounded(q, np.asarray(bound, dtype=np.float64)[ok], ok, out)
         best, dk_last, first = self._nearest(q, self.k, None)
         if self.k < self.tree.n:
             unsure = np.flatnonzero(dk_last - self.cover - self._slack < best)
@@ -300,6 +307,23 @@ class TriangleDistance:
             unsure = unsure[np.argsort(self._leaf_rank[first[unsure]], kind="stable")]
             if unsure.size:
                 best[unsure] = self._second_round(q[unsure], best[unsure])
+        out[ok] = best
+        return out
+
+    def _bounded(self, q: np.ndarray, bound: np.ndarray, ok: np.ndarray, out: np.ndarray) -> np.ndarray:
+        """:meth:`distance` of the finite rows ``ok`` (q, 3) with upper bounds ``bound`` (q,) into ``out``."""
+        best = bound.copy()
+        # a triangle is at least (distance to its nearest sample) - cover away: most rows stop here
+        d1, i1 = self.tree.query(q, k=1, workers=kdtree_workers())
+        rows = np.flatnonzero(d1 - self.cover - self._slack < best)
+        if rows.size:
+            sub, dk_last, _ = self._nearest(q[rows], self.k, best[rows])
+            best[rows] = sub
+            if self.k < self.tree.n:
+                unsure = rows[dk_last - self.cover - self._slack < sub]
+                unsure = unsure[np.argsort(self._leaf_rank[i1[unsure]], kind="stable")]
+                if unsure.size:
+                    best[unsure] = self._second_round(q[unsure], best[unsure])
         out[ok] = best
         return out
 
