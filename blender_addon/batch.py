@@ -323,8 +323,8 @@ def run_sequence(args, frames) -> int:
     try:
         run = fit_sequence(args.model, frames, args.out, neutral_frame=args.neutral_frame, fps=args.fps,
                            head=args.out / "head.glb", options=sequence_options(args),
-                           on_frame=lambda row: print(f"frame {row['frame']}: {row['status']} {row['scan']}"
-                                                      + (f": {row['error']}" if row["error"] else ""),
+                           on_frame=lambda row: print(f"frame {row['frame']}: {row['status']} "
+                                                      + (row["error"] or row["scan"]),
                                                       file=sys.stderr if row["error"] else sys.stdout,
                                                       flush=True))
     except ShapespaceError as exc:

@@ -44,7 +44,8 @@ def take(tmp_path_factory):
     code = main(["fit-sequence", str(tmp / "pca.npz"), str(folder), "--out", str(out), "--head",
                  str(out / "head.glb"), "--fps", "24"])
     # the single-scan figures of these frames: each fitted alone (identity, expression and pose)
-    plain = {i: shapespace.fit(model, folder / f"frame_{i:03d}.ply").expression_weights for i in range(1, N_FRAMES)}
+    plain = {i: shapespace.fit(model, folder / f"frame_{i:03d}.ply", expression="fit").expression_weights
+             for i in range(1, N_FRAMES)}
     return {"tmp": tmp, "model": tmp / "pca.npz", "frames": folder, "out": out, "truth": truth,
             "asset": asset, "code": code, "plain": plain}
 
@@ -136,7 +137,8 @@ def test_refusals_before_any_fit(take, tmp_path, capsys):
     for args, words in ((["--neutral-frame", "7"], "neutral frame must be within 0..2"),
                         (["--head", str(tmp_path / "head.obj")], "name it *.glb"),
                         (["--fps", "0"], "fps must be > 0"),
-                        (["--align", "landmarks"], "align='landmarks' needs landmark files")):
+                        (["--align", "landmarks"], "align='landmarks' needs landmark files"),
+                        (["--expression", "none"], "nothing but their pose")):
         assert main(["fit-sequence", str(take["model"]), str(take["frames"]), "--out", str(out), *args]) == 1
         assert words in err_line(capsys)
         assert not list(out.glob("*.json"))

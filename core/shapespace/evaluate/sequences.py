@@ -126,7 +126,7 @@ def sequence_errors(model, n_frames: int = 30, noise: float = 0.3, samples=None,
         seed = int(m.group(1)) if m else 0
     identity = held_out_identities(asset, 1, samples, seed)[0]
     frames, truth = sequence_frames(asset, identity, n_frames, rng=rng, noise=noise)
-    kw = dict(fit_kw or {}, units="mm")
+    kw = dict({"expression": "fit"}, **(fit_kw or {}), units="mm")     # the plain fits fit it too
     rows, first = [], None
     for it in fit_frames(model, frames, **kw):        # each frame's plain fit right after it: the same load
         first = it.result if first is None else first

@@ -104,15 +104,24 @@ def sequence_options(model, options=None, head_options=None, settings=None):
     Raises
     ------
     ShapespaceError
-        A value out of range, or ``align="landmarks"`` (a sequence is
-        aligned automatically, then frame by frame).
+        A value out of range, ``align="landmarks"`` (a sequence is aligned
+        automatically, then frame by frame), a model without the ICT
+        expressions, or ``expression="none"``. The expression is fitted
+        whatever ``FitOptions.expression``'s default.
     """
     from .api import fit_options
+    from .expression import has_expressions
     opts, head = fit_options(model, options, head_options, settings)
     if opts.align == "landmarks":
         raise ShapespaceError("a sequence is aligned automatically (the neutral frame) and then frame by "
                               "frame; align='landmarks' needs landmark files (use 'auto' or 'none')")
-    return opts, head
+    if not has_expressions(model):
+        raise ShapespaceError("a sequence fits an expression per frame: the model needs the ICT head's "
+                              "expressions (train it from an ICT-FaceKit head source)")
+    if opts.expression == "none":
+        raise ShapespaceError("expression='none' would leave a sequence's frames nothing but their pose to "
+                              "fit; leave it out (a sequence fits the expressions)")
+    return opts.replace(expression="fit"), head
 
 
 def fit_frames(model, frames, *, neutral_frame: int = 0, skip=(), options=None, head_options=None,
