@@ -50,7 +50,7 @@ SMILE_JAW = {"mouthSmile_L": 0.6, "mouthSmile_R": 0.6, "jawOpen": 0.4}
 def test_an_expressive_face_gives_its_weights_a_face_that_shows_them_and_a_neutral_head(models, kind):
     model = models[kind]
     points, truth, basis = _expressive_scan(model, SMILE_JAW)
-    fit = shapespace.fit(model, points, align="none", units="mm", head=True, **KW[kind])
+    fit = shapespace.fit(model, points, align="none", units="mm", head=True, expression="fit", **KW[kind])
     none = shapespace.fit(model, points, align="none", units="mm", expression="none", **KW[kind])
     got = _weights(fit, basis.names)
     assert set(fit.expression_weights) == set(basis.names) and none.expression_weights == {}
@@ -84,7 +84,7 @@ def test_an_expressive_face_gives_its_weights_a_face_that_shows_them_and_a_neutr
 def test_closed_eyes_are_found(models):
     model = models["pca"]
     points, truth, basis = _expressive_scan(model, {"eyeBlink_L": 1.0, "eyeBlink_R": 1.0})
-    fit = shapespace.fit(model, points, align="none", units="mm")
+    fit = shapespace.fit(model, points, align="none", units="mm", expression="fit")
     assert fit.expression_weights["eyeBlink_L"] >= 0.6 and fit.expression_weights["eyeBlink_R"] >= 0.6, \
         fit.expression_weights
     others = [w for n, w in fit.expression_weights.items() if not n.startswith("eyeBlink")]
@@ -94,7 +94,7 @@ def test_closed_eyes_are_found(models):
 def test_a_neutral_face_gets_weights_near_zero(models):
     model = models["pca"]
     points, _, _ = _expressive_scan(model, {})
-    fit = shapespace.fit(model, points, align="none", units="mm")
+    fit = shapespace.fit(model, points, align="none", units="mm", expression="fit")
     w = np.array(list(fit.expression_weights.values()))
     assert w.mean() < 0.01 and w.max() < 0.1, fit.expression_weights
 
@@ -159,8 +159,8 @@ def test_closed_lips_stay_closed_on_a_real_scan(models):
     lms = shared_data("scans", "meshmonk", "DemoFaceLandmarks.csv")
     kw = dict(landmarks=lms, max_level=4, head=True,
               model_landmarks=["right_eye_inner", "left_eye_inner", "nose_tip", "mouth_right", "mouth_left"])
-    fit = shapespace.fit(model, scan, **kw)
-    none = shapespace.fit(model, scan, expression="none", **kw)
+    fit = shapespace.fit(model, scan, expression="fit", **kw)
+    none = shapespace.fit(model, scan, **kw)                     # the default: none
     asset = model.head_
     assert lip_gap(asset, asset.neutral) < 1.0                  # ICT's own lips are closed
     gap_fit, gap_none = lip_gap(asset, fit.head.vertices), lip_gap(asset, none.head.vertices)

@@ -124,7 +124,7 @@ def test_head_layer_expression(pymeshlab, head_model, tmp_path):  # noqa: F811
     scan, used, scan_v = _closed_eyes_scan(tmp_path / "closed_eyes.ply")
     lids = blink[used] > 2.0                                           # scan vertices the blink moved
     heads, weights = {}, {}
-    for mode, expression in (("fitted", "auto"), ("neutral", "fit")):
+    for mode, expression in (("fitted", "fit"), ("neutral", "fit")):
         ms = pymeshlab.MeshSet()
         ms.load_new_mesh(str(scan))
         before = {ms.mesh(i).id() for i in range(ms.mesh_number())}
@@ -135,7 +135,7 @@ def test_head_layer_expression(pymeshlab, head_model, tmp_path):  # noqa: F811
         heads[mode] = ms.mesh(head_id).vertex_matrix()
         weights[mode] = json.loads((tmp_path / f"{mode}.json").read_text())["expression_weights"]
         assert fig["expression_weights"] == weights[mode]                # the MeshSet method returns them too
-    assert weights["fitted"] == weights["neutral"]                     # expression auto = fit for this model
+    assert weights["fitted"] == weights["neutral"]                     # the same fit, two head layers
     w = weights["fitted"]
     print(f"eyeBlink_L {w['eyeBlink_L']:.3f}, eyeBlink_R {w['eyeBlink_R']:.3f}, "
           f"mean of the other {len(w) - 2}: {np.mean([x for k, x in w.items() if not k.startswith('eyeBlink')]):.3f}")

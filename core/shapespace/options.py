@@ -373,8 +373,8 @@ class FitOptions(_Options):
         choices=("global", "mean"))
     expression: str | None = option(
         None, str, "fit the scan's facial expression (the model's ICT expression shapes, weights 0..1) "
-        "together with the identity, or none (the scan is taken as neutral); default: fit when the model "
-        "has expressions, else none", label="Expression", choices=("fit", "none"), optional=True)
+        "together with the identity (models with ICT expressions; experimental), or none (the scan is "
+        "taken as neutral, the default)", label="Expression", choices=("fit", "none"), optional=True)
     seed: int = option(0, int, "seed of the surface sampling and RANSAC", label="Seed")
     n_scan_samples: int = option(
         80000, int, "a mesh scan that is not reduced is represented by this many surface samples plus its "

@@ -50,8 +50,8 @@ def fit(model, scan, landmarks=None, *, options=None, head_options=None, progres
     identity : FitResult, optional
         An earlier fit of the same model (e.g. a sequence's first or neutral
         frame): its identity (``params``) is held and only the pose and the
-        expression (``expression="fit"``, the default for a model with
-        expressions) are fitted, which costs less than a plain fit. The
+        expression (``expression="fit"``, the default with a held identity
+        for a model with expressions) are fitted, which costs less than a plain fit. The
         detail stage and the outputs are as usual.
     **settings
         Any field of :class:`FitOptions` or :class:`HeadOptions` by name
@@ -79,7 +79,11 @@ def fit(model, scan, landmarks=None, *, options=None, head_options=None, progres
     model = resolve_model(model)
     fitter = fitter_for(model)
     opts, head = fit_options(model, options, head_options, settings)
-    fitter.use_expression(opts.expression)
+    expression = opts.expression
+    if expression is None and identity is not None:       # a held identity: the frame differs by its expression
+        from .expression import has_expressions
+        expression = "fit" if has_expressions(model) else None
+    fitter.use_expression(expression)
     fitter.identity = held_identity(model, identity)
     result, ctx = pipeline.run(fitter, scan, landmarks, opts, progress=progress, name=name)
     result.expression_weights = fitter.weights_dict()

@@ -102,9 +102,10 @@ def has_expressions(model) -> bool:
 
 
 def resolved(option, model) -> str:
-    """``FitOptions.expression`` with its default: ``"fit"`` when the model has expressions, else ``"none"``."""
+    """``FitOptions.expression`` with its default, ``"none"``: the joint fit is asked for (``"fit"``), not
+    assumed, because on held-out identities its weights are not yet trustworthy (docs/fitting.md)."""
     if option is None:
-        return "fit" if has_expressions(model) else "none"
+        return "none"
     return str(option)
 
 
