@@ -180,3 +180,12 @@ def test_bench_expression_command(models, tmp_path, capsys):
         assert set(rows[mode]) == {"random", "closed_eyes", "neutral"}
         assert rows[mode]["random"]["worst_used_weight_error"] is not None
     assert rows["none"]["neutral"]["mean_weight"] == 0.0
+
+
+def test_a_held_identity_without_expression_is_one_line(models):
+    """fit(..., identity=R, expression="none") has nothing left to fit but the pose: refused in one line."""
+    model = models["pca"]
+    neutral, _, _ = _expressive_scan(model, {}, n_points=5000, seed=3)
+    first = shapespace.fit(model, neutral, align="none", units="mm")
+    with pytest.raises(ShapespaceError, match="expression='fit'"):
+        shapespace.fit(model, neutral, align="none", units="mm", identity=first, expression="none")

@@ -4,6 +4,7 @@ from __future__ import annotations
 import os
 import time
 
+from ..errors import ShapespaceError
 from . import pipeline
 from .fitters import fit_weights, fitter_for  # noqa: F401  (fit_weights: public name)
 from .head_stage import bake_texture, complete_head
@@ -84,6 +85,9 @@ def fit(model, scan, landmarks=None, *, options=None, head_options=None, progres
         from .expression import has_expressions
         expression = "fit" if has_expressions(model) else None
     fitter.use_expression(expression)
+    if identity is not None and fitter.expression is None:
+        raise ShapespaceError("identity= holds the identity and fits the expression: it needs expression='fit' "
+                              "and a model with ICT expression shapes")
     fitter.identity = held_identity(model, identity)
     result, ctx = pipeline.run(fitter, scan, landmarks, opts, progress=progress, name=name)
     result.expression_weights = fitter.weights_dict()
