@@ -277,7 +277,7 @@ def test_fit_head_on_a_colourless_cloud(head_setup, tmp_path, capsys):
     assert rc == 0 and captured.err.count("shapespace:") == 0, captured.err
     assert "no texture: the scan has no colour ->" in captured.out
     assert report["head"]["texture"].startswith("none: the scan has no colour")
-    assert not list(tmp_path.glob("h_*.png")) and "map_Kd" not in (tmp_path / "h.mtl").read_text()
+    assert not _skin_textures(tmp_path) and not _skin_maps(tmp_path / "h.mtl")
 
 
 def test_fit_head_with_an_unreadable_texture_says_so(head_setup, tmp_path, capsys):
@@ -302,7 +302,24 @@ def test_fit_head_with_an_unreadable_texture_says_so(head_setup, tmp_path, capsy
     assert "baked" not in captured.out
     assert report["head"]["texture"] == ("none: the scan's colours could not be read "
                                          f"({folder / '../tex.png'}: texture not read: outside the scan's folder)")
-    assert not list(tmp_path.glob("h_*.png"))
+    assert not _skin_textures(tmp_path)
     # the API (the texture stage reads the colours itself): the same line in the head's report
     r = shapespace.fit(model, folder / "face.obj", align="auto", head=True, texture_size=64)
     assert r.head.textures == {} and r.head.info["texture"] == report["head"]["texture"]
+
+
+def _skin_textures(folder) -> list:
+    """The baked skin PNGs beside a head ``h.*`` (the eyes' procedural textures are always written)."""
+    return sorted(p.name for m in ("M_Face", "M_BackHead") for p in folder.glob(f"h_{m}.png"))
+
+
+def _skin_maps(mtl) -> list:
+    """The skin materials of an MTL that name a texture (``map_Kd``)."""
+    found, current = [], None
+    for line in mtl.read_text().splitlines():
+        words = line.split()
+        if words[:1] == ["newmtl"]:
+            current = words[1]
+        elif words[:1] == ["map_Kd"] and current in ("M_Face", "M_BackHead"):
+            found.append(current)
+    return found
