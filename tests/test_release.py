@@ -21,6 +21,12 @@ PLUGIN = ROOT / "meshlab_plugin"
 SUM_LINE = re.compile(r"^([0-9a-f]{64})  (\S+)$")
 
 
+def _meshlab_environment() -> bool:
+    """Whether this environment was prepared for MeshLab (.ci/meshlab.sh leaves a marker in it)."""
+    marker = Path(sys.prefix) / "share" / "shapespace_meshlab" / "CI_REQUIRED"
+    return os.environ.get("SHAPESPACE_REQUIRE_MESHLAB") == "1" or marker.is_file()
+
+
 def _skip_or_fail(reason):
     if os.environ.get("SHAPESPACE_CI") == "1":
         pytest.fail(reason + " (SHAPESPACE_CI=1 requires the release tests)")
@@ -102,7 +108,10 @@ def test_checksums_catch_a_changed_file(python_dists, tmp_path):
 def test_one_meshlab_archive(tmp_path):
     """The double-precision plugin archive (the plugin load-checked first), with SHA256SUMS."""
     if importlib.util.find_spec("pymeshlab") is None:
-        _skip_or_fail("pymeshlab is not installed (pip install -e '.[meshlab]')")
+        reason = "pymeshlab is not installed (pip install -e '.[meshlab]')"
+        if _meshlab_environment():
+            _skip_or_fail(reason)
+        pytest.skip(reason + ": this environment has no MeshLab (CI's numpy 1.26 / bpy one)")
     if shutil.which("cmake") is None:
         _skip_or_fail("cmake is not installed (the plugin is built if it is missing)")
     dist = tmp_path / "dist"
