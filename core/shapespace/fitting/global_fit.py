@@ -268,6 +268,34 @@ def _gauss_newton_step(basis, wk, keep, r, nrm, rn, f, s, pose, bound, tangentia
     return s, pose, moved
 
 
+def _truncated_residuals(f, target, w, tau):
+    """Eq. 12's truncated correspondences of the posed model ``f`` (n, 3) mm, as a Gauss-Newton step uses them.
+
+    Returns ``(nearest, energy, keep, wk, r, nrm, rn)``: the nearest scan
+    points ``(d2, idx)``, the truncated energy, the vertices kept (within
+    ``tau`` and of weight > 0) and, per vertex and zero where left out, the
+    weight (n,), the residual to the nearest scan point (n, 3), its normal
+    (n, 3) and the residual along it (n,).
+    """
+    n = len(f)
+    d2, idx = target.nearest(f, bound=tau)
+    energy = float((w * np.minimum(d2, tau * tau)).sum())
+    keep = (d2 < tau * tau) & (w > 0)
+    wk = np.where(keep, w, 0.0)
+    r = np.zeros((n, 3))
+    r[keep] = f[keep] - target.points[idx[keep]]
+    nrm = np.zeros((n, 3))
+    nrm[keep] = target.normals_at(idx[keep])
+    rn = np.einsum("ni,ni->n", nrm, r)
+    return (d2, idx), energy, keep, wk, r, nrm, rn
+
+
+def _objective(tangential, wk, r, rn) -> float:
+    """The linearised objective: ``tangential`` of point-to-point plus the rest of point-to-plane, weighted."""
+    return float(tangential * np.einsum("n,ni,ni->", wk, r, r)
+                 + (1.0 - tangential) * np.einsum("n,n,n->", wk, rn, rn))
+
+
 def fit_global_gauss_newton(model, target, pose, tau: float, box: float, iterations: int,
                             tangential: float = TANGENTIAL, init=None,
                             weights=None, tol: float = 1e-3, rel_tol: float = 1e-3,
@@ -353,24 +381,13 @@ def fit_global_gauss_newton(model, target, pose, tau: float, box: float, iterati
     for it in range(1, iterations + 1):
         x = model.mean_ + np.einsum("i,inj->nj", s, model.components_)     # reconstruct, without BLAS
         f = pose.apply(x)
-        d2, idx = target.nearest(f, bound=tau)
-        nearest = (d2, idx)
-        energy = float((w * np.minimum(d2, tau * tau)).sum())
+        nearest, energy, keep, wk, r, nrm, rn = _truncated_residuals(f, target, w, tau)
         if first_energy is None:
             first_energy = energy
-        keep = (d2 < tau * tau) & (w > 0)
         if keep.sum() < d + 7:
             break
-        # per vertex, zero where left out: weight, residual to the nearest scan point, its normal
-        wk = np.where(keep, w, 0.0)
-        r = np.zeros((n, 3))
-        r[keep] = f[keep] - target.points[idx[keep]]
-        nrm = np.zeros((n, 3))
-        nrm[keep] = target.normals_at(idx[keep])
-        rn = np.einsum("ni,ni->n", nrm, r)
         # the stop test first: the last iteration only measures, it builds no normal equations
-        objective = float(tangential * np.einsum("n,ni,ni->", wk, r, r)
-                          + (1.0 - tangential) * np.einsum("n,n,n->", wk, rn, rn))
+        objective = _objective(tangential, wk, r, rn)
         if it > 1 and objective > (1.0 - rel_tol) * last:
             if objective > last:                   # the last step made it worse: undo it
                 s, pose, energy, nearest = previous
@@ -396,7 +413,7 @@ def _joint_gauss_newton(model, target, pose, tau, box, iterations, tangential, s
     equations (:func:`~shapespace.fitting.expression.prior_terms`).
     """
     from .expression import prior_terms
-    d, n = model.n_params, model.n_vertices
+    d = model.n_params
     cols = expression.columns()                                          # (n, 3, E)
     k = cols.shape[2]
     phi = np.ascontiguousarray(np.concatenate([phi, cols], axis=2))      # (n, 3, d + E)
@@ -411,26 +428,16 @@ def _joint_gauss_newton(model, target, pose, tau, box, iterations, tangential, s
     for it in range(1, iterations + 1):
         x = model.mean_ + np.einsum("i,nji->nj", theta, phi)
         f = pose.apply(x)
-        d2, idx = target.nearest(f, bound=tau)
-        nearest = (d2, idx)
-        energy = float((w * np.minimum(d2, tau * tau)).sum())
+        nearest, energy, keep, wk, r, nrm, rn = _truncated_residuals(f, target, w, tau)
         if first_energy is None:
             first_energy = energy
-        keep = (d2 < tau * tau) & (w > 0)
         if keep.sum() < d + 7:
             break
-        wk = np.where(keep, w, 0.0)
-        r = np.zeros((n, 3))
-        r[keep] = f[keep] - target.points[idx[keep]]
-        nrm = np.zeros((n, 3))
-        nrm[keep] = target.normals_at(idx[keep])
-        rn = np.einsum("ni,ni->n", nrm, r)
         value, h_diag, g_prior = prior_terms(theta[d:], expression.prior)
         extra, value_s2m = _scan_to_model(expression, target, f, w, keep, tau)
         if extra is not None:            # it moves the expression only: the identity and pose are Eq. 12's
             extra = extra + (np.r_[np.zeros(d, bool), np.ones(k, bool)],)
-        objective = float(tangential * np.einsum("n,ni,ni->", wk, r, r)
-                          + (1.0 - tangential) * np.einsum("n,n,n->", wk, rn, rn)) + value + value_s2m
+        objective = _objective(tangential, wk, r, rn) + value + value_s2m
         if it > 1 and objective > last and halvings < JOINT_HALVINGS:
             # a step that made it worse: half of it (the scan-to-model term's pairs change fast
             # when lids or lips move a lot, and a full step can overshoot)
