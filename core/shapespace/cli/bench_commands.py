@@ -265,24 +265,39 @@ def _write_clean_json(args, data_dir, boxes, loaded, inputs, rows, verdicts, wal
         fh.write(dumps(doc, indent=2))
 
 
+def head_models(specs, max_level):
+    """Each model of a benchmark of heads, loaded and checked to carry the ICT head, with the fit keywords
+    its kind takes: yields ``(spec, model, fit_kw)``."""
+    from ..store import load_model
+    for spec in specs:
+        model = load_model(spec)
+        model.require_head()
+        yield spec, model, ({"max_level": max_level} if model.kind == "wavelet" and max_level is not None else {})
+
+
+def save_rows(path, rows) -> None:
+    """A benchmark's ``rows`` as JSON at ``path`` (atomically), when a path was given."""
+    if not path:
+        return
+    from ..io.atomic import atomic_file
+    from ..io.jsontext import dumps
+    with atomic_file(path, "w") as fh:
+        fh.write(dumps(rows, indent=2))
+
+
 # ----------------------------------------------------------------------------
 # bench head
 # ----------------------------------------------------------------------------
 def cmd_bench_head(args) -> int:
     """Print the completion table of :func:`shapespace.evaluate.head_completion.completion_errors`."""
     from ..evaluate.head_completion import completion_errors
-    from ..io.atomic import atomic_file, check_writable
-    from ..io.jsontext import dumps
-    from ..store import load_model
+    from ..io.atomic import check_writable
     if args.json:
         check_writable(args.json)
     rows = {}
     print(f"{'model':<22} {'scan':<6} {'v2v med':>8} {'v2v p90':>8} {'pose-free med':>14} {'p90':>6} "
           f"{'generic med':>12} {'p90':>6} {'surface med':>12} {'p90':>6} {'head s':>7} {'fit s':>6}")
-    for path in args.models:
-        model = load_model(path)
-        model.require_head()
-        kw = {"max_level": args.max_level} if model.kind == "wavelet" and args.max_level is not None else {}
+    for path, model, kw in head_models(args.models, args.max_level):
         kw["box"] = args.box
         r = completion_errors(model, n_faces=args.faces, part=args.part, noise=args.noise, fit_kw=kw)
         rows[path] = r
@@ -295,27 +310,20 @@ def cmd_bench_head(args) -> int:
                   f"{k['head_seconds']:7.2f} {k['fit_seconds']:6.2f}")
     print(f"errors in mm on '{args.part}', {args.faces} held-out identities per row; 'generic': the neutral "
           "head rigidly placed on the true face; 'pose-free': each head aligned on the true face first")
-    if args.json:
-        with atomic_file(args.json, "w") as fh:
-            fh.write(dumps(rows, indent=2))
+    save_rows(args.json, rows)
     return 0
 
 
 def cmd_bench_expression(args) -> int:
     """Print the expressive-scan rows of :func:`shapespace.evaluate.expressions.expression_errors`."""
     from ..evaluate.expressions import expression_errors
-    from ..io.atomic import atomic_file, check_writable
-    from ..io.jsontext import dumps
-    from ..store import load_model
+    from ..io.atomic import check_writable
     if args.json:
         check_writable(args.json)
     rows = {}
     print(f"{'model':<22} {'mode':<5} {'faces':<12} {'worst used':>10} {'mean err':>9} {'face med':>9} "
           f"{'face p90':>9} {'blink min':>10} {'mean w':>7} {'lip gap':>12} {'fit s':>6}")
-    for path in args.models:
-        model = load_model(path)
-        model.require_head()
-        kw = {"max_level": args.max_level} if model.kind == "wavelet" and args.max_level is not None else {}
+    for path, model, kw in head_models(args.models, args.max_level):
         r = expression_errors(model, n_faces=args.faces, noise=args.noise, fit_kw=kw)
         rows[path] = r
         for mode in ("fit", "none"):
@@ -331,9 +339,7 @@ def cmd_bench_expression(args) -> int:
           "weight errors over the 57 shapes ('worst used': among the shapes of the true expression); "
           "'face': the neutral head's narrow face against the true identity (mm); 'lip gap': the neutral "
           "head's, mm, per face")
-    if args.json:
-        with atomic_file(args.json, "w") as fh:
-            fh.write(dumps(rows, indent=2))
+    save_rows(args.json, rows)
     return 0
 
 

@@ -110,11 +110,10 @@ def add_bench(bsub) -> None:
 
 def cmd_bench_sequence(args) -> int:
     """Print :func:`shapespace.evaluate.sequences.sequence_errors` per model."""
+    from .bench_commands import head_models, save_rows
     from ..errors import ShapespaceError
     from ..evaluate.sequences import sequence_errors
-    from ..io.atomic import atomic_file, check_writable
-    from ..io.jsontext import dumps
-    from ..store import load_model
+    from ..io.atomic import check_writable
     if args.frames < 2:
         raise ShapespaceError(f"--frames must be >= 2, got {args.frames}")
     if args.json:
@@ -122,10 +121,7 @@ def cmd_bench_sequence(args) -> int:
     rows = {}
     print(f"{'model':<22} {'frames':>6} {'worst used':>10} {'mean':>7} {'alone: worst':>12} {'mean':>7} "
           f"{'one identity':>12} {'first s':>8} {'frame s':>8} {'plain s':>8} {'ratio':>6}")
-    for spec in args.models:
-        model = load_model(spec)
-        model.require_head()
-        kw = {"max_level": args.max_level} if model.kind == "wavelet" and args.max_level is not None else {}
+    for spec, model, kw in head_models(args.models, args.max_level):
         r = sequence_errors(model, n_frames=args.frames, noise=args.noise, rng=args.seed, plain=args.plain,
                             fit_kw=kw)
         rows[spec] = r
@@ -138,7 +134,5 @@ def cmd_bench_sequence(args) -> int:
     print("weights: the worst error among the shapes each frame used, the mean over all shapes and frames, in the "
           "sequence and with each frame fitted alone; seconds: the neutral frame, then the mean of the others in "
           "the sequence and fitted alone")
-    if args.json:
-        with atomic_file(args.json, "w") as fh:
-            fh.write(dumps(rows, indent=2))
+    save_rows(args.json, rows)
     return 0
