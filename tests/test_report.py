@@ -158,3 +158,32 @@ def test_given_models_fix_the_held_out_identities():
     assert model_stream(ict, "/x/ict_narrow_face_mm.npz") == (100, 7)
     assert model_stream(ict, "/x/other.npz") is None
     assert model_stream(SimpleNamespace(training_={"source": "synthetic:60"})) is None
+
+
+@pytest.mark.data
+def test_expressive_scan_section(tmp_path):
+    """Section 8 runs the expressive-scan rows for a model with the ICT head and names the others it skips."""
+    import dataclasses
+    import shapespace
+    from shapespace.evaluate.report.config import PRESETS
+    from shapespace.evaluate.report.markdown import _markdown_expressions
+    from shapespace.evaluate.report.sections import section_expressions
+    ts = shapespace.load_training_set(shared_data("ict-facekit", "ict_head_mm.npz"), samples=30, seed=0)
+    headed = shapespace.PCAModel(n_components=15).fit(ts)
+    plain = shapespace.PCAModel(n_components=5).fit(shapespace.load_training_set("synthetic:8"))
+    cfg = dataclasses.replace(PRESETS["tiny"], expression_faces=1)
+    logged = []
+    res = section_expressions({"pca": headed, "wavelet": plain}, cfg, logged.append)
+    assert "ICT head" in res["skipped"]["wavelet"] and list(res["rows"]) == ["pca"]
+    rows = res["rows"]["pca"]
+    assert rows["faces"] == 1 and rows["training_samples"] == 30
+    for mode in ("fit", "none"):
+        assert set(rows[mode]) == {"random", "closed_eyes", "neutral"}
+        for x in rows[mode].values():
+            assert np.isfinite(x["neutral_face_median_mm"]) and 0 < x["neutral_face_median_mm"] < 5
+    assert rows["none"]["neutral"]["mean_weight"] == 0.0          # none fits no weights
+    assert rows["fit"]["closed_eyes"]["blink_weights_min"] > rows["none"]["closed_eyes"]["blink_weights_min"]
+    md = "\n".join(_markdown_expressions({"expressions": res}, "shapespace bench report"))
+    assert "## 8. Expressive scans" in md and "global PCA | fit | closed_eyes" in md
+    assert "local wavelet: not run, the model carries no ICT head" in md
+

@@ -41,6 +41,7 @@ class Config:
     noise_mm: float = 0.3
     real_scans: bool = True
     clean_scans: bool = True                 # section 7 (with real_scans and the shared data)
+    expression_faces: int = 0                # section 8: held-out identities per expressive-scan row
     seed: int = 0
     detail: bool = True                      # the fits' detail stage (False and start "mean": the paper's plain fit)
     start: str = "global"                    # where the wavelet fits start (fitting.api.fit)
@@ -52,13 +53,13 @@ PRESETS = {
                    noisy_faces=1, points=3000, samples=6, levels=4, max_level=1, components=8,
                    spec_samples=30, nricp_iter=1, occlusions=("none", "hand_eye", "glasses"),
                    real_scans=False, clean_scans=False, baseline_cv_per_fold=1,
-                   baseline_occlusions=("hand_eye",)),
+                   baseline_occlusions=("hand_eye",), expression_faces=1),
     "quick": Config("quick", train=40, folds=3, cv_per_fold=2, heldout=1, occlusion_faces=1,
                     noisy_faces=1, points=12000, samples=16, levels=5, max_level=3, components=30,
                     spec_samples=200, nricp_iter=2, baseline_cv_per_fold=1,
-                    baseline_occlusions=("none", "eye", "hand_eye", "glasses")),
+                    baseline_occlusions=("none", "eye", "hand_eye", "glasses"), expression_faces=2),
     "full": Config("full", train=100, folds=10, cv_per_fold=2, heldout=3, occlusion_faces=3,
                    noisy_faces=2, points=20000, samples=30, levels=6, max_level=4, components=30,
                    spec_samples=1000, nricp_iter=5, baseline_cv_per_fold=1, baseline_heldout=2,
-                   baseline_auto=True, baseline_occlusion_faces=1),
+                   baseline_auto=True, baseline_occlusion_faces=1, expression_faces=3),
 }

@@ -27,7 +27,7 @@ def cell(d, key="mean") -> str:
 
 
 def render_markdown(r) -> str:
-    """``report.md``: the header, sections 1 to 6 and (when it ran) section 7 of the report ``r``."""
+    """``report.md``: the header, sections 1 to 6 and (when they ran) sections 7 and 8 of the report ``r``."""
     m = r["meta"]
     cmd = m["command"]
     src = m["source"]
@@ -39,6 +39,7 @@ def render_markdown(r) -> str:
     lines += _markdown_noisy(r, cmd, src)
     lines += _markdown_timing(r, cmd)
     lines += markdown_clean(r, cmd, m)
+    lines += _markdown_expressions(r, cmd)
     return "\n".join(lines)
 
 
@@ -262,4 +263,32 @@ def markdown_clean(r, cmd, m) -> list:
                    + "; ".join(f"{v['input']} ({LABEL[v['method']]}, box {v.get('box') or 1:g})"
                                for v in lost) + ".")
                   if lost else "Neither shape model loses to nricp (median and p90) on any clean input.", ""]
+    return lines
+
+
+def _markdown_expressions(r, cmd) -> list:
+    """Section 8's lines (empty when the section did not run): expressive scans, fit against none."""
+    ex = r.get("expressions")
+    if not ex:
+        return []
+    lines = ["## 8. Expressive scans: identity and expression fitted together", "",
+             f"_Produced by `{cmd}`, section `expressions` (the same fits as `shapespace bench expression "
+             f"MODEL --faces {ex['faces']}`): {ex['faces']} held-out ICT identities per row with a random "
+             f"sparse expression (3 to 6 of the 57 shapes at 0.3 to 0.8), both eyes closed, or neutral; "
+             f"0.3 mm noise, face, scalp and neck visible, true landmarks. 'worst used': the largest weight "
+             f"error among the shapes of the true expression; 'face': the neutral head's narrow face against "
+             f"the true identity (mm); 'lip gap': the neutral head's, mm._", ""]
+    for kind, why in ex.get("skipped", {}).items():
+        lines += [f"{LABEL[kind]}: not run, {why}.", ""]
+    rows = []
+    for kind, res in ex.get("rows", {}).items():
+        for mode in ("fit", "none"):
+            for case, x in res.get(mode, {}).items():
+                rows.append([LABEL[kind], mode, case, number(x["worst_used_weight_error"]),
+                             number(x["mean_weight_error"], 3), number(x["neutral_face_median_mm"]),
+                             number(x.get("blink_weights_min")), number(x.get("mean_weight"), 3),
+                             " / ".join(f"{g:.1f}" for g in x["lip_gap_mm"]), number(x["seconds"])])
+    if rows:
+        lines += [table(["model", "expression", "faces", "worst used", "mean error", "face median (mm)",
+                         "blink min", "mean weight", "lip gap (mm)", "fit s"], rows), ""]
     return lines

@@ -13,7 +13,8 @@ from .config import Config
 from .initialization import section_initialization
 from .markdown import render_markdown
 from .protocol import Log, Timing, draw_pool, model_stream, replace_train, train_models
-from .sections import section_clean_scans, section_cv, section_measures, section_noisy, section_occlusion
+from .sections import (section_clean_scans, section_cv, section_expressions, section_measures, section_noisy,
+                       section_occlusion)
 
 __all__ = ["run_report"]
 
@@ -90,6 +91,8 @@ def run_report(cfg: Config, out, models=None, scans_dir=None, source=None, data_
     run("noisy", section_noisy, pool, models_, cfg, out, log)
     if cfg.clean_scans and cfg.real_scans and data_dir is not None:
         run("clean_scans", section_clean_scans, models_, cfg, log, data_dir=data_dir)
+    if cfg.expression_faces > 0:
+        run("expressions", section_expressions, models_, cfg, log)
     report["timing"] = timing.summary()
     report["timing"]["note"] = _TIMING_NOTE
     report["meta"]["section_seconds"] = seconds

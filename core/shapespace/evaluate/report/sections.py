@@ -16,7 +16,7 @@ from .protocol import (align_landmarks, fit_baseline, fit_model, fitted_mm, stat
                        truth_landmarks)
 
 __all__ = ["section_measures", "section_cv", "section_occlusion", "section_noisy", "section_clean_scans",
-           "CLEAN_BOXES"]
+           "section_expressions", "CLEAN_BOXES"]
 
 
 def section_measures(models, ts, cfg, out, log):
@@ -284,3 +284,27 @@ def section_clean_scans(models, cfg, log, data_dir=None):
             "max_level": cfg.max_level, "nricp_iter": cfg.nricp_iter, "cover_mm": cs.COVER_MM,
             "inputs": [{"name": i.name, "points": i.n_points, "description": i.description} for i in inputs],
             "rows": rows, "verdicts": cs.verdicts(rows)}
+
+
+def section_expressions(models, cfg, log) -> dict:
+    """Section 8: expressive scans (issue 30), per model that carries the ICT head's expressions.
+
+    :func:`~shapespace.evaluate.expressions.expression_errors` with
+    ``cfg.expression_faces`` held-out identities, for ``expression="fit"``
+    and ``"none"``: the weights' errors, the neutral head against the true
+    identity, the blink weights of a closed-eyed face and the weights of a
+    neutral one. Models without expressions (trained from a narrow-face
+    source) are named under ``skipped`` with the reason.
+    """
+    from ..expressions import expression_errors
+    from ...fitting.expression import has_expressions
+    res = {"faces": int(cfg.expression_faces), "rows": {}, "skipped": {}}
+    for kind, model in models.items():
+        if not has_expressions(model):
+            res["skipped"][kind] = ("the model carries no ICT head with expressions (train it from "
+                                    "ict_head_mm.npz or a FaceXModel folder, or give --models ict-local)")
+            continue
+        kw = {"max_level": cfg.max_level} if kind == "wavelet" else {}
+        res["rows"][kind] = expression_errors(model, n_faces=cfg.expression_faces, fit_kw=kw)
+        log(f"expressive scans: {LABEL[kind]} done")
+    return res
