@@ -64,10 +64,17 @@ def layout_manifest(root: Path) -> tuple:
 
 
 class RangeHandler(http.server.SimpleHTTPRequestHandler):
-    """Serves the layout with ``Range: bytes=N-``; records each request; can die after ``budget`` bytes."""
+    """Serves a folder with ``Range: bytes=N-``; records each request; can cut a file short or die.
+
+    ``cut`` (file name -> bytes) drops the connection after that many bytes of that file, once;
+    ``budget`` (a one-element list) shuts the whole server down once that many bytes are sent;
+    ``support_range=False`` answers every request with the whole file (200).
+    """
 
     log = None
     budget = None              # a one-element list: bytes left before the server dies (None: never)
+    cut = {}
+    support_range = True
     server_obj = None
 
     def log_message(self, *args):
@@ -80,7 +87,7 @@ class RangeHandler(http.server.SimpleHTTPRequestHandler):
             self.send_error(404)
             return
         data = path.read_bytes()
-        rng = self.headers.get("Range")
+        rng = self.headers.get("Range") if self.support_range else None
         start = int(rng.split("=")[1].rstrip("-")) if rng else 0
         self.send_response(206 if rng else 200)
         if rng:
@@ -88,22 +95,27 @@ class RangeHandler(http.server.SimpleHTTPRequestHandler):
         self.send_header("Content-Length", str(len(data) - start))
         self.end_headers()
         body = data[start:]
-        if self.budget is not None and self.budget[0] < len(body):
+        limit = self.cut.pop(path.name, None)
+        if limit is not None:
+            self.wfile.write(body[:limit])
+            self.close_connection = True
+        elif self.budget is not None and self.budget[0] < len(body):
             self.wfile.write(body[:self.budget[0]])            # the server dies in the middle of a file
             self.budget[0] = 0
             self.close_connection = True
             threading.Thread(target=self.server_obj.shutdown, daemon=True).start()
-            return
-        if self.budget is not None:
-            self.budget[0] -= len(body)
-        self.wfile.write(body)
+        else:
+            if self.budget is not None:
+                self.budget[0] -= len(body)
+            self.wfile.write(body)
 
 
-def serve(root: Path, die_after=None):
-    """Start a server over ``root``; returns (url, log of (path, Range), stop())."""
+def serve(root: Path, die_after=None, support_range: bool = True, cut=None):
+    """Start a server over ``root`` (:class:`RangeHandler`); returns (url, log of (path, Range), stop())."""
     log = []
     handler = type("H", (RangeHandler,), {
-        "log": log, "budget": None if die_after is None else [die_after],
+        "log": log, "budget": None if die_after is None else [die_after], "support_range": support_range,
+        "cut": dict(cut or {}),
         "__init__": lambda self, *a, **k: RangeHandler.__init__(self, *a, directory=str(root), **k)})
     httpd = http.server.ThreadingHTTPServer(("127.0.0.1", 0), handler)
     handler.server_obj = httpd

@@ -4,11 +4,9 @@ The models are built from the real ICT-FaceKit data in ``../shared/data/ict-face
 is tested against a local HTTP server on 127.0.0.1 serving a copy of it in upstream's layout.
 """
 import hashlib
-import http.server
 import json
 import os
 import shutil
-import threading
 from pathlib import Path
 
 import numpy as np
@@ -20,6 +18,7 @@ from shapespace.errors import ShapespaceError
 from shapespace.store import download as dl
 
 from conftest import err_line, shared_data
+from ict_upstream import serve
 
 pytestmark = pytest.mark.data
 
@@ -147,55 +146,19 @@ def real_pins(root: Path) -> tuple:
     return pins
 
 
-class _RangeHandler(http.server.SimpleHTTPRequestHandler):
-    """Serves files with ``Range: bytes=N-`` support; records requests; can cut a file short."""
-
-    log = None
-    cut = {}                       # file name -> bytes sent before the connection drops
-
-    def log_message(self, *args):
-        pass
-
-    def do_GET(self):
-        path = Path(self.translate_path(self.path))
-        self.log.append((self.path, self.headers.get("Range")))
-        if not path.is_file():
-            self.send_error(404)
-            return
-        data = path.read_bytes()
-        rng = self.headers.get("Range") if self.support_range else None
-        start = int(rng.split("=")[1].rstrip("-")) if rng else 0
-        self.send_response(206 if rng else 200)
-        if rng:
-            self.send_header("Content-Range", f"bytes {start}-{len(data) - 1}/{len(data)}")
-        self.send_header("Content-Length", str(len(data) - start))
-        self.end_headers()
-        body = data[start:]
-        limit = self.cut.pop(path.name, None)
-        self.wfile.write(body if limit is None else body[:limit])
-        if limit is not None:
-            self.close_connection = True
-
-
 @pytest.fixture
 def server(tmp_path):
     """Start a server on 127.0.0.1 over an upstream-layout copy; yields a function (range=True) -> (url, log)."""
     root = upstream_copy(tmp_path / "upstream")
-    servers = []
+    stops = []
 
     def start(support_range=True, cut=None):
-        log = []
-        handler = type("H", (_RangeHandler,), {"log": log, "support_range": support_range, "cut": dict(cut or {}),
-                                              "__init__": lambda self, *a, **k: _RangeHandler.__init__(
-                                                  self, *a, directory=str(root), **k)})
-        httpd = http.server.ThreadingHTTPServer(("127.0.0.1", 0), handler)
-        threading.Thread(target=httpd.serve_forever, daemon=True).start()
-        servers.append(httpd)
-        return f"http://127.0.0.1:{httpd.server_address[1]}", log, root
+        url, log, stop = serve(root, support_range=support_range, cut=cut)
+        stops.append(stop)
+        return url, log, root
     yield start
-    for httpd in servers:
-        httpd.shutdown()
-        httpd.server_close()
+    for stop in stops:
+        stop()
 
 
 def test_download_resumes_checks_and_builds(server, tmp_path, monkeypatch, capsys):
