@@ -177,16 +177,27 @@ def _fit_atlas(setup, scan, texture=True, size=1024):
                           texture=texture, texture_size=size)
 
 
-def test_two_photograph_atlas_bakes_without_a_crack(setup, atlas):
-    """The seam down the face's midline gives no dark texels; the face keeps the scan's colours; no flat back."""
-    from shapespace.head.texture import bake
-    from shapespace.io.scan_colours import read_scan_colours
-    r = _fit_atlas(setup, atlas)
-    head, size = r.head, 1024
-    face = head.textures["M_Face"]
+@pytest.fixture(scope="module")
+def atlas_fit(setup, atlas):
+    return _fit_atlas(setup, atlas)
+
+
+def _middle_band(head, size):
+    """The face's skin texels (size, size) bool within 3 % of the tile's middle column (the face's midline)."""
     band = skin_texels(head, "M_Face", size)
     band[:, : int(0.47 * size)] = False                      # the face's middle: the seam runs down u = 0.5
     band[:, int(0.53 * size):] = False
+    return band
+
+
+def test_two_photograph_atlas_bakes_without_a_crack(setup, atlas, atlas_fit):
+    """The seam down the face's midline gives no dark texels; the face keeps the scan's colours; no flat back."""
+    from shapespace.head.texture import bake
+    from shapespace.io.scan_colours import read_scan_colours
+    r = atlas_fit
+    head, size = r.head, 1024
+    face = head.textures["M_Face"]
+    band = _middle_band(head, size)
     dark = dark_share(face, band)
     errors = colour_errors(head, read_scan_colours(atlas["obj"]), tau=r.settings["tau_mm"])
     back = flat_share(head.textures["M_BackHead"], skin_texels(head, "M_BackHead", size))
@@ -210,6 +221,38 @@ def test_two_photograph_atlas_bakes_without_a_crack(setup, atlas):
     cracked = bake(head, collapsed, tau=r.settings["tau_mm"], size=size)["images"]["M_Face"]
     print(f"with one UV per vertex: dark share {dark_share(cracked, band):.5f}")
     assert dark_share(cracked, band) > 0.005
+
+
+def test_an_atlas_without_edge_padding_bakes_without_a_dotted_line(atlas, atlas_fit, tmp_path, monkeypatch):
+    """Charts that touch the atlas' black background (no edge padding, the seam's too): no dark dotted line.
+
+    A lookup at a point on a chart's border blends the texels around it, some
+    beyond the chart: the black background. The same face with its charts
+    unpadded bakes as the padded one does (the lookup pads the charts).
+    """
+    import dataclasses
+    from shapespace.head import colour_lookup
+    from shapespace.head.texture import bake
+    from shapespace.io.scan_colours import read_scan_colours
+    from shapespace.synth.textured import two_photograph_scan
+    head, size, tau = atlas_fit.head, 1024, atlas_fit.settings["tau_mm"]
+    bare = two_photograph_scan(tmp_path, size=768, gap=40, padding=0)         # the same face and UVs
+    src = read_scan_colours(bare["obj"])
+    truth = read_scan_colours(atlas["obj"])                                   # its charts padded: the colours
+    assert (src.image.max(axis=2) == 0).mean() > 0.3                          # a black background
+    band = _middle_band(head, size)
+
+    def measures(images):
+        baked = dataclasses.replace(head, textures={**head.textures, **images})
+        return dark_share(images["M_Face"], band), colour_errors(baked, truth, tau=tau)
+
+    dark, errors = measures(bake(head, src, tau=tau, size=size)["images"])
+    monkeypatch.setattr(colour_lookup, "pad_charts", lambda image, corner_uvs: image)
+    dark0, errors0 = measures(bake(head, src, tau=tau, size=size)["images"])
+    print(f"unpadded atlas: dark share {dark:.5f} in the face's middle band, {errors['share_off']:.4%} off "
+          f"by > 60/255; without padding the charts {dark0:.5f}, {errors0['share_off']:.4%}")
+    assert dark < 1e-3 and errors["share_off"] <= 0.005
+    assert dark0 > 2e-3 or errors0["share_off"] > 0.005                       # the test can fail
 
 
 def _part_texels(head, material, part, size):

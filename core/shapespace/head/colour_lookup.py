@@ -10,7 +10,7 @@ import numpy as np
 
 from ..errors import ShapespaceError
 
-__all__ = ["ColourLookup", "closest_on_triangles"]
+__all__ = ["ColourLookup", "closest_on_triangles", "pad_charts"]
 
 
 class ColourLookup:
@@ -26,7 +26,9 @@ class ColourLookup:
     its UV for a textured source (:attr:`kind` ``"uv"``: the colour is
     looked up in the texture), its interpolated colour otherwise (``"rgb"``).
     Coordinates of nearby points can be interpolated where they are
-    continuous (a textured source's UVs jump at the atlas' seams).
+    continuous (a textured source's UVs jump at the atlas' seams). A
+    texture is looked up as :func:`pad_charts` pads it: a point at a chart's
+    border reads its chart's colours, never the atlas' background beside it.
 
     Parameters
     ----------
@@ -73,6 +75,10 @@ class ColourLookup:
             img = source.image
             if img.dtype != np.uint8:
                 img = np.clip(np.round(np.asarray(img, dtype=np.float64) * 255.0), 0, 255).astype(np.uint8)
+            # the texels outside the charts (an atlas' background, the gap between its photographs) take
+            # their charts' colour: a lookup at a chart's border reads none of the background
+            if self.mesh:
+                img = pad_charts(img, source.corner_uvs)
             # RGB packed in one 32-bit word a pixel: one gather fetches a pixel's three channels
             self._packed = (img[:, :, 0].astype(np.uint32) | (img[:, :, 1].astype(np.uint32) << 8)
                             | (img[:, :, 2].astype(np.uint32) << 16)).ravel()
@@ -183,6 +189,132 @@ def closest_on_triangles(p, corners):
             bary[idx, j] = t[closer]
             best[idx] = d[closer]
     return bary, best
+
+
+#: texels beyond a chart's border that :func:`pad_charts` fills (a bilinear lookup reaches one)
+PAD_TEXELS = 2
+
+
+def chart_border(corner_uvs, hw):
+    """The texels near the charts' borders, and which of them lie in a chart.
+
+    A chart's border is made of the triangle edges that no other triangle
+    shares in UV (the atlas' seams and outlines); a texel within
+    :data:`PAD_TEXELS` + 1 of a border that no triangle covers is beyond
+    the chart. Only the triangles at a border or with a corner near one are
+    drawn (the texels of a large atlas are not all rasterised).
+
+    Parameters
+    ----------
+    corner_uvs : ndarray (F, 3, 2)
+        Each triangle's corner UVs (v up; u wraps as in :func:`_bilinear_packed`).
+    hw : (int, int)
+        The texture's height and width, texels.
+
+    Returns
+    -------
+    near : ndarray (k,) int64
+        Flat indices ``y * w + x`` of the texels near a border.
+    inside : ndarray (k,) bool
+        Whether each lies in a triangle (its centre inside, as :func:`~shapespace.head.texture.rasterize` draws).
+    """
+    from .texture import rasterize
+    h, w = hw
+    uv = np.asarray(corner_uvs, dtype=np.float64)
+    uv = uv - np.floor(uv[:, :, :1].min(axis=1, keepdims=True)) * [1.0, 0.0]   # u wraps: each triangle in 0..1
+    q = np.round(uv * (1 << 20)).astype(np.int64)
+    key = (q[:, :, 0] + (1 << 22)) * (1 << 24) + (q[:, :, 1] + (1 << 22))           # one int64 per corner UV
+    a = np.concatenate([key[:, 0], key[:, 1], key[:, 2]])
+    b = np.concatenate([key[:, 1], key[:, 2], key[:, 0]])
+    lo, hi = np.minimum(a, b), np.maximum(a, b)
+    order = np.lexsort((hi, lo))
+    same = (lo[order][1:] == lo[order][:-1]) & (hi[order][1:] == hi[order][:-1])
+    shared = np.zeros(len(a), bool)
+    shared[order[1:][same]] = True
+    shared[order[:-1][same]] = True
+    edge = np.flatnonzero(~shared)                                                   # border edges
+    if not len(edge):
+        return np.zeros(0, np.int64), np.zeros(0, bool)
+    border_keys = np.unique(np.concatenate([a[edge], b[edge]]))
+    at = np.clip(np.searchsorted(border_keys, key), 0, len(border_keys) - 1)
+    on_border = (border_keys[at] == key).any(axis=1)
+    p = np.stack([uv[:, :, 0] * w - 0.5, (1.0 - uv[:, :, 1]) * h - 0.5], axis=2)    # texel centres at integers
+    # the texels along the border edges (samples half a texel apart), grown by PAD_TEXELS + 1
+    tri, k = edge % len(uv), edge // len(uv)                                    # edge k of triangle tri
+    s, e = p[tri, k], p[tri, (k + 1) % 3]
+    n = np.maximum(np.ceil(2 * np.abs(e - s).max(axis=1)), 1).astype(np.int64)
+    t = (np.arange(int(n.sum())) - np.repeat(np.cumsum(n) - n, n)) / np.repeat(n, n)
+    pts = np.repeat(s, n, axis=0) + t[:, None] * np.repeat(e - s, n, axis=0)
+    cx, cy = np.round(pts[:, 0]).astype(np.int64), np.round(pts[:, 1]).astype(np.int64)
+    r = PAD_TEXELS + 1
+    off = np.arange(-r, r + 1)
+    ys = np.clip(cy[:, None, None] + off[:, None], 0, h - 1)
+    xs = (cx[:, None, None] + off[None, :]) % w
+    mask = np.zeros(h * w, bool)
+    mask[(ys * w + xs).ravel()] = True
+    near = np.flatnonzero(mask)
+    # drawn: the triangles at a border and those with a corner near one (small triangles inside the chart)
+    cy = np.clip(np.round(p[:, :, 1]).astype(np.int64), 0, h - 1)
+    cx = np.round(p[:, :, 0]).astype(np.int64) % w
+    drawn = on_border | mask[cy * w + cx].any(axis=1)
+    side = max(h, w)
+    idx, _, _ = rasterize(p[drawn], side)
+    y, x = np.divmod(idx, side)
+    keep = y < h
+    mask[:] = False
+    mask[y[keep] * w + x[keep]] = True
+    return near, mask[near]
+
+
+def pad_charts(image, corner_uvs) -> np.ndarray:
+    """The texture with the texels just beyond its charts' borders set to their charts' colour.
+
+    An atlas' charts (the regions its triangles map to) lie on a background
+    (often black: the gap between two photographs); a bilinear lookup at a
+    point on a chart's border blends the texels around it, some outside the
+    chart. Each texel within :data:`PAD_TEXELS` of a chart's border but in no
+    triangle (:func:`chart_border`) takes the mean of the chart texels around
+    it (ring after ring), so such a lookup reads the chart's colour only. The
+    charts' own texels are unchanged.
+
+    Parameters
+    ----------
+    image : ndarray (h, w, 3) uint8
+    corner_uvs : ndarray (F, 3, 2)
+        The triangles' corner UVs.
+
+    Returns
+    -------
+    ndarray (h, w, 3) uint8
+        A new image (or ``image`` itself when nothing is padded).
+    """
+    h, w = image.shape[:2]
+    if not len(corner_uvs):
+        return image
+    near, inside = chart_border(corner_uvs, (h, w))
+    if inside.all():
+        return image
+    known = np.ones(h * w, bool)
+    known[near[~inside]] = False
+    out = image.reshape(-1, 3).copy()
+    todo = near[~inside]
+    for _ in range(PAD_TEXELS):                  # one ring a pass: each from the known texels around it
+        y, x = np.divmod(todo, w)
+        total = np.zeros((len(todo), 3))
+        count = np.zeros(len(todo))
+        for dy in (-1, 0, 1):
+            for dx in (-1, 0, 1):
+                j = np.clip(y + dy, 0, h - 1) * w + (x + dx) % w
+                wt = known[j] * (2.0 if dx == 0 or dy == 0 else 1.0)     # the edge neighbours first
+                total += wt[:, None] * out[j]
+                count += wt
+        ring = count > 0
+        out[todo[ring]] = np.round(total[ring] / count[ring, None]).astype(np.uint8)
+        known[todo[ring]] = True
+        todo = todo[~ring]
+        if not len(todo):
+            break
+    return out.reshape(image.shape)
 
 
 def _bilinear_packed(packed, hw, uv) -> np.ndarray:

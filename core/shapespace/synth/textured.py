@@ -80,7 +80,8 @@ def _photo_axes(side: float):
     return right / np.linalg.norm(right), up
 
 
-def two_photograph_scan(folder, size: int = 1024, gap: int = 48, identity=None, name: str = "atlas_face"):
+def two_photograph_scan(folder, size: int = 1024, gap: int = 48, identity=None, name: str = "atlas_face",
+                        padding: int | None = None):
     """Write the synthetic face as ``<name>.obj`` + ``.mtl`` + ``.png`` with a two-photograph atlas.
 
     Parameters
@@ -96,6 +97,12 @@ def two_photograph_scan(folder, size: int = 1024, gap: int = 48, identity=None, 
         The face's identity parameters (:func:`shapespace.synth.face`).
     name : str
         File stem.
+    padding : int, optional
+        Pixels each photograph is painted beyond the mesh's outline in it
+        (its chart); the rest stays black, as an atlas' background. Default:
+        the whole photograph (the face continues there); 0: only the texels
+        whose centre lies in a triangle, as an atlas with no edge padding,
+        whose charts' borders (the seam's too) touch the black background.
 
     Returns
     -------
@@ -111,8 +118,9 @@ def two_photograph_scan(folder, size: int = 1024, gap: int = 48, identity=None, 
     folder = Path(folder)
     if not folder.is_dir():
         raise ShapespaceError(f"{folder}: folder does not exist")
-    if size < 64 or gap < 1:
-        raise ShapespaceError(f"two_photograph_scan: size must be at least 64 and gap at least 1, got {size}, {gap}")
+    if size < 64 or gap < 1 or (padding is not None and padding < 0):
+        raise ShapespaceError(f"two_photograph_scan: size must be at least 64, gap at least 1 and padding at least 0, "
+                              f"got {size}, {gap}, {padding}")
     v, f = face(identity)
     lm = {n: v[i] for n, i in landmark_indices().items()}
     width = 2 * size + gap
@@ -146,8 +154,11 @@ def two_photograph_scan(folder, size: int = 1024, gap: int = 48, identity=None, 
         has[idx] = True
         photo, has = photo.reshape(size, size, 3), has.reshape(size, size)
         # the photograph goes on beyond the mesh's outline (the face continues there)
-        _, (iy, ix) = ndimage.distance_transform_edt(~has, return_indices=True)
-        atlas[:, x0:x0 + size] = photo[iy, ix]
+        dist, (iy, ix) = ndimage.distance_transform_edt(~has, return_indices=True)
+        photo = photo[iy, ix]
+        if padding is not None:
+            photo[dist > padding] = 0.0
+        atlas[:, x0:x0 + size] = photo
     uvs = np.concatenate(uv_blocks)
     seam = np.intersect1d(np.unique(f[side_of_tri == 0]), np.unique(f[side_of_tri == 1]))
     png, mtl, obj = (folder / f"{name}{s}" for s in (".png", ".mtl", ".obj"))
