@@ -6,7 +6,7 @@ from conftest import shared_data
 
 import shapespace
 from shapespace.evaluate.head_completion import held_out_identities, true_head
-from shapespace.evaluate.texture_measures import colour_errors, dark_share, flat_share, skin_texels
+from shapespace.evaluate.texture_measures import colour_errors, dark_share, flat_share, skin_texels, tile_step
 
 NAMES8 = ["right_eye_outer", "right_eye_inner", "left_eye_inner", "left_eye_outer", "nose_tip",
           "mouth_right", "mouth_left", "chin"]
@@ -206,6 +206,10 @@ def test_two_photograph_atlas_bakes_without_a_crack(setup, atlas, atlas_fit):
     assert dark < 1e-3
     assert errors["points"] > 3000 and errors["share_off"] <= 0.005
     assert back <= 0.15
+    # one fill over the head: where the face's tile meets the back of the head's, the same colours
+    step = tile_step(head)
+    print(f"tile step: {step}")
+    assert step["mean_abs"] < 9 and step["p90"] < 16 and np.all(np.abs(step["mean_signed"]) < 3)
     # the mouth and eye sockets are the dark inside of the head, not the lips' colour smeared in
     inside = np.asarray(head.textures["M_BackHead"])[_part_texels(head, "M_BackHead", "mouth_socket", size)]
     assert inside.size and inside.max(axis=1).mean() < 90
@@ -269,19 +273,37 @@ def _part_texels(head, material, part, size):
     return triangle_ids(p, size) >= 0
 
 
-def test_clothing_on_the_neck_is_not_baked_as_skin(setup, tmp_path, monkeypatch):
-    """DemoFace with its shirt painted blue: the neck of the head stays skin-coloured."""
-    from shapespace.head import texture
-    from shapespace.head.texture import bake
+HAIR = np.array([0.20, 0.13, 0.09])
+
+
+def _painted_demo_face(path, hair=True):
+    """DemoFace as a PLY with vertex colours: skin, a blue shirt below the collar, dark brown hair on the scalp."""
     from shapespace.io.meshes import read_mesh, write_ply
-    from shapespace.io.scan_colours import read_scan_colours
-    tmp, model, asset, truth, _ = setup
     v, f = read_mesh(shared_data("scans", "meshmonk", "DemoFace_10K.obj"))
     col = np.array([0.80, 0.60, 0.50]) + 0.04 * np.sin(v[:, [0]] / 25.0) * np.array([1.0, 0.6, 0.5])
+    if hair:                           # above the forehead, down to the nape at the back
+        on = v[:, 1] > 100 - 0.5 * np.clip(60 - v[:, 2], 0, None)
+        col[on] = HAIR + 0.03 * np.sin(v[on][:, [2]] / 7.0)
     shirt = v[:, 1] < -118 + 25 * np.clip((60 - v[:, 2]) / 100, 0, 1)      # below the collar
     col[shirt] = [0.15, 0.25, 0.55]
-    path = tmp_path / "painted.ply"
     write_ply(path, v, f, colors=np.round(col * 255).astype(np.uint8))
+    return path
+
+
+def test_clothing_on_the_neck_is_not_baked_as_skin_and_the_hair_stays(setup, tmp_path, monkeypatch):
+    """DemoFace with its shirt painted blue and dark hair: the neck stays skin, the scalp keeps the hair.
+
+    The skin gate applies on the neck only (below the mouth's level): the
+    shirt's blue never reaches the neck's skin, while the scalp keeps the
+    scan's dark hair where the scan saw it (it is far from the skin's colour
+    too). The fill is one over the head: no tone step where the face's tile
+    meets the back of the head's.
+    """
+    from shapespace.head import texture
+    from shapespace.head.texture import bake
+    from shapespace.io.scan_colours import read_scan_colours
+    tmp, model, asset, truth, _ = setup
+    path = _painted_demo_face(tmp_path / "painted.ply")
     r = shapespace.fit(model, path, landmarks=shared_data("scans", "meshmonk", "DemoFaceLandmarks.csv"),
                        model_landmarks=["right_eye_inner", "left_eye_inner", "nose_tip", "mouth_right",
                                         "mouth_left"], head=True, texture_size=512)
@@ -293,12 +315,28 @@ def test_clothing_on_the_neck_is_not_baked_as_skin(setup, tmp_path, monkeypatch)
             share.append(float((px[:, 2] > px[:, 0]).mean()))
         return share
 
-    assert max(blue(r.head.textures)) < 0.002
+    def hair(images):
+        px = images["M_BackHead"][skin_texels(r.head, "M_BackHead", 512)] / 255.0
+        return float((np.abs(px - HAIR).max(axis=1) < 0.1).mean())
+
+    images = r.head.textures
+    step = tile_step(r.head)
+    errors = colour_errors(r.head, read_scan_colours(path), tau=r.settings["tau_mm"])
+    print(f"painted DemoFace: blue {blue(images)}, back head in the hair's colour {hair(images):.3f}, "
+          f"tile step {step}, face {errors}")
+    assert max(blue(images)) < 0.002
     assert r.head.info["texture"]["materials"]["M_BackHead"]["not_skin_nodes"] > 0
-    # the test can fail: without the skin gate the shirt lies on the neck
+    assert hair(images) > 0.2                                   # the scalp's hair (0.0 when gated too)
+    # (512 px: the hair's edge near the tiles' border adds to the grain; 34.8 and 143/255 with a fill per tile)
+    assert step["mean_abs"] < 15 and step["p90"] < 30 and np.all(np.abs(step["mean_signed"]) < 6)
+    assert errors["share_off"] <= 0.005
+    # the test can fail: without the skin gate the shirt lies on the neck; gated everywhere the head is bald
     monkeypatch.setattr(texture, "SKIN_GATE", 1e9)
-    ungated = bake(r.head, read_scan_colours(path), tau=r.settings["tau_mm"], size=512)["images"]
-    assert max(blue(ungated)) > 0.01
+    source = read_scan_colours(path)
+    assert max(blue(bake(r.head, source, tau=r.settings["tau_mm"], size=512)["images"])) > 0.01
+    monkeypatch.undo()
+    monkeypatch.setattr(texture, "NECK_LEVEL", 1e9)
+    assert hair(bake(r.head, source, tau=r.settings["tau_mm"], size=512)["images"]) < 0.1          # (0.04)
 
 
 def test_bench_fit_head_reports_times_and_texture_measures(setup, tmp_path, capsys):

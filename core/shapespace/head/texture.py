@@ -18,16 +18,22 @@ For each tile:
    is looked up from its own point. Where the mapping is smooth (it is linear
    within a head triangle and changes slowly with the scan's surface) this is
    the per-texel lookup, at a sixteenth of the nearest-point searches.
-3. **Skin only.** Outside the fitted face, scan colours far from the face's
-   skin (a Mahalanobis distance in YCbCr over :data:`SKIN_GATE`, luma
-   allowed twice the spread for shading) are clothing, hair or background:
-   they count as unseen.
-4. **What the scan did not see** continues the seen skin: a push-pull fill
-   (a pyramid: averages down, interpolated back up; no radial smears) of
-   the seen skin, with the skin's own low- and high-frequency variation
-   added (measured on the seen face), feathered into the seen colours over
-   a few texels at the border. The mouth and eye sockets are the head's
-   inside: they get a dark interior colour, never the lips' colour.
+3. **Skin only on the neck.** Outside the fitted face and below the mouth's
+   level (the neck and the nape: clothing, a collar), scan colours far from
+   the face's skin (a Mahalanobis distance in YCbCr over :data:`SKIN_GATE`,
+   luma allowed twice the spread for shading) count as unseen. Above it
+   (the scalp, the ears) the scan's colours are kept: hair where the scan
+   saw hair.
+4. **What the scan did not see** continues the seen colours over the
+   head's surface, across the tiles' borders (one fill for every tile): the
+   seen colours gathered at the head's vertices, the unseen vertices
+   harmonic between them (a membrane, no radial smears; on the neck only
+   the skin's colours continue, not the hair's), looked up in each texel's
+   triangle; with the skin's own low-frequency variation (3-D blotches, the
+   same on both sides of a tile border) and high-frequency grain added
+   (measured on the seen face), feathered into the seen colours over a few
+   texels at the border. The mouth and eye sockets are the head's inside:
+   they get a dark interior colour, never the lips' colour.
 5. Texels outside the UV islands take the fill, so that texture filtering at
    island borders shows no black seams.
 """
@@ -52,6 +58,10 @@ FACE_PART = "face"
 STEP = 4
 #: Mahalanobis distance (YCbCr, luma spread doubled) from the face's skin beyond which a colour is not skin
 SKIN_GATE = 4.5
+#: the membrane's stiffness against the seen colours (:func:`_membrane`; the seen vertices' weights are 0..1)
+MEMBRANE = 0.1
+#: the level, as a share of the mouth-to-eyes height above the mouth's centre, below which the skin gate applies
+NECK_LEVEL = 0.0
 #: YCbCr (ITU-R BT.601, full range) of RGB in 0..1, rows Y, Cb, Cr
 _YCBCR = np.array([[0.299, 0.587, 0.114], [-0.168736, -0.331264, 0.5], [0.5, -0.418688, -0.081312]])
 
@@ -139,21 +149,30 @@ def triangle_ids(texel_tris, size: int) -> np.ndarray:
 
 
 class _Tile:
-    """One UV tile of the skin: its triangles, texel map, the head point of any texel."""
+    """One UV tile of the skin: its triangles, texel map, the head point of any texel, which are on the neck."""
 
-    def __init__(self, head, verts, tris, size, interior_tri, face_tri):
+    def __init__(self, head, verts, tris, size, interior_tri, face_tri, neck_at=None):
         self.size = size
         uv = head.uvs[head.polygon_uvs[tris]].astype(np.float64)                 # (T, 3, 2)
         tile = np.floor(np.median(uv[:, :, 0]))
         p = np.stack([(uv[:, :, 0] - tile) * size - 0.5, (1.0 - uv[:, :, 1]) * size - 0.5], axis=2)
         self.ids = triangle_ids(p, size)
         self.corners_xy = p
-        self.corners_3d = verts[head.polygon_vertices[tris]]                     # (T, 3, 3)
+        self.vertex = head.polygon_vertices[tris]                                 # (T, 3)
+        self.corners_3d = verts[self.vertex]                                      # (T, 3, 3)
         self.interior = interior_tri
         self.face = face_tri
+        self.neck = neck_at
 
-    def points(self, y, x):
-        """Head points (k, 3) of texels (y, x) (k,), each inside its texel's triangle."""
+    def on_neck(self, points) -> np.ndarray:
+        """Whether head points (k, 3) lie on the neck (the skin gate applies there); all of them without a neck."""
+        if self.neck is None:
+            return np.ones(len(points), bool)
+        origin, up, level, _ = self.neck
+        return (np.asarray(points) - origin) @ up < level
+
+    def bary(self, y, x):
+        """The triangle (k,) of texels (y, x) (k,) and their barycentric weights (k, 3) in it (clamped inside)."""
         t = self.ids[y, x]
         p = self.corners_xy[t]
         e1, e2 = p[:, 1] - p[:, 0], p[:, 2] - p[:, 0]
@@ -163,8 +182,12 @@ class _Tile:
         v = np.clip((e1[:, 0] * dy - e1[:, 1] * dx) / det, 0.0, 1.0)
         s = np.maximum(u + v, 1.0)
         u, v = u / s, v / s
-        c = self.corners_3d[t]
-        return c[:, 0] + u[:, None] * (c[:, 1] - c[:, 0]) + v[:, None] * (c[:, 2] - c[:, 0])
+        return t, np.stack([1.0 - u - v, u, v], axis=1)
+
+    def points(self, y, x):
+        """Head points (k, 3) of texels (y, x) (k,), each inside its texel's triangle."""
+        t, b = self.bary(y, x)
+        return np.einsum("kc,kcj->kj", b, self.corners_3d[t])
 
 
 def bake(head, source, tau: float, size: int, seed: int = 0) -> dict:
@@ -209,12 +232,13 @@ def bake(head, source, tau: float, size: int, seed: int = 0) -> dict:
         face = ((tv >= narrow[0]) & (tv < narrow[1])).all(axis=1)
     else:
         face = tri_part == (names.index(FACE_PART) if FACE_PART in names else -2)
+    neck_at = neck(head, verts)
     tiles = {}
     for name in SKIN_MATERIALS:
         if name in head.material_names:
             sel = np.flatnonzero(tri_material == head.material_names.index(name))
             if len(sel):
-                tiles[name] = _Tile(head, verts, corners[sel], size, interior[sel], face[sel])
+                tiles[name] = _Tile(head, verts, corners[sel], size, interior[sel], face[sel], neck_at)
     if not tiles:
         raise ShapespaceError(f"the head has none of the skin materials {', '.join(SKIN_MATERIALS)}")
     spacing = _texel_spacing(head, verts, corners[tri_material == head.material_names.index(next(iter(tiles)))],
@@ -229,13 +253,42 @@ def bake(head, source, tau: float, size: int, seed: int = 0) -> dict:
     rng = np.random.default_rng(seed)
     info = {"size": size, "node_step": STEP, "source": source.kind, "source_detail": float(source.detail()),
             "texel_spacing": float(spacing), "colour_samples": int(lookup.tree.n), "materials": {}}
+    for nd in nodes.values():
+        nd["seen"] = nd["hit"] & (nd["face"] | ~nd["neck"] | _is_skin(nd["colour"], stats))
+        nd["skin"] = nd["seen"] & (nd["face"] | _is_skin(nd["colour"], stats))
+    fills = _fill(verts, tiles, nodes, stats, neck_at, STEP * spacing, rng)
     images = {}
     for name, tile in tiles.items():
-        images[name], info["materials"][name] = _bake_tile(tile, nodes[name], lookup, tau, stats, spacing, rng)
+        images[name], info["materials"][name] = _bake_tile(tile, nodes[name], fills[name], lookup, tau, stats,
+                                                           spacing, rng)
     info["mean_colour"] = [float(c) for c in stats["mean_rgb"]]
     info["skin_variation"] = {"low": float(stats["low"]), "high": float(stats["high"])}
     info["seconds"] = time.perf_counter() - t0
     return {"images": images, "info": info}
+
+
+def neck(head, verts):
+    """Where the skin gate applies: (origin (3,), up (3,) unit, level, length), ``(p - origin) @ up < level``; or None.
+
+    The head's up direction is from the mouth socket's centre to the midpoint
+    of the eyeballs' centres, made square to the line between the eyes; below
+    the mouth's level (:data:`NECK_LEVEL`) lie the neck and the nape, where a
+    collar or a shirt's back shows (above the chin's level at the back), and
+    above it the scalp and the ears. None when the head has no eyeballs or
+    mouth socket (the gate then applies everywhere outside the fitted face).
+    ``length`` is the mouth-to-eyes height (scan units).
+    """
+    need = ("eyeball_left", "eyeball_right", "mouth_socket")
+    if not all(n in head.parts for n in need):
+        return None
+    left, right, mouth = (verts[slice(*head.parts[n])].mean(axis=0) for n in need)
+    side = left - right
+    up = 0.5 * (left + right) - mouth
+    up -= side * (up @ side) / max(float(side @ side), 1e-30)
+    length = float(np.linalg.norm(up))
+    if not length > 0:
+        return None
+    return mouth, up / length, NECK_LEVEL * length, length
 
 
 def _triangle_parts(head, first_vertex) -> np.ndarray:
@@ -257,7 +310,7 @@ def _texel_spacing(head, verts, tris, size) -> float:
 
 
 def _node_lookup(tile, lookup, tau) -> dict:
-    """The scan at the tile's nodes (every STEP-th texel): island, interior, face, hit, coordinates, colour.
+    """The scan at the tile's nodes (every STEP-th texel): island, interior, face, neck, hit, coordinates, colour.
 
     Arrays are (n, n) with ``n = size // STEP + 1`` (the last row and column lie beyond the tile).
     """
@@ -267,21 +320,28 @@ def _node_lookup(tile, lookup, tau) -> dict:
     tri = np.full((n, n), -1, np.int32)
     tri[inside] = tile.ids[yy[inside], xx[inside]]
     island = tri >= 0
+    node_tri = np.full((n, n), -1)
+    node_bary = np.zeros((n, n, 3))
+    if island.any():
+        node_tri[island], node_bary[island] = tile.bary(yy[island], xx[island])
     interior = np.zeros((n, n), bool)
     interior[island] = tile.interior[tri[island]]
     face = np.zeros((n, n), bool)
     face[island] = tile.face[tri[island]]
     ask = island & ~interior
     hit = np.zeros((n, n), bool)
+    below = np.zeros((n, n), bool)
     coords = np.zeros((n, n, 2 if lookup.kind == "uv" else 3), np.float32)
     colour = np.zeros((n, n, 3), np.float32)
     if ask.any():
-        h, c = lookup.find(tile.points(yy[ask], xx[ask]), tau)
+        points = tile.points(yy[ask], xx[ask])
+        below[ask] = tile.on_neck(points)
+        h, c = lookup.find(points, tau)
         hit[ask] = h
         coords[ask] = c
         colour[ask] = np.where(h[:, None], lookup.colour(c), 0.0)
-    return {"island": island, "interior": interior, "face": face, "hit": hit, "coords": coords,
-            "colour": colour}
+    return {"island": island, "interior": interior, "face": face, "neck": below, "hit": hit, "coords": coords,
+            "colour": colour, "tri": node_tri, "bary": node_bary}
 
 
 def _ycbcr(rgb) -> np.ndarray:
@@ -347,10 +407,10 @@ def _is_skin(colour, stats) -> np.ndarray:
     return (((d @ stats["icov"].astype(np.float32)) * d).sum(axis=1) <= SKIN_GATE ** 2).reshape(shape)
 
 
-def _bake_tile(tile, nd, lookup, tau, stats, spacing, rng):
-    """One tile's texture (size, size, 3) uint8 and its info entry."""
+def _bake_tile(tile, nd, fill, lookup, tau, stats, spacing, rng):
+    """One tile's texture (size, size, 3) uint8 and its info entry; ``fill`` (n, n, 3): :func:`_fill`'s at its nodes."""
     size = tile.size
-    seen_node = nd["hit"] & (nd["face"] | _is_skin(nd["colour"], stats))
+    seen_node = nd["seen"]
     gated_nodes = int((nd["hit"] & ~seen_node).sum())
     # cells between four seen nodes whose colour coordinates are continuous: interpolated
     cell = seen_node[:-1, :-1] & seen_node[1:, :-1] & seen_node[:-1, 1:] & seen_node[1:, 1:]
@@ -383,16 +443,16 @@ def _bake_tile(tile, nd, lookup, tau, stats, spacing, rng):
     y, x = np.nonzero(skin & ~interp & _cells_to_texels(near, size))
     own = len(y)
     if own:
-        hit, coords = lookup.find(tile.points(y, x), tau)
+        points = tile.points(y, x)
+        hit, coords = lookup.find(points, tau)
         col = lookup.colour(coords)
-        ok = hit & (tile.face[ids[y, x]] | _is_skin(col, stats))
+        ok = hit & (tile.face[ids[y, x]] | ~tile.on_neck(points) | _is_skin(col, stats))
         colour[:, (y * size + x)[ok]] = col[ok].T
         seen[(y * size + x)[ok]] = True
     seen = seen.reshape(size, size)
-    # 3. the fill: push-pull of the seen nodes with the skin's variation, feathered into the seen colours;
-    #    outside the islands too (their padding)
-    fill = _push_pull(nd["colour"], seen_node.astype(np.float32), stats["mean_rgb"])
-    fill = _resize(fill * (1.0 + _variation(fill.shape[0], stats, rng) / max(float(stats["mu"][0]), 0.05)), size)
+    # 3. the fill (the head's, with the skin's grain added), feathered into the seen colours; outside the
+    #    islands too (their padding)
+    fill = _resize(fill * (1.0 + _grain(fill.shape[0], stats, rng) / max(float(stats["mu"][0]), 0.05)), size)
     alpha = _resize(_feather(seen_node)[..., None], size)[0]
     alpha *= seen
     out = colour.reshape(3, size, size)
@@ -460,7 +520,7 @@ def _push_pull(colour, weight, mean) -> np.ndarray:
         ph, pw = h % 2, wd % 2
         cp = np.pad(c, ((0, ph), (0, pw), (0, 0)))
         wp = np.pad(w, ((0, ph), (0, pw)))
-        c = cp.reshape(cp.shape[0] // 2, 2, cp.shape[1] // 2, 2, 3).sum(axis=(1, 3))
+        c = cp.reshape(cp.shape[0] // 2, 2, cp.shape[1] // 2, 2, cp.shape[2]).sum(axis=(1, 3))
         w = wp.reshape(wp.shape[0] // 2, 2, wp.shape[1] // 2, 2).sum(axis=(1, 3))
     c, w = levels[-1]
     value = np.where(w[..., None] > 0, c / np.maximum(w, 1e-12)[..., None], np.asarray(mean, np.float32))
@@ -485,19 +545,124 @@ def _upsample2(value, shape) -> np.ndarray:
     return axis(axis(value, shape[0], 0), shape[1], 1)
 
 
-def _variation(n, stats, rng) -> np.ndarray:
-    """The skin's variation for the fill: (n, n, 1) float32 luma offsets (0..1 units) at the nodes.
-
-    Low frequency: smooth blotches about 20 nodes (about a centimetre) across
-    with the face's low-frequency spread; high frequency: grain about a node
-    across with the face's high-frequency spread.
-    """
+def _grain(n, stats, rng) -> np.ndarray:
+    """The skin's grain for the fill: (n, n, 1) float32 luma offsets (0..1 units), about a node across."""
     from scipy import ndimage
-    low = ndimage.gaussian_filter(rng.standard_normal((n, n)).astype(np.float32), 10.0, mode="wrap")
-    low *= stats["low"] / max(float(low.std()), 1e-9)
     high = ndimage.gaussian_filter(rng.standard_normal((n, n)).astype(np.float32), 0.7, mode="wrap")
     high *= stats["high"] / max(float(high.std()), 1e-9)
-    return (low + high)[..., None]
+    return high[..., None]
+
+
+def _fill(verts, tiles, nodes, stats, neck_at, node_spacing, rng) -> dict:
+    """What the scan did not see, at every tile's nodes: material name -> (n, n, 3) float32 RGB in 0..1.
+
+    One fill over the head's surface, so both sides of a tile border get the
+    same colour: the seen nodes' colours gathered at their triangles'
+    vertices (barycentric weights; a vertex's confidence is the share of
+    its nodes that are seen); a membrane through them, harmonic where no
+    node is seen (:func:`_membrane`); on the neck (:func:`neck`) the skin's
+    nodes only (hair does not run down the neck), above it every seen node,
+    blended over a fifth of the mouth-to-eyes height; looked up at each node
+    in its triangle, with :func:`_low_variation` (3-D, continuous across
+    tiles) on top. The nodes outside the islands (their padding) take the
+    islands' values around them (push-pull).
+    """
+    tri_vertex = np.concatenate([t.vertex[~t.interior] for t in tiles.values()])
+    acc = {"seen": [], "skin": []}
+    every, where = [], []
+    for name, tile in tiles.items():
+        nd = nodes[name]
+        use = nd["island"] & ~nd["interior"]
+        vid = tile.vertex[nd["tri"][use]]                                        # (k, 3)
+        w = nd["bary"][use]
+        every.append((vid, w))
+        for key in acc:
+            s = nd[key][use]
+            acc[key].append((vid[s], w[s], nd["colour"][use][s]))
+        where.append(use)
+    nv = len(verts)
+    total = np.zeros(nv)
+    for vid, w in every:
+        np.add.at(total, vid.ravel(), w.ravel())
+    columns, conf = [], []
+    for key in ("seen", "skin"):
+        wsum, csum = np.zeros(nv), np.zeros((nv, 3))
+        for vid, w, col in acc[key]:
+            np.add.at(wsum, vid.ravel(), w.ravel())
+            np.add.at(csum, vid.ravel(), (w[..., None] * col[:, None, :]).reshape(-1, 3))
+        columns.append(csum / np.maximum(wsum, 1e-12)[:, None])
+        conf.append(np.where(total > 0, wsum / np.maximum(total, 1e-12), 0.0))
+    seen_fill, skin_fill = _membrane(tri_vertex, nv, np.stack(conf), np.stack(columns), stats["mean_rgb"])
+    if neck_at is None:
+        vertex_fill = seen_fill
+    else:
+        origin, up, level, length = neck_at
+        on = np.clip(0.5 - ((verts - origin) @ up - level) / (0.2 * length), 0.0, 1.0)[:, None]
+        vertex_fill = on * skin_fill + (1.0 - on) * seen_fill
+    low_at = _low_variation(verts, node_spacing, stats, rng)
+    out = {}
+    for name, tile in tiles.items():
+        nd = nodes[name]
+        island = nd["island"]
+        value = np.zeros(island.shape + (3,), np.float32)
+        t = nd["tri"][island]
+        value[island] = np.einsum("kc,kcj->kj", nd["bary"][island], vertex_fill[tile.vertex[t]])
+        points = np.einsum("kc,kcj->kj", nd["bary"][island], tile.corners_3d[t])
+        low = np.zeros(island.shape, np.float32)
+        low[island] = low_at(points)
+        value[island] *= 1.0 + low[island, None] / max(float(stats["mu"][0]), 0.05)
+        out[name] = _push_pull(value, island.astype(np.float32), stats["mean_rgb"])
+    return out
+
+
+def _membrane(tri_vertex, nv, confidence, colour, mean) -> list:
+    """Colours (nv, 3) at the vertices through weighted ones, harmonic where unweighted: one per weighting.
+
+    Minimises ``sum_v c_v |f_v - colour_v|^2 + MEMBRANE * sum_edges |f_i - f_j|^2``
+    (plus a vanishing pull to ``mean``, so that vertices connected to no
+    weighted one take it) over the triangles' edges; one sparse solve per
+    weighting (``confidence`` (m, nv), ``colour`` (m, nv, 3)).
+    """
+    from scipy import sparse
+    from scipy.sparse.linalg import splu
+    e = np.concatenate([tri_vertex[:, [0, 1]], tri_vertex[:, [1, 2]], tri_vertex[:, [2, 0]]])
+    e = np.unique(np.sort(e, axis=1), axis=0)
+    used = np.unique(e)
+    index = np.full(nv, -1)
+    index[used] = np.arange(len(used))
+    i, j = index[e[:, 0]], index[e[:, 1]]
+    n = len(used)
+    lap = sparse.coo_matrix((np.ones(len(e)), (i, j)), shape=(n, n))
+    lap = lap + lap.T
+    lap = sparse.diags(np.asarray(lap.sum(axis=1)).ravel()) - lap
+    out = []
+    for c, col in zip(confidence, colour):
+        w = c[used] + 1e-6
+        a = (sparse.diags(w) + MEMBRANE * lap).tocsc()
+        rhs = c[used, None] * col[used] + 1e-6 * np.asarray(mean, np.float64)
+        f = np.tile(np.asarray(mean, np.float64), (nv, 1))
+        f[used] = splu(a).solve(rhs)
+        out.append(f)
+    return out
+
+
+def _low_variation(verts, node_spacing, stats, rng):
+    """The skin's low-frequency variation: a function of head points (k, 3) -> luma offsets (k,) float32, 0..1 units.
+
+    Smooth blotches about 20 nodes (about a centimetre at 2048 texels)
+    across, with the face's low-frequency spread: a smoothed random field on
+    a 3-D grid of 5 nodes' spacing over the head's box, interpolated
+    (trilinear) at the points, so that the same point of the head gets the
+    same offset in every tile.
+    """
+    from scipy import ndimage
+    cell = 5.0 * node_spacing
+    lo = verts.min(axis=0) - 2 * cell
+    dims = np.ceil((verts.max(axis=0) + 2 * cell - lo) / cell).astype(int) + 1
+    field = ndimage.gaussian_filter(rng.standard_normal(tuple(dims)).astype(np.float32), 2.0, mode="wrap")
+    field *= stats["low"] / max(float(field.std()), 1e-9)
+    return lambda points: ndimage.map_coordinates(field, ((np.asarray(points) - lo) / cell).T, order=1,
+                                                  mode="nearest").astype(np.float32)
 
 
 def _feather(seen_node) -> np.ndarray:
