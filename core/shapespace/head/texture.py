@@ -254,8 +254,9 @@ def bake(head, source, tau: float, size: int, seed: int = 0) -> dict:
     info = {"size": size, "node_step": STEP, "source": source.kind, "source_detail": float(source.detail()),
             "texel_spacing": float(spacing), "colour_samples": int(lookup.tree.n), "materials": {}}
     for nd in nodes.values():
-        nd["seen"] = nd["hit"] & (nd["face"] | ~nd["neck"] | _is_skin(nd["colour"], stats))
-        nd["skin"] = nd["seen"] & (nd["face"] | _is_skin(nd["colour"], stats))
+        skin = nd["face"] | _is_skin(nd["colour"], stats)
+        nd["seen"] = nd["hit"] & (skin | ~nd["neck"])
+        nd["skin"] = nd["hit"] & skin
     fills = _fill(verts, tiles, nodes, stats, neck_at, STEP * spacing, rng)
     images = {}
     for name, tile in tiles.items():
@@ -569,31 +570,38 @@ def _fill(verts, tiles, nodes, stats, neck_at, node_spacing, rng) -> dict:
     """
     tri_vertex = np.concatenate([t.vertex[~t.interior] for t in tiles.values()])
     acc = {"seen": [], "skin": []}
-    every, where = [], []
+    every = []
     for name, tile in tiles.items():
         nd = nodes[name]
         use = nd["island"] & ~nd["interior"]
+        k = use.shape[0] // 256                          # the vertices are far apart: every other node at 2048 px
+        if k > 1:
+            sparse_grid = np.zeros_like(use)
+            sparse_grid[::k, ::k] = True
+            use &= sparse_grid
         vid = tile.vertex[nd["tri"][use]]                                        # (k, 3)
         w = nd["bary"][use]
+        colour = nd["colour"][use]
         every.append((vid, w))
         for key in acc:
             s = nd[key][use]
-            acc[key].append((vid[s], w[s], nd["colour"][use][s]))
-        where.append(use)
+            acc[key].append((vid[s], w[s], colour[s]))
     nv = len(verts)
-    total = np.zeros(nv)
-    for vid, w in every:
-        np.add.at(total, vid.ravel(), w.ravel())
+    total = sum(np.bincount(vid.ravel(), w.ravel(), minlength=nv) for vid, w in every)
     columns, conf = [], []
     for key in ("seen", "skin"):
         wsum, csum = np.zeros(nv), np.zeros((nv, 3))
         for vid, w, col in acc[key]:
-            np.add.at(wsum, vid.ravel(), w.ravel())
-            np.add.at(csum, vid.ravel(), (w[..., None] * col[:, None, :]).reshape(-1, 3))
+            wsum += np.bincount(vid.ravel(), w.ravel(), minlength=nv)
+            for c in range(3):
+                csum[:, c] += np.bincount(vid.ravel(), (w * col[:, c:c + 1]).ravel(), minlength=nv)
         columns.append(csum / np.maximum(wsum, 1e-12)[:, None])
         conf.append(np.where(total > 0, wsum / np.maximum(total, 1e-12), 0.0))
-    seen_fill, skin_fill = _membrane(tri_vertex, nv, np.stack(conf), np.stack(columns), stats["mean_rgb"])
-    if neck_at is None:
+    same = all(np.array_equal(nodes[n]["seen"], nodes[n]["skin"]) for n in tiles)
+    fills = _membrane(tri_vertex, nv, np.stack(conf[:1] if same else conf),
+                      np.stack(columns[:1] if same else columns), stats["mean_rgb"])
+    seen_fill, skin_fill = fills[0], fills[-1]
+    if neck_at is None or same:
         vertex_fill = seen_fill
     else:
         origin, up, level, length = neck_at
