@@ -574,12 +574,12 @@ def _fill(verts, tiles, nodes, stats, neck_at, node_spacing, rng) -> dict:
     for name, tile in tiles.items():
         nd = nodes[name]
         use = nd["island"] & ~nd["interior"]
-        k = use.shape[0] // 256                          # the vertices are far apart: every other node at 2048 px
-        if k > 1:
+        stride = use.shape[0] // 256                     # the vertices are far apart: every other node at 2048 px
+        if stride > 1:
             sparse_grid = np.zeros_like(use)
-            sparse_grid[::k, ::k] = True
+            sparse_grid[::stride, ::stride] = True
             use &= sparse_grid
-        vid = tile.vertex[nd["tri"][use]]                                        # (k, 3)
+        vid = tile.vertex[nd["tri"][use]]                                        # (m, 3) the nodes' vertices
         w = nd["bary"][use]
         colour = nd["colour"][use]
         every.append((vid, w))
