@@ -154,8 +154,9 @@ def test_head_layer_gets_the_scan_texture(pymeshlab, setup, tmp_path):  # noqa: 
           f"{far[seam].mean():.4%} of {seam.sum()} corners within 6 mm of the seam")
     assert np.all(err.mean(axis=0) < 0.04)
     # a scan read with one UV per vertex collapses the seam: 16 % of the seam's corners were off, 5 % overall;
-    # now 2.3 % and 0.63 %, the rest a dotted dark line along the head's own UV midline (the core's bake)
-    assert far.mean() <= 0.02 and far[seam].mean() <= 0.05
+    # then 2.3 % and 0.63 % (a dotted dark line: lookups at a chart's border blended the atlas' black gap);
+    # with the charts' borders padded (head.colour_lookup.pad_charts) 1.0 % and 0.45 %: the issue's 0.5 % bar
+    assert far.mean() <= 0.005 and far[seam].mean() <= 0.015
 
 
 def test_texture_only_in_memory_and_missing(pymeshlab, setup, tmp_path):  # noqa: F811
