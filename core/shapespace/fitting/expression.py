@@ -27,9 +27,14 @@ PRIOR_LINEAR = 0.01
 #: Gauss-Newton iterations of :func:`solve_weights`
 WEIGHT_ITERATIONS = 6
 #: weight of the scan-to-model term (all its points against all the vertices of the model-to-scan term)
-SCAN_WEIGHT = 1.0
+SCAN_WEIGHT = 3.0
 #: the scan-to-model term counts a point only by how much farther than this it is from its vertex, mm
 SCAN_REACH = 0.5
+#: the scan-to-model term pulls the vertices within this many edges of the template's inner openings
+#: (eyes, mouth) by SCAN_WEIGHT, the others by SCAN_WEIGHT_ELSEWHERE (negative: all by SCAN_WEIGHT)
+OPENING_RINGS = 5
+#: weight of the scan-to-model term away from the openings
+SCAN_WEIGHT_ELSEWHERE = 1.0
 
 
 @dataclass
@@ -60,6 +65,12 @@ class ExpressionBasis:
         Weight of the scan-to-model term
         (:func:`~shapespace.fitting.global_fit.fit_global_gauss_newton`);
         it applies where the vertices are the template's.
+    pull : ndarray (n_template,), optional
+        The scan-to-model term's weight per vertex, as a fraction of
+        ``scan_weight``: 1 within :data:`OPENING_RINGS` edges of the
+        template's inner openings (eyes and mouth, where only that term
+        sees a closed lid or closed lips), ``SCAN_WEIGHT_ELSEWHERE /
+        SCAN_WEIGHT`` elsewhere; None: 1 everywhere.
     """
 
     names: list
@@ -69,11 +80,12 @@ class ExpressionBasis:
     rim: np.ndarray | None = None
     scan_weight: float = SCAN_WEIGHT
     scan_reach: float = 0.5
+    pull: np.ndarray | None = None
 
     def on_template(self) -> "ExpressionBasis":
         """The same shapes with the template as the model's vertices (a fit of the template mesh)."""
         return ExpressionBasis(self.names, self.template, self.template, self.prior, self.rim, self.scan_weight,
-                               self.scan_reach)
+                               self.scan_reach, self.pull)
 
     @property
     def count(self) -> int:
@@ -138,9 +150,12 @@ def expression_basis(model) -> ExpressionBasis | None:
     size = (template ** 2).sum(axis=(1, 2))
     size = np.maximum(size, np.median(size))
     faces = model.template_faces_ if is_grid else model.faces_
+    n_template = len(template_mean)
     basis = ExpressionBasis(list(asset.expression_names), template, vertices,
-                            (PRIOR_QUADRATIC * size, PRIOR_LINEAR * size), outer_rim(faces, len(template_mean)),
-                            SCAN_WEIGHT, SCAN_REACH)
+                            (PRIOR_QUADRATIC * size, PRIOR_LINEAR * size), outer_rim(faces, n_template),
+                            SCAN_WEIGHT, SCAN_REACH, None if OPENING_RINGS < 0 else
+                            np.where(openings(faces, n_template, OPENING_RINGS), 1.0,
+                                     SCAN_WEIGHT_ELSEWHERE / SCAN_WEIGHT))
     model.__dict__["_expression_basis"] = basis
     return basis
 
@@ -203,6 +218,23 @@ def solve_weights(basis: ExpressionBasis, shape, target, tau: float, weights=Non
                                          iterations=iterations, weights=weights, fit_pose=False,
                                          expression=basis, expression_init=init)
     return info["expression"]
+
+
+def openings(faces, n: int, rings: int) -> np.ndarray:
+    """The vertices (n,) bool within ``rings`` edges of a triangle mesh's inner boundary loops.
+
+    Every boundary loop but the longest (the outer rim, :func:`outer_rim`):
+    a face template's eye and mouth openings.
+    """
+    f = np.asarray(faces, dtype=np.int64)
+    edges = np.sort(np.concatenate([f[:, [0, 1]], f[:, [1, 2]], f[:, [2, 0]]]), axis=1)
+    uniq, counts = np.unique(edges, axis=0, return_counts=True)
+    near = np.zeros(n, bool)
+    near[np.unique(uniq[counts == 1])] = True
+    near &= ~outer_rim(f, n)
+    for _ in range(int(rings)):
+        near[uniq[near[uniq].any(axis=1)].ravel()] = True
+    return near
 
 
 def outer_rim(faces, n: int) -> np.ndarray:

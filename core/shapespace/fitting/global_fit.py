@@ -20,6 +20,10 @@ TANGENTIAL = 0.1
 JOINT_REL_TOL = 1e-3
 #: ... and halves a step that made it worse up to this many times before it undoes it and stops
 JOINT_HALVINGS = 2
+#: the joint fit's hyper-box on the identity is at least this many standard deviations wide: with the
+#: expression modelled, a box of 1 (Eq. 14's default) clips held-out identities (about a third of their
+#: coefficients lie beyond 1 sigma) and the clipped part leaks into the weights (docs/fitting.md)
+JOINT_BOX = 3.0
 
 
 def fit_global(model, target, tau: float, box: float | None, gaussian: float, max_evals: int, init=None,
@@ -342,7 +346,8 @@ def fit_global_gauss_newton(model, target, pose, tau: float, box: float, iterati
     expression : ExpressionBasis, optional
         Fit the expression weights too (:mod:`shapespace.fitting.expression`):
         its deltas on the model's vertices are more columns of the same
-        bounded problem, each weight in [0, 1], with the basis's prior.
+        bounded problem, each weight in [0, 1], with the basis's prior; the
+        identity's box is then at least :data:`JOINT_BOX`.
     expression_init : ndarray (E,), optional
         Starting weights (default 0).
 
@@ -363,6 +368,8 @@ def fit_global_gauss_newton(model, target, pose, tau: float, box: float, iterati
     n = model.n_vertices
     phi = np.ascontiguousarray(model.components_.transpose(1, 2, 0))   # (n, 3, d)
     std = model.std_
+    if expression is not None:
+        box = max(float(box), JOINT_BOX)
     s = np.zeros(d) if init is None else np.clip(np.asarray(init, float), -box * std, box * std)
     w = np.ones(n) if weights is None else np.asarray(weights, float)
     if expression is not None:
@@ -475,8 +482,13 @@ def _scan_to_model(expression, target, f, w, keep, tau):
     :attr:`ExpressionBasis.scan_reach` adds ``(|f_j - q| - reach)^2`` (point
     to point, linearised towards ``q`` moved ``reach`` to ``f_j``); summed per vertex that is
     ``c_j |f_j - qbar_j|^2 + const``, with ``c_j`` the vertex's points and
-    ``qbar_j`` their mean, scaled so that the term weighs
-    :attr:`ExpressionBasis.scan_weight` times a vertex of the model-to-scan term.
+    ``qbar_j`` their mean, scaled by :attr:`ExpressionBasis.scan_weight` times
+    the model-to-scan term's vertices over the points counted (all points
+    together weigh ``scan_weight`` times the vertices), and each point by
+    its vertex's :attr:`ExpressionBasis.pull`: 1 near the eye and mouth
+    openings, where a closed lid or closed lips are seen by this term alone,
+    less elsewhere, where the term also lets the expression explain what
+    the identity cannot.
 
     Returns
     -------
@@ -508,11 +520,13 @@ def _scan_to_model(expression, target, f, w, keep, tau):
     q = q + (reach / dq)[:, None] * (f[jq] - q)           # the point moved `reach` towards its vertex
     dq = dq - reach
     n = len(f)
-    count = np.bincount(jq, minlength=n).astype(np.float64)
-    qsum = np.stack([np.bincount(jq, q[:, c], minlength=n) for c in range(3)], axis=1)
+    pull = expression.pull
+    each = np.ones(len(jq)) if pull is None or len(pull) != n else pull[jq]
+    count = np.bincount(jq, each, minlength=n)
+    qsum = np.stack([np.bincount(jq, each * q[:, c], minlength=n) for c in range(3)], axis=1)
     scale = beta * max(int(keep.sum()), 1) / int(ok.sum())
     w2 = scale * count
     r2 = np.zeros_like(f)
     has = count > 0
     r2[has] = f[has] - qsum[has] / count[has, None]
-    return (w2, r2), float(scale * (dq * dq).sum())
+    return (w2, r2), float(scale * (each * dq * dq).sum())
