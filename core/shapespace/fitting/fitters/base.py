@@ -125,15 +125,17 @@ class Fitter:
     def template_detail_weights(self) -> np.ndarray | None:
         """Weights (n_template,) of the detail stage on the template: 0 on the hidden inner lips, or None.
 
-        With the expression fitted, on a model that carries the ICT head:
-        ICT's lips curl inwards from where they meet to the template's mouth
-        opening; that inner surface is not seen by a scan of closed lips,
-        whose nearest points lie on the outer lips, and the detail stage's
-        pull along the normal there pushes the lips apart (3.5 mm on
-        DemoFace with the local model, 0.9 mm without the stage). Those
-        vertices (:func:`inner_lip_vertices`) follow their neighbours instead.
+        On every model that carries the ICT head, its expression fitted or
+        not: ICT's lips curl inwards from where they meet to the template's
+        mouth opening; that inner surface is not seen by a scan of closed
+        lips, whose mesh bridges them, and the detail stage's pull along the
+        normal there pushed the lips apart (DemoFace, the store's local
+        model: 3.4 mm, 0.9 mm without the stage). Those vertices
+        (:func:`inner_lip_vertices`) are not pulled and keep the model fit's
+        shape. None for a model without the head (its template need not be
+        ICT's).
         """
-        if self.expression is None:
+        if getattr(self.model, "head_", None) is None:
             return None
         template = getattr(self.model, "template_mean_", None)
         faces = getattr(self.model, "template_faces_", None)
