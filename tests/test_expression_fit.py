@@ -1,4 +1,4 @@
-"""The joint fit of identity and expression (issue 30) and closed lips (issue 29, item 4).
+"""The joint fit of identity and expression (issue 30); closed lips (issue 29, item 4) in test_lips.py.
 
 Everything here runs on the real ICT-FaceKit data (``../shared/data/ict-facekit``): the
 expression shapes exist only in its head asset.
@@ -91,6 +91,45 @@ def test_closed_eyes_are_found(models):
     assert max(others) < 0.2, fit.expression_weights
 
 
+def test_the_joint_fit_widens_the_identity_box(models):
+    """A face 2 sigma out on two modes: the plain fit clips it to the box of 1, the joint fit (box at least
+    JOINT_BOX) reaches it, with the weights of the neutral face near 0."""
+    from shapespace.fitting.global_fit import JOINT_BOX
+    from shapespace.geometry.surface import sample_triangles
+    model = models["pca"]
+    std = model.std_
+    p = np.zeros(model.n_params)
+    p[0], p[1] = 2.0 * std[0], -2.0 * std[1]
+    points, _ = sample_triangles(model.reconstruct(p), model.faces_, 20000, np.random.default_rng(0))
+    fit = shapespace.fit(model, points, align="none", units="mm", expression="fit")
+    none = shapespace.fit(model, points, align="none", units="mm", expression="none")
+    assert JOINT_BOX >= 2.0
+    assert np.abs(none.params[:2] / std[:2]).max() == pytest.approx(1.0)
+    assert fit.params[:2] / std[:2] == pytest.approx([2.0, -2.0], abs=0.05)
+    assert max(fit.expression_weights.values()) < 0.2, fit.expression_weights
+
+
+def test_the_scan_to_model_term_pulls_hardest_at_the_eyes_and_mouth(models):
+    """Full weight within OPENING_RINGS edges of the template's three inner openings, the rest less."""
+    from scipy.sparse import coo_matrix
+    from scipy.sparse.csgraph import connected_components
+    from shapespace.fitting import expression as X
+    model = models["pca"]
+    basis = X.expression_basis(model)
+    near = basis.pull == 1.0
+    assert np.all(basis.pull[~near] == pytest.approx(X.SCAN_WEIGHT_ELSEWHERE / X.SCAN_WEIGHT))
+    assert not (near & basis.rim).any() and 0 < near.sum() < 0.25 * len(near)
+    f = model.faces_[near[model.faces_].all(axis=1)]
+    e = np.concatenate([f[:, [0, 1]], f[:, [1, 2]]])
+    _, label = connected_components(coo_matrix((np.ones(len(e)), (e[:, 0], e[:, 1])), shape=(len(near),) * 2),
+                                    directed=False)
+    centres = sorted((model.mean_[label == k].mean(axis=0) for k in np.unique(label[near])), key=lambda c: c[0])
+    assert len(centres) == 3                           # right eye, mouth, left eye (+x left, +y up)
+    assert centres[0][1] > 0 and centres[2][1] > 0 and centres[1][1] < 0 and abs(centres[1][0]) < 5.0
+    # the fits of a template (the wavelet model's alternation, held identities) keep the weights
+    assert basis.on_template().pull is basis.pull
+
+
 def test_a_neutral_face_gets_weights_near_zero(models):
     model = models["pca"]
     points, _, _ = _expressive_scan(model, {})
@@ -100,8 +139,11 @@ def test_a_neutral_face_gets_weights_near_zero(models):
 
 
 @pytest.mark.parametrize("kind", ["pca", "wavelet"])
-def test_none_is_the_fit_of_a_model_without_expressions(models, kind):
-    """expression="none" changes nothing: the same numbers as the model with its head taken away."""
+def test_none_is_the_fit_of_a_model_without_expressions(models, kind, monkeypatch):
+    """expression="none" adds no expression term: the same numbers as the model with its head taken away, once
+    the closed-lips detail weights (which every model with the head has, test_lips.py) are left out too."""
+    from shapespace.fitting.fitters.base import Fitter
+    monkeypatch.setattr(Fitter, "template_detail_weights", lambda self: None)
     model = models[kind]
     bare = copy.copy(model)
     bare.head_ = None
@@ -149,22 +191,6 @@ def test_arkit_maps_the_weights_as_it_maps_the_shapes():
     assert expression_weight_set(ict) == ict
     arkit = expression_weight_set(ict, arkit=True)
     assert arkit == pytest.approx({"browInnerUp": 0.4, "jawOpen": 0.3, "cheekPuff_L": 0.4})
-
-
-def test_closed_lips_stay_closed_on_a_real_scan(models):
-    """DemoFace's lips are closed: the detail stage parted them (3.5 mm); with the expression fitted they stay."""
-    from shapespace.evaluate.expressions import lip_gap
-    model = models["wavelet"]
-    scan = shared_data("scans", "meshmonk", "DemoFace_10K.obj")
-    lms = shared_data("scans", "meshmonk", "DemoFaceLandmarks.csv")
-    kw = dict(landmarks=lms, max_level=4, head=True,
-              model_landmarks=["right_eye_inner", "left_eye_inner", "nose_tip", "mouth_right", "mouth_left"])
-    fit = shapespace.fit(model, scan, expression="fit", **kw)
-    none = shapespace.fit(model, scan, **kw)                     # the default: none
-    asset = model.head_
-    assert lip_gap(asset, asset.neutral) < 1.0                  # ICT's own lips are closed
-    gap_fit, gap_none = lip_gap(asset, fit.head.vertices), lip_gap(asset, none.head.vertices)
-    assert gap_fit < 2.0 and gap_fit < 0.6 * gap_none, (gap_fit, gap_none)
 
 
 def test_bench_expression_command(models, tmp_path, capsys):

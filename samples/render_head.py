@@ -2,7 +2,7 @@
 
 Run with a Python that has ``bpy`` (pip ``bpy``; see docs/blender.md):
 
-    python tools/render_head.py head.glb renders/ neutral fitted eyeBlink_L --views front,profile,eyes
+    python samples/render_head.py head.glb renders/ neutral fitted eyeBlink_L --views front,profile,eyes
 
 Each EXPR is ``neutral`` (every shape key 0), ``fitted`` (the GLB's ``mesh.weights``, which Blender's
 glTF importer sets as the shape keys' values: the scan's fitted expression) or a shape key's name (that

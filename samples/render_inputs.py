@@ -1,6 +1,6 @@
-"""The scans the head renders of issues 29 and 30 are made from (tools/render_head.py renders their heads).
+"""The scans the head renders of issues 29 and 30 are made from (samples/render_head.py renders their heads).
 
-    .venv/bin/python tools/render_inputs.py OUTDIR [MODEL]
+    .venv/bin/python samples/render_inputs.py OUTDIR [MODEL]
 
 writes into OUTDIR:
 
