@@ -91,6 +91,23 @@ def test_closed_eyes_are_found(models):
     assert max(others) < 0.2, fit.expression_weights
 
 
+def test_a_short_truncation_still_sees_closed_lids_through_scan_tau(models):
+    """The local model's start is truncated at half of tau, shorter than half the eye's height: the
+    scan-to-model term reaches as far as ``scan_tau`` (the full tau) and finds the closed lids."""
+    from shapespace.align.similarity import Similarity
+    from shapespace.fitting.energy import ScanTarget
+    from shapespace.fitting.fitters.base import HeldShape
+    from shapespace.fitting.global_fit import fit_global_gauss_newton
+    model = models["pca"]
+    points, _, basis = _expressive_scan(model, {"eyeBlink_L": 1.0, "eyeBlink_R": 1.0})
+    held, target = HeldShape(model.mean_), ScanTarget(points)
+    blink = [basis.names.index("eyeBlink_L"), basis.names.index("eyeBlink_R")]
+    kw = dict(tau=2.0, box=1.0, iterations=30, fit_pose=False, expression=basis)
+    short = fit_global_gauss_newton(held, target, Similarity.identity(), **kw)[2]["expression"]
+    reach = fit_global_gauss_newton(held, target, Similarity.identity(), scan_tau=10.0, **kw)[2]["expression"]
+    assert reach[blink].min() >= 0.6 and reach[blink].min() > short[blink].max() + 0.1, (short[blink], reach[blink])
+
+
 def test_the_joint_fit_widens_the_identity_box(models):
     """A face 2 sigma out on two modes: the plain fit clips it to the box of 1, the joint fit (box at least
     JOINT_BOX) reaches it, with the weights of the neutral face near 0."""

@@ -303,7 +303,7 @@ def _objective(tangential, wk, r, rn) -> float:
 def fit_global_gauss_newton(model, target, pose, tau: float, box: float, iterations: int,
                             tangential: float = TANGENTIAL, init=None,
                             weights=None, tol: float = 1e-3, rel_tol: float = 1e-3,
-                            fit_pose: bool = True, expression=None, expression_init=None):
+                            fit_pose: bool = True, expression=None, expression_init=None, scan_tau=None):
     """Shape and pose by bounded Gauss-Newton steps on re-linearised correspondences.
 
     Each iteration takes every model vertex's nearest scan point and the scan
@@ -350,6 +350,11 @@ def fit_global_gauss_newton(model, target, pose, tau: float, box: float, iterati
         identity's box is then at least :data:`JOINT_BOX`.
     expression_init : ndarray (E,), optional
         Starting weights (default 0).
+    scan_tau : float, optional
+        With ``expression``: the reach of its scan-to-model term
+        (:func:`_scan_to_model`; default ``tau``). A closed lid lies up to
+        half the eye's height from the open lids' vertices: a fit truncated
+        shorter than the eye (the local model's start) still sees it.
 
     Returns
     -------
@@ -374,7 +379,8 @@ def fit_global_gauss_newton(model, target, pose, tau: float, box: float, iterati
     w = np.ones(n) if weights is None else np.asarray(weights, float)
     if expression is not None:
         return _joint_gauss_newton(model, target, pose, tau, box, iterations, tangential, s, w, tol,
-                                   max(rel_tol, JOINT_REL_TOL), fit_pose, expression, expression_init, phi)
+                                   max(rel_tol, JOINT_REL_TOL), fit_pose, expression, expression_init, phi,
+                                   tau if scan_tau is None else float(scan_tau))
     flat_phi = phi.reshape(-1, d)                                        # (3n, d), a view
     # sum_i w_i phi_i^T phi_i (d, d) over every vertex, once: the shape block of J^T J is
     # scale^2 times it (the rotation cancels), less the vertices an iteration leaves out
@@ -411,7 +417,7 @@ def fit_global_gauss_newton(model, target, pose, tau: float, box: float, iterati
 
 
 def _joint_gauss_newton(model, target, pose, tau, box, iterations, tangential, s, w, tol, rel_tol, fit_pose,
-                        expression, expression_init, phi):
+                        expression, expression_init, phi, scan_tau):
     """:func:`fit_global_gauss_newton` with the expression weights: identity and expression in one bounded problem.
 
     The unknowns are ``theta = [s (d), e (E)]``: the identity in its box
@@ -441,7 +447,7 @@ def _joint_gauss_newton(model, target, pose, tau, box, iterations, tangential, s
         if keep.sum() < d + 7:
             break
         value, h_diag, g_prior = prior_terms(theta[d:], expression.prior)
-        extra, value_s2m = _scan_to_model(expression, target, f, w, keep, tau)
+        extra, value_s2m = _scan_to_model(expression, target, f, w, keep, scan_tau)
         if extra is not None:            # it moves the expression only: the identity and pose are Eq. 12's
             extra = extra + (np.r_[np.zeros(d, bool), np.ones(k, bool)],)
         objective = _objective(tangential, wk, r, rn) + value + value_s2m

@@ -135,7 +135,7 @@ class LocalFitter(Fitter):
         params, pose, gn = fit_global_gauss_newton(
             part, target, pose, tau=ctx.tau.fraction(START_TAU), box=ctx.options.box, weights=None,
             iterations=max(int(ctx.options.gauss_newton), 1), fit_pose=ctx.align != "none",
-            expression=on_template)
+            expression=on_template, scan_tau=ctx.tau.scan_mm)
         init = model.project(model.resample(part.reconstruct(params)))
         ctx.stats["start"] = {"from": "global", "components": int(part.n_params),
                               "gauss_newton_iterations": int(gn["iterations"]),
