@@ -63,30 +63,16 @@ def _mouth_loop(asset) -> np.ndarray:
     cache = asset.__dict__.get("_mouth_loop")
     if cache is not None:
         return cache
+    from ..geometry.surface import border_loops
     tri = asset.triangles()
     is_face = np.zeros(asset.n_vertices, bool)
     is_face[asset.face_vertices] = True
     tri = tri[is_face[tri].all(axis=1)]
-    edges = np.sort(np.concatenate([tri[:, [0, 1]], tri[:, [1, 2]], tri[:, [2, 0]]]), axis=1)
-    uniq, counts = np.unique(edges, axis=0, return_counts=True)
-    border = uniq[counts == 1]
-    # loops by union-find over the border edges
-    parent = {int(v): int(v) for v in np.unique(border)}
-
-    def root(v):
-        while parent[v] != v:
-            parent[v] = parent[parent[v]]
-            v = parent[v]
-        return v
-    for i, j in border:
-        parent[root(int(i))] = root(int(j))
-    loops = {}
-    for v in parent:
-        loops.setdefault(root(v), []).append(v)
+    loops = border_loops(tri, asset.n_vertices)
     neutral = asset.neutral.astype(np.float64)
     face_centre = neutral[asset.face_vertices].mean(axis=0)
     # the mouth: the loop below the face's centre nearest the midline, not the outer rim (the largest)
-    loops = sorted(loops.values(), key=len)[:-1]
+    loops = loops[:-1]
     below = [lp for lp in loops if neutral[lp, 1].mean() < face_centre[1]]
     if not below:
         raise ShapespaceError("head asset: no mouth opening found in the narrow face")

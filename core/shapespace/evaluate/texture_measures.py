@@ -31,17 +31,11 @@ def skin_texels(head, material: str, size: int) -> np.ndarray:
     size : int
         The texture's width and height.
     """
-    from ..head.texture import INTERIOR_PARTS, triangle_ids
+    from ..head.texture import interior_triangles, triangle_ids
     corners = head.triangle_corners()
     tri_material = np.repeat(head.polygon_material, head.polygon_sizes - 2)
     sel = corners[tri_material == head.material_names.index(material)]
-    first = head.polygon_vertices[sel[:, 0]]
-    inside = np.zeros(len(sel), bool)
-    for name in INTERIOR_PARTS:
-        if name in head.parts:
-            a, b = head.parts[name]
-            inside |= (first >= a) & (first < b)
-    sel = sel[~inside]
+    sel = sel[~interior_triangles(head, sel)]
     uv = head.uvs[head.polygon_uvs[sel]].astype(np.float64)
     tile = np.floor(np.median(uv[:, :, 0]))
     p = np.stack([(uv[:, :, 0] - tile) * size - 0.5, (1.0 - uv[:, :, 1]) * size - 0.5], axis=2)
@@ -165,15 +159,11 @@ def tile_step(head, a: str = "M_Face", b: str = "M_BackHead", inset: float = 1.5
         ((3,) the mean difference a - b per channel, 0..255), ``p90`` of the
         absolute difference (0..255).
     """
-    from ..head.texture import INTERIOR_PARTS
+    from ..head.texture import interior_triangles
     from ..io.scan_colours import sample_image
     corners = head.triangle_corners()
     tri_material = np.repeat(head.polygon_material, head.polygon_sizes - 2)
-    first = head.polygon_vertices[corners[:, 0]]
-    inside = np.zeros(len(corners), bool)                    # the mouth and eye sockets are no skin
-    for part in INTERIOR_PARTS:
-        if part in head.parts:
-            inside |= (first >= head.parts[part][0]) & (first < head.parts[part][1])
+    inside = interior_triangles(head, corners)               # the mouth and eye sockets are no skin
     sides = []
     for name in (a, b):
         sel = corners[(tri_material == head.material_names.index(name)) & ~inside]

@@ -226,31 +226,26 @@ def openings(faces, n: int, rings: int) -> np.ndarray:
     Every boundary loop but the longest (the outer rim, :func:`outer_rim`):
     a face template's eye and mouth openings.
     """
-    f = np.asarray(faces, dtype=np.int64)
-    edges = np.sort(np.concatenate([f[:, [0, 1]], f[:, [1, 2]], f[:, [2, 0]]]), axis=1)
-    uniq, counts = np.unique(edges, axis=0, return_counts=True)
+    from ..geometry.surface import border_loops, mesh_edges
+    loops = border_loops(faces, n)
     near = np.zeros(n, bool)
-    near[np.unique(uniq[counts == 1])] = True
-    near &= ~outer_rim(f, n)
+    if not loops:
+        return near
+    rim = max(loops, key=len)
+    for loop in loops:
+        if loop is not rim:
+            near[loop] = True
+    edges = mesh_edges(faces)
     for _ in range(int(rings)):
-        near[uniq[near[uniq].any(axis=1)].ravel()] = True
+        near[edges[near[edges].any(axis=1)].ravel()] = True
     return near
 
 
 def outer_rim(faces, n: int) -> np.ndarray:
     """The vertices (n,) bool of the longest boundary loop of a triangle mesh (a face's outer rim)."""
-    from scipy.sparse import coo_matrix
-    from scipy.sparse.csgraph import connected_components
-    f = np.asarray(faces, dtype=np.int64)
-    edges = np.sort(np.concatenate([f[:, [0, 1]], f[:, [1, 2]], f[:, [2, 0]]]), axis=1)
-    uniq, counts = np.unique(edges, axis=0, return_counts=True)
-    border = uniq[counts == 1]
+    from ..geometry.surface import border_loops
+    loops = border_loops(faces, n)
     rim = np.zeros(n, bool)
-    if not len(border):
-        return rim
-    graph = coo_matrix((np.ones(len(border)), (border[:, 0], border[:, 1])), shape=(n, n))
-    _, label = connected_components(graph, directed=False)
-    on = np.unique(border)
-    loops, sizes = np.unique(label[on], return_counts=True)
-    rim[on[label[on] == loops[np.argmax(sizes)]]] = True
+    if loops:
+        rim[max(loops, key=len)] = True
     return rim

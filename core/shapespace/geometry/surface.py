@@ -1,4 +1,4 @@
-"""Triangle surfaces: area-uniform sampling, face cross products and vertex normals.
+"""Triangle surfaces: area-uniform sampling, face cross products, vertex normals, edges and border loops.
 
 Shared by scans (fitting against a mesh's surface), the synthetic scan
 generator and the benchmarks.
@@ -88,3 +88,35 @@ def vertex_normals(vertices, faces, cross=None) -> np.ndarray:
                     for k in range(3)], axis=1)
     length = np.linalg.norm(acc, axis=1, keepdims=True)
     return np.divide(acc, length, out=np.zeros_like(acc), where=length > 0)
+
+
+def mesh_edges(faces, counts: bool = False):
+    """The undirected edges (E, 2) int64 of triangles (F, 3), each once as (low, high), sorted.
+
+    With ``counts``, also how many triangles share each edge (E,): 1 on a border.
+    """
+    f = np.asarray(faces, dtype=np.int64)
+    edges = np.sort(np.concatenate([f[:, [0, 1]], f[:, [1, 2]], f[:, [2, 0]]]), axis=1)
+    return np.unique(edges, axis=0, return_counts=counts)
+
+
+def border_loops(faces, n: int) -> list:
+    """The border loops of a triangle mesh on ``n`` vertices: vertex indices (k,) int64 each, ascending.
+
+    A loop is a connected set of border edges (edges of one triangle only);
+    the loops come shortest first (equal lengths in the order of their
+    smallest vertex), so a face template's outer rim is the last and its eye
+    and mouth openings the others. Empty for a closed mesh.
+    """
+    from scipy.sparse import coo_matrix
+    from scipy.sparse.csgraph import connected_components
+    uniq, count = mesh_edges(faces, counts=True)
+    border = uniq[count == 1]
+    if not len(border):
+        return []
+    graph = coo_matrix((np.ones(len(border)), (border[:, 0], border[:, 1])), shape=(n, n))
+    _, label = connected_components(graph, directed=False)
+    on = np.unique(border)
+    loops = [on[label[on] == lb] for lb in np.unique(label[on])]
+    loops.sort(key=len)
+    return loops

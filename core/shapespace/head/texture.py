@@ -225,7 +225,7 @@ def bake(head, source, tau: float, size: int, seed: int = 0) -> dict:
     tri_material = np.repeat(head.polygon_material, head.polygon_sizes - 2)
     tri_part = _triangle_parts(head, head.polygon_vertices[corners[:, 0]])
     names = list(head.parts)
-    interior = np.isin(tri_part, [names.index(n) for n in INTERIOR_PARTS if n in names])
+    interior = interior_triangles(head, corners)
     narrow = head.info.get("face_vertex_range") if isinstance(head.info, dict) else None
     if narrow is not None:            # the fitted face (the face part reaches down the neck)
         tv = head.polygon_vertices[corners]
@@ -290,6 +290,18 @@ def neck(head, verts):
     if not length > 0:
         return None
     return mouth, up / length, NECK_LEVEL * length, length
+
+
+def interior_triangles(head, corners) -> np.ndarray:
+    """Whether each triangle (T, 3) of corner indices is inside the head (:data:`INTERIOR_PARTS`, by its
+    first vertex): the mouth and eye sockets, which take a dark colour, not the skin's."""
+    first = head.polygon_vertices[np.asarray(corners)[:, 0]]
+    inside = np.zeros(len(first), bool)
+    for name in INTERIOR_PARTS:
+        if name in head.parts:
+            a, b = head.parts[name]
+            inside |= (first >= a) & (first < b)
+    return inside
 
 
 def _triangle_parts(head, first_vertex) -> np.ndarray:
@@ -633,8 +645,8 @@ def _membrane(tri_vertex, nv, confidence, colour, mean) -> list:
     """
     from scipy import sparse
     from scipy.sparse.linalg import splu
-    e = np.concatenate([tri_vertex[:, [0, 1]], tri_vertex[:, [1, 2]], tri_vertex[:, [2, 0]]])
-    e = np.unique(np.sort(e, axis=1), axis=0)
+    from ..geometry.surface import mesh_edges
+    e = mesh_edges(tri_vertex)
     used = np.unique(e)
     index = np.full(nv, -1)
     index[used] = np.arange(len(used))

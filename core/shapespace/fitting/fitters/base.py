@@ -211,23 +211,10 @@ def inner_lip_vertices(template, faces, margin: float = 2.0) -> np.ndarray:
     deepest point whose normal faces up, down or back (forward part below
     :data:`INNER_LIP_COS`). Empty when the template has no such loop.
     """
-    from scipy.sparse import coo_matrix
-    from scipy.sparse.csgraph import connected_components
-    from ...geometry.surface import vertex_normals
+    from ...geometry.surface import border_loops, vertex_normals
     v = np.asarray(template, dtype=np.float64)
     f = np.asarray(faces, dtype=np.int64)
-    n = len(v)
-    edges = np.sort(np.concatenate([f[:, [0, 1]], f[:, [1, 2]], f[:, [2, 0]]]), axis=1)
-    uniq, counts = np.unique(edges, axis=0, return_counts=True)
-    border = uniq[counts == 1]
-    if not len(border):
-        return np.zeros(0, np.int64)
-    _, label = connected_components(coo_matrix((np.ones(len(border)), (border[:, 0], border[:, 1])),
-                                               shape=(n, n)), directed=False)
-    on = np.unique(border)
-    loops = [on[label[on] == lb] for lb in np.unique(label[on])]
-    loops.sort(key=len)
-    inner = loops[:-1]                                   # the longest is the outer rim
+    inner = border_loops(f, len(v))[:-1]                 # the longest is the outer rim
     if not inner:
         return np.zeros(0, np.int64)
     mouth = min(inner, key=lambda lp: v[lp, 1].mean())
