@@ -17,7 +17,7 @@ import pytest
 from conftest import shared_data
 
 import shapespace
-from shapespace.evaluate.expressions import lip_gap
+from shapespace.evaluate.expressions import ALIGN_LANDMARKS, _landmark_vertices, lip_gap
 from shapespace.evaluate.head_completion import held_out_identities, synthetic_scan, true_head
 
 pytestmark = pytest.mark.data
@@ -33,8 +33,7 @@ CLOSED_MM = 1.3
 #: 0.31 without the detail stage), local 0.12 and 0.19; before (the detail stage pulling the inner
 #: lips) 2.42 and 1.12, and 1.24 and 1.13
 GAP_MM = {"pca": 1.2, "wavelet": 0.6}
-ALIGN = ["right_eye_outer", "right_eye_inner", "left_eye_inner", "left_eye_outer", "nose_tip",
-         "mouth_right", "mouth_left", "chin"]
+ALIGN = list(ALIGN_LANDMARKS)
 
 
 @pytest.fixture(scope="module")
@@ -89,8 +88,7 @@ def closed_lips_scan(asset, k):
 
 
 def _landmarks(model, truth):
-    from shapespace.evaluate.head_completion import _template_landmark
-    return truth[[model.head_.face_vertices[_template_landmark(model, n)] for n in ALIGN]]
+    return truth[_landmark_vertices(model, model.head_)]
 
 
 @pytest.mark.parametrize("kind", ["pca", "wavelet"])

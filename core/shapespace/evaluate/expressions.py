@@ -112,11 +112,9 @@ def lip_gap(asset, head, half_width: float = 4.0, depth: float = 4.0) -> float:
 
 
 def _landmark_vertices(model, asset):
-    lms = getattr(model, "template_landmarks_", None) or model.landmarks_
-    missing = [n for n in ALIGN_LANDMARKS if n not in lms]
-    if missing:
-        raise ShapespaceError(f"model has no landmark {missing[0]!r}")
-    return [int(asset.face_vertices[lms[n]]) for n in ALIGN_LANDMARKS]
+    """Head vertices of :data:`ALIGN_LANDMARKS` (the template is the head's narrow face)."""
+    from .head_completion import _template_landmark
+    return [int(asset.face_vertices[_template_landmark(model, n)]) for n in ALIGN_LANDMARKS]
 
 
 def fit_expressive(model, identity, weights, mode: str, noise: float = 0.3, rng=0, fit_kw=None) -> dict:
