@@ -71,15 +71,11 @@ print("atlas:", s["obj"], "uv_count", s["uv_count"], "landmarks", names)
 
 # B. synthesised closed-eyed and smiling scans of a held-out identity
 from shapespace.evaluate.expressions import ALIGN_LANDMARKS, expressive_head, lip_gap
-from shapespace.evaluate.head_completion import held_out_identities, synthetic_scan, true_head
-import re
+from shapespace.evaluate.head_completion import held_out_identities, synthetic_scan, training_stream, true_head
 for name in sys.argv[2:3] or ["ict-local"]:
     model = shapespace.load_model(name)
     asset = model.require_head()
-    training = model.training_ or {}
-    samples = int(training.get("n_shapes", 100))
-    m = re.search(r"seed=(\d+)", str(training.get("source", "")))
-    seed = int(m.group(1)) if m else 0
+    samples, seed = training_stream(model)
     identity = held_out_identities(asset, 1, samples, seed)[0]          # row `samples` of the stream
     names = asset.expression_names
     info = {"model": name, "identity_row": samples, "seed": seed, "true_lip_gap_mm": lip_gap(asset, true_head(asset, identity))}

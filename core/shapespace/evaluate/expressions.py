@@ -20,7 +20,7 @@ import time
 import numpy as np
 
 from ..errors import ShapespaceError
-from .head_completion import held_out_identities, synthetic_scan, true_head
+from .head_completion import _template_landmark, held_out_identities, synthetic_scan, training_stream, true_head
 
 #: landmarks the fits are aligned by (model template names)
 ALIGN_LANDMARKS = ("right_eye_outer", "right_eye_inner", "left_eye_inner", "left_eye_outer", "nose_tip",
@@ -113,7 +113,6 @@ def lip_gap(asset, head, half_width: float = 4.0, depth: float = 4.0) -> float:
 
 def _landmark_vertices(model, asset):
     """Head vertices of :data:`ALIGN_LANDMARKS` (the template is the head's narrow face)."""
-    from .head_completion import _template_landmark
     return [int(asset.face_vertices[_template_landmark(model, n)]) for n in ALIGN_LANDMARKS]
 
 
@@ -191,12 +190,7 @@ def expression_errors(model, n_faces: int = 3, modes=("fit", "none"), noise: flo
         of the truth, the face error); each with ``seconds`` (median fit).
     """
     asset = model.require_head()
-    training = model.training_ or {}
-    samples = int(training.get("n_shapes", 100) if samples is None else samples)
-    if seed is None:
-        import re
-        m = re.search(r"seed=(\d+)", str(training.get("source", "")))
-        seed = int(m.group(1)) if m else 0
+    samples, seed = training_stream(model, samples, seed)
     identities = held_out_identities(asset, n_faces, samples, seed)
     names = asset.expression_names
     blink = np.zeros(len(names))

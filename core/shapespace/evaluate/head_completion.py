@@ -31,6 +31,22 @@ def held_out_identities(asset, n: int, samples: int, seed: int) -> np.ndarray:
     return w[samples:]
 
 
+def training_stream(model, samples=None, seed=None) -> tuple[int, int]:
+    """The model's training stream ``(samples, seed)``: its training rows and the seed they were drawn with.
+
+    Each given value is kept; else from the model's training record (``n_shapes``, default 100; the
+    seed named in its ``source``, default 0). Held-out identities are the rows after them
+    (:func:`held_out_identities`).
+    """
+    training = model.training_ or {}
+    samples = int(training.get("n_shapes", 100) if samples is None else samples)
+    if seed is None:                     # the training record's source names its seed
+        import re
+        m = re.search(r"seed=(\d+)", str(training.get("source", "")))
+        seed = int(m.group(1)) if m else 0
+    return samples, seed
+
+
 def true_head(asset, weights) -> np.ndarray:
     """The head (N, 3) of identity ``weights`` (K,), mm."""
     return asset.neutral.astype(np.float64) + np.tensordot(weights, asset.identity_modes, axes=(0, 0))
@@ -87,12 +103,7 @@ def completion_errors(model, n_faces: int = 3, kinds=("face", "head"), part: str
     """
     from ..fitting.api import fit
     asset = model.require_head()
-    training = model.training_ or {}
-    samples = int(training.get("n_shapes", 100) if samples is None else samples)
-    if seed is None:
-        import re
-        m = re.search(r"seed=(\d+)", str(training.get("source", "")))
-        seed = int(m.group(1)) if m else 0
+    samples, seed = training_stream(model, samples, seed)
     names = ["right_eye_outer", "right_eye_inner", "left_eye_inner", "left_eye_outer", "nose_tip",
              "mouth_right", "mouth_left", "chin"]
     lm_idx = [asset.face_vertices[_template_landmark(model, n)] for n in names]

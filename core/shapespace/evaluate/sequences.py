@@ -19,7 +19,7 @@ import numpy as np
 
 from ..align.similarity import Similarity
 from .expressions import expressive_head, random_expression
-from .head_completion import held_out_identities, synthetic_scan, true_head
+from .head_completion import held_out_identities, synthetic_scan, training_stream, true_head
 
 #: the head's turn (degrees about the vertical) and shift (mm, sideways) per frame of a synthesised take
 TURN_DEG_PER_FRAME = 0.3
@@ -118,12 +118,7 @@ def sequence_errors(model, n_frames: int = 30, noise: float = 0.3, samples=None,
     from ..fitting.api import fit
     from ..fitting.sequence import expression_weights, fit_frames
     asset = model.require_head()
-    training = model.training_ or {}
-    samples = int(training.get("n_shapes", 100) if samples is None else samples)
-    if seed is None:                     # the training record's source names its seed
-        import re
-        m = re.search(r"seed=(\d+)", str(training.get("source", "")))
-        seed = int(m.group(1)) if m else 0
+    samples, seed = training_stream(model, samples, seed)
     identity = held_out_identities(asset, 1, samples, seed)[0]
     frames, truth = sequence_frames(asset, identity, n_frames, rng=rng, noise=noise)
     kw = dict({"expression": "fit"}, **(fit_kw or {}), units="mm")     # the plain fits fit it too
