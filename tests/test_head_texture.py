@@ -353,3 +353,68 @@ def test_bench_fit_head_reports_times_and_texture_measures(setup, tmp_path, caps
     assert row["texture_size"] == 512 and row["head_s"] > 0 and row["texture_s"] > 0
     assert row["head_and_texture_over_fit"] == pytest.approx((row["head_s"] + row["texture_s"]) / row["fit_stage_s"])
     assert row["back_head_flat_share"] <= 0.15 and row["face_colour_errors"]["share_off"] <= 0.005
+
+
+def _plane_source(size=200.0, step=2.0):
+    """A flat square mesh (z = 0, mm) whose vertex colours are its positions scaled to 0..1 (x, y) and 0.5."""
+    from shapespace.io.scan_colours import ColourSource
+    n = int(size / step) + 1
+    x, y = np.meshgrid(np.linspace(0, size, n), np.linspace(0, size, n))
+    v = np.stack([x.ravel(), y.ravel(), np.zeros(n * n)], axis=1)
+    q = (np.arange(n - 1)[:, None] * n + np.arange(n - 1)).ravel()
+    f = np.concatenate([np.stack([q, q + 1, q + n], 1), np.stack([q + 1, q + n + 1, q + n], 1)])
+    colours = np.stack([v[:, 0] / size, v[:, 1] / size, np.full(n * n, 0.5)], axis=1)
+    return ColourSource(vertices=v, faces=f, vertex_colours=colours)
+
+
+def test_colour_lookup_far_from_the_surface_searches_fewer_samples_and_stays_close():
+    """Near the surface the tiers change nothing (the nearest of all samples, as with one tree); farther off
+    (coarser tiers) the point found is within half the distance of the nearest one; beyond the
+    distance asked for, nothing."""
+    import copy
+    from shapespace.head.colour_lookup import ColourLookup
+    source = _plane_source()
+    lookup = ColourLookup(source, spacing=0.5)
+    assert len(lookup.tiers) >= 3 and lookup.tiers[0][1].n >= 4 * lookup.tiers[1][1].n
+    one_tree = copy.copy(lookup)
+    one_tree.tiers = lookup.tiers[:1]
+    rng = np.random.default_rng(1)
+    feet = np.column_stack([rng.uniform(20, 180, (4000, 2)), np.zeros(4000)])
+    for height in (0.3, 0.6, 3.0, 6.0, 9.5):
+        hit, coords = lookup.find(feet + [0, 0, height], 10.0)
+        assert hit.all(), height
+        lateral = np.linalg.norm(coords[:, :2] * 200.0 - feet[:, :2], axis=1)
+        exact = np.linalg.norm(one_tree.find(feet + [0, 0, height], 10.0)[1][:, :2] * 200.0 - feet[:, :2], axis=1)
+        print(f"{height:.2f} mm off the plane: lateral error median {np.median(lateral):.3f}, max {lateral.max():.3f}"
+              f" mm (one tree: {np.median(exact):.3f}, {exact.max():.3f})")
+        if height < lookup.tiers[0][2]:
+            assert np.array_equal(lateral, exact)
+        else:
+            assert np.median(lateral) < height / 10 and lateral.max() < height / 2
+    assert not lookup.find(feet[:100] + [0, 0, 10.5], 10.0)[0].any()
+
+
+def test_colour_samples_within_a_box_keep_the_density():
+    source = _plane_source()
+    every, _ = source.samples(n=100_000)
+    lo, hi = np.array([50.0, 50.0, -1.0]), np.array([70.0, 90.0, 1.0])
+    pts, col = source.samples(n=100_000, bounds=(lo, hi))
+    inside = lambda p: ((p >= lo) & (p <= hi)).all(axis=1)
+    assert len(pts) == len(col) and np.allclose(col[:, :2] * 200.0, pts[:, :2])
+    assert ((pts >= lo - 2.0) & (pts <= hi + 2.0)).all()             # the box's triangles only (2 mm ones)
+    assert abs(inside(pts).sum() / inside(every).sum() - 1.0) < 0.1
+
+
+def test_thread_map_keeps_order_and_follows_the_workers_setting():
+    import threading
+    from shapespace import threads
+    names = []
+    fn = lambda x: (names.append(threading.current_thread().name), x * x)[1]
+    assert threads.thread_map(fn, range(6)) == [0, 1, 4, 9, 16, 25]
+    threads.set_kdtree_workers(1)
+    try:
+        names.clear()
+        assert threads.thread_map(fn, range(3)) == [0, 1, 4]
+        assert set(names) == {threading.current_thread().name}
+    finally:
+        threads.set_kdtree_workers(None)

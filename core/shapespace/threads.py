@@ -5,7 +5,8 @@ per core). That is right for one fit on a whole machine, and wrong for
 several fits in parallel (``shapespace batch --workers N``), which would
 start N x cores threads. The setting comes from the environment variable
 ``SHAPESPACE_KDTREE_WORKERS`` (default -1) and can be changed in-process
-with :func:`set_kdtree_workers`.
+with :func:`set_kdtree_workers`; :func:`thread_map` (a head's texture tiles)
+follows it too.
 """
 from __future__ import annotations
 
@@ -13,7 +14,7 @@ import os
 
 from .errors import ShapespaceError
 
-__all__ = ["kdtree_workers", "set_kdtree_workers"]
+__all__ = ["kdtree_workers", "set_kdtree_workers", "thread_map"]
 
 _WORKERS = None
 
@@ -40,3 +41,20 @@ def set_kdtree_workers(n) -> None:
     """Set the threads per nearest-neighbour query for this process (None: back to the environment)."""
     global _WORKERS
     _WORKERS = None if n is None else _parse(n, "kdtree workers")
+
+
+def thread_map(fn, items) -> list:
+    """``[fn(x) for x in items]``, the calls in threads (as many as :func:`kdtree_workers` allows).
+
+    For work that spends its time in numpy and scipy (which release the
+    GIL); one thread, in order, where the setting is 1 (a batch that runs
+    its fits in parallel already). Exceptions propagate as from the loop.
+    """
+    items = list(items)
+    n = kdtree_workers()
+    n = min(len(items), (os.cpu_count() or 1) if n == -1 else n)
+    if n <= 1:
+        return [fn(x) for x in items]
+    from concurrent.futures import ThreadPoolExecutor
+    with ThreadPoolExecutor(n) as pool:
+        return list(pool.map(fn, items))

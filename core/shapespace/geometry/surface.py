@@ -97,7 +97,12 @@ def mesh_edges(faces, counts: bool = False):
     """
     f = np.asarray(faces, dtype=np.int64)
     edges = np.sort(np.concatenate([f[:, [0, 1]], f[:, [1, 2]], f[:, [2, 0]]]), axis=1)
-    return np.unique(edges, axis=0, return_counts=counts)
+    base = int(f.max()) + 1 if f.size else 1
+    # one int64 key per edge, ordered as the (low, high) rows are: a 1-D unique (np.unique's axis=0 is slower)
+    key = np.unique(edges[:, 0] * base + edges[:, 1], return_counts=counts)
+    key, n = key if counts else (key, None)
+    out = np.stack([key // base, key % base], axis=1)
+    return (out, n) if counts else out
 
 
 def border_loops(faces, n: int) -> list:

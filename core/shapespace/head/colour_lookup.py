@@ -21,7 +21,12 @@ class ColourLookup:
     sample's triangle, so the point found lies on the surface (exact where
     the nearest triangle is the sample's, on its edge next to the nearest
     one otherwise); a query beside the surface's border (its nearest point on
-    the border, offset along the surface rather than off it) finds none. What
+    the border, offset along the surface rather than off it) finds none. A
+    query far from the surface is searched among fewer samples
+    (:func:`_tiers`: a search there would visit every sample within its
+    distance), the point it finds then up to half its distance aside (on a
+    plane: none for most, at most 1.5 mm at 3 mm and 2.1 mm at 6 to 10 mm off
+    it, 0.5 mm samples). What
     is kept of that point are its *colour coordinates*:
     its UV for a textured source (:attr:`kind` ``"uv"``: the colour is
     looked up in the texture), its interpolated colour otherwise (``"rgb"``).
@@ -69,8 +74,11 @@ class ColourLookup:
             self.spacing = float(np.sqrt(area / n))
         else:
             pts, self.sample_tri, self.spacing = v, None, 0.0
-        self.tree = cKDTree(pts)
         self.box = (pts.min(axis=0), pts.max(axis=0))
+        # coarser trees for the queries not found near the surface (:meth:`find`): far from it a search's
+        # cost grows with the samples within its distance
+        self.tiers = _tiers(pts, self.spacing if self.mesh else 0.0)
+        self.tree = self.tiers[0][1]
         if self.kind == "uv":
             img = source.image
             if img.dtype != np.uint8:
@@ -104,7 +112,15 @@ class ColourLookup:
         d = np.full(len(p), np.inf)
         nn = np.zeros(len(p), np.int64)
         if len(ask):
-            d[ask], nn[ask] = self.tree.query(p[ask], distance_upper_bound=reach, workers=kdtree_workers())
+            workers = kdtree_workers()
+            for k, (index, tree, bound) in enumerate(self.tiers):
+                last = k == len(self.tiers) - 1 or bound >= reach
+                d[ask], found = tree.query(p[ask], distance_upper_bound=reach if last else bound, workers=workers)
+                got = np.isfinite(d[ask])
+                nn[ask[got]] = found[got] if index is None else index[found[got]]
+                ask = ask[~got]
+                if last or not len(ask):
+                    break
         ok = np.flatnonzero(np.isfinite(d))
         if not len(ok):
             return hit, coords
@@ -189,6 +205,37 @@ def closest_on_triangles(p, corners):
             bary[idx, j] = t[closer]
             best[idx] = d[closer]
     return bary, best
+
+
+#: the search tiers of :class:`ColourLookup`: each keeps one in TIER_SHARE of the previous one's samples
+#: (twice their spacing) and finds what lies within TIER_REACH of its spacings
+TIER_SHARE = 4
+TIER_REACH = 6.0
+
+
+def _tiers(pts, spacing: float) -> list:
+    """The nested trees a query is searched in, nearest first: ``(index into pts or None, cKDTree, reach)``.
+
+    The first holds every sample and finds what is within ``TIER_REACH *
+    spacing``; each next one every :data:`TIER_SHARE`-th sample of the
+    previous one (independent area-uniform samples, so a uniform subset at
+    twice the spacing) and finds what is within twice the previous reach, the
+    last one anything. A query is searched in the next tier only when the
+    previous found nothing, so that a search visits about the same few
+    samples at any distance from the surface: a point found by tier ``k``
+    lies at least ``TIER_REACH / 2`` of its samples' spacings off the surface
+    and its nearest sample is at most about one and a half spacings beside
+    the nearest (its triangle is still projected onto). A point cloud (spacing 0)
+    or a small sample set has one tier, exact.
+    """
+    from scipy.spatial import cKDTree
+    tiers = [(None, cKDTree(pts), TIER_REACH * spacing if spacing > 0 else np.inf)]
+    n = len(pts)
+    while spacing > 0 and n // TIER_SHARE >= 2_000 and len(tiers) < 6:
+        n //= TIER_SHARE
+        index = np.arange(0, len(pts), len(pts) // n)[:n]
+        tiers.append((index, cKDTree(pts[index]), 2.0 * tiers[-1][2]))
+    return tiers
 
 
 #: texels beyond a chart's border that :func:`pad_charts` fills (a bilinear lookup reaches one)

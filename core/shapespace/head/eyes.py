@@ -285,23 +285,17 @@ def scan_iris_colour(head, points, colours, near: float, skin=None):
         The skin's mean colour.
     """
     from scipy.spatial import cKDTree
-    front = []
-    for sclera, cornea in CORNEA_OF.items():
-        if cornea not in head.material_names:
-            continue
-        centre, axis = eye_axis(head, sclera)
-        polys = np.flatnonzero(head.polygon_material == head.material_names.index(cornea))
-        offsets = head.polygon_offsets()
-        verts = np.unique(np.concatenate([head.polygon_vertices[offsets[q]:offsets[q] + head.polygon_sizes[q]]
-                                          for q in polys]))
-        d = head.vertices[verts] - centre
-        angle = np.degrees(np.arccos(np.clip(d @ axis / np.linalg.norm(d, axis=1), -1, 1)))
-        front.append(head.vertices[verts[(angle > 12) & (angle < 25)]])
+    front = iris_front(head)
     if not front or not len(points):
         return None
-    tree = cKDTree(np.asarray(points, dtype=np.float64))
-    hits = np.unique(np.concatenate([np.concatenate(tree.query_ball_point(f, near)) for f in front if len(f)]
-                                    or [np.zeros(0)]).astype(np.int64))
+    points = np.asarray(points, dtype=np.float64)
+    lo, hi = iris_box(head, near, front)
+    close = np.flatnonzero(((points >= lo) & (points <= hi)).all(axis=1))      # a small tree: the eyes' samples
+    if close.size < 30:
+        return None
+    tree = cKDTree(points[close])
+    hits = close[np.unique(np.concatenate([np.concatenate(tree.query_ball_point(f, near)) for f in front if len(f)]
+                                          or [np.zeros(0)]).astype(np.int64))]
     if hits.size < 30:
         return None
     colour = np.median(np.asarray(colours, dtype=np.float64)[hits], axis=0)
@@ -309,6 +303,33 @@ def scan_iris_colour(head, points, colours, near: float, skin=None):
     if lum >= 0.5 or (skin is not None and lum >= 0.85 * float(np.asarray(skin) @ (0.2126, 0.7152, 0.0722))):
         return None
     return [float(c) for c in colour]
+
+
+def iris_front(head) -> list:
+    """The cornea's vertices (k, 3) over each eye's iris (12-25 degrees from its axis), one array per eye."""
+    front = []
+    offsets = head.polygon_offsets()
+    for sclera, cornea in CORNEA_OF.items():
+        if cornea not in head.material_names:
+            continue
+        centre, axis = eye_axis(head, sclera)
+        polys = np.flatnonzero(head.polygon_material == head.material_names.index(cornea))
+        verts = np.unique(np.concatenate([head.polygon_vertices[offsets[q]:offsets[q] + head.polygon_sizes[q]]
+                                          for q in polys]))
+        d = head.vertices[verts] - centre
+        angle = np.degrees(np.arccos(np.clip(d @ axis / np.linalg.norm(d, axis=1), -1, 1)))
+        front.append(head.vertices[verts[(angle > 12) & (angle < 25)]])
+    return front
+
+
+def iris_box(head, near: float, front=None):
+    """The box ``(lo (3,), hi (3,))`` within ``near`` of :func:`iris_front` (the scan samples
+    :func:`scan_iris_colour` can use), or None when the head has no corneas."""
+    front = [f for f in (iris_front(head) if front is None else front) if len(f)]
+    if not front:
+        return None
+    allf = np.concatenate(front)
+    return allf.min(axis=0) - near, allf.max(axis=0) + near
 
 
 def eye_textures(head, iris_colour=None) -> dict:

@@ -44,6 +44,7 @@ import time
 import numpy as np
 
 from ..errors import ShapespaceError
+from ..threads import thread_map
 
 #: the head materials that get the scan's colours (the skin); the others keep their colour
 SKIN_MATERIALS = ("M_Face", "M_BackHead")
@@ -245,7 +246,7 @@ def bake(head, source, tau: float, size: int, seed: int = 0) -> dict:
                              size)
     lo, hi = verts.min(axis=0) - tau, verts.max(axis=0) + tau
     lookup = ColourLookup(source, spacing=STEP * spacing, bounds=(lo, hi))
-    nodes = {name: _node_lookup(tile, lookup, tau) for name, tile in tiles.items()}
+    nodes = dict(zip(tiles, thread_map(lambda tile: _node_lookup(tile, lookup, tau), tiles.values())))
     stats = _skin_statistics([(n, tiles[n]) for n in tiles], nodes)
     if stats is None:
         raise ShapespaceError("the scan's colours reach no texel of the head within tau "
@@ -258,10 +259,12 @@ def bake(head, source, tau: float, size: int, seed: int = 0) -> dict:
         nd["seen"] = nd["hit"] & (skin | ~nd["neck"])
         nd["skin"] = nd["hit"] & skin
     fills = _fill(verts, tiles, nodes, stats, neck_at, STEP * spacing, rng)
+    grains = {name: _grain(fills[name].shape[0], stats, rng) for name in tiles}     # drawn in order: one texture
+    baked = thread_map(lambda name: _bake_tile(tiles[name], nodes[name], fills[name], grains[name], lookup, tau,
+                                               stats, spacing), tiles)
     images = {}
-    for name, tile in tiles.items():
-        images[name], info["materials"][name] = _bake_tile(tile, nodes[name], fills[name], lookup, tau, stats,
-                                                           spacing, rng)
+    for name, (image, entry) in zip(tiles, baked):
+        images[name], info["materials"][name] = image, entry
     info["mean_colour"] = [float(c) for c in stats["mean_rgb"]]
     info["skin_variation"] = {"low": float(stats["low"]), "high": float(stats["high"])}
     info["seconds"] = time.perf_counter() - t0
@@ -420,8 +423,9 @@ def _is_skin(colour, stats) -> np.ndarray:
     return (((d @ stats["icov"].astype(np.float32)) * d).sum(axis=1) <= SKIN_GATE ** 2).reshape(shape)
 
 
-def _bake_tile(tile, nd, fill, lookup, tau, stats, spacing, rng):
-    """One tile's texture (size, size, 3) uint8 and its info entry; ``fill`` (n, n, 3): :func:`_fill`'s at its nodes."""
+def _bake_tile(tile, nd, fill, grain, lookup, tau, stats, spacing):
+    """One tile's texture (size, size, 3) uint8 and its info entry; ``fill`` (n, n, 3): :func:`_fill`'s at its
+    nodes, ``grain`` (n, n, 1): :func:`_grain`'s."""
     size = tile.size
     seen_node = nd["seen"]
     gated_nodes = int((nd["hit"] & ~seen_node).sum())
@@ -433,8 +437,8 @@ def _bake_tile(tile, nd, fill, lookup, tau, stats, spacing, rng):
         h, w = cell.shape
         jump = np.zeros(cell.shape, np.float32)
         for a, b in (((0, 0), (0, 1)), ((0, 0), (1, 0)), ((1, 1), (0, 1)), ((1, 1), (1, 0)), ((0, 0), (1, 1))):
-            diff = c[a[0]:a[0] + h, a[1]:a[1] + w] - c[b[0]:b[0] + h, b[1]:b[1] + w]
-            jump = np.maximum(jump, np.abs(diff).max(axis=2))
+            diff = np.abs(c[a[0]:a[0] + h, a[1]:a[1] + w] - c[b[0]:b[0] + h, b[1]:b[1] + w])
+            np.maximum(jump, np.maximum(diff[..., 0], diff[..., 1]), out=jump)     # (a max over axis 2 is slow)
         cell &= jump <= limit
     near = seen_node[:-1, :-1] | seen_node[1:, :-1] | seen_node[:-1, 1:] | seen_node[1:, 1:]
     ids = tile.ids
@@ -465,7 +469,7 @@ def _bake_tile(tile, nd, fill, lookup, tau, stats, spacing, rng):
     seen = seen.reshape(size, size)
     # 3. the fill (the head's, with the skin's grain added), feathered into the seen colours; outside the
     #    islands too (their padding)
-    fill = _resize(fill * (1.0 + _grain(fill.shape[0], stats, rng) / max(float(stats["mu"][0]), 0.05)), size)
+    fill = _resize(fill * (1.0 + grain / max(float(stats["mu"][0]), 0.05)), size)
     alpha = _resize(_feather(seen_node)[..., None], size)[0]
     alpha *= seen
     out = colour.reshape(3, size, size)

@@ -92,22 +92,47 @@ class ColourSource:
         f = np.asarray(self.faces)
         return float(np.median(np.linalg.norm(v[f[:, 1]] - v[f[:, 0]], axis=1)))
 
-    def samples(self, n: int = 600_000, rng=0):
+    def samples(self, n: int = 600_000, rng=0, bounds=None):
         """Points on the surface (m, 3) and their colours (m, 3) in 0..1.
 
         Triangles are sampled uniformly by area (plus the vertices); a
         sample's colour is interpolated from its triangle's vertex colours, or
         looked up bilinearly in the texture at its interpolated UV.
+
+        Parameters
+        ----------
+        n : int
+            Samples over the whole surface.
+        rng : int or numpy.random.Generator
+        bounds : (ndarray (3,), ndarray (3,)), optional
+            Only the triangles (and vertices) that reach into this box, at
+            the same density: about ``n`` times their share of the area.
         """
         v = np.asarray(self.vertices, dtype=np.float64)
         if self.faces is None or len(self.faces) == 0:
-            return v, np.asarray(self.vertex_colours, dtype=np.float64)
+            c = np.asarray(self.vertex_colours, dtype=np.float64)
+            if bounds is None:
+                return v, c
+            keep = ((v >= bounds[0]) & (v <= bounds[1])).all(axis=1)
+            return v[keep], c[keep]
         f = np.asarray(self.faces, dtype=np.int64)
         rng = np.random.default_rng(rng)
         area = 0.5 * np.linalg.norm(np.cross(v[f[:, 1]] - v[f[:, 0]], v[f[:, 2]] - v[f[:, 0]]), axis=1)
         total = area.sum()
         if not total > 0:
             raise ShapespaceError("coloured scan has no triangle area")
+        keep_v = None
+        if bounds is not None:
+            c = v[f]
+            keep_f = ((c.max(axis=1) >= bounds[0]) & (c.min(axis=1) <= bounds[1])).all(axis=1)
+            keep_v = ((v >= bounds[0]) & (v <= bounds[1])).all(axis=1)
+            f, area = f[keep_f], area[keep_f]
+            n = int(round(n * area.sum() / total))
+            if n == 0 or not area.sum() > 0:
+                if self.vertex_colours is None:
+                    return np.zeros((0, 3)), np.zeros((0, 3))
+                return v[keep_v], np.asarray(self.vertex_colours[:, :3], dtype=np.float64)[keep_v]
+            total = area.sum()
         tri = rng.choice(len(f), size=n, p=area / total)
         r1, r2 = rng.random(n), rng.random(n)
         s = np.sqrt(r1)
@@ -118,9 +143,13 @@ class ColourSource:
             col = sample_image(self.image, uv)
             if self.vertex_colours is None:
                 return pts, col
-            return np.concatenate([pts, v]), np.concatenate([col, self.vertex_colours[:, :3]])
-        col = np.einsum("nk,nkj->nj", bary, self.vertex_colours[f[tri]])
-        return np.concatenate([pts, v]), np.concatenate([col, self.vertex_colours])
+            vc = self.vertex_colours[:, :3]
+        else:
+            col = np.einsum("nk,nkj->nj", bary, self.vertex_colours[f[tri]])
+            vc = self.vertex_colours
+        if keep_v is not None:
+            v, vc = v[keep_v], vc[keep_v]
+        return np.concatenate([pts, v]), np.concatenate([col, vc])
 
 
 def sample_image(image, uv) -> np.ndarray:
