@@ -418,3 +418,20 @@ def test_thread_map_keeps_order_and_follows_the_workers_setting():
         assert set(names) == {threading.current_thread().name}
     finally:
         threads.set_kdtree_workers(None)
+
+
+def test_the_bake_is_the_same_in_threads_and_in_one(setup, atlas, atlas_fit):
+    """The tiles bake in threads (the kd-tree workers setting); with one thread the texture is the same texels."""
+    from shapespace import threads
+    from shapespace.head.texture import bake
+    from shapespace.io.scan_colours import read_scan_colours
+    src, tau = read_scan_colours(atlas["obj"]), atlas_fit.settings["tau_mm"]
+    many = bake(atlas_fit.head, src, tau=tau, size=512)
+    threads.set_kdtree_workers(1)
+    try:
+        one = bake(atlas_fit.head, src, tau=tau, size=512)
+    finally:
+        threads.set_kdtree_workers(None)
+    assert set(many["images"]) == set(one["images"]) == {"M_Face", "M_BackHead"}
+    for name in many["images"]:
+        assert np.array_equal(many["images"][name], one["images"][name]), name

@@ -8,8 +8,10 @@ For each tile:
    size (Pillow's polygon fill): each texel knows its triangle, so its point
    on the fitted head (the posed head, matching the scan) is exact.
 2. **The scan at every texel.** The nearest point of the scan's surface
-   (:class:`~shapespace.head.colour_lookup.ColourLookup`) is found exactly for
-   every ``STEP``-th texel in each direction (the nodes); a texel between
+   (:class:`~shapespace.head.colour_lookup.ColourLookup`: as among all its
+   samples near the surface, among fewer of them where the head lies
+   millimetres off the scan) is found for every ``STEP``-th texel in each
+   direction (the nodes); a texel between
    four nodes whose scan points are all within tau and continuous on the
    scan (no UV seam of the scan's atlas between them) interpolates their
    colour coordinates (the scan's UV, or its colour) and looks its colour up
@@ -36,6 +38,10 @@ For each tile:
    they get a dark interior colour, never the lips' colour.
 5. Texels outside the UV islands take the fill, so that texture filtering at
    island borders shows no black seams.
+
+The two tiles' node lookups and bakes run in threads
+(:func:`~shapespace.threads.thread_map`; one with ``SHAPESPACE_KDTREE_WORKERS=1``),
+with the same result.
 """
 from __future__ import annotations
 
@@ -452,9 +458,7 @@ def _bake_tile(tile, nd, fill, grain, lookup, tau, stats, spacing):
     interp = skin & _cells_to_texels(cell, size)
     flat = np.flatnonzero(interp)
     if len(flat):
-        planes = _resize(nd["coords"], size)
-        coords = np.stack([pl.ravel()[flat] for pl in planes], axis=1)
-        colour[:, flat] = lookup.colour(coords).T
+        colour[:, flat] = lookup.colour(_resize_at(nd["coords"], flat, size)).T
         seen[flat] = True
     # 2. the other skin texels near seen nodes: each from its own point
     y, x = np.nonzero(skin & ~interp & _cells_to_texels(near, size))
@@ -516,6 +520,18 @@ def _resize(grid, size) -> np.ndarray:
             np.multiply(rows[:, :-1], 1 - f, out=out[c][:, k::STEP])
             out[c][:, k::STEP] += f * rows[:, 1:]
     return out[:, :size, :size]
+
+
+def _resize_at(grid, flat, size) -> np.ndarray:
+    """:func:`_resize`'s values (k, c) float32 at the texels ``flat`` (k,) (``y * size + x``) only, the same numbers."""
+    g = np.asarray(grid, dtype=np.float32)
+    y, x = np.divmod(np.asarray(flat, dtype=np.int64), size)
+    j, i = y // STEP, x // STEP
+    fy = ((y % STEP) / np.float32(STEP)).astype(np.float32)[:, None]
+    fx = ((x % STEP) / np.float32(STEP)).astype(np.float32)[:, None]
+    left = g[j, i] * (1 - fy) + fy * g[j + 1, i]              # rows first, as _resize interpolates them
+    right = g[j, i + 1] * (1 - fy) + fy * g[j + 1, i + 1]
+    return left * (1 - fx) + fx * right
 
 
 def _push_pull(colour, weight, mean) -> np.ndarray:
@@ -659,15 +675,15 @@ def _membrane(tri_vertex, nv, confidence, colour, mean) -> list:
     lap = sparse.coo_matrix((np.ones(len(e)), (i, j)), shape=(n, n))
     lap = lap + lap.T
     lap = sparse.diags(np.asarray(lap.sum(axis=1)).ravel()) - lap
-    out = []
-    for c, col in zip(confidence, colour):
-        w = c[used] + 1e-6
-        a = (sparse.diags(w) + MEMBRANE * lap).tocsc()
+
+    def solve(weighting):
+        c, col = weighting
+        a = (sparse.diags(c[used] + 1e-6) + MEMBRANE * lap).tocsc()
         rhs = c[used, None] * col[used] + 1e-6 * np.asarray(mean, np.float64)
         f = np.tile(np.asarray(mean, np.float64), (nv, 1))
         f[used] = splu(a).solve(rhs)
-        out.append(f)
-    return out
+        return f
+    return thread_map(solve, zip(confidence, colour))
 
 
 def _low_variation(verts, node_spacing, stats, rng):
