@@ -102,8 +102,18 @@ class ColourLookup:
         coords : ndarray (m, 2) or (m, 3) float32
             Its colour coordinates (UV or RGB; zero where no hit).
         """
-        from ..threads import kdtree_workers
+        from ..threads import thread_map
         p = np.asarray(points, dtype=np.float64)
+        if len(p) < 2 * BLOCK:
+            return self._find(p, max_distance, None)
+        # blocks of queries in threads, each searching with one (the projection is numpy's, one core a call)
+        starts = range(0, len(p), BLOCK)
+        parts = thread_map(lambda s: self._find(p[s:s + BLOCK], max_distance, 1), starts)
+        return np.concatenate([h for h, _ in parts]), np.concatenate([c for _, c in parts])
+
+    def _find(self, p, max_distance: float, workers):
+        """:meth:`find` of points (m, 3) float64, the trees searched with ``workers`` threads (None: the setting)."""
+        from ..threads import kdtree_workers
         hit = np.zeros(len(p), bool)
         coords = np.zeros((len(p), 2 if self.kind == "uv" else 3), np.float32)
         reach = max_distance + 2 * self.spacing
@@ -112,7 +122,7 @@ class ColourLookup:
         d = np.full(len(p), np.inf)
         nn = np.zeros(len(p), np.int64)
         if len(ask):
-            workers = kdtree_workers()
+            workers = kdtree_workers() if workers is None else workers
             for k, (index, tree, bound) in enumerate(self.tiers):
                 last = k == len(self.tiers) - 1 or bound >= reach
                 d[ask], found = tree.query(p[ask], distance_upper_bound=reach if last else bound, workers=workers)
@@ -153,10 +163,13 @@ class ColourLookup:
         """Colours (m, 3) float32 in 0..1 at colour coordinates (m, c) (:meth:`find`)."""
         if self.kind == "rgb":
             return np.asarray(coords, dtype=np.float32)
+        from ..threads import thread_map
         coords = np.asarray(coords, dtype=np.float32)
         out = np.empty((len(coords), 3), np.float32)
-        for s in range(0, len(coords), 1 << 18):           # blocks that stay in cache
-            out[s:s + (1 << 18)] = _bilinear_packed(self._packed, self._hw, coords[s:s + (1 << 18)])
+
+        def block(s):                                      # blocks that stay in cache, in threads
+            out[s:s + BLOCK] = _bilinear_packed(self._packed, self._hw, coords[s:s + BLOCK])
+        thread_map(block, range(0, len(coords), BLOCK))
         return out
 
     def uv_per_length(self) -> float:
@@ -207,6 +220,8 @@ def closest_on_triangles(p, corners):
     return bary, best
 
 
+#: queries and colour lookups per block of :class:`ColourLookup` (blocks run in threads)
+BLOCK = 1 << 17
 #: the search tiers of :class:`ColourLookup`: each keeps one in TIER_SHARE of the previous one's samples
 #: (twice their spacing) and finds what lies within TIER_REACH of its spacings
 TIER_SHARE = 4

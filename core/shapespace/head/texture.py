@@ -10,8 +10,9 @@ For each tile:
 2. **The scan at every texel.** The nearest point of the scan's surface
    (:class:`~shapespace.head.colour_lookup.ColourLookup`: as among all its
    samples near the surface, among fewer of them where the head lies
-   millimetres off the scan) is found for every ``STEP``-th texel in each
-   direction (the nodes); a texel between
+   millimetres off the scan) is found for every :func:`node_step`-th texel
+   in each direction (the nodes: 4 texels apart up to 1024 texels, about
+   1.1 mm on the face at 1024 and 2048); a texel between
    four nodes whose scan points are all within tau and continuous on the
    scan (no UV seam of the scan's atlas between them) interpolates their
    colour coordinates (the scan's UV, or its colour) and looks its colour up
@@ -61,8 +62,13 @@ INTERIOR_COLOUR = (0.22, 0.09, 0.09)
 #: the head part whose seen colours are the skin's statistics and are never gated, when the head does
 #: not say which vertices are the fitted face (``info["face_vertex_range"]``)
 FACE_PART = "face"
-#: texels between the nodes whose nearest scan point is searched
+#: texels between the nodes whose nearest scan point is searched, at least (:func:`node_step`)
 STEP = 4
+#: nodes a side of a tile at most, about (:func:`node_step`): about 1.1 mm apart on the face
+NODES = 256
+#: cells near the seen colours that cannot be interpolated are halved down to cells this many texels across
+#: (halving further looks up about as many new nodes as it saves own lookups)
+MIN_REFINED = STEP
 #: Mahalanobis distance (YCbCr, luma spread doubled) from the face's skin beyond which a colour is not skin
 SKIN_GATE = 4.5
 #: the membrane's stiffness against the seen colours (:func:`_membrane`; the seen vertices' weights are 0..1)
@@ -71,6 +77,13 @@ MEMBRANE = 0.1
 NECK_LEVEL = 0.0
 #: YCbCr (ITU-R BT.601, full range) of RGB in 0..1, rows Y, Cb, Cr
 _YCBCR = np.array([[0.299, 0.587, 0.114], [-0.168736, -0.331264, 0.5], [0.5, -0.418688, -0.081312]])
+
+
+def node_step(size: int) -> int:
+    """Texels between the nodes of a ``size`` texture: :data:`STEP`, or more so that a tile has about
+    :data:`NODES` nodes a side (8 at 2048 texels): the scan's point is searched at the nodes only, and
+    interpolated between them where the mapping is smooth."""
+    return max(STEP, int(size) // NODES)
 
 
 def rasterize(texel_tris, size: int, max_candidates: int = 4_000_000):
@@ -160,6 +173,7 @@ class _Tile:
 
     def __init__(self, head, verts, tris, size, interior_tri, face_tri, neck_at=None):
         self.size = size
+        self.step = node_step(size)
         uv = head.uvs[head.polygon_uvs[tris]].astype(np.float64)                 # (T, 3, 2)
         tile = np.floor(np.median(uv[:, :, 0]))
         p = np.stack([(uv[:, :, 0] - tile) * size - 0.5, (1.0 - uv[:, :, 1]) * size - 0.5], axis=2)
@@ -240,31 +254,34 @@ def bake(head, source, tau: float, size: int, seed: int = 0) -> dict:
     else:
         face = tri_part == (names.index(FACE_PART) if FACE_PART in names else -2)
     neck_at = neck(head, verts)
-    tiles = {}
-    for name in SKIN_MATERIALS:
-        if name in head.material_names:
-            sel = np.flatnonzero(tri_material == head.material_names.index(name))
-            if len(sel):
-                tiles[name] = _Tile(head, verts, corners[sel], size, interior[sel], face[sel], neck_at)
-    if not tiles:
+    selected = {name: np.flatnonzero(tri_material == head.material_names.index(name))
+                for name in SKIN_MATERIALS if name in head.material_names}
+    selected = {name: sel for name, sel in selected.items() if len(sel)}
+    if not selected:
         raise ShapespaceError(f"the head has none of the skin materials {', '.join(SKIN_MATERIALS)}")
-    spacing = _texel_spacing(head, verts, corners[tri_material == head.material_names.index(next(iter(tiles)))],
-                             size)
+    spacing = _texel_spacing(head, verts, corners[next(iter(selected.values()))], size)
     lo, hi = verts.min(axis=0) - tau, verts.max(axis=0) + tau
-    lookup = ColourLookup(source, spacing=STEP * spacing, bounds=(lo, hi))
+    step = node_step(size)
+
+    def make(what):                   # the texel maps (Pillow, mostly holding the GIL) beside the scan's trees
+        if what == "lookup":
+            return ColourLookup(source, spacing=step * spacing, bounds=(lo, hi))
+        return {name: _Tile(head, verts, corners[sel], size, interior[sel], face[sel], neck_at)
+                for name, sel in selected.items()}
+    tiles, lookup = thread_map(make, ("tiles", "lookup"))
     nodes = dict(zip(tiles, thread_map(lambda tile: _node_lookup(tile, lookup, tau), tiles.values())))
     stats = _skin_statistics([(n, tiles[n]) for n in tiles], nodes)
     if stats is None:
         raise ShapespaceError("the scan's colours reach no texel of the head within tau "
                               "(are they the same scan, in the same frame?)")
     rng = np.random.default_rng(seed)
-    info = {"size": size, "node_step": STEP, "source": source.kind, "source_detail": float(source.detail()),
+    info = {"size": size, "node_step": step, "source": source.kind, "source_detail": float(source.detail()),
             "texel_spacing": float(spacing), "colour_samples": int(lookup.tree.n), "materials": {}}
     for nd in nodes.values():
         skin = nd["face"] | _is_skin(nd["colour"], stats)
         nd["seen"] = nd["hit"] & (skin | ~nd["neck"])
         nd["skin"] = nd["hit"] & skin
-    fills = _fill(verts, tiles, nodes, stats, neck_at, STEP * spacing, rng)
+    fills = _fill(verts, tiles, nodes, stats, neck_at, step * spacing, rng)
     grains = {name: _grain(fills[name].shape[0], stats, rng) for name in tiles}     # drawn in order: one texture
     baked = thread_map(lambda name: _bake_tile(tiles[name], nodes[name], fills[name], grains[name], lookup, tau,
                                                stats, spacing), tiles)
@@ -332,12 +349,13 @@ def _texel_spacing(head, verts, tris, size) -> float:
 
 
 def _node_lookup(tile, lookup, tau) -> dict:
-    """The scan at the tile's nodes (every STEP-th texel): island, interior, face, neck, hit, coordinates, colour.
+    """The scan at the tile's nodes (every ``tile.step``-th texel): island, interior, face, neck, hit, coordinates,
+    colour.
 
-    Arrays are (n, n) with ``n = size // STEP + 1`` (the last row and column lie beyond the tile).
+    Arrays are (n, n) with ``n = ceil(size / step) + 1`` (the last row and column lie beyond the tile).
     """
-    n = -(-tile.size // STEP) + 1
-    yy, xx = np.mgrid[0:n, 0:n] * STEP
+    n = -(-tile.size // tile.step) + 1
+    yy, xx = np.mgrid[0:n, 0:n] * tile.step
     inside = (yy < tile.size) & (xx < tile.size)
     tri = np.full((n, n), -1, np.int32)
     tri[inside] = tile.ids[yy[inside], xx[inside]]
@@ -432,36 +450,36 @@ def _is_skin(colour, stats) -> np.ndarray:
 def _bake_tile(tile, nd, fill, grain, lookup, tau, stats, spacing):
     """One tile's texture (size, size, 3) uint8 and its info entry; ``fill`` (n, n, 3): :func:`_fill`'s at its
     nodes, ``grain`` (n, n, 1): :func:`_grain`'s."""
-    size = tile.size
+    size, step = tile.size, tile.step
     seen_node = nd["seen"]
     gated_nodes = int((nd["hit"] & ~seen_node).sum())
     # cells between four seen nodes whose colour coordinates are continuous: interpolated
-    cell = seen_node[:-1, :-1] & seen_node[1:, :-1] & seen_node[:-1, 1:] & seen_node[1:, 1:]
-    if lookup.kind == "uv":
-        c = nd["coords"]
-        limit = max(8.0 * STEP * spacing * lookup.uv_per_length(), 4.0 / max(lookup._hw))
-        h, w = cell.shape
-        jump = np.zeros(cell.shape, np.float32)
-        for a, b in (((0, 0), (0, 1)), ((0, 0), (1, 0)), ((1, 1), (0, 1)), ((1, 1), (1, 0)), ((0, 0), (1, 1))):
-            diff = np.abs(c[a[0]:a[0] + h, a[1]:a[1] + w] - c[b[0]:b[0] + h, b[1]:b[1] + w])
-            np.maximum(jump, np.maximum(diff[..., 0], diff[..., 1]), out=jump)     # (a max over axis 2 is slow)
-        cell &= jump <= limit
+    cell = _interpolable(seen_node, nd["coords"], lookup, step, spacing)
     near = seen_node[:-1, :-1] | seen_node[1:, :-1] | seen_node[:-1, 1:] | seen_node[1:, 1:]
     ids = tile.ids
     island = ids >= 0
-    skin = island.copy()
-    skin[island] = ~tile.interior[ids[island]]
+    skin = island & ~np.append(tile.interior, False)[ids]
     interior = island & ~skin
     colour = np.zeros((3, size * size), np.float32)                    # planes: R, G, B
     seen = np.zeros(size * size, bool)
     # 1. texels inside interpolable cells: the four nodes' coordinates, bilinearly, looked up at the texel
-    interp = skin & _cells_to_texels(cell, size)
-    flat = np.flatnonzero(interp)
-    if len(flat):
-        colour[:, flat] = lookup.colour(_resize_at(nd["coords"], flat, size)).T
-        seen[flat] = True
+    interp = skin & _cells_to_texels(cell, size, step)
+    _interpolate(interp, nd["coords"], step, lookup, colour, seen)
+    # 1b. the other cells near seen nodes, halved while their nodes are 2 or more texels apart: the halves
+    #     that are interpolable are, the others halved again
+    refined, level = 0, (nd["seen"], nd["coords"], step, near & ~cell)
+    while level[2] >= 2 * MIN_REFINED and level[2] % 2 == 0 and level[3].any():
+        sub_seen, sub_coords, sub_cell, looked_up = _refine(tile, level, lookup, tau, stats, spacing)
+        refined += looked_up
+        half = level[2] // 2
+        sub = skin & ~interp & _cells_to_texels(sub_cell, size, half)
+        _interpolate(sub, sub_coords, half, lookup, colour, seen)
+        interp |= sub
+        inside = np.repeat(np.repeat(level[3], 2, axis=0), 2, axis=1)
+        near_sub = sub_seen[:-1, :-1] | sub_seen[1:, :-1] | sub_seen[:-1, 1:] | sub_seen[1:, 1:]
+        level = (sub_seen, sub_coords, half, inside & near_sub & ~sub_cell)
     # 2. the other skin texels near seen nodes: each from its own point
-    y, x = np.nonzero(skin & ~interp & _cells_to_texels(near, size))
+    y, x = np.nonzero(skin & ~interp & _cells_to_texels(near, size, step))
     own = len(y)
     if own:
         points = tile.points(y, x)
@@ -473,8 +491,8 @@ def _bake_tile(tile, nd, fill, grain, lookup, tau, stats, spacing):
     seen = seen.reshape(size, size)
     # 3. the fill (the head's, with the skin's grain added), feathered into the seen colours; outside the
     #    islands too (their padding)
-    fill = _resize(fill * (1.0 + grain / max(float(stats["mu"][0]), 0.05)), size)
-    alpha = _resize(_feather(seen_node)[..., None], size)[0]
+    fill = _resize(fill * (1.0 + grain / max(float(stats["mu"][0]), 0.05)), size, step)
+    alpha = _resize(_feather(seen_node)[..., None], size, step)[0]
     alpha *= seen
     out = colour.reshape(3, size, size)
     out -= fill
@@ -490,48 +508,112 @@ def _bake_tile(tile, nd, fill, grain, lookup, tau, stats, spacing):
     image = np.stack([pl.astype(np.uint8) for pl in out], axis=2)
     return image, {"texels": int(island.sum()), "with_scan_colour": int(seen.sum()),
                    "share_with_scan_colour": float(seen.sum() / max(int(skin.sum()), 1)),
-                   "own_lookups": own, "not_skin_nodes": gated_nodes,
+                   "own_lookups": own, "refined_nodes": refined, "not_skin_nodes": gated_nodes,
                    "interior_texels": int(interior.sum())}
 
 
-def _cells_to_texels(cell, size) -> np.ndarray:
+def _interpolable(seen_node, coords, lookup, step, spacing) -> np.ndarray:
+    """Cells (n - 1, n - 1) between four seen nodes (n, n) whose colour coordinates (n, n, c) are continuous
+    (no seam of the scan's atlas between them: no UV jump beyond 8 nodes' worth of the scan's UV per length)."""
+    cell = seen_node[:-1, :-1] & seen_node[1:, :-1] & seen_node[:-1, 1:] & seen_node[1:, 1:]
+    if lookup.kind == "uv":
+        limit = max(8.0 * step * spacing * lookup.uv_per_length(), 4.0 / max(lookup._hw))
+        h, w = cell.shape
+        jump = np.zeros(cell.shape, np.float32)
+        for a, b in (((0, 0), (0, 1)), ((0, 0), (1, 0)), ((1, 1), (0, 1)), ((1, 1), (1, 0)), ((0, 0), (1, 1))):
+            diff = np.abs(coords[a[0]:a[0] + h, a[1]:a[1] + w] - coords[b[0]:b[0] + h, b[1]:b[1] + w])
+            np.maximum(jump, np.maximum(diff[..., 0], diff[..., 1]), out=jump)     # (a max over axis 2 is slow)
+        cell &= jump <= limit
+    return cell
+
+
+def _interpolate(texels, coords, step, lookup, colour, seen) -> None:
+    """Colour (3, size * size) the ``texels`` (size, size) bool from node colour coordinates (n, n, c) ``step``
+    texels apart, bilinearly, looked up at each texel; mark them ``seen`` (size * size,)."""
+    flat = np.flatnonzero(texels)
+    if len(flat):
+        planes = _resize(coords, texels.shape[0], step)     # whole planes, then gathered: faster than gathering nodes
+        col = lookup.colour(np.stack([pl.ravel()[flat] for pl in planes], axis=1))
+        mask = texels.ravel()
+        for c in range(3):                                  # a plane at a time: faster than colour[:, flat]
+            colour[c][mask] = col[:, c]
+        seen[mask] = True
+
+
+def _refine(tile, level, lookup, tau, stats, spacing):
+    """Cells halved: nodes halfway between a level's, the scan looked up at the new ones, the interpolable halves.
+
+    Parameters
+    ----------
+    level : tuple
+        ``(seen (n, n) bool, coords (n, n, c), step, cells (n - 1, n - 1) bool)``: the level's nodes, ``step``
+        texels apart, and the cells to halve.
+
+    Returns
+    -------
+    seen : ndarray (2n - 1, 2n - 1) bool
+        The half-spaced nodes seen (the level's nodes at even places; False where not looked up).
+    coords : ndarray (2n - 1, 2n - 1, c) float32
+        Their colour coordinates.
+    sub_cell : ndarray (2n - 2, 2n - 2) bool
+        The interpolable halves of ``cells``.
+    looked_up : int
+        New nodes looked up.
+    """
+    node_seen, node_coords, step, cells = level
+    size, half = tile.size, step // 2
+    k = cells.shape[0]
+    need = np.zeros((2 * k + 1, 2 * k + 1), bool)
+    for a in range(3):
+        for b in range(3):
+            need[a:a + 2 * k:2, b:b + 2 * k:2] |= cells
+    seen = np.zeros(need.shape, bool)
+    coords = np.zeros(need.shape + node_coords.shape[2:], np.float32)
+    seen[::2, ::2], coords[::2, ::2] = node_seen, node_coords
+    need[::2, ::2] = False
+    yy, xx = np.nonzero(need)
+    ty, tx = yy * half, xx * half
+    inside = np.flatnonzero((ty < size) & (tx < size))
+    tri = tile.ids[ty[inside], tx[inside]]
+    ok = tri >= 0
+    ok[ok] = ~tile.interior[tri[ok]]
+    inside, tri = inside[ok], tri[ok]
+    if len(inside):
+        points = tile.points(ty[inside], tx[inside])
+        hit, c = lookup.find(points, tau)
+        skin = tile.face[tri] | ~tile.on_neck(points) | _is_skin(lookup.colour(c), stats)
+        seen[yy[inside], xx[inside]] = hit & skin
+        coords[yy[inside], xx[inside]] = c
+    sub_cell = _interpolable(seen, coords, lookup, half, spacing)
+    sub_cell &= np.repeat(np.repeat(cells, 2, axis=0), 2, axis=1)
+    return seen, coords, sub_cell, len(inside)
+
+
+def _cells_to_texels(cell, size, step=STEP) -> np.ndarray:
     """A (n - 1, n - 1) mask of node cells as the (size, size) mask of their texels."""
-    return np.repeat(np.repeat(cell, STEP, axis=0), STEP, axis=1)[:size, :size]
+    return np.repeat(np.repeat(cell, step, axis=0), step, axis=1)[:size, :size]
 
 
-def _resize(grid, size) -> np.ndarray:
+def _resize(grid, size, step=STEP) -> np.ndarray:
     """Node values (n, n, c) bilinearly at every texel, as planes: (c, size, size) float32.
 
-    Node ``j`` lies on texel ``STEP * j``: texel ``STEP * j + k`` is
-    ``(1 - k / STEP) * node[j] + (k / STEP) * node[j + 1]``, in each direction.
+    Node ``j`` lies on texel ``step * j``: texel ``step * j + k`` is
+    ``(1 - k / step) * node[j] + (k / step) * node[j + 1]``, in each direction:
+    ``R @ plane @ R.T`` with ``R`` the sparse (size, n) interpolation matrix of
+    those weights (two a row).
     """
+    from scipy import sparse
     g = np.asarray(grid, dtype=np.float32)
-    n = g.shape[0] - 1
-    out = np.empty((g.shape[2], n * STEP, n * STEP), np.float32)
-    rows = np.empty((n * STEP, n + 1), np.float32)
+    t = np.arange(size)
+    j, f = t // step, ((t % step) / step).astype(np.float32)
+    n = g.shape[0]
+    r = sparse.csr_matrix((np.concatenate([1 - f, f]), (np.concatenate([t, t]),
+                                                        np.concatenate([j, np.minimum(j + 1, n - 1)]))),
+                          shape=(size, n))
+    out = np.empty((g.shape[2], size, size), np.float32)
     for c in range(g.shape[2]):
-        plane = np.ascontiguousarray(g[:, :, c])
-        for k in range(STEP):
-            f = np.float32(k / STEP)
-            np.multiply(plane[:-1], 1 - f, out=rows[k::STEP])
-            rows[k::STEP] += f * plane[1:]
-        for k in range(STEP):
-            f = np.float32(k / STEP)
-            np.multiply(rows[:, :-1], 1 - f, out=out[c][:, k::STEP])
-            out[c][:, k::STEP] += f * rows[:, 1:]
-    return out[:, :size, :size]
-
-
-def _resize_at(grid, flat, size) -> np.ndarray:
-    """:func:`_resize`'s values (k, c) float32 at the texels ``flat`` (k,) (``y * size + x``) only, the same numbers."""
-    g = np.asarray(grid, dtype=np.float32)
-    y, x = np.divmod(np.asarray(flat, dtype=np.int64), size)
-    j, i = y // STEP, x // STEP
-    fy = ((y % STEP) / np.float32(STEP)).astype(np.float32)[:, None]
-    fx = ((x % STEP) / np.float32(STEP)).astype(np.float32)[:, None]
-    left = g[j, i] * (1 - fy) + fy * g[j + 1, i]              # rows first, as _resize interpolates them
-    right = g[j, i + 1] * (1 - fy) + fy * g[j + 1, i + 1]
-    return left * (1 - fx) + fx * right
+        out[c] = r @ (r @ g[:, :, c].T).T                 # along the rows, then down them: C order, no copy
+    return out
 
 
 def _push_pull(colour, weight, mean) -> np.ndarray:
