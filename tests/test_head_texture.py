@@ -435,3 +435,31 @@ def test_the_bake_is_the_same_in_threads_and_in_one(setup, atlas, atlas_fit):
     assert set(many["images"]) == set(one["images"]) == {"M_Face", "M_BackHead"}
     for name in many["images"]:
         assert np.array_equal(many["images"][name], one["images"][name]), name
+
+
+def test_coarser_nodes_with_halved_border_cells_bake_the_texture_of_finer_nodes(setup, atlas, atlas_fit, monkeypatch):
+    """Nodes 8 texels apart (2048 px's spacing, here at 1024 px), the cells at the seen colours' border and at the
+    atlas' seam halved: the face's texels within a few levels of nodes 4 texels apart, no crack, the same share
+    seen; the halving does work (new nodes looked up, fewer texels each looked up on its own)."""
+    from shapespace.head import texture
+    from shapespace.io.scan_colours import read_scan_colours
+    src, tau, size = read_scan_colours(atlas["obj"]), atlas_fit.settings["tau_mm"], 1024
+    fine = atlas_fit.head.info["texture"]                          # the fixture's bake: 1024 px, nodes 4 apart
+    assert fine["node_step"] == 4 and texture.node_step(2048) == 8 and texture.node_step(4096) == 16
+    monkeypatch.setattr(texture, "NODES", 128)
+    coarse = texture.bake(atlas_fit.head, src, tau=tau, size=size)
+    monkeypatch.setattr(texture, "MIN_REFINED", 8)                 # the same nodes, no halving
+    unhalved = texture.bake(atlas_fit.head, src, tau=tau, size=size)["info"]["materials"]["M_Face"]
+    info = coarse["info"]["materials"]["M_Face"]
+    assert coarse["info"]["node_step"] == 8 and info["refined_nodes"] > 500
+    assert info["own_lookups"] < 0.75 * unhalved["own_lookups"]
+    # the face the scan saw, against the scan's own colours: as close with either spacing
+    from dataclasses import replace
+    errors = {name: colour_errors(replace(atlas_fit.head, textures=images), src, tau=tau)
+              for name, images in (("4", atlas_fit.head.textures), ("8", coarse["images"]))}
+    print(f"nodes 8 apart against 4: {errors}; own lookups {info['own_lookups']} (unhalved "
+          f"{unhalved['own_lookups']}), new nodes {info['refined_nodes']}")
+    assert errors["8"]["points"] > 3000 and errors["8"]["share_off"] <= 0.005
+    assert errors["8"]["median"] <= errors["4"]["median"] + 1 / 255 and errors["8"]["p99"] <= errors["4"]["p99"] + 4 / 255
+    assert abs(info["share_with_scan_colour"] - fine["materials"]["M_Face"]["share_with_scan_colour"]) < 0.01
+    assert dark_share(coarse["images"]["M_Face"], _middle_band(atlas_fit.head, size)) < 1e-3
