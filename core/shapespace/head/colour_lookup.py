@@ -204,19 +204,23 @@ def closest_on_triangles(p, corners):
     bary = np.stack([1 - v - w, v, w], axis=1)
     inside = (v >= 0) & (w >= 0) & (v + w <= 1) & (np.abs(den) > 1e-30)
     best = np.where(inside, np.linalg.norm(ap - v[:, None] * e1 - w[:, None] * e2, axis=1), np.inf)
-    out = ~inside
-    if out.any():
-        # outside: the nearest point of the three edges
-        for i, j in ((0, 1), (1, 2), (2, 0)):
-            s, e = corners[out, i], corners[out, j] - corners[out, i]
-            t = np.clip(((p[out] - s) * e).sum(1) / np.maximum((e * e).sum(1), 1e-30), 0.0, 1.0)
-            d = np.linalg.norm(p[out] - s - t[:, None] * e, axis=1)
-            closer = d < best[out]
-            idx = np.flatnonzero(out)[closer]
-            bary[idx] = 0.0
-            bary[idx, i] = 1.0 - t[closer]
-            bary[idx, j] = t[closer]
-            best[idx] = d[closer]
+    out = np.flatnonzero(~inside)
+    if len(out):
+        # outside: the nearest point of the three edges (the first of equals), all three at once
+        q, cq = p[out], corners[out]
+        s = cq                                                        # edge starts: a, b, c
+        e = cq[:, [1, 2, 0]] - cq                                     # edges a->b, b->c, c->a
+        t = np.clip(np.einsum("mkj,mkj->mk", q[:, None] - s, e) / np.maximum(np.einsum("mkj,mkj->mk", e, e), 1e-30),
+                    0.0, 1.0)
+        dist = np.linalg.norm(q[:, None] - s - t[..., None] * e, axis=2)          # (m, 3)
+        k = np.argmin(dist, axis=1)
+        dk = dist[np.arange(len(out)), k]
+        closer = dk < best[out]
+        idx, k, tk = out[closer], k[closer], t[closer, k[closer]]
+        bary[idx] = 0.0
+        bary[idx, k] = 1.0 - tk
+        bary[idx, (k + 1) % 3] = tk
+        best[idx] = dk[closer]
     return bary, best
 
 
