@@ -104,11 +104,11 @@ class ColourLookup:
         """
         from ..threads import thread_map
         p = np.asarray(points, dtype=np.float64)
-        if len(p) < 2 * BLOCK:
+        if len(p) < 2 * FIND_BLOCK:
             return self._find(p, max_distance, None)
         # blocks of queries in threads, each searching with one (the projection is numpy's, one core a call)
-        starts = range(0, len(p), BLOCK)
-        parts = thread_map(lambda s: self._find(p[s:s + BLOCK], max_distance, 1), starts)
+        starts = range(0, len(p), FIND_BLOCK)
+        parts = thread_map(lambda s: self._find(p[s:s + FIND_BLOCK], max_distance, 1), starts)
         return np.concatenate([h for h, _ in parts]), np.concatenate([c for _, c in parts])
 
     def _find(self, p, max_distance: float, workers):
@@ -224,8 +224,10 @@ def closest_on_triangles(p, corners):
     return bary, best
 
 
-#: queries and colour lookups per block of :class:`ColourLookup` (blocks run in threads)
+#: colour lookups per block of :meth:`ColourLookup.colour` (blocks run in threads)
 BLOCK = 1 << 17
+#: queries per block of :meth:`ColourLookup.find` (blocks run in threads)
+FIND_BLOCK = 1 << 14
 #: the search tiers of :class:`ColourLookup`: each keeps one in TIER_SHARE of the previous one's samples
 #: (twice their spacing) and finds what lies within TIER_REACH of its spacings
 TIER_SHARE = 4
