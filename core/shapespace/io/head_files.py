@@ -21,6 +21,7 @@ import numpy as np
 
 from ..errors import ShapespaceError
 from ..head.eyes import LOOKS, look
+from ..threads import thread_map
 from . import formats
 from .atomic import OutputSet
 
@@ -152,8 +153,8 @@ def _write(files, head, stage, settings) -> None:
     """The PNG textures beside the head (unless its format embeds them), then its format's files."""
     fmt = formats.find(files[0], "write-head")
     pngs = {} if fmt.head_embeds_textures else texture_paths(files[0], head.textures)
-    for material, png in pngs.items():
-        write_png(stage(png), head.textures[material])
+    targets = [(stage(png), head.textures[material]) for material, png in pngs.items()]
+    thread_map(lambda t: write_png(*t), targets)                  # zlib runs without the GIL: in parallel
     fmt.function("head_writer")(files, head, stage, {m: p.name for m, p in pngs.items()}, **settings)
 
 
@@ -173,17 +174,22 @@ def write_ply_head(files, head, stage, textures) -> None:
     write_ply(stage(files[0]), head, textures)
 
 
+#: zlib level of the PNG textures: 3 encodes a 2048 px skin texture in 0.6 s at 2.6 MB, Pillow's default 6
+#: in 1.4 s at 2.1 MB (the continued skin's grain compresses little either way)
+PNG_COMPRESS_LEVEL = 3
+
+
 def write_png(path, image) -> None:
     """An (h, w, 3) uint8 image as PNG (Pillow)."""
     from PIL import Image
-    Image.fromarray(np.asarray(image, dtype=np.uint8)).save(path, format="PNG")
+    Image.fromarray(np.asarray(image, dtype=np.uint8)).save(path, format="PNG", compress_level=PNG_COMPRESS_LEVEL)
 
 
 def _png_bytes(image) -> bytes:
     import io
     from PIL import Image
     buf = io.BytesIO()
-    Image.fromarray(np.asarray(image, dtype=np.uint8)).save(buf, format="PNG")
+    Image.fromarray(np.asarray(image, dtype=np.uint8)).save(buf, format="PNG", compress_level=PNG_COMPRESS_LEVEL)
     return buf.getvalue()
 
 
@@ -313,9 +319,11 @@ def write_glb(path, head, units="m", animation=None) -> None:
     moves = np.abs(deltas).max(axis=2) * _TO_MM[head.units] > MOVES_MM if len(deltas) else \
         np.zeros((0, head.n_vertices), bool)
     images, texture_of = [], {}
-    for name, image in (head.textures or {}).items():
-        images.append(g.Image(bufferView=blob.view(np.frombuffer(_png_bytes(image), dtype=np.uint8)),
-                              mimeType="image/png", name=name))
+    textures = head.textures or {}
+    encoded = thread_map(_png_bytes, textures.values())            # zlib runs without the GIL: in parallel
+    for name, png in zip(textures, encoded):
+        images.append(g.Image(bufferView=blob.view(np.frombuffer(png, dtype=np.uint8)), mimeType="image/png",
+                              name=name))
         texture_of[name] = len(texture_of)
     materials = []
     for name in head.material_names:
