@@ -18,9 +18,14 @@ For each tile:
    colour coordinates (the scan's UV, or its colour) and looks its colour up
    at its own UV, at the scan texture's full resolution; every other texel
    near scan data (at seams, at the data's border, at the islands' borders)
-   is looked up from its own point. Where the mapping is smooth (it is linear
-   within a head triangle and changes slowly with the scan's surface) this is
-   the per-texel lookup, at a sixteenth of the nearest-point searches.
+   is looked up from its own point, after those cells are halved once
+   (:func:`_refine`: the halves between new nodes that are interpolable are
+   interpolated). Where the mapping is smooth (it is linear within a head
+   triangle and changes slowly with the scan's surface) this is the
+   per-texel lookup, at a sixty-fourth of the nearest-point searches at
+   2048 px (the two-photograph atlas face there: interpolated texels' colours
+   against each texel's own lookup p99 4.3 levels of 255, 3.0 with nodes 4
+   texels apart).
 3. **Skin only on the neck.** Outside the fitted face and below the mouth's
    level (the neck and the nape: clothing, a collar), scan colours far from
    the face's skin (a Mahalanobis distance in YCbCr over :data:`SKIN_GATE`,
