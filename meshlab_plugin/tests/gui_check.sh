@@ -168,7 +168,7 @@ re_escape() { printf '%s' "$1" | sed 's/[][\.*^$(){}?+|]/\\&/g'; }
 shot() { sleep 0.7; import -window root "$1"; }
 key() { xdotool key --clearmodifiers --delay 80 "$@"; sleep 0.3; }
 type_text() { xdotool type --clearmodifiers --delay 20 "$1"; sleep 0.3; }
-activate() { xdotool windowactivate --sync "$1" 2>/dev/null || xdotool windowfocus --sync "$1"; sleep 0.3; }
+activate() { { xdotool windowactivate --sync "$1" 2>/dev/null || xdotool windowfocus --sync "$1"; } || return; sleep 0.3; }
 
 fail_on_filter_failure() {
   if xdotool search --onlyvisible --name "^Filter Failure$" >/dev/null 2>&1; then
@@ -180,11 +180,16 @@ fail_on_filter_failure() {
 # first run: the usage-statistics question, answered No (its button's mnemonic, n)
 step "first-run question: usage statistics -> No"
 W=$(wait_window "^Send Anonymous Statistics$")
-for _ in 1 2 3; do  # a key sent before the box has the keyboard is lost: retried
-  activate "$W"
+# a key sent before the box has the keyboard is lost: retried; the box may take seconds to close on a
+# loaded machine, and focusing a window that closed meanwhile is an X error (BadWindow): each try waits
+# up to 6 s for it to go, and a failed focus ends the tries (wait_gone then says whether it went)
+for _ in 1 2 3; do
+  activate "$W" || break
   key n
-  try_window "^Send Anonymous Statistics$" 1 >/dev/null || break
-  sleep 3
+  for _ in $(seq 20); do
+    xdotool search --onlyvisible --name "^Send Anonymous Statistics$" >/dev/null 2>&1 || break 2
+    sleep 0.3
+  done
 done
 wait_gone "^Send Anonymous Statistics$"
 
