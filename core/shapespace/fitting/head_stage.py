@@ -72,11 +72,12 @@ def bake_texture(result, scan, texture, tau_units: float, size: int) -> None:
     baked = bake(head, source, tau=tau_units, size=size)
     head.textures = baked["images"]
     head.info["texture"] = baked["info"]
-    from ..head.eyes import iris_box, scan_iris_colour          # the iris's colour, where the scan shows one
-    near = 0.2 * tau_units
-    box = iris_box(head, near)
+    from ..head.eyes import iris_box, iris_front, scan_iris_colour    # the iris's colour, where the scan shows one
+    near, front = 0.2 * tau_units, iris_front(head)
+    box = iris_box(head, near, front)
     head.info["iris_colour"] = None if box is None else scan_iris_colour(
-        head, *source.samples(n=200_000, bounds=box), near=near, skin=baked["info"].get("mean_colour"))
+        head, *source.samples(n=200_000, bounds=box), near=near, skin=baked["info"].get("mean_colour"),
+        front=front)
     if warnings:
         head.info["texture"]["not_read"] = warnings
     result.timings["texture"] = time.perf_counter() - t0

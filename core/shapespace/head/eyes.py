@@ -264,7 +264,7 @@ def occlusion_texture(size: int = 128) -> np.ndarray:
     return np.clip(np.round(img * 255), 0, 255).astype(np.uint8)
 
 
-def scan_iris_colour(head, points, colours, near: float, skin=None):
+def scan_iris_colour(head, points, colours, near: float, skin=None, front=None):
     """The scan's iris colour (sRGB 0..1, 3 floats), or None where the scan does not show a plausible one.
 
     The scan's coloured points within ``near`` of the corneas' front over the
@@ -283,9 +283,11 @@ def scan_iris_colour(head, points, colours, near: float, skin=None):
         How far a sample may lie from the cornea (head units).
     skin : sequence of 3 float, optional
         The skin's mean colour.
+    front : list of ndarray (k, 3), optional
+        :func:`iris_front`'s, when the caller has it already.
     """
     from scipy.spatial import cKDTree
-    front = iris_front(head)
+    front = iris_front(head) if front is None else front
     if not front or not len(points):
         return None
     points = np.asarray(points, dtype=np.float64)

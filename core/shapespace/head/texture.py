@@ -268,12 +268,14 @@ def bake(head, source, tau: float, size: int, seed: int = 0) -> dict:
     lo, hi = verts.min(axis=0) - tau, verts.max(axis=0) + tau
     step = node_step(size)
 
-    def make(what):                   # the texel maps (Pillow, mostly holding the GIL) beside the scan's trees
-        if what == "lookup":
-            return ColourLookup(source, spacing=step * spacing, bounds=(lo, hi))
+    def make_tiles():
         return {name: _Tile(head, verts, corners[sel], size, interior[sel], face[sel], neck_at)
                 for name, sel in selected.items()}
-    tiles, lookup = thread_map(make, ("tiles", "lookup"))
+
+    def make_lookup():
+        return ColourLookup(source, spacing=step * spacing, bounds=(lo, hi))
+    # the texel maps (Pillow, mostly holding the GIL) beside the scan's trees
+    tiles, lookup = thread_map(lambda make: make(), (make_tiles, make_lookup))
     nodes = dict(zip(tiles, thread_map(lambda tile: _node_lookup(tile, lookup, tau), tiles.values())))
     stats = _skin_statistics([(n, tiles[n]) for n in tiles], nodes)
     if stats is None:
@@ -460,7 +462,7 @@ def _bake_tile(tile, nd, fill, grain, lookup, tau, stats, spacing):
     gated_nodes = int((nd["hit"] & ~seen_node).sum())
     # cells between four seen nodes whose colour coordinates are continuous: interpolated
     cell = _interpolable(seen_node, nd["coords"], lookup, step, spacing)
-    near = seen_node[:-1, :-1] | seen_node[1:, :-1] | seen_node[:-1, 1:] | seen_node[1:, 1:]
+    near = _near_seen(seen_node)
     ids = tile.ids
     island = ids >= 0
     skin = island & ~np.append(tile.interior, False)[ids]
@@ -470,8 +472,8 @@ def _bake_tile(tile, nd, fill, grain, lookup, tau, stats, spacing):
     # 1. texels inside interpolable cells: the four nodes' coordinates, bilinearly, looked up at the texel
     interp = skin & _cells_to_texels(cell, size, step)
     _interpolate(interp, nd["coords"], step, lookup, colour, seen)
-    # 1b. the other cells near seen nodes, halved while their nodes are 2 or more texels apart: the halves
-    #     that are interpolable are, the others halved again
+    # 1b. the other cells near seen nodes, halved while the halves are MIN_REFINED texels or more across:
+    #     the halves that are interpolable are interpolated, the others halved again
     refined, level = 0, (nd["seen"], nd["coords"], step, near & ~cell)
     while level[2] >= 2 * MIN_REFINED and level[2] % 2 == 0 and level[3].any():
         sub_seen, sub_coords, sub_cell, looked_up = _refine(tile, level, lookup, tau, stats, spacing)
@@ -480,9 +482,8 @@ def _bake_tile(tile, nd, fill, grain, lookup, tau, stats, spacing):
         sub = skin & ~interp & _cells_to_texels(sub_cell, size, half)
         _interpolate(sub, sub_coords, half, lookup, colour, seen)
         interp |= sub
-        inside = np.repeat(np.repeat(level[3], 2, axis=0), 2, axis=1)
-        near_sub = sub_seen[:-1, :-1] | sub_seen[1:, :-1] | sub_seen[:-1, 1:] | sub_seen[1:, 1:]
-        level = (sub_seen, sub_coords, half, inside & near_sub & ~sub_cell)
+        halves = _cells_to_texels(level[3], 2 * len(level[3]), 2)
+        level = (sub_seen, sub_coords, half, halves & _near_seen(sub_seen) & ~sub_cell)
     # 2. the other skin texels near seen nodes: each from its own point
     y, x = np.nonzero(skin & ~interp & _cells_to_texels(near, size, step))
     own = len(y)
@@ -530,6 +531,11 @@ def _interpolable(seen_node, coords, lookup, step, spacing) -> np.ndarray:
             np.maximum(jump, np.maximum(diff[..., 0], diff[..., 1]), out=jump)     # (a max over axis 2 is slow)
         cell &= jump <= limit
     return cell
+
+
+def _near_seen(seen_node) -> np.ndarray:
+    """Cells (n - 1, n - 1) with at least one of their four nodes (n, n) seen."""
+    return seen_node[:-1, :-1] | seen_node[1:, :-1] | seen_node[:-1, 1:] | seen_node[1:, 1:]
 
 
 def _interpolate(texels, coords, step, lookup, colour, seen) -> None:
@@ -590,12 +596,12 @@ def _refine(tile, level, lookup, tau, stats, spacing):
         seen[yy[inside], xx[inside]] = hit & skin
         coords[yy[inside], xx[inside]] = c
     sub_cell = _interpolable(seen, coords, lookup, half, spacing)
-    sub_cell &= np.repeat(np.repeat(cells, 2, axis=0), 2, axis=1)
+    sub_cell &= _cells_to_texels(cells, 2 * k, 2)
     return seen, coords, sub_cell, len(inside)
 
 
 def _cells_to_texels(cell, size, step=STEP) -> np.ndarray:
-    """A (n - 1, n - 1) mask of node cells as the (size, size) mask of their texels."""
+    """A (n - 1, n - 1) mask of node cells ``step`` texels across as the (size, size) mask of their texels."""
     return np.repeat(np.repeat(cell, step, axis=0), step, axis=1)[:size, :size]
 
 
