@@ -223,6 +223,48 @@ def test_bench_expression_command(models, tmp_path, capsys):
         assert set(rows[mode]) == {"random", "closed_eyes", "neutral"}
         assert rows[mode]["random"]["worst_used_weight_error"] is not None
     assert rows["none"]["neutral"]["mean_weight"] == 0.0
+    used = rows["fit"]["random"]["used"]
+    assert len(used) == 1 and 3 <= len(used[0]) <= 6
+    assert all(u["true"] > 0 and 0 <= u["fitted"] <= 1 and u["separable_mm"] > 0 for u in used[0])
+    assert "used shapes by separable motion" in text
+
+
+def test_identifiability_measures_what_neither_the_identity_nor_the_other_shapes_can_make(models):
+    """A shape that is the sum of two others is not separable at all; a shape the identity can make is not
+    beyond the identity; both measured on the real ICT shapes and identity components."""
+    from shapespace.evaluate.expressions import identifiability
+    from shapespace.fitting.expression import expression_basis
+    model = copy.deepcopy(models["pca"])
+    rows = {r["name"]: r for r in identifiability(model)}
+    assert set(rows) >= {"jawOpen", "eyeBlink_L", "mouthSmile_L"}
+    for r in rows.values():
+        assert 0 <= r["beyond_all"] <= r["beyond_identity"] + 1e-9 <= 1 + 1e-9
+        assert r["separable_mm"] == pytest.approx(r["normal_rms_mm"] * np.sqrt(r["beyond_all"]))
+    # jawOpen moves the skin most; the eyes' looks least
+    assert rows["jawOpen"]["normal_rms_mm"] > 3 * rows["eyeBlink_L"]["normal_rms_mm"]
+    basis = expression_basis(model)
+    names = basis.names
+    k, a, b = names.index("mouthSmile_L"), names.index("mouthSmile_R"), names.index("jawOpen")
+    basis.template[k] = basis.template[a] + basis.template[b]          # a smile that is two other shapes
+    i = names.index("eyeBlink_L")
+    basis.template[i] = 2.0 * model.components_[0]                      # a blink that is an identity mode
+    rows = {r["name"]: r for r in identifiability(model)}
+    assert rows["mouthSmile_L"]["beyond_all"] < 1e-6 and rows["mouthSmile_L"]["separable_mm"] < 1e-3
+    assert rows["eyeBlink_L"]["beyond_identity"] < 1e-6
+    assert rows["mouthSmile_R"]["beyond_all"] < 1e-6          # and the pair's others with it
+    assert rows["eyeBlink_R"]["beyond_identity"] > 0.1
+
+
+def test_bench_expression_identifiability_prints_a_table_without_fitting(models, tmp_path, capsys):
+    from shapespace.cli import main
+    path = tmp_path / "pca.npz"
+    shapespace.save_model(models["pca"], path)
+    out = tmp_path / "ident.json"
+    assert main(["bench", "expression", str(path), "--identifiability", "--json", str(out)]) == 0
+    text = capsys.readouterr().out
+    assert "separable" in text and "jawOpen" in text
+    rows = json.loads(out.read_text())[str(path)]
+    assert {r["name"] for r in rows} >= {"jawOpen", "eyeBlink_L"}
 
 
 def test_a_held_identity_without_expression_is_one_line(models):

@@ -89,6 +89,9 @@ def add_commands(sub) -> None:
     bx.add_argument("--faces", type=int, default=3, help="held-out identities (the rows after the training ones)")
     bx.add_argument("--noise", type=float, default=0.3, help="scan noise, mm")
     bx.add_argument("--max-level", type=int, help="wavelet: finest level fitted (default: all)")
+    bx.add_argument("--identifiability", action="store_true",
+                    help="print instead how much of each shape's motion the identity and the other shapes "
+                    "cannot make (no fits)")
     bx.add_argument("--json", help="write every number as JSON")
     bx.set_defaults(func=cmd_bench_expression)
     _add_report(bsub)

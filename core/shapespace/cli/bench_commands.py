@@ -316,10 +316,12 @@ def cmd_bench_head(args) -> int:
 
 def cmd_bench_expression(args) -> int:
     """Print the expressive-scan rows of :func:`shapespace.evaluate.expressions.expression_errors`."""
-    from ..evaluate.expressions import expression_errors
+    from ..evaluate.expressions import SEPARABLE_SPLIT_MM, expression_errors, split_by_separable
     from ..io.atomic import check_writable
     if args.json:
         check_writable(args.json)
+    if args.identifiability:
+        return _print_identifiability(args)
     rows = {}
     print(f"{'model':<22} {'mode':<5} {'faces':<12} {'worst used':>10} {'mean err':>9} {'face med':>9} "
           f"{'face p90':>9} {'blink min':>10} {'mean w':>7} {'lip gap':>12} {'fit s':>6}")
@@ -339,6 +341,32 @@ def cmd_bench_expression(args) -> int:
           "weight errors over the 57 shapes ('worst used': among the shapes of the true expression); "
           "'face': the neutral head's narrow face against the true identity (mm); 'lip gap': the neutral "
           "head's, mm, per face")
+    for path, r in rows.items():
+        for mode in ("fit", "none"):
+            split = split_by_separable(r[mode]["random"]["used"])
+            print(f"{Path(path).name} {mode}: used shapes by separable motion (mm rms at their weight), "
+                  + "; ".join(f"{'<' if k == 'below' else '>='} {SEPARABLE_SPLIT_MM:g} mm: {g['count']} shapes"
+                              + ("" if g["count"] == 0 else
+                                 f", weight error median {g['median_error']:.2f}, worst {g['worst_error']:.2f}")
+                              for k, g in split.items()))
+    save_rows(args.json, rows)
+    return 0
+
+
+def _print_identifiability(args) -> int:
+    """``bench expression --identifiability``: :func:`shapespace.evaluate.expressions.identifiability` per model."""
+    from ..evaluate.expressions import identifiability
+    rows = {}
+    for path, model, _ in head_models(args.models, args.max_level):
+        rows[path] = table = identifiability(model)
+        print(f"{Path(path).name}: {'shape':<18} {'normal rms':>10} {'beyond id':>10} {'beyond all':>10} "
+              f"{'separable':>10}")
+        for r in sorted(table, key=lambda r: r["separable_mm"]):
+            print(f"{'':<{len(Path(path).name) + 2}}{r['name']:<18} {r['normal_rms_mm']:10.3f} "
+                  f"{r['beyond_identity']:10.3f} {r['beyond_all']:10.4f} {r['separable_mm']:10.3f}")
+    print("each shape at weight 1 on the model's template: 'normal rms' its motion along the normals (mm), "
+          "'beyond id' / 'beyond all' the fraction of that (squared) that the identity / the identity and "
+          "the other shapes cannot make, 'separable' the rms of what is left (mm)")
     save_rows(args.json, rows)
     return 0
 

@@ -9,7 +9,9 @@ expression fitted (``expression="fit"``) and without (``"none"``), from its
 true landmarks, and completed to the head. Measured: the weights' errors
 (the worst among the shapes used, the mean over all), the neutral head's
 narrow face against the true neutral identity (vertex to vertex, mm), and
-the gap between the lips of the neutral head (:func:`lip_gap`).
+the gap between the lips of the neutral head (:func:`lip_gap`), and per
+used shape its separable motion (:func:`identifiability`): what of it no
+identity and no other shape can mimic, the evidence a scan holds of it.
 Special faces: both eyes closed (``eyeBlink_L/R`` at 1) and the neutral
 face (closed lips where the identity has them; weights should stay near 0).
 """
@@ -27,6 +29,28 @@ ALIGN_LANDMARKS = ("right_eye_outer", "right_eye_inner", "left_eye_inner", "left
                    "mouth_right", "mouth_left", "chin")
 #: a shape may be drawn when it moves some visible skin vertex by at least this, mm
 VISIBLE_MM = 1.0
+#: ``bench expression`` splits the used shapes' weight errors at this separable motion, mm rms
+SEPARABLE_SPLIT_MM = 0.1
+
+
+def split_by_separable(used, split: float = SEPARABLE_SPLIT_MM) -> dict:
+    """The used shapes' weight errors (:func:`expression_errors`' ``used``) below and at or above ``split``.
+
+    Returns
+    -------
+    dict
+        ``below`` and ``above``: ``count``, ``median_error`` and
+        ``worst_error`` (None where no shape falls there) of the used shapes
+        whose separable motion at their true weight is below ``split`` mm,
+        or at or above it.
+    """
+    groups = {"below": [], "above": []}
+    for face in used or []:
+        for u in face:
+            if u["separable_mm"] is not None:
+                groups["below" if u["separable_mm"] < split else "above"].append(abs(u["fitted"] - u["true"]))
+    return {k: {"count": len(v), "median_error": float(np.median(v)) if v else None,
+                "worst_error": float(max(v)) if v else None} for k, v in groups.items()}
 
 
 def visible_shapes(asset) -> list:
@@ -38,6 +62,76 @@ def visible_shapes(asset) -> list:
     skin = asset.part_mask(("face", "head_and_neck"))
     reach = np.linalg.norm(asset.expression_deltas[:, skin], axis=2).max(axis=1)
     return [n for n, r in zip(asset.expression_names, reach) if r >= VISIBLE_MM]
+
+
+def identifiability(model, names=None) -> list:
+    """How much of each expression shape a scan of the skin can tell apart from the identity and the other shapes.
+
+    A fit without correspondences sees a shape mostly through its motion
+    along the surface's normal (point-to-plane), and a motion that the
+    identity, or another shape, can make as well is not evidence of the
+    shape. On the model's template (the narrow face: the PCA model's mesh,
+    or a wavelet model's template with its global part as the identity),
+    with the mean's vertex normals, each shape's normal motion ``b_k`` (n,)
+    at weight 1 is split by least squares against the normal motions of
+    the identity components and of the other shapes.
+
+    Parameters
+    ----------
+    model : ShapeModel with a head asset
+        A PCA model, or a wavelet model with a global part.
+    names : sequence of str, optional
+        The shapes to report (default: :func:`visible_shapes`).
+
+    Returns
+    -------
+    list of dict, one per shape
+        ``name``; ``normal_rms_mm``: the rms over the template's vertices of
+        ``b_k`` (mm at weight 1); ``beyond_identity``: the fraction of
+        ``|b_k|^2`` outside the span of the identity's normal motions;
+        ``beyond_all``: outside the span of the identity's and every other
+        shape's; ``separable_mm``: ``normal_rms_mm * sqrt(beyond_all)``, the rms
+        of the part of the motion that nothing else in the model can make
+        (mm at weight 1).
+
+    Raises
+    ------
+    ShapespaceError
+        A model without expression shapes, or a wavelet model without a global part.
+    """
+    from ..fitting.expression import expression_basis
+    from ..geometry.surface import vertex_normals
+    basis = expression_basis(model)
+    if basis is None:
+        raise ShapespaceError("identifiability: the model has no expression shapes (train it from an ICT head)")
+    identity = model if getattr(model, "geometry_image_", None) is None else getattr(model, "global_", None)
+    if identity is None:
+        raise ShapespaceError("identifiability: the wavelet model has no global part (retrain it with one)")
+    mean = np.asarray(identity.mean_, dtype=np.float64)
+    faces = getattr(model, "template_faces_", None)
+    faces = model.faces_ if faces is None else faces
+    normals = vertex_normals(mean, faces)
+    along = np.einsum("knj,nj->nk", np.asarray(identity.components_, np.float64), normals)    # (n, d)
+    shapes = np.einsum("knj,nj->nk", basis.template, normals)                                # (n, E)
+    q, _ = np.linalg.qr(along)
+    own = (shapes ** 2).sum(axis=0)
+    rest = shapes - q @ (q.T @ shapes)
+    beyond_identity = (rest ** 2).sum(axis=0) / np.maximum(own, 1e-300)
+    # |b_k| left after the other columns of M = [identity, shapes]: 1 / (M^T M)^-1_kk
+    m = np.concatenate([along, shapes], axis=1)
+    gram = m.T @ m
+    gram[np.diag_indices_from(gram)] += 1e-12 * np.trace(gram) / len(gram)
+    inv_diag = np.diag(np.linalg.inv(gram))[along.shape[1]:]
+    beyond_all = np.clip(1.0 / (inv_diag * np.maximum(own, 1e-300)), 0.0, 1.0)
+    rms = np.sqrt(own / len(mean))
+    wanted = visible_shapes(model.require_head()) if names is None else list(names)
+    rows = []
+    for k, name in enumerate(basis.names):
+        if name in wanted:
+            rows.append({"name": name, "normal_rms_mm": float(rms[k]), "beyond_identity": float(beyond_identity[k]),
+                         "beyond_all": float(beyond_all[k]),
+                         "separable_mm": float(rms[k] * np.sqrt(beyond_all[k]))})
+    return rows
 
 
 def random_expression(asset, rng, count=(3, 6), weight=(0.3, 0.8)) -> np.ndarray:
@@ -183,7 +277,10 @@ def expression_errors(model, n_faces: int = 3, modes=("fit", "none"), noise: flo
         Per mode: ``random`` (``worst_used_weight_error``: the largest error
         of a used shape's weight over all faces; ``mean_weight_error``: the
         mean over the 57 weights and the faces; ``neutral_face_median_mm``:
-        the neutral head's narrow face against the true identity),
+        the neutral head's narrow face against the true identity; ``used``:
+        per face, each used shape's true and fitted weight and its separable
+        motion at the true weight, from :func:`identifiability`, or None
+        for a wavelet model without a global part),
         ``closed_eyes`` (``blink_weights_min``: the smaller of
         eyeBlink_L/R over the faces, the face error), ``neutral``
         (``mean_weight``, the largest weight, ``lip_gap_mm`` of the head and
@@ -196,6 +293,10 @@ def expression_errors(model, n_faces: int = 3, modes=("fit", "none"), noise: flo
     blink = np.zeros(len(names))
     blink[[names.index("eyeBlink_L"), names.index("eyeBlink_R")]] = 1.0
     exprs = [random_expression(asset, 500 + k) for k in range(n_faces)]
+    try:
+        separable = {r["name"]: r["separable_mm"] for r in identifiability(model)}
+    except ShapespaceError:              # a wavelet model without a global part
+        separable = {}
     out = {"faces": int(n_faces), "noise_mm": noise, "training_samples": samples, "seed": int(seed),
            "expressions": [{n: round(float(w), 3) for n, w in zip(names, e) if w} for e in exprs]}
     for mode in modes:
@@ -209,7 +310,15 @@ def expression_errors(model, n_faces: int = 3, modes=("fit", "none"), noise: flo
                                     fit_expressive(model, identity, np.zeros(len(names)), mode, noise,
                                                    3000 + k, fit_kw)))
         out[mode] = {kind: _summary(kind, got, names) for kind, got in rows.items()}
+        out[mode]["random"]["used"] = _used_shapes(rows["random"], names, separable)
     return out
+
+
+def _used_shapes(rows, names, separable) -> list:
+    """Per random face, each used shape: ``name``, ``true`` and ``fitted`` weight, ``separable_mm`` at that weight."""
+    return [[{"name": names[i], "true": round(float(t[i]), 3), "fitted": round(float(m["weights"][i]), 3),
+              "separable_mm": None if names[i] not in separable else round(float(t[i] * separable[names[i]]), 4)}
+             for i in np.flatnonzero(t)] for t, m in rows]
 
 
 def _summary(kind, rows, names) -> dict:
