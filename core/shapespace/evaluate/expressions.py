@@ -279,8 +279,8 @@ def expression_errors(model, n_faces: int = 3, modes=("fit", "none"), noise: flo
         mean over the 57 weights and the faces; ``neutral_face_median_mm``:
         the neutral head's narrow face against the true identity; ``used``:
         per face, each used shape's true and fitted weight and its separable
-        motion at the true weight, from :func:`identifiability`, or None
-        for a wavelet model without a global part),
+        motion at the true weight, from :func:`identifiability`; that
+        motion is None for a wavelet model without a global part),
         ``closed_eyes`` (``blink_weights_min``: the smaller of
         eyeBlink_L/R over the faces, the face error), ``neutral``
         (``mean_weight``, the largest weight, ``lip_gap_mm`` of the head and
